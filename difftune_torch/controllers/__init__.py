@@ -1,0 +1,6 @@
+"""Feedback controllers with named, bounded gains."""
+
+from .base import Controller, GainSpec
+from .dubins import DubinsTrackingController
+
+__all__ = ["Controller", "GainSpec", "DubinsTrackingController"]

@@ -1,0 +1,439 @@
+"""The base class of the least-squares optimizers (private module).
+
+Public names are re-exported from :mod:`difftune_torch.optim`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Optional, Union
+
+import torch
+from torch import Tensor
+from torch.optim import Optimizer
+
+from . import _linalg as la
+from ._jacobian import jacobian
+from .quadratic_model import QuadraticModel
+
+ACCEPTED, REJECTED, CONVERGED = 0, 1, 2
+_DECISIONS = ("accepted", "rejected", "converged")
+_BOUND_KEYS = ("lower", "upper")
+
+Closure = Callable[[], Union[Tensor, QuadraticModel]]
+
+
+class NonFiniteLossError(ValueError):
+    """The closure returned a non-finite loss, gradient or Gram matrix at the current point.
+
+    Raised by :meth:`LeastSquaresOptimizer.step` before any parameter is changed.
+    ``problems`` lists the offending problem indices (``[0]`` when unbatched).
+    """
+
+    def __init__(self, message: str, problems: list[int]):
+        super().__init__(message)
+        self.problems = problems
+
+
+@dataclass
+class StepInfo:
+    """What the last :meth:`LeastSquaresOptimizer.step` did, for logging.
+
+    Unbatched: Python scalars (``float``/``bool``/``str``/``int``).  Batched over
+    ``B`` problems: tensors of shape ``(B,)`` (``decision`` is a tuple of ``B``
+    strings).  ``step_length`` is the line-search length α (LS, BFGS) and
+    ``damping`` the damping μ used for the step (LM variants); both are ``None``
+    for methods that have no such quantity.  ``actual_reduction`` is ``None``
+    when the method did not evaluate the loss at the new point (the paper
+    variants GN, LM, BFGS and LS with ``safeguard=False``); in the batched
+    case the entries of problems that were not evaluated are NaN.
+    """
+
+    loss: Any  #: loss at the start point
+    step_norm: Any  #: ‖θ_new − θ_old‖₂ of the step actually taken (0 if none)
+    step_length: Any  #: α (LS / BFGS), else None
+    damping: Any  #: μ used for the final trial (LM variants), else None
+    predicted_reduction: Any  #: L − L̃(θ + ε) of the final (taken or rejected) step
+    actual_reduction: Any  #: L(θ) − L(θ + ε) of the final trial, None if not evaluated
+    accepted: Any  #: whether the parameters moved
+    decision: Any  #: "accepted", "rejected" or "converged"
+    n_evals: int  #: closure calls made by this step
+    n_steps: int  #: steps taken so far (calls of step())
+    n_accepted: Any  #: accepted steps so far
+    n_rejected: Any  #: rejected steps so far
+
+
+def _check_bound(value: Any, name: str) -> Any:
+    if isinstance(value, Tensor):
+        if value.is_complex() or torch.isnan(value).any():
+            raise ValueError(f"'{name}' must be real and not NaN")
+        return value.detach()
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"'{name}' must be a number or a tensor, got {value!r}") from None
+    if math.isnan(value):
+        raise ValueError(f"'{name}' must not be NaN")
+    return value
+
+
+class LeastSquaresOptimizer(Optimizer):
+    """Base class of the optimizers that minimise a least-squares loss ``L(θ) = ‖r(θ)‖²``.
+
+    All parameters of all ``param_groups`` are flattened, in order, into one
+    vector θ (one per problem when the closure returns a batched
+    :class:`QuadraticModel`).  :meth:`step` evaluates the closure at the
+    current θ, builds the local model ``L̃(θ+ε) = L + gᵀε + εᵀGε``, asks the
+    leaf's :meth:`compute_step` for a step, projects it onto the bounds and,
+    for methods that test their steps, evaluates the closure at the trial
+    point(s) and lets :meth:`judge` accept or reject.
+
+    The closure may return
+
+    * a 1-D residual tensor ``r`` that is differentiable with respect to the
+      parameters: the optimizer computes ``J = ∂r/∂θ`` itself (vectorised
+      autograd) and ``g = 2Jᵀr``, ``G = JᵀJ`` (unbatched only); or
+    * a :class:`QuadraticModel` (no autograd graph needed).  ``loss = +inf``
+      marks a point that could not be evaluated.
+
+    Bounds: every group may set ``lower`` and ``upper`` (default ∓inf), a
+    number or a tensor broadcastable to each parameter of the group.  After
+    every step θ lies in the box.  Components sitting on a bound whose
+    gradient pushes outward (``θᵢ ≤ lowerᵢ`` and ``gᵢ > 0``, or ``θᵢ ≥ upperᵢ``
+    and ``gᵢ < 0``) are *pinned*: they are removed from the model (their row
+    and column of ``G`` and their entry of ``g`` are zeroed) before the step
+    is computed, and their step entry is zeroed after, so the step length is
+    spent on the free components.  The step is then projected,
+    ``θ ← clamp(θ + ε, lower, upper)``; if projecting bends the step so much
+    that the model predicts a *rise*, the largest feasible fraction of ``ε``
+    is taken instead (the predicted reduction is then ≥ 0 by convexity).
+
+    Subclass: override :meth:`compute_step` (and, for methods with an
+    acceptance test, set ``evaluates_trials`` and override :meth:`judge`).
+    All per-problem quantities are tensors with a leading dimension ``B``
+    (``B = 1`` unbatched).  Persistent state goes into the ``state`` dict that
+    the hooks receive (it is ``self.state`` of the first parameter, so
+    ``state_dict()``/``load_state_dict()`` round-trip it).  Keys
+    ``"step_length"`` and ``"damping"`` in it, if present, are reported by
+    :meth:`last_step_info`.
+    """
+
+    #: whether the step is tested by evaluating the closure at the trial point
+    evaluates_trials: bool = False
+    #: trial evaluations per step at most (methods with an acceptance test)
+    max_trials: int = 1
+
+    def __init__(self, params: Iterable, defaults: dict[str, Any]):
+        defaults = dict(defaults)
+        defaults.setdefault("lower", -math.inf)
+        defaults.setdefault("upper", math.inf)
+        for key in _BOUND_KEYS:
+            defaults[key] = _check_bound(defaults[key], key)
+        self._method_options = tuple(k for k in defaults if k not in _BOUND_KEYS)
+        super().__init__(params, defaults)
+
+    # ------------------------------------------------------------------ groups
+    def add_param_group(self, param_group: dict[str, Any]) -> None:
+        if not isinstance(param_group, dict):
+            raise ValueError("a param group must be a dict")
+        for key in self._method_options:
+            if key in param_group and param_group[key] != self.defaults[key]:
+                raise ValueError(
+                    f"option '{key}' is global to {type(self).__name__} (all groups form one "
+                    f"problem): set it in the constructor, not per group"
+                )
+        unknown = set(param_group) - set(self.defaults) - {"params"}
+        if unknown:
+            raise ValueError(f"unknown param-group option(s) {sorted(unknown)} for {type(self).__name__}")
+        group = dict(param_group)
+        for key in _BOUND_KEYS:
+            if key in group:
+                group[key] = _check_bound(group[key], key)
+        super().add_param_group(group)
+        group = self.param_groups[-1]
+        for p in group["params"]:
+            if not p.is_floating_point():
+                raise ValueError("parameters must be floating point")
+            lo, up = self._broadcast_bound(group["lower"], p), self._broadcast_bound(group["upper"], p)
+            if (lo > up).any():
+                raise ValueError("'lower' must not exceed 'upper'")
+
+    @staticmethod
+    def _broadcast_bound(bound: Any, p: Tensor) -> Tensor:
+        b = torch.as_tensor(bound, dtype=p.dtype, device=p.device)
+        try:
+            return torch.broadcast_to(b, p.shape)
+        except RuntimeError:
+            raise ValueError(
+                f"bound of shape {tuple(b.shape)} does not broadcast to a parameter of shape {tuple(p.shape)}"
+            ) from None
+
+    def _params(self) -> list[Tensor]:
+        return [p for g in self.param_groups for p in g["params"]]
+
+    def _n_params(self, batched: bool, batch: int) -> int:
+        if batched:
+            return sum(p.numel() // batch for p in self._params())
+        return sum(p.numel() for p in self._params())
+
+    def _check_batch(self, batch: int) -> None:
+        for p in self._params():
+            if p.ndim == 0 or p.shape[0] != batch:
+                raise ValueError(
+                    f"batched QuadraticModel with B={batch} needs every parameter to have leading "
+                    f"dimension {batch}, got a parameter of shape {tuple(p.shape)}"
+                )
+
+    def _flatten(self, tensors: list[Tensor], batched: bool, batch: int) -> Tensor:
+        if batched:
+            return torch.cat([t.reshape(batch, -1) for t in tensors], dim=1)
+        return torch.cat([t.reshape(-1) for t in tensors]).unsqueeze(0)
+
+    def _gather(self, batched: bool, batch: int) -> Tensor:
+        return self._flatten([p.detach() for p in self._params()], batched, batch).clone()
+
+    def _bounds(self, batched: bool, batch: int) -> tuple[Tensor, Tensor]:
+        lows, ups = [], []
+        for g in self.param_groups:
+            for p in g["params"]:
+                lows.append(self._broadcast_bound(g["lower"], p))
+                ups.append(self._broadcast_bound(g["upper"], p))
+        return self._flatten(lows, batched, batch), self._flatten(ups, batched, batch)
+
+    @torch.no_grad()
+    def _scatter(self, theta: Tensor, batched: bool, batch: int) -> None:
+        i = 0
+        for p in self._params():
+            n = p.numel() // batch if batched else p.numel()
+            chunk = theta[:, i : i + n]
+            p.copy_(chunk.reshape(p.shape))
+            i += n
+
+    # -------------------------------------------------------------- evaluation
+    def _evaluate(self, closure: Closure, with_model: bool):
+        """Call the closure; return a batched-form model (loss (B,), grad (B,p), gram (B,p,p)) and
+        whether it was batched, or, with ``with_model=False``, only the loss (B,)."""
+        with torch.enable_grad():
+            out = closure()
+        params = self._params()
+        ref = params[0]
+        if isinstance(out, QuadraticModel):
+            batched = out.batched
+            batch = out.loss.shape[0] if batched else 1
+            if batched:
+                self._check_batch(batch)
+            p = self._n_params(batched, batch)
+            if out.grad.shape[-1] != p:
+                raise ValueError(f"QuadraticModel has {out.grad.shape[-1]} parameters, the optimizer has {p}")
+            kw = dict(dtype=ref.dtype, device=ref.device)
+            loss = out.loss.detach().to(**kw).reshape(batch)
+            if not with_model:
+                return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
+            grad = out.grad.detach().to(**kw).reshape(batch, p)
+            gram = out.gram.detach().to(**kw).reshape(batch, p, p)
+            return QuadraticModel(loss, grad, gram), batched
+        if isinstance(out, Tensor):
+            if out.ndim != 1:
+                raise ValueError(
+                    "the closure must return a 1-D residual tensor or a QuadraticModel, "
+                    f"got a tensor of shape {tuple(out.shape)}"
+                )
+            r = out
+            loss = (r.detach() * r.detach()).sum().reshape(1).to(ref.dtype)
+            if not with_model:
+                return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
+            p = self._n_params(False, 1)
+            if not torch.isfinite(loss).all():
+                return QuadraticModel(loss, torch.zeros(1, p, **_kw(ref)), torch.zeros(1, p, p, **_kw(ref))), False
+            with torch.enable_grad():
+                jac = jacobian(r, params).detach()
+            model = QuadraticModel.from_residuals(r.detach().unsqueeze(0), jac.unsqueeze(0).to(ref.dtype))
+            return QuadraticModel(model.loss, model.grad, model.gram), False
+        raise TypeError(f"the closure must return a residual tensor or a QuadraticModel, got {type(out).__name__}")
+
+    # ---------------------------------------------------------------- state
+    def _state(self, batch: int, p: int, ref: Tensor) -> dict:
+        st = self.state[self._params()[0]]
+        if "batch" in st and st["batch"] != batch:
+            raise ValueError(f"the optimizer state is for B={st['batch']} problems, the closure returned B={batch}")
+        if "batch" not in st:
+            st["batch"] = batch
+            st["n_steps"] = 0
+            st["n_accepted"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
+            st["n_rejected"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
+        return st
+
+    # ------------------------------------------------------------------ hooks
+    def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        """Called once per step with the unmasked model at the current θ ``(B, p)``,
+        before the first :meth:`compute_step`.  Default: nothing."""
+
+    def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
+        """Return the step ε ``(B, p)`` for the (batched, pinned-masked) model."""
+        raise NotImplementedError
+
+    def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
+        """Decide on trial points; return the accepted mask ``(B,)``.
+
+        ``predicted``/``actual`` are the predicted and actual reductions ``(B,)``
+        (``actual = -inf`` where the trial loss is inf or NaN); only entries in
+        ``pending`` matter.  Update the state (damping, step length) of the
+        rejected problems here so the next :meth:`compute_step` differs.
+        Default: accept any finite, non-increasing step.
+        """
+        return pending & torch.isfinite(actual) & (actual >= 0)
+
+    def finish(self, state: dict, decision: Tensor) -> None:
+        """Called at the end of every step with the decision codes ``(B,)``.  Default: nothing."""
+
+    # ------------------------------------------------------------------ step
+    def step(self, closure: Optional[Closure] = None) -> Tensor:  # type: ignore[override]
+        """Perform one step; returns the loss at the start point (shape ``()`` or ``(B,)``)."""
+        if closure is None:
+            raise ValueError(f"{type(self).__name__}.step needs a closure")
+        model, batched = self._evaluate(closure, with_model=True)
+        batch = model.loss.shape[0]
+        ref = self._params()[0]
+        self._check_current(model, batched)
+        theta0 = self._gather(batched, batch)
+        lower, upper = self._bounds(batched, batch)
+        p = theta0.shape[1]
+        st = self._state(batch, p, ref)
+
+        self.prepare(model, theta0, st)
+        g = model.grad
+        pinned = ((theta0 <= lower) & (g > 0)) | ((theta0 >= upper) & (g < 0))
+        free = (~pinned).to(g.dtype)
+        masked = QuadraticModel(model.loss, g * free, model.gram * free[:, :, None] * free[:, None, :])
+
+        nan = torch.full((batch,), math.nan, dtype=g.dtype, device=g.device)
+        converged = (masked.grad == 0).all(-1) | st.get("terminated", torch.zeros(batch, dtype=torch.bool, device=g.device))
+        pending = ~converged
+        theta = theta0.clone()
+        accepted = torch.zeros(batch, dtype=torch.bool, device=g.device)
+        predicted = torch.zeros_like(nan)
+        actual = nan.clone()
+        length, damping = nan.clone(), nan.clone()
+        n_evals = 1
+        n_trials = self.max_trials if self.evaluates_trials else 1
+        for _ in range(n_trials):
+            if not pending.any():
+                break
+            raw = self.compute_step(masked, st) * free
+            raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
+            s = self._project(theta0, raw, lower, upper, model)
+            pred = model.loss - model.predicted_loss(s)
+            predicted = torch.where(pending, pred, predicted)
+            if "step_length" in st:
+                length = torch.where(pending, st["step_length"].to(g.dtype), length)
+            if "damping" in st:
+                damping = torch.where(pending, st["damping"].to(g.dtype), damping)
+            zero = (s == 0).all(-1)
+            pending = pending & ~zero  # a vanishing step cannot improve: rejected
+            cand = torch.where(pending[:, None], theta0 + s, theta)
+            if not self.evaluates_trials:
+                theta, accepted = cand, pending.clone()
+                break
+            if not pending.any():
+                break
+            self._scatter(cand, batched, batch)
+            trial = self._evaluate(closure, with_model=False)
+            n_evals += 1
+            act = torch.where(torch.isfinite(trial), model.loss - trial, torch.full_like(trial, -math.inf))
+            actual = torch.where(pending, act, actual)
+            ok = self.judge(st, pred, act, pending.clone()) & pending
+            theta = torch.where(ok[:, None], cand, theta)
+            accepted |= ok
+            pending = pending & ~ok
+        self._scatter(theta, batched, batch)
+
+        decision = torch.full((batch,), REJECTED, dtype=torch.long, device=g.device)
+        decision[accepted] = ACCEPTED
+        decision[converged] = CONVERGED
+        predicted = torch.where(converged, torch.zeros_like(predicted), predicted)
+        self.finish(st, decision)
+        st["n_steps"] += 1
+        st["n_accepted"] += (decision == ACCEPTED).long()
+        st["n_rejected"] += (decision == REJECTED).long()
+        st["last_loss"] = model.loss.clone()
+        st["last_step_norm"] = (theta - theta0).norm(dim=-1)
+        st["last_step_length"] = length
+        st["last_damping"] = damping
+        st["last_predicted"] = predicted
+        st["last_actual"] = actual
+        st["last_decision"] = decision
+        st["last_evals"] = n_evals
+        st["last_has_length"] = "step_length" in st
+        st["last_has_damping"] = "damping" in st
+        st["last_batched"] = batched
+        return model.loss.clone() if batched else model.loss[0].clone()
+
+    def _check_current(self, model: QuadraticModel, batched: bool) -> None:
+        ok = (
+            torch.isfinite(model.loss)
+            & torch.isfinite(model.grad).all(-1)
+            & torch.isfinite(model.gram).flatten(1).all(-1)
+        )
+        if not ok.all():
+            bad = [int(i) for i in torch.nonzero(~ok).flatten()]
+            where = f" for problem(s) {bad}" if batched else ""
+            raise NonFiniteLossError(
+                f"{type(self).__name__}: the loss (or its gradient/Gram matrix) is not finite at the "
+                f"current parameters{where}; the simulation probably diverged there. "
+                f"Parameters were left unchanged.",
+                bad,
+            )
+
+    @staticmethod
+    def _project(theta: Tensor, step: Tensor, lower: Tensor, upper: Tensor, model: QuadraticModel) -> Tensor:
+        s = torch.minimum(torch.maximum(theta + step, lower), upper) - theta
+        pred = model.loss - model.predicted_loss(s)
+        bent = pred < 0
+        if bent.any():
+            # largest t in [0, 1] keeping theta + t*step in the box
+            room = torch.where(step > 0, upper - theta, torch.where(step < 0, lower - theta, torch.full_like(step, math.inf)))
+            ratio = torch.where(step != 0, room / step, torch.full_like(step, math.inf)).clamp_min(0.0)
+            t = ratio.amin(-1).clamp(max=1.0)
+            t = torch.where(torch.isfinite(t), t, torch.ones_like(t))
+            s2 = torch.minimum(torch.maximum(theta + t[:, None] * step, lower), upper) - theta
+            s = torch.where(bent[:, None], s2, s)
+        return s
+
+    # --------------------------------------------------------------- logging
+    def last_step_info(self) -> Optional[StepInfo]:
+        """The :class:`StepInfo` of the last :meth:`step`, or ``None`` before the first."""
+        st = self.state[self._params()[0]] if self._params() else {}
+        if "last_decision" not in st:
+            return None
+        batched = st["last_batched"]
+        dec = st["last_decision"]
+        actual = st["last_actual"]
+        evaluated = bool((~torch.isnan(actual)).any())
+
+        def out(t: Optional[Tensor]):
+            if t is None:
+                return None
+            if batched:
+                return t.clone()
+            v = t[0].item()
+            return bool(v) if t.dtype == torch.bool else v
+
+        return StepInfo(
+            loss=out(st["last_loss"]),
+            step_norm=out(st["last_step_norm"]),
+            step_length=out(st["last_step_length"]) if st["last_has_length"] else None,
+            damping=out(st["last_damping"]) if st["last_has_damping"] else None,
+            predicted_reduction=out(st["last_predicted"]),
+            actual_reduction=out(actual) if evaluated else None,
+            accepted=out(dec == ACCEPTED),
+            decision=tuple(_DECISIONS[int(d)] for d in dec) if batched else _DECISIONS[int(dec[0])],
+            n_evals=int(st["last_evals"]),
+            n_steps=int(st["n_steps"]),
+            n_accepted=out(st["n_accepted"]),
+            n_rejected=out(st["n_rejected"]),
+        )
+
+
+def _kw(ref: Tensor) -> dict:
+    return dict(dtype=ref.dtype, device=ref.device)

@@ -1,0 +1,197 @@
+"""Forward sensitivity propagation along seen states, with torch.func Jacobians.
+
+For ``x_{k+1} = f(x_k, u_k)`` and ``u_k = h(x_k, ref_k, θ)``::
+
+    S_{k+1} = (∇x f + ∇u f ∇x h) S_k + ∇u f ∇θ h,     S_0 = 0
+    D_k     = ∇x h S_k + ∇θ h
+
+where ``S_k = ∂x_k/∂θ`` and ``D_k = ∂u_k/∂θ``. The Jacobians are evaluated at the
+states that were actually seen (simulated, estimated or logged), so the gradient
+is defined even when no computational graph links them. With the residuals
+``r = (√w ∘ (x_k − x_d,k), √λ u_k)`` and ``J = ∂r/∂θ``, the results are
+``L = ‖r‖²``, ``g = 2 Jᵀ r`` and ``G = Jᵀ J``, accumulated chunk by chunk over
+time so that memory does not grow with the horizon.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+from torch.func import jacrev, vmap
+
+from .controllers.base import Controller
+from .loss import TrackingLoss
+from .optim.quadratic_model import QuadraticModel
+from .rollout import diverged_trials, expand_reference
+from .systems.base import System
+from .trajectories.base import ReferenceSamples
+
+#: Budget, in tensor elements, for the per-chunk Jacobians and sensitivities.
+_CHUNK_ELEMENTS = 4_000_000
+
+
+@dataclass
+class Sensitivities:
+    """Loss, gradient and Gram matrix of each of ``B`` trials.
+
+    ``loss``, ``rmse`` ``(B,)``; ``grad`` ``(B, p)``; ``gram`` ``(B, p, p)``.
+    A trial whose states blew up has ``loss = inf`` and zero ``grad`` and ``gram``
+    (see ``diverged``). ``state_sensitivities`` ``(B, N, n, p)`` and
+    ``control_sensitivities`` ``(B, N-1, m, p)`` are kept only on request.
+    """
+
+    loss: Tensor
+    state_loss: Tensor
+    rmse: Tensor
+    grad: Tensor
+    gram: Tensor
+    diverged: Tensor
+    state_sensitivities: Tensor | None = None
+    control_sensitivities: Tensor | None = None
+
+    def quadratic_model(self, per_trial: bool) -> QuadraticModel:
+        """The local model for the optimizer: per trial (batched) or summed over trials."""
+        if per_trial:
+            return QuadraticModel(self.loss, self.grad, self.gram)
+        return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0))
+
+
+def _local_jacobians(system: System, controller: Controller):
+    """A function of one sample returning ``(u, ∇x h, ∇θ h, ∇x f, ∇u f)``."""
+
+    def control(x, ref, theta):
+        u = controller.control_with_gains(x, ref, theta)
+        return u, u
+
+    def step(x, u, dt):
+        return system.step(x, u, dt)
+
+    def jacobians(x, ref, theta, dt):
+        (dh_dx, dh_dtheta), u = jacrev(control, argnums=(0, 2), has_aux=True)(x, ref, theta)
+        df_dx, df_du = jacrev(step, argnums=(0, 1))(x, u, dt)
+        return u, dh_dx, dh_dtheta, df_dx, df_du
+
+    return vmap(jacobians)
+
+
+def propagate_sensitivities(
+    system: System,
+    controller: Controller,
+    states: Tensor,
+    reference: ReferenceSamples,
+    times: Tensor,
+    loss: TrackingLoss,
+    keep_sensitivities: bool = False,
+    chunk_size: int | None = None,
+) -> Sensitivities:
+    """Loss, RMSE, ``g`` and ``G`` of the tracking loss along the seen ``states (B, N, n)``.
+
+    The controls are recomputed from the controller at the seen states with its
+    current gains (shared ``(p,)`` or per trial ``(B, p)``). ``reference`` holds
+    ``(N, ...)`` or ``(B, N, ...)`` entries at ``times (N,)``. ``chunk_size`` is
+    the number of time steps whose Jacobians are held at once (default: as many
+    as fit a fixed memory budget).
+    """
+    if states.ndim != 3:
+        raise ValueError(f"states must be (B, N, n), got shape {tuple(states.shape)}")
+    batch, num_samples, state_dim = states.shape
+    if state_dim != system.state_dim:
+        raise ValueError(f"states have {state_dim} entries, {type(system).__name__} has {system.state_dim}")
+    if times.shape != (num_samples,):
+        raise ValueError(f"times must be ({num_samples},), got {tuple(times.shape)}")
+    if num_samples < 2:
+        raise ValueError("need at least two samples")
+    if controller.num_trials not in (None, batch):
+        raise ValueError(f"the controller has gains for {controller.num_trials} trials, states for {batch}")
+    reference = expand_reference(reference, batch)
+    if reference["state"].shape[1] != num_samples:
+        raise ValueError(f"the reference has {reference['state'].shape[1]} samples, states have {num_samples}")
+
+    theta = controller.gains_vector().to(states)
+    theta = theta.expand(batch, -1) if theta.ndim == 1 else theta
+    p = theta.shape[-1]
+    control_dim = system.control_dim
+
+    diverged = diverged_trials(states)
+    if diverged.any():
+        states = torch.where(diverged[:, None, None], torch.zeros_like(states), states)
+
+    index, root_w = loss.weighted_indices(state_dim)
+    index = index.to(states.device)
+    root_w = root_w.to(states)
+    root_lambda = float(loss.control_weight) ** 0.5
+    desired = reference["state"]
+    errors = root_w * (states[..., index] - desired[..., index])  # (B, N, q)
+    state_loss = (errors * errors).sum(dim=(1, 2))
+
+    steps = num_samples - 1
+    if chunk_size is None:
+        per_step = batch * state_dim * (2 * state_dim + 3 * p + control_dim)
+        chunk_size = max(1, min(steps, _CHUNK_ELEMENTS // max(per_step, 1)))
+    jacobians = _local_jacobians(system, controller)
+    dts = times.diff()
+
+    S = states.new_zeros(batch, state_dim, p)
+    grad = states.new_zeros(batch, p)
+    gram = states.new_zeros(batch, p, p)
+    control_loss = states.new_zeros(batch)
+    kept_states = [states.new_zeros(batch, 1, state_dim, p)] if keep_sensitivities else None
+    kept_controls = [] if keep_sensitivities else None
+
+    for start in range(0, steps, chunk_size):
+        end = min(start + chunk_size, steps)
+        length = end - start
+        x = states[:, start:end].reshape(batch * length, state_dim)
+        ref = {key: value[:, start:end].reshape(batch * length, *value.shape[2:]) for key, value in reference.items()}
+        th = theta.unsqueeze(1).expand(batch, length, p).reshape(batch * length, p)
+        dt = dts[start:end].unsqueeze(0).expand(batch, length).reshape(-1)
+        u, dh_dx, dh_dtheta, df_dx, df_du = (
+            t.reshape(batch, length, *t.shape[1:]) for t in jacobians(x, ref, th, dt)
+        )
+        closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
+        forcing = df_du @ dh_dtheta  # (B, T, n, p)
+
+        chunk = [S]
+        for j in range(length):
+            S = torch.baddbmm(forcing[:, j], closed_loop[:, j], S)
+            chunk.append(S)
+        chunk = torch.stack(chunk, dim=1)  # (B, T+1, n, p): S_start .. S_end
+
+        J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end
+        r_x = errors[:, start + 1 : end + 1]
+        grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
+        J_x = J_x.reshape(batch, -1, p)
+        gram += J_x.transpose(1, 2) @ J_x
+        if root_lambda > 0 or keep_sensitivities:
+            D = dh_dx @ chunk[:, :-1] + dh_dtheta  # (B, T, m, p)
+            if root_lambda > 0:
+                r_u = root_lambda * u
+                J_u = root_lambda * D
+                control_loss += (r_u * r_u).sum(dim=(1, 2))
+                grad += 2.0 * torch.einsum("btm,btmp->bp", r_u, J_u)
+                J_u = J_u.reshape(batch, -1, p)
+                gram += J_u.transpose(1, 2) @ J_u
+            if keep_sensitivities:
+                kept_states.append(chunk[:, 1:])
+                kept_controls.append(D)
+
+    total = state_loss + control_loss
+    unusable = diverged | ~torch.isfinite(total) | ~torch.isfinite(grad).all(-1) | ~torch.isfinite(gram).all(-1).all(-1)
+    if unusable.any():
+        total = torch.where(unusable, torch.full_like(total, float("inf")), total)
+        grad = torch.where(unusable[:, None], torch.zeros_like(grad), grad)
+        gram = torch.where(unusable[:, None, None], torch.zeros_like(gram), gram)
+    rmse = torch.sqrt(state_loss / num_samples)
+    rmse = torch.where(unusable, torch.full_like(rmse, float("inf")), rmse)
+    return Sensitivities(
+        loss=total,
+        state_loss=torch.where(unusable, torch.full_like(state_loss, float("inf")), state_loss),
+        rmse=rmse,
+        grad=grad,
+        gram=gram,
+        diverged=unusable,
+        state_sensitivities=torch.cat(kept_states, dim=1) if keep_sensitivities else None,
+        control_sensitivities=torch.cat(kept_controls, dim=1) if keep_sensitivities else None,
+    )

@@ -1,0 +1,6 @@
+"""Plant models."""
+
+from .base import System
+from .dubins import DubinsCar
+
+__all__ = ["System", "DubinsCar"]

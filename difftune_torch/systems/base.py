@@ -1,0 +1,36 @@
+"""The system interface: a plant model with a continuous right-hand side and a discrete step."""
+
+from __future__ import annotations
+
+import abc
+
+from torch import Tensor, nn
+
+
+class System(nn.Module, abc.ABC):
+    """A controlled dynamical system ``ẋ = rhs(x, u)``.
+
+    Subclasses set ``state_dim`` and ``control_dim`` and implement :meth:`rhs`.
+    Both :meth:`rhs` and :meth:`step` must act on the last dimension only, so
+    that they work on a single sample ``(n,)`` (as ``torch.func`` calls them) and
+    on a batch ``(..., n)`` alike: index state components as ``x[..., i]``.
+
+    :meth:`step` is the discrete model ``x_{k+1} = f(x_k, u_k)`` whose Jacobians
+    drive the sensitivity propagation. It defaults to forward Euler; override it
+    when the state lives on a manifold (a rotation matrix, say).
+    """
+
+    state_dim: int
+    control_dim: int
+    state_names: tuple[str, ...] = ()
+
+    @abc.abstractmethod
+    def rhs(self, x: Tensor, u: Tensor) -> Tensor:
+        """Time derivative of the state under control ``u`` held constant."""
+
+    def step(self, x: Tensor, u: Tensor, dt: float) -> Tensor:
+        """Discrete model used for the sensitivities (forward Euler by default)."""
+        return x + dt * self.rhs(x, u)
+
+    def forward(self, x: Tensor, u: Tensor) -> Tensor:
+        return self.rhs(x, u)

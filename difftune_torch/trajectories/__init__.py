@@ -1,0 +1,6 @@
+"""Reference trajectories."""
+
+from .base import Reference, ReferenceSamples, sample_times, stack_references
+from .circle import PlanarCircle
+
+__all__ = ["Reference", "ReferenceSamples", "sample_times", "stack_references", "PlanarCircle"]
