@@ -314,7 +314,8 @@ class LeastSquaresOptimizer(Optimizer):
         accepted = torch.zeros(batch, dtype=torch.bool, device=g.device)
         predicted = torch.zeros_like(nan)
         actual = nan.clone()
-        length, damping = nan.clone(), nan.clone()
+        length = nan.clone()
+        damping = st["damping"].to(g.dtype).clone() if "damping" in st else nan.clone()
         n_evals = 1
         n_trials = self.max_trials if self.evaluates_trials else 1
         for _ in range(n_trials):

@@ -1,0 +1,40 @@
+"""Hyperparameter-free least-squares optimizers of DiffTune+ as ``torch.optim.Optimizer`` subclasses.
+
+Every optimizer minimises ``L(θ) = ‖r(θ)‖²`` through the local model
+``L̃(θ+ε) = L + gᵀε + εᵀGε`` (:class:`QuadraticModel`).  ``step(closure)``
+accepts a closure returning either a 1-D residual tensor or a
+:class:`QuadraticModel`.  See ``docs/optimizers.md``.
+"""
+
+from ._base import LeastSquaresOptimizer, NonFiniteLossError, StepInfo
+from ._methods import (
+    BFGS,
+    AdaptiveLevenbergMarquardt,
+    DampedBFGS,
+    GaussNewton,
+    LevenbergMarquardt,
+    LineSearch,
+)
+from .quadratic_model import QuadraticModel
+
+LS = LineSearch
+GN = GaussNewton
+LM = LevenbergMarquardt
+ALM = AdaptiveLevenbergMarquardt
+
+__all__ = [
+    "QuadraticModel",
+    "LeastSquaresOptimizer",
+    "StepInfo",
+    "NonFiniteLossError",
+    "LineSearch",
+    "GaussNewton",
+    "LevenbergMarquardt",
+    "AdaptiveLevenbergMarquardt",
+    "BFGS",
+    "DampedBFGS",
+    "LS",
+    "GN",
+    "LM",
+    "ALM",
+]

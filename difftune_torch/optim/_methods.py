@@ -1,0 +1,362 @@
+"""The update rules (private module; the classes are re-exported by :mod:`difftune_torch.optim`)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Iterable, Optional
+
+import torch
+from torch import Tensor
+
+from . import _linalg as la
+from ._base import LeastSquaresOptimizer
+from .quadratic_model import QuadraticModel
+
+
+def _positive_int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"'{name}' must be a non-negative integer, got {value!r}")
+    return value
+
+
+def _positive_float(value: Any, name: str, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"'{name}' must be a number, got {value!r}") from None
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"'{name}' must be a {'non-negative' if allow_zero else 'positive'} finite number, got {value!r}")
+    return v
+
+
+def _ls_length(model: QuadraticModel, d: Tensor) -> Tensor:
+    """α minimising ``L̃(θ + α d) = L + α gᵀd + α² dᵀGd``: ``α = −gᵀd / (2 dᵀGd)``.
+
+    0 where the model has no positive curvature along ``d`` or ``d`` is not a
+    descent direction (the caller then sees a zero step)."""
+    slope = la.bdot(model.grad, d)
+    curv = la.quad(model.gram, d)
+    ok = (curv > 0) & (slope < 0)
+    return torch.where(ok, -slope / (2.0 * torch.where(ok, curv, torch.ones_like(curv))), torch.zeros_like(curv))
+
+
+class LineSearch(LeastSquaresOptimizer):
+    r"""Hyperparameter-free line search along the gradient (DiffTune+ LS, paper eq. 15).
+
+    .. math::
+        \alpha^* = \tfrac12\,\frac{g^\top g}{g^\top G g},\qquad
+        \theta \leftarrow P(\theta - \alpha^* g),
+
+    where ``α*`` minimises the predicted loss ``L̃(θ − αg)``.  With
+    ``safeguard=True`` (default) the trial point is evaluated; if the loss
+    rises (or is inf/NaN) the step is rejected and ``α`` halved, at most
+    ``max_backtracks`` times; if every trial fails θ is kept and the step is
+    marked rejected.  ``safeguard=False`` is the paper's variant (no trial
+    evaluation, one closure call per step).
+
+    Args:
+        params: parameters or param groups (groups may set ``lower``/``upper``).
+        safeguard: test the step and backtrack (default ``True``).
+        max_backtracks: halvings of α after the first trial (default 10).
+        lower, upper: default bounds for groups that set none (∓inf).
+    """
+
+    def __init__(self, params: Iterable, *, safeguard: bool = True, max_backtracks: int = 10,
+                 lower: Any = -math.inf, upper: Any = math.inf):
+        if not isinstance(safeguard, bool):
+            raise ValueError(f"'safeguard' must be a bool, got {safeguard!r}")
+        _positive_int(max_backtracks, "max_backtracks")
+        super().__init__(params, dict(safeguard=safeguard, max_backtracks=max_backtracks, lower=lower, upper=upper))
+
+    @property
+    def evaluates_trials(self) -> bool:  # type: ignore[override]
+        return self.defaults["safeguard"]
+
+    @property
+    def max_trials(self) -> int:  # type: ignore[override]
+        return self.defaults["max_backtracks"] + 1
+
+    def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        state["scale"] = torch.ones_like(model.loss)
+
+    def direction(self, model: QuadraticModel, state: dict) -> Tensor:
+        """The search direction ``d`` ``(B, p)``; LS: ``−g``."""
+        return -model.grad
+
+    def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
+        d = self.direction(model, state)
+        alpha = _ls_length(model, d) * state["scale"]
+        state["step_length"] = alpha
+        return alpha[:, None] * d
+
+    def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
+        ok = pending & torch.isfinite(actual) & (actual >= 0)
+        state["scale"] = torch.where(pending & ~ok, 0.5 * state["scale"], state["scale"])
+        return ok
+
+
+class GaussNewton(LeastSquaresOptimizer):
+    r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13), the paper's variant.
+
+    .. math::
+        \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + \varepsilon^*),
+
+    the minimiser of ``L̃``.  ``G⁺`` is the pseudo-inverse from the symmetric
+    eigen-decomposition, eigenvalues below ``rcond · λ_max`` treated as zero
+    (default ``rcond = p · eps``), so a singular or ill-conditioned ``G`` never
+    crashes or yields NaN.  No acceptance test: on badly conditioned problems
+    the gains can blow up, as the paper reports on the quadrotor.
+
+    Args:
+        params: parameters or param groups (groups may set ``lower``/``upper``).
+        rcond: relative eigenvalue cut-off (default ``None`` → ``p·eps(dtype)``).
+    """
+
+    def __init__(self, params: Iterable, *, rcond: Optional[float] = None,
+                 lower: Any = -math.inf, upper: Any = math.inf):
+        if rcond is not None:
+            rcond = _positive_float(rcond, "rcond", allow_zero=True)
+        super().__init__(params, dict(rcond=rcond, lower=lower, upper=upper))
+
+    def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
+        rcond = self.defaults["rcond"]
+        if rcond is None:
+            rcond = la.default_rcond(model.grad.shape[-1], model.grad.dtype)
+        return -0.5 * la.pinv_solve(model.gram, model.grad, rcond)
+
+
+class LevenbergMarquardt(LeastSquaresOptimizer):
+    r"""Levenberg–Marquardt step with a fixed damping (DiffTune+ LM, the paper's variant).
+
+    .. math::
+        \varepsilon = -\tfrac12\,(G + \mu I)^{-1} g,\qquad \theta \leftarrow P(\theta + \varepsilon).
+
+    ``μ = damping`` is a hyperparameter (the paper uses 0.01 on the Dubins car
+    and 20 on the quadrotor); there is no acceptance test.  See
+    :class:`AdaptiveLevenbergMarquardt` for the hyperparameter-free version.
+
+    Args:
+        params: parameters or param groups (groups may set ``lower``/``upper``).
+        damping: μ > 0 (default 0.01).
+    """
+
+    def __init__(self, params: Iterable, *, damping: float = 0.01,
+                 lower: Any = -math.inf, upper: Any = math.inf):
+        damping = _positive_float(damping, "damping")
+        super().__init__(params, dict(damping=damping, lower=lower, upper=upper))
+
+    def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
+        mu = torch.full_like(model.loss, self.defaults["damping"])
+        state["damping"] = mu
+        return -0.5 * la.damped_solve(model.gram, mu, model.grad)
+
+
+class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
+    r"""Levenberg–Marquardt with gain-ratio damping: hyperparameter-free and monotone.
+
+    Step ``ε = −½ (G + μI)⁻¹ g``; the trial point is evaluated and the gain ratio
+
+    .. math::
+        \rho = \frac{L(\theta) - L(\theta+\varepsilon)}{L(\theta) - \tilde L(\theta+\varepsilon)}
+
+    decides.  ``ρ > η`` (``η = 1e-3``): accept, ``μ ← μ·max(1/3, 1 − (2ρ − 1)³)``,
+    ``ν ← 2``.  Otherwise (including an inf/NaN trial loss): reject,
+    ``μ ← μ·ν``, ``ν ← 2ν``, and try again within the same step, at most
+    ``max_trials`` times; if all fail θ is kept and the step is marked rejected
+    (μ keeps its grown value for the next step).  This is Nielsen's rule
+    (H. B. Nielsen, "Damping parameter in Marquardt's method", IMM-REP-1999-05;
+    Madsen, Nielsen, Tingleff, "Methods for non-linear least squares problems",
+    2004).  The initial damping is ``μ₀ = τ · max diag(G)`` with ``τ = 1e-3``
+    (same references), which makes it invariant to the scale of the loss.
+    Accepted steps never raise the loss.
+
+    To change the damping rule, subclass and override :meth:`update_damping`.
+
+    Args:
+        params: parameters or param groups (groups may set ``lower``/``upper``).
+        tau: ``μ₀ = τ · max diag(G)`` (default 1e-3).
+        eta: acceptance threshold on ρ (default 1e-3).
+        max_trials: trial evaluations per step (default 10).
+    """
+
+    evaluates_trials = True
+
+    def __init__(self, params: Iterable, *, tau: float = 1e-3, eta: float = 1e-3, max_trials: int = 10,
+                 lower: Any = -math.inf, upper: Any = math.inf):
+        tau = _positive_float(tau, "tau")
+        eta = _positive_float(eta, "eta", allow_zero=True)
+        if eta >= 1:
+            raise ValueError(f"'eta' must be in [0, 1), got {eta!r}")
+        if _positive_int(max_trials, "max_trials") < 1:
+            raise ValueError("'max_trials' must be at least 1")
+        super().__init__(params, dict(tau=tau, eta=eta, max_trials=max_trials, lower=lower, upper=upper))
+
+    @property
+    def max_trials(self) -> int:  # type: ignore[override]
+        return self.defaults["max_trials"]
+
+    def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        if "damping" not in state:
+            diag = torch.diagonal(model.gram, dim1=-2, dim2=-1).amax(-1)
+            tiny = torch.finfo(model.loss.dtype).tiny
+            state["damping"] = (self.defaults["tau"] * diag).clamp_min(tiny ** 0.5)
+            state["nu"] = torch.full_like(model.loss, 2.0)
+
+    def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
+        return -0.5 * la.damped_solve(model.gram, state["damping"], model.grad)
+
+    def update_damping(self, mu: Tensor, nu: Tensor, rho: Tensor, accepted: Tensor) -> tuple[Tensor, Tensor]:
+        """New ``(μ, ν)`` (all ``(B,)``) from the gain ratio ``ρ`` and the decision (Nielsen's rule)."""
+        r = torch.where(accepted, rho, torch.zeros_like(rho))
+        shrink = torch.clamp(1.0 - (2.0 * r - 1.0) ** 3, min=1.0 / 3.0)
+        new_mu = torch.where(accepted, mu * shrink, mu * nu)
+        new_nu = torch.where(accepted, torch.full_like(nu, 2.0), 2.0 * nu)
+        return new_mu, new_nu
+
+    def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
+        good = (predicted > 0) & torch.isfinite(actual)
+        rho = torch.where(good, actual / torch.where(good, predicted, torch.ones_like(predicted)),
+                          torch.full_like(predicted, -math.inf))
+        ok = pending & good & (rho > self.defaults["eta"]) & (actual >= 0)
+        mu, nu = self.update_damping(state["damping"], state["nu"], rho, ok)
+        huge = torch.finfo(mu.dtype).max ** 0.5
+        tiny = torch.finfo(mu.dtype).tiny ** 0.5
+        state["damping"] = torch.where(pending, mu.clamp(tiny, huge), state["damping"])
+        state["nu"] = torch.where(pending, nu.clamp(max=huge), state["nu"])
+        return ok
+
+
+class BFGS(LineSearch):
+    r"""BFGS with the DiffTune+ line-search step length (the paper's variant).
+
+    Direction ``d = −H g`` with ``H`` the inverse-Hessian estimate; step length
+    from the LS formula with ``g`` replaced by ``d`` (the minimiser of
+    ``L̃(θ + αd) = L + α gᵀd + α² dᵀGd``):
+
+    .. math::
+        \alpha = -\frac{g^\top d}{2\,d^\top G d},\qquad \theta \leftarrow P(\theta + \alpha d).
+
+    At the next step, with ``s = θ_new − θ_old`` and ``y = g_new − g_old``,
+    ``H ← (I − ρ s yᵀ) H (I − ρ y sᵀ) + ρ s sᵀ``, ``ρ = 1/(sᵀy)``.  ``H₀ = I``
+    (so the first step is the LS step) and just before the first update ``H``
+    is rescaled to ``(sᵀy / yᵀy) I`` (Shanno–Phua; Nocedal & Wright eq. 6.20).
+
+    When the curvature ``sᵀy ≤ 0`` the BFGS update is undefined; this variant
+    then *terminates* like the paper's: the problem is marked converged and no
+    further steps are taken (``state["terminated"]``).  See
+    :class:`DampedBFGS` for a version that keeps going.  No acceptance test
+    (``safeguard=False``) by default, as in the paper.
+
+    Args:
+        params: parameters or param groups (groups may set ``lower``/``upper``).
+        safeguard: evaluate the trial point and halve α while the loss rises
+            (default ``False``).
+        max_backtracks: halvings of α (default 10).
+    """
+
+    def __init__(self, params: Iterable, *, safeguard: bool = False, max_backtracks: int = 10,
+                 lower: Any = -math.inf, upper: Any = math.inf):
+        super().__init__(params, safeguard=safeguard, max_backtracks=max_backtracks, lower=lower, upper=upper)
+
+    def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
+        """Return the mask of problems to update and the ``y`` to use; terminate on ``sᵀy ≤ 0``."""
+        bad = update & ~(sy > 0)
+        state["terminated"] = state["terminated"] | bad
+        return update & ~bad, y
+
+    def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        super().prepare(model, theta, state)
+        batch, p = model.grad.shape
+        if "inv_hessian" not in state:
+            eye = torch.eye(p, dtype=theta.dtype, device=theta.device)
+            state["inv_hessian"] = eye.expand(batch, p, p).clone()
+            state["n_updates"] = torch.zeros(batch, dtype=torch.long, device=theta.device)
+            state["terminated"] = torch.zeros(batch, dtype=torch.bool, device=theta.device)
+        elif "prev_theta" in state:
+            s = theta - state["prev_theta"]
+            y = model.grad - state["prev_grad"]
+            update = (s != 0).any(-1) & ~state["terminated"]
+            sy = la.bdot(s, y)
+            update, y = self._curvature_pair(state, s, y, sy, update)
+            if update.any():
+                sy = la.bdot(s, y)
+                safe_sy = torch.where(update, sy, torch.ones_like(sy))
+                H = state["inv_hessian"]
+                first = update & (state["n_updates"] == 0)
+                if first.any():
+                    yy = la.bdot(y, y)
+                    gamma = torch.where(first & (yy > 0), safe_sy / torch.where(yy > 0, yy, torch.ones_like(yy)),
+                                        torch.ones_like(yy))
+                    eye = torch.eye(p, dtype=H.dtype, device=H.device)
+                    H = torch.where(first[:, None, None], gamma[:, None, None] * eye, H)
+                rho = 1.0 / safe_sy
+                eye = torch.eye(p, dtype=H.dtype, device=H.device)
+                left = eye - rho[:, None, None] * s[:, :, None] * y[:, None, :]
+                newH = left @ H @ left.transpose(-1, -2) + rho[:, None, None] * s[:, :, None] * s[:, None, :]
+                newH = la.symmetrize(newH)
+                state["inv_hessian"] = torch.where(update[:, None, None], newH, state["inv_hessian"])
+                state["n_updates"] = state["n_updates"] + update.long()
+        state["prev_theta"] = theta.clone()
+        state["prev_grad"] = model.grad.clone()
+
+    def direction(self, model: QuadraticModel, state: dict) -> Tensor:
+        d = -la.bmv(state["inv_hessian"], model.grad)
+        # H is positive definite in exact arithmetic; fall back to −g if round-off says otherwise
+        descent = la.bdot(model.grad, d) < 0
+        return torch.where(descent[:, None], d, -model.grad)
+
+    def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
+        d = self.direction(model, state)
+        # pinned components were zeroed in g (and hence in G); zero them in d too
+        d = torch.where(model.grad == 0, torch.zeros_like(d), d)
+        alpha = _ls_length(model, d) * state["scale"]
+        state["step_length"] = alpha
+        return alpha[:, None] * d
+
+
+class DampedBFGS(BFGS):
+    r"""BFGS with Powell damping and a safeguarded LS step: never stops early.
+
+    As :class:`BFGS`, but when the curvature is weak or negative the secant
+    pair is damped (Powell 1978; Nocedal & Wright, Procedure 18.2): with
+    ``B = H⁻¹``,
+
+    .. math::
+        \phi = \begin{cases}1 & s^\top y \ge 0.2\,s^\top B s\\
+        \dfrac{0.8\,s^\top B s}{s^\top B s - s^\top y} & \text{otherwise}\end{cases},
+        \qquad y \leftarrow \phi\,y + (1-\phi)\,B s,
+
+    which keeps ``sᵀy ≥ 0.2 sᵀBs > 0`` and ``H`` positive definite.  The trial
+    point is evaluated and α halved while the loss rises (``safeguard=True``,
+    at most ``max_backtracks`` halvings); if every trial fails, ``H`` is reset
+    to ``I`` so the next step is an LS step.
+
+    Args:
+        params: parameters or param groups (groups may set ``lower``/``upper``).
+        max_backtracks: halvings of α (default 10).
+    """
+
+    def __init__(self, params: Iterable, *, max_backtracks: int = 10,
+                 lower: Any = -math.inf, upper: Any = math.inf):
+        LineSearch.__init__(self, params, safeguard=True, max_backtracks=max_backtracks, lower=lower, upper=upper)
+
+    def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
+        H = state["inv_hessian"]
+        Bs = torch.linalg.solve(H, s.unsqueeze(-1)).squeeze(-1)
+        sBs = la.bdot(s, Bs)
+        weak = sy < 0.2 * sBs
+        denom = torch.where(weak, sBs - sy, torch.ones_like(sy))
+        phi = torch.where(weak, 0.8 * sBs / denom, torch.ones_like(sy))
+        y = phi[:, None] * y + (1.0 - phi)[:, None] * Bs
+        update = update & (la.bdot(s, y) > 0) & torch.isfinite(y).all(-1)
+        return update, y
+
+    def finish(self, state: dict, decision: Tensor) -> None:
+        from ._base import REJECTED
+
+        failed = decision == REJECTED
+        if failed.any():
+            p = state["inv_hessian"].shape[-1]
+            eye = torch.eye(p, dtype=state["inv_hessian"].dtype, device=state["inv_hessian"].device)
+            state["inv_hessian"] = torch.where(failed[:, None, None], eye, state["inv_hessian"])
+            state["n_updates"] = torch.where(failed, torch.zeros_like(state["n_updates"]), state["n_updates"])
