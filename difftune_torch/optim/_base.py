@@ -143,9 +143,6 @@ class LeastSquaresOptimizer(Optimizer):
                     f"option '{key}' is global to {type(self).__name__} (all groups form one "
                     f"problem): set it in the constructor, not per group"
                 )
-        unknown = set(param_group) - set(self.defaults) - {"params"}
-        if unknown:
-            raise ValueError(f"unknown param-group option(s) {sorted(unknown)} for {type(self).__name__}")
         group = dict(param_group)
         for key in _BOUND_KEYS:
             if key in group:
@@ -263,6 +260,21 @@ class LeastSquaresOptimizer(Optimizer):
             st["n_accepted"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
             st["n_rejected"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
         return st
+
+    #: state keys holding integer / boolean tensors (``load_state_dict`` casts
+    #: every state tensor to the parameter dtype; these are cast back)
+    _integer_state = ("n_accepted", "n_rejected", "last_decision", "n_updates")
+    _boolean_state = ("terminated",)
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        super().load_state_dict(state_dict)
+        for st in self.state.values():
+            for key in self._integer_state:
+                if isinstance(st.get(key), Tensor):
+                    st[key] = st[key].round().long()
+            for key in self._boolean_state:
+                if isinstance(st.get(key), Tensor):
+                    st[key] = st[key] != 0
 
     # ------------------------------------------------------------------ hooks
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
