@@ -1,0 +1,38 @@
+"""The Hydra entry point: ``python -m difftune_torch`` and the ``difftune`` console script."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from .config import register_configs
+from .experiment import run_experiment
+
+_CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "configs")
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path=_CONFIG_DIR, config_name="config")
+def main(cfg: DictConfig) -> None:
+    output_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        summary = run_experiment(cfg, output_dir)
+    except ValueError as error:
+        print(f"difftune: {error}", file=sys.stderr)
+        raise SystemExit(2) from error
+    print(
+        f"{summary['experiment']} / {summary['optimizer']}: {summary['iterations']} iterations, "
+        f"status {summary['status']}, RMSE {summary['initial_rmse']:.4g} -> {summary['final_rmse']:.4g} m "
+        f"in {summary['wall_time_s']:.1f} s\n"
+        f"gains: {summary['gains']}\n"
+        f"results: {output_dir / 'results.json'}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,184 @@
+"""Build a tuning problem from a configuration, run it, and summarise it for results.json."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from .config import validate
+from .controllers.base import Controller
+from .loss import TrackingLoss
+from .rollout import DiscretePlant, ODEPlant, Plant
+from .systems.base import System
+from .trajectories.base import ReferenceSamples, sample_times
+from .tuner import Tuner, TuningResult
+
+
+@dataclass
+class Experiment:
+    """Everything a tuning run needs, built from ``cfg.experiment``."""
+
+    name: str
+    model: System
+    plant: Plant
+    controller: Controller
+    reference: ReferenceSamples
+    times: torch.Tensor
+    x0: torch.Tensor
+    loss: TrackingLoss
+
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    torch.manual_seed(seed)
+    try:
+        import numpy as np
+
+        np.random.seed(seed % 2**32)
+    except ImportError:  # pragma: no cover
+        pass
+
+
+def _build(node: DictConfig, key: str, **kwargs: Any):
+    try:
+        return instantiate(node, **kwargs)
+    except Exception as error:  # instantiate wraps the cause; keep the key in the message
+        raise ValueError(f"config error at '{key}': could not build {node.get('_target_')!r}: {error}") from error
+
+
+def build_experiment(cfg: DictConfig) -> Experiment:
+    exp = cfg.experiment
+    dtype = _DTYPES[cfg.dtype]
+    device = torch.device(cfg.device)
+    model = _build(exp.system, "experiment.system").to(device=device, dtype=dtype)
+    controller = _build(exp.controller, "experiment.controller").to(device=device, dtype=dtype)
+    if not isinstance(model, System):
+        raise ValueError(f"config error at 'experiment.system': {type(model).__name__} is not a difftune_torch System")
+    if not isinstance(controller, Controller):
+        raise ValueError(
+            f"config error at 'experiment.controller': {type(controller).__name__} is not a difftune_torch Controller"
+        )
+    reference = _build(exp.reference, "experiment.reference")
+    times = sample_times(exp.duration, exp.dt, dtype=dtype, device=device)
+    samples = reference(times)
+    x0 = torch.tensor(list(exp.x0), dtype=dtype, device=device)
+    if x0.shape != (model.state_dim,):
+        raise ValueError(
+            f"config error at 'experiment.x0': {x0.numel()} entries, {type(model).__name__} has {model.state_dim} states"
+        )
+    if exp.plant.kind == "ode":
+        plant: Plant = ODEPlant(
+            model, method=exp.plant.method, substeps=exp.plant.substeps, rtol=exp.plant.rtol, atol=exp.plant.atol
+        )
+    else:
+        plant = DiscretePlant(model)
+    loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight))
+    loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
+    if cfg.trials > 1:
+        controller.batch_gains(cfg.trials)
+        x0 = x0.expand(cfg.trials, -1).clone()
+    return Experiment(exp.name, model, plant, controller, samples, times, x0, loss)
+
+
+def build_optimizer(cfg: DictConfig, controller: Controller) -> torch.optim.Optimizer:
+    options = OmegaConf.to_container(cfg.optimizer, resolve=True)
+    name = options.pop("name")
+    try:
+        return instantiate(options, params=controller.gain_param_groups(), _convert_="all")
+    except Exception as error:
+        raise ValueError(f"config error at 'optimizer' ({name}): {error}") from error
+
+
+def summarise(cfg: DictConfig, experiment: Experiment, result: TuningResult) -> dict[str, Any]:
+    """The results.json payload (keys from SPEC.md Conventions)."""
+    controller = experiment.controller
+    per_trial = controller.num_trials is not None
+    loss = result.loss_history if per_trial else result.total_loss_history.unsqueeze(-1)
+    rmse = result.rmse_history
+    named_initial = _named(controller, result.initial_gains)
+    named_final = _named(controller, result.final_gains)
+    out: dict[str, Any] = {
+        "experiment": experiment.name,
+        "optimizer": cfg.optimizer.name,
+        "iterations": result.iterations,
+        "status": result.status,
+        "message": result.message,
+        "gain_names": result.gain_names,
+        "initial_rmse": _mean(rmse[0]),
+        "final_rmse": _mean(rmse[-1]),
+        "rmse_history": [_mean(r) for r in rmse],
+        "loss_history": [_mean(v) for v in loss],
+        "initial_gains": named_initial,
+        "gains": named_final,
+        "wall_time_s": result.wall_time_s,
+        "trials": cfg.trials,
+        "seed": cfg.seed,
+    }
+    if per_trial and loss.shape[-1] > 1:
+        out["loss_history_mean"] = [_mean(v) for v in loss]
+        out["loss_history_std"] = [float(v.std()) for v in loss]
+        final = result.final_gains
+        out["gains_mean"] = _named(controller, final.mean(0))
+        out["gains_std"] = _named(controller, final.std(0))
+        out["final_rmse_std"] = float(rmse[-1].std())
+    return out
+
+
+def _mean(value: torch.Tensor) -> float:
+    return float(value.double().mean())
+
+
+def _named(controller: Controller, theta: torch.Tensor) -> dict[str, Any]:
+    """``{gain name: value}``; vector gains become lists, per-trial gains lists per trial."""
+    out = {}
+    for name, value in controller.unflatten_gains(theta).items():
+        value = value.detach().cpu()
+        out[name] = value.item() if value.ndim == 0 else value.tolist()
+    return out
+
+
+def run_experiment(cfg: DictConfig, output_dir: Path | None = None) -> dict[str, Any]:
+    """Validate, build, tune, and write ``results.json`` into ``output_dir``."""
+    validate(cfg)
+    torch.set_num_threads(int(cfg.threads))
+    seed_everything(int(cfg.seed))
+    experiment = build_experiment(cfg)
+    optimizer = build_optimizer(cfg, experiment.controller)
+    tuner = Tuner(
+        experiment.model,
+        experiment.controller,
+        experiment.reference,
+        experiment.times,
+        experiment.x0,
+        experiment.loss,
+        optimizer,
+        plant=experiment.plant,
+        chunk_size=cfg.chunk_size,
+    )
+    result = tuner.run(int(cfg.iterations), rtol=float(cfg.rtol))
+    summary = summarise(cfg, experiment, result)
+    if output_dir is not None:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        (output_dir / "results.json").write_text(json.dumps(_jsonable(summary), indent=2))
+    return summary
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value

@@ -1,0 +1,115 @@
+import pytest
+import torch
+
+from difftune_torch.rollout import DiscretePlant, ODEPlant, rollout
+from difftune_torch.sensitivity import propagate_sensitivities
+
+from .dubins_setup import dubins_problem
+
+
+def _evaluate(model, controller, plant, times, reference, x0, loss, theta, **kwargs):
+    controller.set_gains_vector(theta)
+    run = rollout(plant, controller, reference, x0, times)
+    return propagate_sensitivities(model, controller, run.states, run.reference, times, loss, **kwargs)
+
+
+def _central_differences(evaluate, theta, step):
+    grad = torch.zeros_like(theta)
+    for i in range(theta.numel()):
+        e = torch.zeros_like(theta)
+        e[i] = step
+        grad[i] = (evaluate(theta + e).loss.sum() - evaluate(theta - e).loss.sum()) / (2 * step)
+    return grad
+
+
+@pytest.mark.parametrize("control_weight", [0.0, 1e-3])
+@pytest.mark.parametrize("theta", [[5.0, 5.0, 5.0, 5.0], [12.0, 3.0, 8.0, 1.5]])
+def test_gradient_matches_central_differences_of_discrete_rollout(control_weight, theta):
+    # On the discrete model the sensitivities are exact, so only truncation and
+    # round-off of the differences remain: h = 1e-5 leaves O(h²)≈1e-10 relative error.
+    model, controller, times, reference, x0, loss = dubins_problem(control_weight)
+    plant = DiscretePlant(model)
+    theta = torch.tensor(theta)
+
+    def evaluate(th):
+        return _evaluate(model, controller, plant, times, reference, x0, loss, th)
+
+    sens = evaluate(theta)
+    fd = _central_differences(evaluate, theta, 1e-5)
+    rel = ((sens.grad[0] - fd).norm() / fd.norm()).item()
+    assert rel <= 1e-6, (sens.grad, fd)
+
+
+def test_gradient_on_states_from_another_plant_matches_that_plants_differences():
+    # The ODE plant (RK4) is not the Euler model the Jacobians come from; the
+    # gradient taken along its states is an approximation that should agree to O(dt).
+    model, controller, times, reference, x0, loss = dubins_problem()
+    plant = ODEPlant(model, method="rk4")
+    theta = torch.tensor([5.0, 5.0, 5.0, 5.0])
+
+    def evaluate(th):
+        return _evaluate(model, controller, plant, times, reference, x0, loss, th)
+
+    sens = evaluate(theta)
+    fd = _central_differences(evaluate, theta, 1e-5)
+    rel = ((sens.grad[0] - fd).norm() / fd.norm()).item()
+    assert rel < 0.05, (sens.grad, fd)
+
+
+def test_gram_is_symmetric_psd_and_matches_kept_sensitivities():
+    model, controller, times, reference, x0, loss = dubins_problem(control_weight=1e-3)
+    plant = DiscretePlant(model)
+    run = rollout(plant, controller, reference, x0, times)
+    sens = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, keep_sensitivities=True)
+    G, g = sens.gram[0], sens.grad[0]
+    assert torch.allclose(G, G.T, rtol=0, atol=1e-12 * G.abs().max())
+    assert torch.linalg.eigvalsh(G).min() >= -1e-10 * G.abs().max()
+
+    S = sens.state_sensitivities[0]  # (N, n, p)
+    D = sens.control_sensitivities[0]  # (N-1, m, p)
+    assert S.shape == (times.numel(), 5, 4) and D.shape == (times.numel() - 1, 2, 4)
+    assert torch.count_nonzero(S[0]) == 0
+    lam = loss.control_weight
+    slow = sum((S[k, :2] @ g).square().sum() for k in range(S.shape[0]))
+    slow = slow + lam * sum((D[k] @ g).square().sum() for k in range(D.shape[0]))
+    assert torch.allclose(g @ G @ g, slow, rtol=1e-10)
+
+    # And g = 2 Σ J_kᵀ r_k computed the slow way.
+    r_x = run.states[0, :, :2] - run.reference["state"][0, :, :2]
+    controls = run.controls[0]
+    slow_g = 2 * torch.einsum("ki,kip->p", r_x, S[:, :2]) + 2 * lam * torch.einsum("ki,kip->p", controls, D)
+    assert torch.allclose(g, slow_g, rtol=1e-10)
+
+
+def test_chunking_does_not_change_the_result():
+    model, controller, times, reference, x0, loss = dubins_problem(control_weight=1e-3)
+    run = rollout(DiscretePlant(model), controller, reference, x0, times)
+    whole = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
+    chunked = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, chunk_size=37)
+    for a, b in [(whole.loss, chunked.loss), (whole.grad, chunked.grad), (whole.gram, chunked.gram)]:
+        assert torch.allclose(a, b, rtol=1e-12, atol=0)
+
+
+def test_accepts_given_states_and_marks_blown_up_trials():
+    model, controller, times, reference, x0, loss = dubins_problem()
+    run = rollout(DiscretePlant(model), controller, reference, x0, times)
+    states = run.states.expand(3, -1, -1).clone()
+    states[1, 100:, 0] = float("nan")
+    states[2, 200:, 3] = 1e12
+    sens = propagate_sensitivities(model, controller, states, reference, times, loss)
+    assert sens.diverged.tolist() == [False, True, True]
+    assert torch.isinf(sens.loss[1:]).all() and torch.isfinite(sens.loss[0])
+    assert torch.isfinite(sens.grad).all() and torch.isfinite(sens.gram).all()
+
+
+def test_rejects_malformed_inputs_with_clear_messages():
+    model, controller, times, reference, x0, loss = dubins_problem()
+    run = rollout(DiscretePlant(model), controller, reference, x0, times)
+    with pytest.raises(ValueError, match="states must be"):
+        propagate_sensitivities(model, controller, run.states[0], reference, times, loss)
+    with pytest.raises(ValueError, match="times must be"):
+        propagate_sensitivities(model, controller, run.states, reference, times[:-1], loss)
+    with pytest.raises(ValueError, match="state weights"):
+        from difftune_torch.loss import TrackingLoss
+
+        propagate_sensitivities(model, controller, run.states, reference, times, TrackingLoss([1.0, 1.0]))
