@@ -25,6 +25,9 @@ class PlantConfig:
     substeps: int = 1
     rtol: float = 1e-9
     atol: float = 1e-11
+    # A different system for the plant than the model the sensitivities use
+    # (model mismatch): a _target_ node, or null for the model itself.
+    system: Any = None
 
 
 @dataclass
@@ -48,6 +51,10 @@ class ExperimentConfig:
     rtol: float = 0.0
     # The paper's hyperparameters for this case, read by the optimizer presets.
     hparams: dict[str, float] = field(default_factory=dict)
+    # What the controller sees instead of the true state (sensors + estimator):
+    # a _target_ node building a factory ``(Experiment) -> simulate``, or null
+    # for full state feedback. ``simulate(controller) -> ClosedLoopTrajectory``.
+    estimator: Any = None
 
 
 @dataclass

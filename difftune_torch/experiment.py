@@ -7,6 +7,7 @@ import math
 import random
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -16,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from .config import validate
 from .controllers.base import Controller
 from .loss import TrackingLoss
-from .rollout import DiscretePlant, ODEPlant, Plant
+from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant
 from .systems.base import System
 from .trajectories.base import ReferenceSamples, sample_times
 from .tuner import Tuner, TuningResult
@@ -34,6 +35,8 @@ class Experiment:
     times: torch.Tensor
     x0: torch.Tensor
     loss: TrackingLoss
+    #: Produces the seen states when they are not the plant's own (an estimator in the loop).
+    simulate: Callable[[Controller], ClosedLoopTrajectory] | None = None
 
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
@@ -77,18 +80,34 @@ def build_experiment(cfg: DictConfig) -> Experiment:
         raise ValueError(
             f"config error at 'experiment.x0': {x0.numel()} entries, {type(model).__name__} has {model.state_dim} states"
         )
+    plant_system = model
+    if exp.plant.system is not None:
+        plant_system = _build(exp.plant.system, "experiment.plant.system").to(device=device, dtype=dtype)
+        if not isinstance(plant_system, System) or plant_system.state_dim != model.state_dim:
+            raise ValueError(
+                "config error at 'experiment.plant.system': must be a System with the model's "
+                f"{model.state_dim} states"
+            )
     if exp.plant.kind == "ode":
         plant: Plant = ODEPlant(
-            model, method=exp.plant.method, substeps=exp.plant.substeps, rtol=exp.plant.rtol, atol=exp.plant.atol
+            plant_system,
+            method=exp.plant.method,
+            substeps=exp.plant.substeps,
+            rtol=exp.plant.rtol,
+            atol=exp.plant.atol,
         )
     else:
-        plant = DiscretePlant(model)
+        plant = DiscretePlant(plant_system)
     loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight))
     loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
     if cfg.trials > 1:
         controller.batch_gains(cfg.trials)
         x0 = x0.expand(cfg.trials, -1).clone()
-    return Experiment(exp.name, model, plant, controller, samples, times, x0, loss)
+    experiment = Experiment(exp.name, model, plant, controller, samples, times, x0, loss)
+    if exp.estimator is not None:
+        factory = _build(exp.estimator, "experiment.estimator")
+        experiment.simulate = factory(experiment)
+    return experiment
 
 
 def build_optimizer(cfg: DictConfig, controller: Controller) -> torch.optim.Optimizer:
@@ -163,7 +182,8 @@ def run_experiment(cfg: DictConfig, output_dir: Path | None = None) -> dict[str,
         experiment.x0,
         experiment.loss,
         optimizer,
-        plant=experiment.plant,
+        plant=None if experiment.simulate is not None else experiment.plant,
+        simulate=experiment.simulate,
         chunk_size=cfg.chunk_size,
     )
     result = tuner.run(int(cfg.iterations), rtol=float(cfg.rtol))
