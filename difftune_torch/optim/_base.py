@@ -336,7 +336,7 @@ class LeastSquaresOptimizer(Optimizer):
             raw = self.compute_step(masked, st) * free
             raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
             s = self._project(theta0, raw, lower, upper, model)
-            pred = model.loss - model.predicted_loss(s)
+            pred = _reduction(model, s)
             predicted = torch.where(pending, pred, predicted)
             if "step_length" in st:
                 length = torch.where(pending, st["step_length"].to(g.dtype), length)
@@ -401,8 +401,7 @@ class LeastSquaresOptimizer(Optimizer):
     @staticmethod
     def _project(theta: Tensor, step: Tensor, lower: Tensor, upper: Tensor, model: QuadraticModel) -> Tensor:
         s = torch.minimum(torch.maximum(theta + step, lower), upper) - theta
-        pred = model.loss - model.predicted_loss(s)
-        bent = pred < 0
+        bent = _reduction(model, s) < 0
         if bent.any():
             # largest t in [0, 1] keeping theta + t*step in the box
             room = torch.where(step > 0, upper - theta, torch.where(step < 0, lower - theta, torch.full_like(step, math.inf)))
@@ -450,3 +449,8 @@ class LeastSquaresOptimizer(Optimizer):
 
 def _kw(ref: Tensor) -> dict:
     return dict(dtype=ref.dtype, device=ref.device)
+
+
+def _reduction(model: QuadraticModel, s: Tensor) -> Tensor:
+    """Predicted reduction ``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` (without adding and removing ``L``)."""
+    return -(la.bdot(model.grad, s) + la.quad(model.gram, s))

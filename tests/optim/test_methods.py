@@ -1,0 +1,260 @@
+"""Method-specific tests: exactness on linear problems, classic nonlinear problems, each rule's quirks."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from difftune_torch.optim import (
+    ALM,
+    BFGS,
+    GN,
+    LM,
+    LS,
+    AdaptiveLevenbergMarquardt,
+    DampedBFGS,
+    QuadraticModel,
+)
+from difftune_torch.optim._jacobian import jacobian
+from helpers import DT
+from problems import PROBLEMS
+
+
+def _linear(seed=0, m=8, p=3, cond=None):
+    g = torch.Generator().manual_seed(seed)
+    A = torch.randn(m, p, generator=g, dtype=DT)
+    if cond is not None:
+        u, _, vh = torch.linalg.svd(A, full_matrices=False)
+        A = u @ torch.diag(torch.logspace(0, -math.log10(cond), p, dtype=DT)) @ vh
+    b = torch.randn(m, generator=g, dtype=DT)
+    return A, b
+
+
+def test_gauss_newton_solves_linear_least_squares_in_one_step():
+    A, b = _linear()
+    x = torch.nn.Parameter(torch.zeros(3, dtype=DT))
+    opt = GN([x])
+    opt.step(lambda: A @ x - b)
+    expected = torch.linalg.lstsq(A, b).solution
+    torch.testing.assert_close(x.detach(), expected, rtol=1e-12, atol=1e-12)
+    assert opt.step(lambda: A @ x - b).item() == pytest.approx(((A @ expected - b) ** 2).sum().item(), rel=1e-12)
+
+
+def test_gauss_newton_singular_gram_gives_minimum_norm_step():
+    # x0 and x1 enter only through their sum: G is singular
+    A = torch.tensor([[1.0, 1.0], [2.0, 2.0]], dtype=DT)
+    b = torch.tensor([1.0, 2.0], dtype=DT)
+    x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
+    GN([x]).step(lambda: A @ x - b)
+    torch.testing.assert_close(x.detach(), torch.tensor([0.5, 0.5], dtype=DT))
+
+
+@pytest.mark.parametrize("safeguard", [True, False])
+def test_line_search_never_increases_loss_on_linear_problems(safeguard):
+    A, b = _linear(seed=1, cond=1e4)
+    x = torch.nn.Parameter(torch.zeros(3, dtype=DT))
+    opt = LS([x], safeguard=safeguard)
+    losses = [opt.step(lambda: A @ x - b).item() for _ in range(30)]
+    assert all(l1 <= l0 * (1 + 1e-14) for l0, l1 in zip(losses, losses[1:]))
+    info = opt.last_step_info()
+    assert info.step_length > 0
+    assert (info.actual_reduction is None) == (not safeguard)
+
+
+def test_line_search_step_is_the_paper_formula():
+    g = torch.tensor([1.0, -2.0], dtype=DT)
+    G = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=DT)
+    x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
+    opt = LS([x], safeguard=False)
+    opt.step(lambda: QuadraticModel(torch.tensor(10.0, dtype=DT), g, G))
+    alpha = 0.5 * (g @ g) / (g @ G @ g)
+    torch.testing.assert_close(x.detach(), -alpha * g)
+    assert opt.last_step_info().step_length == pytest.approx(alpha.item())
+
+
+def test_line_search_backtracks_on_rising_or_infinite_loss():
+    # model says "go far", the true loss is inf beyond |x| > 0.3: the safeguard halves α until inside
+    x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
+    opt = LS([x])
+    model = QuadraticModel(torch.tensor(1.0, dtype=DT), torch.tensor([-1.0], dtype=DT), torch.tensor([[0.5]], dtype=DT))
+
+    def closure():
+        if x.abs().item() > 0.3:
+            return QuadraticModel(torch.tensor(math.inf, dtype=DT), model.grad, model.gram)
+        return QuadraticModel(torch.tensor(1.0 - x.item() / 10, dtype=DT), model.grad, model.gram)
+
+    opt.step(closure)
+    info = opt.last_step_info()
+    assert info.accepted and 0 < x.item() <= 0.3  # α* = 1 → 0.5 → 0.25
+    assert x.item() == pytest.approx(0.25) and info.n_evals == 4
+
+
+def test_line_search_all_trials_fail_keeps_params():
+    x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
+    opt = LS([x], max_backtracks=3)
+
+    def closure():
+        loss = 1.0 if x.item() == 0.0 else 2.0  # every move makes it worse
+        return QuadraticModel(torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT), torch.tensor([[1.0]], dtype=DT))
+
+    opt.step(closure)
+    info = opt.last_step_info()
+    assert x.item() == 0.0 and info.decision == "rejected" and info.n_evals == 5 and info.n_rejected == 1
+
+
+def test_fixed_levenberg_marquardt_formula():
+    g = torch.tensor([1.0, -2.0], dtype=DT)
+    G = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=DT)
+    x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
+    opt = LM([x], damping=0.3)
+    opt.step(lambda: QuadraticModel(torch.tensor(10.0, dtype=DT), g, G))
+    torch.testing.assert_close(x.detach(), -0.5 * torch.linalg.solve(G + 0.3 * torch.eye(2, dtype=DT), g))
+    assert opt.last_step_info().damping == 0.3
+
+
+def _solve(problem, cls, steps):
+    x = torch.nn.Parameter(torch.tensor(problem.x0, dtype=DT))
+    opt = cls([x])
+    for _ in range(steps):
+        opt.step(lambda: problem.residuals(x))
+        info = opt.last_step_info()
+        if info.decision == "converged" or (info.decision == "rejected" and info.step_norm == 0 and info.n_steps > 5
+                                            and opt.last_step_info().predicted_reduction < 1e-30):
+            break
+    return x.detach(), float((problem.residuals(x.detach()) ** 2).sum()), opt
+
+
+# Reference minimisers (computed once with scipy.optimize.least_squares at tolerance 1e-15 from
+# the MGH starting points); the published f* (MGH 1981) is checked as well.
+_X_STAR = {
+    "bard": (0.08241055991910239, 1.1330360975266844, 2.3436951733808242),
+    "kowalik_osborne": (0.19280693424194656, 0.1912823355192027, 0.12305650770080191, 0.13606233394719483),
+}
+
+# GN (no acceptance test) leaves for another stationary region on Kowalik-Osborne from the
+# standard start, so it is not held to that problem; paper BFGS terminates on Rosenbrock (below).
+_CASES = [(p.name, cls) for p in PROBLEMS for cls in (GN, ALM, DampedBFGS)
+          if not (cls is GN and p.name == "kowalik_osborne")]
+_CASES += [("box3d", BFGS), ("kowalik_osborne", BFGS)]
+
+
+@pytest.mark.parametrize("name,cls", _CASES, ids=[f"{n}-{c.__name__}" for n, c in _CASES])
+def test_classic_problems_converge_to_published_solution(name, cls):
+    problem = next(p for p in PROBLEMS if p.name == name)
+    x, f, _ = _solve(problem, cls, 120)
+    x_star = torch.tensor(problem.x_star or _X_STAR[name], dtype=DT)
+    # ≥ 6 significant digits on every component (absolute 1e-6 on components that are 0)
+    torch.testing.assert_close(x, x_star, rtol=1e-6, atol=1e-6)
+    if problem.f_star == 0:
+        assert f < 1e-12
+    else:
+        assert f == pytest.approx(problem.f_star, rel=1e-5)  # MGH publish 6 digits
+
+
+def test_paper_bfgs_terminates_on_negative_curvature():
+    problem = PROBLEMS[0]  # Rosenbrock: sᵀy turns negative within a few steps
+    x, f, opt = _solve(problem, BFGS, 20)
+    info = opt.last_step_info()
+    assert info.decision == "converged" and info.n_steps <= 6 and f > 1.0
+    param = opt.param_groups[0]["params"][0]
+    assert bool(opt.state[param]["terminated"].all())
+    before = param.detach().clone()
+    opt.step(lambda: problem.residuals(param))  # stays terminated: no more steps
+    torch.testing.assert_close(param.detach(), before)
+    assert opt.last_step_info().decision == "converged"
+
+
+def test_bfgs_first_step_is_the_line_search_step_and_h_stays_spd():
+    A, b = _linear(seed=2)
+    x1 = torch.nn.Parameter(torch.zeros(3, dtype=DT))
+    x2 = torch.nn.Parameter(torch.zeros(3, dtype=DT))
+    bf, ls = BFGS([x1]), LS([x2], safeguard=False)
+    bf.step(lambda: A @ x1 - b)
+    ls.step(lambda: A @ x2 - b)
+    torch.testing.assert_close(x1.detach(), x2.detach())
+    for _ in range(4):
+        bf.step(lambda: A @ x1 - b)
+        H = bf.state[x1]["inv_hessian"][0]
+        torch.testing.assert_close(H, H.T)
+        assert torch.linalg.eigvalsh(H).min() > 0
+    # on a quadratic with exact line search BFGS ends at the minimiser within p + 1 steps
+    torch.testing.assert_close(x1.detach(), torch.linalg.lstsq(A, b).solution, rtol=1e-8, atol=1e-8)
+
+
+def test_damped_bfgs_keeps_going_where_bfgs_stops():
+    problem = PROBLEMS[0]
+    x, f, opt = _solve(problem, DampedBFGS, 120)
+    assert f < 1e-12 and opt.last_step_info().n_steps > 6
+
+
+def test_adaptive_lm_rejects_infinite_trial_and_raises_damping():
+    x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
+    opt = ALM([x])
+
+    def closure():
+        loss = math.inf if x.abs().item() > 0.01 else 1.0 - x.item()
+        return QuadraticModel(torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT), torch.tensor([[1.0]], dtype=DT))
+
+    opt.step(closure)
+    info = opt.last_step_info()
+    mu0 = 1e-3  # τ · max diag G
+    assert info.accepted and 0 < x.item() <= 0.01
+    assert info.damping > mu0 and info.n_evals > 2  # it had to grow μ (×2, ×4, ...)
+    assert info.actual_reduction > 0
+
+
+def test_adaptive_lm_never_increases_the_loss():
+    problem = next(p for p in PROBLEMS if p.name == "bard")
+    x = torch.nn.Parameter(torch.tensor([10.0, -3.0, 7.0], dtype=DT))  # a bad start
+    opt = ALM([x])
+    losses = [opt.step(lambda: problem.residuals(x)).item() for _ in range(40)]
+    assert all(b <= a for a, b in zip(losses, losses[1:]))
+    assert torch.isfinite(x).all()
+
+
+class ConstantShrinkLM(AdaptiveLevenbergMarquardt):
+    """The subclassing example: a classic ×10 / ÷10 damping rule instead of Nielsen's."""
+
+    def update_damping(self, mu, nu, rho, accepted):
+        return torch.where(accepted, mu / 10.0, mu * 10.0), nu
+
+
+def test_subclass_with_custom_damping_rule():
+    problem = next(p for p in PROBLEMS if p.name == "box3d")
+    x = torch.nn.Parameter(torch.tensor(problem.x0, dtype=DT))
+    opt = ConstantShrinkLM([x])
+    mus = []
+    for _ in range(60):
+        opt.step(lambda: problem.residuals(x))
+        info = opt.last_step_info()
+        if info.decision == "converged":
+            break
+        mus.append((info.damping, info.accepted, info.n_evals))
+    # the custom rule is the one in charge: after an accepted step the next single-trial step
+    # uses μ/10 (Nielsen's rule would use a factor in [1/3, 1))
+    checked = 0
+    for (m0, a0, _), (m1, _, n1) in zip(mus, mus[1:]):
+        if a0 and n1 == 2:
+            assert m1 == pytest.approx(m0 / 10.0, rel=1e-12)
+            checked += 1
+    assert checked >= 3
+    torch.testing.assert_close(x.detach(), torch.tensor([1.0, 10.0, 1.0], dtype=DT), rtol=1e-6, atol=1e-6)
+
+
+@pytest.mark.parametrize("m,p", [(5, 2), (2, 5)])
+def test_jacobian_rows_and_columns_paths(m, p):
+    g = torch.Generator().manual_seed(0)
+    W = torch.randn(m, p, generator=g, dtype=DT)
+    a = torch.nn.Parameter(torch.randn(p - 1, generator=g, dtype=DT))
+    b = torch.nn.Parameter(torch.randn(1, generator=g, dtype=DT))
+    unused = torch.nn.Parameter(torch.ones(2, dtype=DT))
+
+    def f(a, b, unused):
+        return torch.sin(W @ torch.cat([a, b]))
+
+    r = f(a, b, unused)
+    J = jacobian(r, [a, b, unused])
+    expected = torch.autograd.functional.jacobian(f, (a, b, unused))
+    torch.testing.assert_close(J, torch.cat([e.reshape(m, -1) for e in expected], dim=1))
