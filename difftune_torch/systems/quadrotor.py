@@ -1,0 +1,105 @@
+"""The quadrotor of the paper's appendix B: rigid body on SE(3), NED frame (z down)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from ..lie import cross, exp_so3, hat
+from .base import System
+
+#: Slices of the 18-number state ``(p, v, Ω, R)``; ``R`` is stored row-major.
+POSITION = slice(0, 3)
+VELOCITY = slice(3, 6)
+ANGULAR_VELOCITY = slice(6, 9)
+ROTATION = slice(9, 18)
+
+
+def split_state(x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(p, v, Ω, R)`` of a state ``(..., 18)``: three ``(..., 3)`` vectors and ``R (..., 3, 3)``."""
+    return x[..., POSITION], x[..., VELOCITY], x[..., ANGULAR_VELOCITY], x[..., ROTATION].unflatten(-1, (3, 3))
+
+
+def join_state(p: Tensor, v: Tensor, omega: Tensor, R: Tensor) -> Tensor:
+    """The inverse of :func:`split_state`."""
+    return torch.cat([p, v, omega, R.flatten(-2)], dim=-1)
+
+
+class Quadrotor(System):
+    """``ṗ = v``, ``v̇ = g e3 − (f/m) R e3``, ``Ṙ = R Ω^``, ``Ω̇ = J⁻¹(M − Ω × JΩ)``.
+
+    State ``(p, v, Ω, R)`` (18 numbers, ``R`` row-major), control ``u = (f, M)``
+    (thrust and body moment, 4 numbers). ``J`` is diagonal.
+
+    :meth:`step` is the discrete model of the sensitivities: forward Euler on
+    ``p, v, Ω`` and ``R_{k+1} = R_k exp(dt Ω_k^)``, which keeps ``R`` on SO(3).
+
+    :meth:`rhs` is the continuous model the plant integrates (``Ṙ = R Ω^`` as
+    is). With ``ODEPlant(quad, "rk4")`` at the paper's ``dt = 0.0025`` the drift
+    ``‖RᵀR − I‖`` stays below 1e-9 over 10 s; ``substeps=2`` brings it to ~3e-11.
+    (A Baumgarte term ``−(k/2) R (RᵀR − I)`` in ``Ṙ`` was tried and made the
+    drift *worse* at this step size: the RK4 stage points leave SO(3) by
+    ``O(dt²)``, where that term is not zero.)
+    """
+
+    state_dim = 18
+    control_dim = 4
+    state_names = (
+        ("x", "y", "z", "vx", "vy", "vz", "Omega_x", "Omega_y", "Omega_z")
+        + tuple(f"R{i}{j}" for i in range(1, 4) for j in range(1, 4))
+    )
+
+    def __init__(
+        self,
+        mass: float = 4.34,
+        inertia: Sequence[float] = (0.0820, 0.0845, 0.1377),
+        gravity: float = 9.81,
+    ) -> None:
+        super().__init__()
+        inertia = torch.as_tensor(inertia, dtype=torch.get_default_dtype()).flatten()
+        if inertia.numel() != 3:
+            raise ValueError(f"inertia must be the 3 diagonal entries of J, got {inertia.tolist()}")
+        if mass <= 0 or (inertia <= 0).any():
+            raise ValueError(f"mass and inertia must be positive, got mass={mass}, inertia={inertia.tolist()}")
+        self.mass = float(mass)
+        self.gravity = float(gravity)
+        self.register_buffer("inertia", inertia)
+
+    def _accelerations(self, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
+        p, v, omega, R = split_state(x)
+        f, moment = u[..., 0], u[..., 1:4]
+        J = self.inertia.to(x)
+        gravity = torch.tensor([0.0, 0.0, self.gravity], dtype=x.dtype, device=x.device)
+        dv = gravity - (f / self.mass)[..., None] * R[..., :, 2]
+        domega = (moment - cross(omega, J * omega)) / J
+        return p, v, omega, R, dv, domega
+
+    def rhs(self, x: Tensor, u: Tensor) -> Tensor:
+        p, v, omega, R, dv, domega = self._accelerations(x, u)
+        return join_state(v, dv, domega, R @ hat(omega))
+
+    def step(self, x: Tensor, u: Tensor, dt) -> Tensor:
+        p, v, omega, R, dv, domega = self._accelerations(x, u)
+        dt = torch.as_tensor(dt, dtype=x.dtype, device=x.device)
+        dt_v = dt[..., None] if dt.ndim else dt
+        R_next = R @ exp_so3(dt_v * omega)
+        return join_state(p + dt_v * v, v + dt_v * dv, omega + dt_v * domega, R_next)
+
+    @staticmethod
+    def hover_state(
+        position: Sequence[float] = (0.0, 0.0, 0.0),
+        angular_velocity: Sequence[float] = (0.0, 0.0, 0.001),
+        dtype: torch.dtype | None = None,
+    ) -> Tensor:
+        """``p`` given, ``v = 0``, ``Ω`` given, ``R = I``: by default the paper's initial state."""
+        dtype = dtype or torch.get_default_dtype()
+        return torch.cat(
+            [
+                torch.as_tensor(position, dtype=dtype),
+                torch.zeros(3, dtype=dtype),
+                torch.as_tensor(angular_velocity, dtype=dtype),
+                torch.eye(3, dtype=dtype).flatten(),
+            ]
+        )
