@@ -344,7 +344,8 @@ class LeastSquaresOptimizer(Optimizer):
                 damping = torch.where(pending, st["damping"].to(g.dtype), damping)
             zero = (s == 0).all(-1)
             pending = pending & ~zero  # a vanishing step cannot improve: rejected
-            cand = torch.where(pending[:, None], theta0 + s, theta)
+            # clamp again: (clamp(θ + ε) − θ) + θ may leave the box by an ulp
+            cand = torch.where(pending[:, None], torch.minimum(torch.maximum(theta0 + s, lower), upper), theta)
             if not self.evaluates_trials:
                 theta, accepted = cand, pending.clone()
                 break

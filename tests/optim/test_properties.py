@@ -40,6 +40,8 @@ def _check(opt, x, lower, upper, closure, steps, closure_at):
         # ≥ 0 up to the round-off of −(gᵀs + sᵀGs) for the step s taken
         s = x.detach() - before
         scale = (2 * (J.T @ r) @ s).abs() + ((J @ s) ** 2).sum() + info.loss
+        # plus the round-off in g itself (residuals that cancel to ~eps of their terms)
+        scale = scale + 1e-2 * s.norm() * J.norm() * (J.norm() * before.norm() + r.norm() + 1.0)
         assert info.predicted_reduction >= -1e-10 * scale
         assert not math.isnan(info.predicted_reduction)
         if info.actual_reduction is not None and info.accepted:
