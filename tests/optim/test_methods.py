@@ -258,3 +258,24 @@ def test_jacobian_rows_and_columns_paths(m, p):
     J = jacobian(r, [a, b, unused])
     expected = torch.autograd.functional.jacobian(f, (a, b, unused))
     torch.testing.assert_close(J, torch.cat([e.reshape(m, -1) for e in expected], dim=1))
+
+
+class Steepest(__import__("difftune_torch.optim", fromlist=["LeastSquaresOptimizer"]).LeastSquaresOptimizer):
+    """The docs' minimal leaf: only compute_step."""
+
+    def __init__(self, params, lr=1e-3):
+        super().__init__(params, dict(lr=lr))
+
+    def compute_step(self, model, state):
+        return -self.defaults["lr"] * model.grad
+
+
+def test_minimal_leaf_gets_bounds_state_and_logging_from_the_base():
+    x = torch.nn.Parameter(torch.tensor([3.0, -3.0], dtype=DT))
+    opt = Steepest([{"params": [x], "lower": torch.tensor([-10.0, 0.0], dtype=DT)}], lr=0.1)
+    for _ in range(60):
+        opt.step(lambda: x - 1.0)
+    torch.testing.assert_close(x.detach(), torch.tensor([1.0, 1.0], dtype=DT), atol=1e-4, rtol=0)
+    info = opt.last_step_info()
+    assert info.n_steps == 60 and info.step_length is None and info.actual_reduction is None
+    assert Steepest([torch.nn.Parameter(torch.zeros(1))], lr=0.5).defaults["lr"] == 0.5
