@@ -1,9 +1,13 @@
-# Top-level run configuration. Command line: python -m difftune_torch experiment=<preset>
-# optimizer=<name> iterations=<n> trials=<n> seed=<n>
+# Top-level run configuration. Command line:
+#   python -m difftune_torch experiment=<preset> optimizer=<name> iterations=<n> trials=<n> seed=<n>
+# Groups: experiment/, optimizer/, plant/ (at experiment.plant, chosen by the preset),
+# estimator/ (at experiment.estimator: +estimator=<name>; the noisy presets choose one), logging/.
 defaults:
   - run_schema
   - experiment: dubins_circle
+  - plant: ode_rk4
   - optimizer: gd
+  - logging: default
   - _self_
 
 iterations: ${experiment.iterations}
@@ -15,6 +19,8 @@ threads: 1
 device: cpu
 dtype: float64
 chunk_size: null
+# Continue from checkpoint.pt in the run directory: resume=true hydra.run.dir=<the run's dir>
+resume: false
 
 hydra:
   run:

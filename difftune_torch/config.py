@@ -3,19 +3,36 @@
 OmegaConf checks the types when the YAML presets and command-line overrides
 merge into these dataclasses; :func:`validate` checks the values. Both run
 before any computation, and both name the offending key.
+
+Config groups (``configs/``):
+
+- ``experiment``: the tuning problem (``dubins_circle``, ``quad_circle``, ``quad_figure8``
+  and the noisy variants), typed by :class:`ExperimentConfig`;
+- ``optimizer``: ``gd``, ``gdm``, ``ls``, ``gn``, ``lm``, ``bfgs`` (the paper's methods),
+  ``ls_safe``, ``alm``, ``dbfgs`` (the robust ones) and ``custom`` (any ``_target_``),
+  each typed by its schema below;
+- ``plant`` (packaged at ``experiment.plant``): how the loop is simulated;
+- ``estimator`` (packaged at ``experiment.estimator``): sensors and state estimator;
+- ``logging``: TensorBoard, figures, checkpoints, the progress bar.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig
+from omegaconf import MISSING, DictConfig, OmegaConf
 
-#: Optimizer names resolved from the ``optimizer`` config group (the YAML files).
 PLANT_KINDS = ("ode", "discrete")
 DTYPES = ("float32", "float64")
+
+try:  # the integrators torchdiffeq knows
+    from torchdiffeq._impl.odeint import SOLVERS as _SOLVERS
+
+    ODE_METHODS: tuple[str, ...] = tuple(_SOLVERS)
+except Exception:  # pragma: no cover - private module moved
+    ODE_METHODS = ()
 
 
 @dataclass
@@ -57,10 +74,102 @@ class ExperimentConfig:
     estimator: Any = None
 
 
+# -- optimizers ------------------------------------------------------------------------------
+
+
+@dataclass
+class OptimizerConfig:
+    """Every optimizer preset: a ``name`` (for logs and output paths) and the class to build."""
+
+    name: str = MISSING
+    _target_: str = MISSING
+
+
+@dataclass
+class SGDConfig(OptimizerConfig):
+    """``torch.optim.SGD``: GD (``momentum: 0``) and GDM (Polyak momentum)."""
+
+    _target_: str = "torch.optim.SGD"
+    lr: float = MISSING
+    momentum: float = 0.0
+    dampening: float = 0.0
+    weight_decay: float = 0.0
+    nesterov: bool = False
+
+
+@dataclass
+class LineSearchConfig(OptimizerConfig):
+    _target_: str = "difftune_torch.optim.LineSearch"
+    safeguard: bool = False
+    max_backtracks: int = 10
+
+
+@dataclass
+class GaussNewtonConfig(OptimizerConfig):
+    _target_: str = "difftune_torch.optim.GaussNewton"
+    rcond: Optional[float] = None
+
+
+@dataclass
+class LevenbergMarquardtConfig(OptimizerConfig):
+    _target_: str = "difftune_torch.optim.LevenbergMarquardt"
+    damping: float = MISSING
+
+
+@dataclass
+class AdaptiveLevenbergMarquardtConfig(OptimizerConfig):
+    _target_: str = "difftune_torch.optim.AdaptiveLevenbergMarquardt"
+    tau: float = 1e-3
+    eta: float = 1e-3
+    max_trials: int = 10
+
+
+@dataclass
+class BFGSConfig(OptimizerConfig):
+    _target_: str = "difftune_torch.optim.BFGS"
+    safeguard: bool = False
+    max_backtracks: int = 10
+
+
+@dataclass
+class DampedBFGSConfig(OptimizerConfig):
+    _target_: str = "difftune_torch.optim.DampedBFGS"
+    max_backtracks: int = 10
+
+
+OPTIMIZER_SCHEMAS = {
+    "sgd_schema": SGDConfig,
+    "ls_schema": LineSearchConfig,
+    "gn_schema": GaussNewtonConfig,
+    "lm_schema": LevenbergMarquardtConfig,
+    "alm_schema": AdaptiveLevenbergMarquardtConfig,
+    "bfgs_schema": BFGSConfig,
+    "dbfgs_schema": DampedBFGSConfig,
+}
+
+
+# -- logging and the run ---------------------------------------------------------------------
+
+
+@dataclass
+class LoggingConfig:
+    #: TensorBoard event files in the run directory (``tensorboard --logdir <dir>``).
+    tensorboard: bool = True
+    #: PNG figures: the loss curve and the tracking plot.
+    figures: bool = True
+    #: ``checkpoint.pt`` after every iteration (needed for ``resume=true``).
+    checkpoint: bool = True
+    #: A tqdm progress bar on the terminal (never when stderr is not a TTY).
+    progress: bool = True
+    #: Seconds between TensorBoard flushes.
+    flush_secs: int = 10
+
+
 @dataclass
 class RunConfig:
     experiment: ExperimentConfig = MISSING
     optimizer: Any = MISSING
+    logging: LoggingConfig = field(default_factory=LoggingConfig)
     iterations: int = 100
     trials: int = 1
     seed: int = 0
@@ -68,13 +177,18 @@ class RunConfig:
     threads: int = 1
     device: str = "cpu"
     dtype: str = "float64"
-    chunk_size: int | None = None
+    chunk_size: Optional[int] = None
+    #: Continue from ``checkpoint.pt`` in the run directory (start afresh when there is none).
+    resume: bool = False
 
 
 def register_configs() -> None:
     store = ConfigStore.instance()
     store.store(name="run_schema", node=RunConfig)
     store.store(group="experiment", name="experiment_schema", node=ExperimentConfig)
+    store.store(group="logging", name="logging_schema", node=LoggingConfig)
+    for name, node in OPTIMIZER_SCHEMAS.items():
+        store.store(group="optimizer/schema", name=name.removesuffix("_schema"), node=node)
 
 
 def _fail(key: str, problem: str) -> None:
@@ -102,6 +216,8 @@ def validate(cfg: DictConfig) -> None:
         _fail("experiment.duration", f"must exceed dt={exp.dt}, got {exp.duration}")
     if exp.plant.kind not in PLANT_KINDS:
         _fail("experiment.plant.kind", f"must be one of {PLANT_KINDS}, got {exp.plant.kind!r}")
+    if exp.plant.kind == "ode" and ODE_METHODS and exp.plant.method not in ODE_METHODS:
+        _fail("experiment.plant.method", f"must be a torchdiffeq method {ODE_METHODS}, got {exp.plant.method!r}")
     if exp.plant.substeps < 1:
         _fail("experiment.plant.substeps", f"must be >= 1, got {exp.plant.substeps}")
     if any(w < 0 for w in exp.loss.state_weights):
@@ -112,6 +228,15 @@ def validate(cfg: DictConfig) -> None:
         node = exp[key]
         if not isinstance(node, DictConfig) or "_target_" not in node:
             _fail(f"experiment.{key}", "must be a mapping with a _target_ naming the class to build")
+    if exp.estimator is not None and (not isinstance(exp.estimator, DictConfig) or "_target_" not in exp.estimator):
+        _fail("experiment.estimator", "must be null or a mapping with a _target_ naming the factory to build")
     opt = cfg.optimizer
     if not isinstance(opt, DictConfig) or "_target_" not in opt or "name" not in opt:
         _fail("optimizer", "must be a mapping with 'name' and '_target_' (pick one of configs/optimizer/)")
+    if OmegaConf.is_missing(opt, "_target_"):
+        _fail("optimizer._target_", "is missing: name the optimizer class, e.g. optimizer._target_=torch.optim.Adam")
+    try:  # the presets interpolate experiment.hparams: fail now, not after the first rollout
+        OmegaConf.to_container(opt, resolve=True, throw_on_missing=True)
+    except Exception as error:
+        key = getattr(error, "full_key", None) or "optimizer"
+        _fail(str(key), f"{type(error).__name__}: {error}".splitlines()[0])

@@ -3,24 +3,33 @@
 from __future__ import annotations
 
 import json
+import logging
 import math
 import random
+import sys
+from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 
+from tqdm import tqdm
+
+from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from .config import validate
 from .controllers.base import Controller
 from .loss import TrackingLoss
-from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant
+from .recording import Recorder
+from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant, rollout
 from .systems.base import System
 from .trajectories.base import ReferenceSamples, sample_times
-from .tuner import Tuner, TuningResult
+from .tuner import Tuner, TuningResult, _rng_state, _set_rng_state
+
+logger = logging.getLogger(__name__)
 
 
 @dataclass
@@ -143,6 +152,7 @@ def summarise(cfg: DictConfig, experiment: Experiment, result: TuningResult) -> 
         "wall_time_s": result.wall_time_s,
         "trials": cfg.trials,
         "seed": cfg.seed,
+        "steps": _step_counts(result.step_info),
     }
     if per_trial and loss.shape[-1] > 1:
         out["loss_history_mean"] = [_mean(v) for v in loss]
@@ -152,6 +162,16 @@ def summarise(cfg: DictConfig, experiment: Experiment, result: TuningResult) -> 
         out["gains_std"] = _named(controller, final.std(0))
         out["final_rmse_std"] = float(rmse[-1].std())
     return out
+
+
+def _step_counts(step_info: list[dict]) -> dict[str, int]:
+    """How many steps were accepted, rejected, or found converged (per trial, summed)."""
+    counts = {"accepted": 0, "rejected": 0, "converged": 0}
+    for record in step_info:
+        decision = record.get("decision", "accepted")
+        for d in (decision,) if isinstance(decision, str) else decision:
+            counts[d] = counts.get(d, 0) + 1
+    return counts
 
 
 def _mean(value: torch.Tensor) -> float:
@@ -167,11 +187,52 @@ def _named(controller: Controller, theta: torch.Tensor) -> dict[str, Any]:
     return out
 
 
-def run_experiment(cfg: DictConfig, output_dir: Path | None = None) -> dict[str, Any]:
-    """Validate, build, tune, and write ``results.json`` into ``output_dir``."""
+@contextmanager
+def job_state(seed: int, threads: int):
+    """One job's global state: seeds python/numpy/torch and sets the thread count, then restores both.
+
+    Several jobs of a sweep may run one after another in one process (the basic
+    launcher); each starts from the same seeded state and leaves the process as
+    it found it.
+    """
+    saved_threads = torch.get_num_threads()
+    saved_rng = _rng_state()
+    torch.set_num_threads(threads)
+    seed_everything(seed)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved_threads)
+        _set_rng_state(saved_rng)
+
+
+def _progress_bar(cfg: DictConfig, name: str, total: int, initial: int):
+    enabled = bool(cfg.logging.progress) and sys.stderr.isatty()
+    return tqdm(total=total, initial=initial, desc=name, unit="it", disable=not enabled, leave=False,
+                dynamic_ncols=True)
+
+
+def run_experiment(
+    cfg: DictConfig,
+    output_dir: Path | None = None,
+    callback: Callable[[Tuner, int], None] | None = None,
+) -> dict[str, Any]:
+    """Validate, build, tune, and write the run's outputs into ``output_dir``.
+
+    Writes ``results.json``, TensorBoard events, ``loss.png`` and
+    ``tracking.png``, and ``checkpoint.pt`` after every iteration (each as
+    ``cfg.logging`` allows). With ``cfg.resume`` a checkpoint in ``output_dir``
+    is continued; the result is the same as that of an uninterrupted run.
+    ``callback(tuner, iteration)`` runs after each iteration's checkpoint.
+    With ``output_dir=None`` nothing is written. Returns the results.json payload.
+    """
     validate(cfg)
-    torch.set_num_threads(int(cfg.threads))
-    seed_everything(int(cfg.seed))
+    with job_state(int(cfg.seed), int(cfg.threads)):
+        return _run(cfg, None if output_dir is None else Path(output_dir), callback)
+
+
+def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
+    log = cfg.logging
     experiment = build_experiment(cfg)
     optimizer = build_optimizer(cfg, experiment.controller)
     tuner = Tuner(
@@ -186,12 +247,84 @@ def run_experiment(cfg: DictConfig, output_dir: Path | None = None) -> dict[str,
         simulate=experiment.simulate,
         chunk_size=cfg.chunk_size,
     )
-    result = tuner.run(int(cfg.iterations), rtol=float(cfg.rtol))
-    summary = summarise(cfg, experiment, result)
+    initial_gains = experiment.controller.gains_vector()
+    iterations = int(cfg.iterations)
+    checkpoint = None
+    resumed_at = None
     if output_dir is not None:
         output_dir.mkdir(parents=True, exist_ok=True)
+        checkpoint = output_dir / CHECKPOINT_NAME
+    if cfg.resume:
+        if checkpoint is None:
+            raise ValueError("config error at 'resume': resuming needs the run directory that holds checkpoint.pt")
+        if checkpoint.exists():
+            tuner.load_state_dict(load_checkpoint(checkpoint, cfg))
+            resumed_at = tuner.iteration
+            if tuner.status == "max_iterations" and iterations > tuner.iteration:
+                tuner.status = "running"  # a larger budget extends a finished run
+            logger.info("resumed %s at iteration %d (status %s)", checkpoint, resumed_at, tuner.status)
+        else:
+            logger.info("resume=true but no %s yet: starting afresh", checkpoint)
+    save = checkpoint is not None and bool(log.checkpoint)
+    recorder = Recorder(output_dir, enabled=bool(log.tensorboard) and output_dir is not None,
+                        purge_step=None if resumed_at is None else resumed_at + 1, flush_secs=int(log.flush_secs))
+    bar = _progress_bar(cfg, f"{experiment.name}/{cfg.optimizer.name}", iterations, tuner.iteration)
+    try:
+        recorder.restore_totals(tuner)
+
+        def after_iteration(t: Tuner, iteration: int) -> None:
+            recorder.log_iteration(t, iteration)
+            if save:
+                recorder.flush()
+                save_checkpoint(checkpoint, t, cfg)
+            if iteration > 0:
+                bar.update(1)
+            bar.set_postfix(rmse=f"{float(t.history[-1].rmse.double().mean()):.4g}", refresh=False)
+            if callback is not None:
+                callback(t, iteration)
+
+        result = tuner.run(iterations, rtol=float(cfg.rtol), callback=after_iteration)
+        if save:
+            save_checkpoint(checkpoint, tuner, cfg)
+    finally:
+        bar.close()
+        recorder.close()
+    summary = summarise(cfg, experiment, result)
+    if output_dir is not None:
         (output_dir / "results.json").write_text(json.dumps(_jsonable(summary), indent=2))
+        if log.figures:
+            write_figures(cfg, experiment, result, initial_gains, output_dir)
     return summary
+
+
+def write_figures(cfg: DictConfig, experiment: Experiment, result: TuningResult, initial_gains: torch.Tensor,
+                  output_dir: Path) -> list[Path]:
+    """``loss.png`` and ``tracking.png``. The tracking plot is the noise-free loop (the plant,
+    full state feedback) at the initial and the tuned gains; with several trials, trial 0."""
+    from . import figures
+
+    title = f"{experiment.name} / {cfg.optimizer.name}"
+    per_trial = experiment.controller.num_trials is not None
+    loss = result.loss_history if per_trial else result.total_loss_history
+    paths = [figures.loss_curve(loss.detach().cpu().numpy(), output_dir / "loss.png", title=title)]
+    controller = experiment.controller
+    final = controller.gains_vector()
+    runs = {}
+    try:
+        for label, gains in (("initial gains", initial_gains), ("tuned gains", result.final_gains)):
+            controller.set_gains_vector(gains.to(final))
+            trajectory = rollout(experiment.plant, controller, experiment.reference, experiment.x0, experiment.times)
+            runs[label] = trajectory.states[0].detach().cpu().numpy()
+    finally:
+        controller.set_gains_vector(final)
+    reference = trajectory.reference["state"][0].detach().cpu().numpy()
+    index, _ = experiment.loss.weighted_indices(experiment.model.state_dim)
+    names = list(experiment.model.state_names) or [f"x{i}" for i in range(experiment.model.state_dim)]
+    paths.append(
+        figures.tracking_plot(experiment.times.cpu().numpy(), reference, runs, index.tolist()[:3], names,
+                              output_dir / "tracking.png", title=title)
+    )
+    return paths
 
 
 def _jsonable(value: Any) -> Any:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import random
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,11 +27,37 @@ except ImportError:  # pragma: no cover - only while the optim package is incomp
 
 @dataclass
 class Evaluation:
-    """The closed loop at one gain vector: the run and its sensitivities."""
+    """The closed loop at one gain vector: the run and its sensitivities.
+
+    ``trajectory`` is ``None`` for an evaluation restored from a checkpoint
+    (only the sensitivities, which the next step needs, are saved).
+    """
 
     gains: Tensor
-    trajectory: ClosedLoopTrajectory
+    trajectory: ClosedLoopTrajectory | None
     sensitivities: Sensitivities
+
+
+@dataclass
+class Iterate:
+    """One accepted iterate of the tuning history: the gains and their loss and RMSE per trial.
+
+    Only these small tensors are kept per iteration (not the whole
+    :class:`Evaluation`), so a long run does not hold every trajectory.
+    """
+
+    gains: Tensor
+    loss: Tensor
+    rmse: Tensor
+
+    @classmethod
+    def of(cls, evaluation: Evaluation) -> "Iterate":
+        sens = evaluation.sensitivities
+        return cls(evaluation.gains, sens.loss.detach().clone(), sens.rmse.detach().clone())
+
+
+#: The fields of :class:`Sensitivities` a checkpoint keeps (the per-step sensitivities are dropped).
+_SENSITIVITY_FIELDS = ("loss", "state_loss", "rmse", "grad", "gram", "diverged")
 
 
 @dataclass
@@ -130,7 +157,10 @@ class Tuner:
         self.chunk_size = chunk_size
         self.per_trial = controller.num_trials is not None
         self._cache: Evaluation | None = None
-        self.history: list[Evaluation] = []
+        #: The iterates so far, initial first (gains, loss and RMSE; see :class:`Iterate`).
+        self.history: list[Iterate] = []
+        #: The evaluation of the last accepted iterate (what the next step uses).
+        self._current: Evaluation | None = None
         self.step_info: list[dict] = []
         self.status = "not_started"
         self.message = ""
@@ -167,14 +197,21 @@ class Tuner:
 
     # -- the loop ------------------------------------------------------------------------
 
-    def _apply_step(self, evaluation: Evaluation) -> None:
+    def _apply_step(self, evaluation: Evaluation) -> dict:
+        """Step the optimizer from ``evaluation``; returns the step record for :attr:`step_info`.
+
+        A :class:`LeastSquaresOptimizer` reports its own record
+        (``last_step_info()``); for a stock optimizer the Tuner writes one with
+        the learning rate and the reduction the local quadratic model predicts
+        for the step actually taken.
+        """
         if isinstance(self.optimizer, LeastSquaresOptimizer):
             self.optimizer.step(self.quadratic_model)
             info = getattr(self.optimizer, "last_step_info", None)
-            if callable(info):
-                record = info()
-                self.step_info.append(record if isinstance(record, dict) else _as_dict(record))
-            return
+            record = info() if callable(info) else None
+            if record is None:
+                return {}
+            return record if isinstance(record, dict) else _as_dict(record)
         sens = evaluation.sensitivities
         grad = sens.grad if self.per_trial else sens.grad.sum(0)
         for name, value in self.controller.unflatten_gains(grad).items():
@@ -182,6 +219,19 @@ class Tuner:
             param.grad = value.to(param).clone()
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
+        group = self.optimizer.param_groups[0]
+        record: dict = {"step_length": None, "damping": None, "accepted": True, "decision": "accepted"}
+        if "lr" in group:
+            record["lr"] = float(group["lr"])
+        if "momentum" in group:
+            record["momentum"] = float(group["momentum"])
+        return record
+
+    def _predicted_reduction(self, evaluation: Evaluation, step: Tensor) -> Tensor | float:
+        """``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` of the quadratic model at ``evaluation``."""
+        model = evaluation.sensitivities.quadratic_model(self.per_trial)
+        value = -((model.grad * step).sum(-1) + (step.unsqueeze(-2) @ model.gram @ step.unsqueeze(-1)).squeeze(-1).squeeze(-1))
+        return value if self.per_trial else float(value)
 
     def run(
         self,
@@ -210,48 +260,127 @@ class Tuner:
                     f"the closed loop diverges at the initial gains (trials {bad}); "
                     f"gains: {self.controller.gains_dict()}"
                 )
-            self.history.append(first)
+            self.history.append(Iterate.of(first))
+            self._current = first
             self.status = "running"
             if callback is not None:
                 callback(self, 0)
         while len(self.history) - 1 < iterations and self.status == "running":
-            previous = self.history[-1]
-            self._apply_step(previous)
+            previous = self._current if self._current is not None else self.evaluate()
+            record = self._apply_step(previous)
             self.controller.project_()
+            if record.get("predicted_reduction") is None:
+                record["predicted_reduction"] = self._predicted_reduction(
+                    previous, self.controller.gains_vector() - previous.gains
+                )
             current = self.evaluate()
             iteration = len(self.history)
+            record["iteration"] = iteration
+            self.step_info.append(record)
             if current.sensitivities.diverged.any():
                 bad = torch.nonzero(current.sensitivities.diverged).flatten().tolist()
                 rejected = self.controller.gains_dict()
                 self.controller.set_gains_vector(previous.gains)
                 self._cache = previous
+                record["undone"] = True
                 self.status = "diverged"
                 self.message = (
                     f"iteration {iteration}: the closed loop blew up for trials {bad} with gains {rejected}; "
                     f"the step was undone and tuning stopped"
                 )
                 break
-            self.history.append(current)
-            if callback is not None:
-                callback(self, iteration)
             before, after = previous.sensitivities.loss, current.sensitivities.loss
             if not self.per_trial:
                 before, after = before.sum(), after.sum()
+            if record.get("actual_reduction") is None:
+                record["actual_reduction"] = (before - after).clone() if self.per_trial else float(before - after)
+            self.history.append(Iterate.of(current))
+            self._current = current
             reduction = (before - after) / before.clamp_min(torch.finfo(before.dtype).tiny)
             if bool(((reduction >= 0) & (reduction < rtol)).all()):
                 self.status = "converged"
                 self.message = f"relative loss reduction below {rtol:g} at iteration {iteration}"
+            elif len(self.history) - 1 >= iterations:
+                self.status = "max_iterations"
+                self.message = f"reached {iterations} iterations"
+            if callback is not None:
+                # After the status is settled, so that a checkpoint taken here resumes exactly.
+                self._elapsed += time.perf_counter() - started
+                started = time.perf_counter()
+                callback(self, iteration)
         if self.status == "running":
             self.status = "max_iterations"
             self.message = f"reached {iterations} iterations"
         self._elapsed += time.perf_counter() - started
         return self.result()
 
+    @property
+    def iteration(self) -> int:
+        """Updates made so far (0 after the initial evaluation)."""
+        return max(len(self.history) - 1, 0)
+
+    @property
+    def elapsed(self) -> float:
+        """Seconds spent in :meth:`run` so far (over all runs, resumed ones included)."""
+        return self._elapsed
+
+    # -- checkpointing -----------------------------------------------------------------------
+
+    def state_dict(self) -> dict:
+        """Everything :meth:`load_state_dict` needs to continue this run exactly.
+
+        The gains, the optimizer's state, the history, the step records, the
+        status, the elapsed time, the sensitivities of the current iterate
+        (the next step starts from them) and the torch / Python / NumPy random
+        states (noisy runs draw fresh sensor noise at every evaluation).
+        """
+        current = None
+        if self._current is not None:
+            sens = self._current.sensitivities
+            current = {
+                "gains": self._current.gains.clone(),
+                **{name: getattr(sens, name).detach().clone() for name in _SENSITIVITY_FIELDS},
+            }
+        return {
+            "gains": self.controller.gains_vector(),
+            "optimizer": self.optimizer.state_dict(),
+            "history": {
+                "gains": [it.gains for it in self.history],
+                "loss": [it.loss for it in self.history],
+                "rmse": [it.rmse for it in self.history],
+            },
+            "current": current,
+            "step_info": list(self.step_info),
+            "status": self.status,
+            "message": self.message,
+            "elapsed": self._elapsed,
+            "rng": _rng_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict`: the run continues as if it had never stopped."""
+        self.controller.set_gains_vector(state["gains"].to(self.controller.gains_vector()))
+        self.optimizer.load_state_dict(state["optimizer"])
+        hist = state["history"]
+        self.history = [Iterate(g, l, r) for g, l, r in zip(hist["gains"], hist["loss"], hist["rmse"])]
+        self._current = None
+        self._cache = None
+        current = state.get("current")
+        if current is not None:
+            sens = Sensitivities(**{name: current[name] for name in _SENSITIVITY_FIELDS})
+            self._current = Evaluation(gains=current["gains"], trajectory=None, sensitivities=sens)
+            self._cache = self._current
+        self.step_info = list(state["step_info"])
+        self.status = state["status"]
+        self.message = state["message"]
+        self._elapsed = float(state["elapsed"])
+        _set_rng_state(state["rng"])
+
     def result(self) -> TuningResult:
         return TuningResult(
             gain_names=self.controller.gain_names(),
-            loss_history=torch.stack([e.sensitivities.loss for e in self.history]),
-            rmse_history=torch.stack([e.sensitivities.rmse for e in self.history]),
+            loss_history=torch.stack([e.loss for e in self.history]),
+            rmse_history=torch.stack([e.rmse for e in self.history]),
             gains_history=torch.stack([e.gains for e in self.history]),
             status=self.status,
             message=self.message,
@@ -268,3 +397,27 @@ def _as_dict(record) -> dict:
 
 def _finite(value: float) -> bool:
     return math.isfinite(value)
+
+
+def _rng_state() -> dict:
+    state = {"torch": torch.get_rng_state(), "python": random.getstate()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    try:
+        import numpy as np
+
+        state["numpy"] = np.random.get_state()
+    except ImportError:  # pragma: no cover
+        pass
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate(state["python"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+    if "numpy" in state:
+        import numpy as np
+
+        np.random.set_state(state["numpy"])

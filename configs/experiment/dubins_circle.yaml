@@ -1,6 +1,7 @@
 # Dubins car on the unit circle: paper section 5.1 and appendix A.
 defaults:
   - experiment_schema
+  - _self_
 
 name: dubins_circle
 system:
@@ -23,10 +24,6 @@ reference:
 dt: 0.01
 duration: 6.28
 x0: [0.0, 0.0, 0.0, 0.0, 0.0]
-plant:
-  kind: ode
-  method: rk4
-  substeps: 1
 loss:
   state_weights: [1.0, 1.0, 0.0, 0.0, 0.0]
   control_weight: 0.0

@@ -1,0 +1,10 @@
+# Adaptive Levenberg-Marquardt (new): gain-ratio damping (Nielsen), monotone, no hyperparameter to tune.
+defaults:
+  - schema/alm@_here_
+  - _self_
+
+name: alm
+_target_: difftune_torch.optim.AdaptiveLevenbergMarquardt
+tau: 1.0e-3
+eta: 1.0e-3
+max_trials: 10

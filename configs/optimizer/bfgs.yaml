@@ -1,0 +1,9 @@
+# BFGS direction with the DiffTune+ line-search step length, the paper's variant
+# (stops when the curvature turns negative).
+defaults:
+  - schema/bfgs@_here_
+  - _self_
+
+name: bfgs
+_target_: difftune_torch.optim.BFGS
+safeguard: false

@@ -1,0 +1,8 @@
+# Damped BFGS (new): Powell-damped secant update and a safeguarded LS step; never stops early.
+defaults:
+  - schema/dbfgs@_here_
+  - _self_
+
+name: dbfgs
+_target_: difftune_torch.optim.DampedBFGS
+max_backtracks: 10

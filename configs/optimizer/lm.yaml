@@ -1,0 +1,8 @@
+# Levenberg-Marquardt with the paper's fixed damping mu*I (Dubins 0.01, quadrotor 20).
+defaults:
+  - schema/lm@_here_
+  - _self_
+
+name: lm
+_target_: difftune_torch.optim.LevenbergMarquardt
+damping: ${experiment.hparams.lm_damping}

@@ -1,0 +1,126 @@
+"""PNG figures of a tuning run (matplotlib, Agg canvas; no pyplot global state).
+
+- :func:`loss_curve`: the loss per iteration (log scale); with several trials
+  the mean and the mean ± 3 std band;
+- :func:`tracking_plot`: the tracked states of the closed loop at the initial
+  and the tuned gains against the reference (the path in the plane of the first
+  two tracked states, and each tracked state against time);
+- :func:`loss_reduction_figure`: the paper's layout, one panel per case with
+  every method's loss curve (used by ``scripts/reproduce_paper.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    FigureCanvasAgg(fig)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    return path
+
+
+def _positive(values: np.ndarray) -> np.ndarray:
+    tiny = np.finfo(float).tiny
+    return np.where(values > 0, values, tiny)
+
+
+def loss_curve(loss_history: np.ndarray, path: Path, title: str = "", ylabel: str = "loss") -> Path:
+    """``loss_history`` ``(I+1,)`` or ``(I+1, B)`` (B trials): the curve, or mean ± 3 std over trials."""
+    loss = np.asarray(loss_history, dtype=float)
+    fig = Figure(figsize=(6.0, 4.0))
+    ax = fig.add_subplot()
+    iterations = np.arange(loss.shape[0])
+    if loss.ndim == 2 and loss.shape[1] > 1:
+        mean, std = loss.mean(1), loss.std(1, ddof=1)
+        ax.fill_between(iterations, _positive(mean - 3 * std), mean + 3 * std, alpha=0.3, label="mean ± 3 std")
+        ax.plot(iterations, mean, label=f"mean of {loss.shape[1]} trials")
+        ax.legend()
+    else:
+        ax.plot(iterations, loss.reshape(loss.shape[0], -1).sum(1), marker="." if loss.shape[0] < 30 else None)
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    return _save(fig, path)
+
+
+def tracking_plot(
+    times: np.ndarray,
+    reference: np.ndarray,
+    runs: Mapping[str, np.ndarray],
+    indices: Sequence[int],
+    names: Sequence[str],
+    path: Path,
+    title: str = "",
+) -> Path:
+    """``reference`` ``(N, n)`` and ``runs`` label → states ``(N, n)``; plots the states in ``indices``."""
+    indices = list(indices)
+    times = np.asarray(times, dtype=float)
+    planar = len(indices) >= 2
+    rows = max(len(indices), 1)
+    fig = Figure(figsize=(11.0 if planar else 6.0, max(2.2 * rows, 4.0)))
+    grid = fig.add_gridspec(rows, 2 if planar else 1, width_ratios=[1.2, 1.0] if planar else None)
+    if planar:
+        ax = fig.add_subplot(grid[:, 0])
+        i, j = indices[0], indices[1]
+        ax.plot(reference[:, i], reference[:, j], "k--", label="reference")
+        for label, states in runs.items():
+            ax.plot(states[:, i], states[:, j], label=label)
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(True, alpha=0.3)
+        ax.legend()
+        ax.set_title(title)
+    for row, index in enumerate(indices):
+        ax = fig.add_subplot(grid[row, 1 if planar else 0])
+        ax.plot(times, reference[:, index], "k--")
+        for states in runs.values():
+            ax.plot(times, states[:, index])
+        ax.set_ylabel(names[index])
+        ax.grid(True, alpha=0.3)
+        if row == rows - 1:
+            ax.set_xlabel("t [s]")
+        if row == 0 and not planar:
+            ax.set_title(title)
+    return _save(fig, path)
+
+
+def loss_reduction_figure(
+    cases: Mapping[str, Mapping[str, Sequence[float]]],
+    path: Path,
+    titles: Mapping[str, str] | None = None,
+    bands: Mapping[str, Mapping[str, Sequence[float]]] | None = None,
+) -> Path:
+    """The paper's loss-reduction figure: one panel per case, one (log-scale) curve per method.
+
+    ``cases``: case → method → loss per iteration; ``bands`` (Monte Carlo):
+    case → method → std per iteration, drawn as mean ± 3 std.
+    """
+    fig = Figure(figsize=(5.0 * len(cases), 4.0))
+    for k, (case, methods) in enumerate(cases.items()):
+        ax = fig.add_subplot(1, len(cases), k + 1)
+        for method, loss in methods.items():
+            loss = np.asarray(loss, dtype=float)
+            line = ax.plot(np.arange(loss.size), loss, label=method.upper())[0]
+            if bands and case in bands and method in bands[case]:
+                std = np.asarray(bands[case][method], dtype=float)
+                ax.fill_between(np.arange(loss.size), _positive(loss - 3 * std), loss + 3 * std,
+                                color=line.get_color(), alpha=0.2)
+        ax.set_yscale("log")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("loss")
+        ax.set_title((titles or {}).get(case, case))
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.tight_layout()
+    return _save(fig, path)
