@@ -80,3 +80,22 @@ def test_optimizer_with_foreign_parameters_is_rejected():
     stray = torch.nn.Parameter(torch.zeros(1))
     with pytest.raises(ValueError, match="not one of the controller's gains"):
         Tuner(model, controller, reference, times, x0, loss, torch.optim.SGD([stray], lr=1.0))
+
+
+def test_line_search_reaches_the_papers_level_and_adaptive_lm_gets_there_sooner():
+    # SPEC.md / paper Table 1: LS ends at 8.5e-5 m on the Dubins car; issue 3 asks for
+    # ≤ 1e-4 m, and for the robust second-order method to get there in fewer iterations.
+    from difftune_torch.optim import AdaptiveLevenbergMarquardt, LineSearch
+
+    first_below = {}
+    for name, factory in [("ls", LineSearch), ("alm", AdaptiveLevenbergMarquardt)]:
+        tuner, controller = _tuner(lambda c: factory(c.gain_param_groups()))
+        result = tuner.run(100, rtol=1e-4)
+        assert result.status == "converged", result.message
+        assert result.final_rmse.item() <= 1e-4
+        assert (result.loss_history[1:] <= result.loss_history[:-1]).all()  # both never accept a rise
+        assert (result.gains_history >= 0.1).all()
+        below = (result.rmse_history[:, 0] <= 1e-4).nonzero()
+        first_below[name] = int(below[0])
+        assert tuner.step_info and "decision" in tuner.step_info[-1]
+    assert first_below["alm"] < first_below["ls"], first_below
