@@ -1,0 +1,1 @@
+"""Worked examples of bringing your own system to difftune-torch (see docs/extending.md)."""
