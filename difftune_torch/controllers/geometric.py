@@ -21,17 +21,14 @@ def _matvec(M: Tensor, v: Tensor) -> Tensor:
 
 def normalise_with_derivatives(u: Tensor, du: Tensor, ddu: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``n = u/‖u‖`` and its first two time derivatives from those of ``u``."""
-    norm = torch.sqrt(dot(u, u))[..., None]
-    n = u / norm
-    u_du = dot(u, du)[..., None]
-    inv3 = 1.0 / norm**3
-    dn = du / norm - u * u_du * inv3
-    ddn = (
-        ddu / norm
-        - 2.0 * du * u_du * inv3
-        - u * (dot(du, du)[..., None] + dot(u, ddu)[..., None]) * inv3
-        + 3.0 * u * u_du**2 * inv3 / norm**2
-    )
+    inv = torch.rsqrt(dot(u, u))[..., None]  # 1/‖u‖
+    n = u * inv
+    inv2 = inv * inv
+    # with c = (u·u̇)/‖u‖²: ṅ = (u̇ − c u)/‖u‖, n̈ = (ü − 2c u̇ − ((u̇·u̇ + u·ü)/‖u‖² − 3c²) u)/‖u‖
+    c = dot(u, du)[..., None] * inv2
+    dn = (du - c * u) * inv
+    k = (dot(du, du)[..., None] + dot(u, ddu)[..., None]) * inv2 - 3.0 * c * c
+    ddn = (ddu - 2.0 * c * du - k * u) * inv
     return n, dn, ddn
 
 

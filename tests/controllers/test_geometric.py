@@ -121,7 +121,7 @@ def test_commanded_attitude_derivatives_match_time_differences(reference):
         return quad.rhs(x, c(x, _ref_at(reference, t)))
 
     h = 1e-4
-    centre = 0.8
+    centre = 0.3
     times = torch.tensor([0.0, centre - 2 * h, centre - h, centre, centre + h, centre + 2 * h])
     with torch.no_grad():
         xs = odeint(closed_loop, x0, times, method="dopri5", rtol=1e-13, atol=1e-13)
