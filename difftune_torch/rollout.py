@@ -29,15 +29,46 @@ class Plant(abc.ABC):
     def advance(self, x: Tensor, u: Tensor, t0: Tensor, t1: Tensor) -> Tensor:
         """State at ``t1``."""
 
+    def run_closed_loop(
+        self, controller: Controller, per_step: list[ReferenceSamples], x: Tensor, times: Tensor
+    ) -> tuple[list[Tensor], list[Tensor]]:
+        """The states ``x_0 .. x_{N-1}`` and controls ``u_0 .. u_{N-2}`` of the closed loop from ``x``.
+
+        ``per_step[k]`` is the reference at ``times[k]``. The default calls
+        :meth:`advance` once per sample interval; plants override it with a
+        faster loop that gives the same numbers.
+        """
+        states, controls = [x], []
+        for k in range(times.shape[0] - 1):
+            u = controller(x, per_step[k])
+            x = self.advance(x, u, times[k], times[k + 1])
+            controls.append(u)
+            states.append(x)
+        return states, controls
+
 
 class DiscretePlant(Plant):
-    """Steps the system's discrete model ``x_{k+1} = f(x_k, u_k)``."""
+    """Steps the system's discrete model ``x_{k+1} = f(x_k, u_k)``.
 
-    def __init__(self, system: System) -> None:
+    ``compile=True`` runs the closed loop through a :func:`torch.compile`-d
+    step (controller and model fused); see :class:`ODEPlant` for its cost.
+    """
+
+    def __init__(self, system: System, compile: bool = False) -> None:
         self.system = system
+        self.compile = bool(compile)
+        self._compiled = _CompiledLoop(self._step) if self.compile else None
 
     def advance(self, x: Tensor, u: Tensor, t0: Tensor, t1: Tensor) -> Tensor:
         return self.system.step(x, u, t1 - t0)
+
+    def _step(self, x: Tensor, u: Tensor, dt: Tensor) -> Tensor:
+        return self.system.step(x, u, dt)
+
+    def run_closed_loop(self, controller, per_step, x, times):
+        if self._compiled is not None:
+            return self._compiled.run(controller, per_step, x, times)
+        return super().run_closed_loop(controller, per_step, x, times)
 
 
 class ODEPlant(Plant):
@@ -46,6 +77,21 @@ class ODEPlant(Plant):
     ``method`` and ``options`` go to :func:`torchdiffeq.odeint`; fixed-grid
     methods (``rk4``, ``euler``, ...) take ``substeps`` equal steps per sample
     interval, adaptive ones use ``rtol``/``atol``.
+
+    With a fixed-grid method the whole horizon is integrated by *one*
+    ``odeint`` call on the grid of every sample's sub-steps, the held control
+    being computed in the solver's ``callback_step`` hook at each sample time:
+    the same states, bit for bit, as one call per interval, without
+    torchdiffeq's per-call setup (about 450 µs a call).
+
+    ``compile=True`` (``euler`` and ``rk4`` only, no ``options``) instead runs
+    the loop through a :func:`torch.compile`-d step: the controller and the
+    solver's stages fused into one graph, the same formulas as torchdiffeq's
+    (states within ~1e-13 of the eager path). It pays off where dispatch
+    dominates (a heavy controller: the quadrotor's is ~3× faster) and costs a
+    one-time compilation per batch shape and dtype: ~30–70 s cold on 2 CPU
+    cores for the quadrotor, a few seconds once inductor's on-disk cache is
+    warm. Off by default.
     """
 
     _FIXED_GRID = {"euler", "midpoint", "rk4", "explicit_adams", "implicit_adams", "heun3", "heun2", "rk3"}
@@ -58,6 +104,7 @@ class ODEPlant(Plant):
         rtol: float = 1e-9,
         atol: float = 1e-11,
         options: Mapping | None = None,
+        compile: bool = False,
     ) -> None:
         if substeps < 1:
             raise ValueError(f"ODEPlant: substeps must be >= 1, got {substeps}")
@@ -67,6 +114,52 @@ class ODEPlant(Plant):
         self.rtol = rtol
         self.atol = atol
         self.options = dict(options or {})
+        self.compile = bool(compile)
+        self._compiled = None
+        if self.compile:
+            if method not in _COMPILED_STEPS or self.options:
+                raise ValueError(
+                    f"ODEPlant(compile=True) supports methods {sorted(_COMPILED_STEPS)} without options, "
+                    f"got method={method!r}, options={self.options}"
+                )
+            self._compiled = _CompiledLoop(self._step)
+
+    def _step(self, x: Tensor, u: Tensor, dt: Tensor) -> Tensor:
+        """One sample interval of the fixed-grid method (the compiled path)."""
+        h = dt / self.substeps
+        stage = _COMPILED_STEPS[self.method]
+        for _ in range(self.substeps):
+            x = x + stage(lambda y: self.system.rhs(y, u), x, h)
+        return x
+
+    def _one_call_grid(self, times: Tensor) -> tuple[Tensor, list[bool]]:
+        """The solver grid of every interval as :meth:`advance` builds it, end to end,
+        and for every solver step whether it starts a sample interval."""
+        if self.substeps == 1:
+            return times, [True] * (times.shape[0] - 1)
+        pieces, starts = [times[:1]], []
+        for k in range(times.shape[0] - 1):
+            t0, t1 = times[k], times[k + 1]
+            step = (t1 - t0) / self.substeps
+            # torchdiffeq's grid for ``step_size`` (``_grid_constructor_from_step_size``)
+            niters = torch.ceil((t1 - t0) / step + 1).item()
+            grid = torch.arange(0, niters, dtype=times.dtype, device=times.device) * step + t0
+            grid[-1] = t1
+            pieces.append(grid[1:])
+            starts += [True] + [False] * (grid.shape[0] - 2)
+        return torch.cat(pieces), starts
+
+    def run_closed_loop(self, controller, per_step, x, times):
+        if self._compiled is not None:
+            return self._compiled.run(controller, per_step, x, times)
+        if self.method not in self._FIXED_GRID or "step_size" in self.options or "grid_constructor" in self.options:
+            return super().run_closed_loop(controller, per_step, x, times)
+        grid, starts = self._one_call_grid(times)
+        loop = _HeldControlLoop(self.system, controller, per_step, starts)
+        options = dict(self.options)
+        options["grid_constructor"] = lambda func, y0, t: grid
+        solution = odeint(loop, x, times, method=self.method, rtol=self.rtol, atol=self.atol, options=options)
+        return list(solution.unbind(0)), loop.controls
 
     def advance(self, x: Tensor, u: Tensor, t0: Tensor, t1: Tensor) -> Tensor:
         options = dict(self.options)
@@ -83,6 +176,84 @@ class ODEPlant(Plant):
             options=options or None,
         )
         return solution[-1]
+
+
+class _HeldControlLoop(torch.nn.Module):
+    """``ẋ = rhs(x, u)`` for torchdiffeq, with ``u = h(x_k, ref_k)`` recomputed at every sample time ``t_k``.
+
+    Fixed-grid solvers call ``callback_step(t0, y0, dt)`` before every step;
+    ``starts[i]`` says whether solver step ``i`` begins a sample interval, where
+    the held control is updated (counted, so no device sync is needed).
+    """
+
+    def __init__(self, system: System, controller: Controller, per_step: list, starts: list[bool]) -> None:
+        super().__init__()
+        self.system = system
+        self.controller = controller
+        self.per_step = per_step
+        self.starts = starts
+        self.steps_taken = 0
+        self.controls: list[Tensor] = []
+        self.u: Tensor | None = None
+
+    def callback_step(self, t0: Tensor, y0: Tensor, dt: Tensor) -> None:
+        if self.starts[self.steps_taken]:
+            self.u = self.controller(y0, self.per_step[len(self.controls)])
+            self.controls.append(self.u)
+        self.steps_taken += 1
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        return self.system.rhs(x, self.u)
+
+
+def _euler_increment(f, x: Tensor, h: Tensor) -> Tensor:
+    return h * f(x)
+
+
+def _rk4_increment(f, x: Tensor, h: Tensor) -> Tensor:
+    """torchdiffeq's ``rk4`` (the 3/8-rule variant, ``rk4_alt_step_func``), term for term."""
+    k1 = f(x)
+    k2 = f(x + h * k1 * _ONE_THIRD)
+    k3 = f(x + h * (k2 - k1 * _ONE_THIRD))
+    k4 = f(x + h * (k1 - k2 + k3))
+    return (k1 + 3 * (k2 + k3) + k4) * h * 0.125
+
+
+_ONE_THIRD = 1 / 3
+_COMPILED_STEPS = {"euler": _euler_increment, "rk4": _rk4_increment}
+
+
+class _CompiledLoop:
+    """The closed loop through one :func:`torch.compile`-d step ``(x, ref_k, dt) -> (x_{k+1}, u_k)``.
+
+    The gains are read from the controller's parameters at call time (inputs of
+    the graph, not constants), so changing them needs no recompilation.
+    """
+
+    def __init__(self, plant_step) -> None:
+        self.plant_step = plant_step
+        self._compiled: dict[int, object] = {}
+
+    def _function(self, controller: Controller):
+        key = id(controller)
+        if key not in self._compiled:
+
+            def closed_loop_step(x, ref, dt):
+                u = controller(x, ref)
+                return self.plant_step(x, u, dt), u
+
+            self._compiled = {key: torch.compile(closed_loop_step, dynamic=False)}
+        return self._compiled[key]
+
+    def run(self, controller, per_step, x, times):
+        step = self._function(controller)
+        dts = times.diff().unbind(0)
+        states, controls = [x], []
+        for k, dt in enumerate(dts):
+            x, u = step(x, per_step[k], dt)
+            controls.append(u)
+            states.append(x)
+        return states, controls
 
 
 @dataclass
@@ -179,14 +350,8 @@ def rollout(
     reference = expand_reference(reference, batch)
     per_step = [dict(zip(reference.keys(), values)) for values in zip(*(v.unbind(1) for v in reference.values()))]
     x = x0.expand(batch, state_dim).clone() if x0.ndim == 1 or x0.shape[0] != batch else x0.clone()
-    states = [x]
-    controls = []
     with torch.no_grad():
-        for k in range(num_samples - 1):
-            u = controller(x, per_step[k])
-            x = plant.advance(x, u, times[k], times[k + 1])
-            controls.append(u)
-            states.append(x)
+        states, controls = plant.run_closed_loop(controller, per_step, x, times)
     return ClosedLoopTrajectory(
         times=times, states=torch.stack(states, dim=1), controls=torch.stack(controls, dim=1), reference=reference
     )
