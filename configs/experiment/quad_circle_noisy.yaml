@@ -1,0 +1,10 @@
+# The quad_circle preset with noisy sensors and an EKF in the loop (paper section 5.2, appendix B):
+#   python -m difftune_torch experiment=quad_circle_noisy optimizer=lm trials=100
+# The tuning loss is the squared *estimated* position error against the reference;
+# results.json reports the true tracking error beside it.
+defaults:
+  - quad_circle
+  - /estimator@estimator: quadrotor_ekf
+  - _self_
+
+name: quad_circle_noisy

@@ -1,0 +1,32 @@
+"""Noisy sensors, an extended Kalman filter, and the closed loop on estimates (issue 5).
+
+See ``docs/noise_and_logged_data.md``.
+"""
+
+from .closed_loop import (
+    EstimatedClosedLoop,
+    ekf_in_the_loop,
+    estimation_rmse,
+    TrueRMSERecorder,
+    true_rmse,
+)
+from .ekf import ExtendedKalmanFilter, Manifold, QuadrotorManifold, VectorSpace
+from .sensors import DubinsSensor, NoiseStream, QuadrotorSensor, Sensor, StateSensor, wrap_angle
+
+__all__ = [
+    "EstimatedClosedLoop",
+    "ekf_in_the_loop",
+    "estimation_rmse",
+    "TrueRMSERecorder",
+    "true_rmse",
+    "ExtendedKalmanFilter",
+    "Manifold",
+    "QuadrotorManifold",
+    "VectorSpace",
+    "DubinsSensor",
+    "NoiseStream",
+    "QuadrotorSensor",
+    "Sensor",
+    "StateSensor",
+    "wrap_angle",
+]

@@ -1,0 +1,206 @@
+"""The closed loop on estimates: the controller sees the EKF's estimate, the plant evolves the truth.
+
+Per sample ``k`` (``u`` held over ``[t_k, t_{k+1}]``)::
+
+    u_k      = h(x̂_k, ref_k, θ)                 the controller sees the estimate
+    x_{k+1}  = plant.advance(x_k, u_k)           the truth (any Plant: model, other simulator, hardware)
+    x̂⁻       = f(x̂_k, u_k)                       EKF predict with the nominal model
+    y_{k+1}  = h_s(x_{k+1}, u_k) + ν_{k+1}       the sensors, noise from the trial's own stream
+    x̂_{k+1}  = update(x̂⁻, y_{k+1})
+
+The trajectory's ``states`` are the estimates ``x̂`` (what the sensitivities run
+on and what the tuning loss is computed from: the estimated position against
+the reference, which is all a real system knows); ``true_states`` are the
+truth, from which :func:`true_rmse` gives the tracking error the simulation
+knows but the tuner never uses.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from torch import Tensor
+
+from ..controllers.base import Controller
+from ..loss import TrackingLoss
+from ..rollout import ClosedLoopTrajectory, Plant, batch_size_of, expand_reference
+from ..trajectories.base import ReferenceSamples
+from .ekf import ExtendedKalmanFilter, Manifold, QuadrotorManifold
+from .sensors import NoiseStream, Sensor
+
+
+class EstimatedClosedLoop:
+    """``simulate(controller) -> ClosedLoopTrajectory`` with sensors and an EKF in the loop.
+
+    ``x0`` ``(n,)`` or ``(B, n)`` is the true initial state; the filter starts at
+    ``x0`` (or ``initial_estimate``) with its initial covariance. Each call is one
+    new experiment: it draws fresh noise ``(B, N, q)`` from ``noise`` (one stream
+    per trial; checkpoint ``noise.state_dict()`` to resume reproducibly).
+    ``jacobian_every`` > 1 reuses the filter's ``F`` and ``H`` for that many steps
+    (a cheaper, approximate EKF; 1, the default, is the exact EKF).
+    """
+
+    def __init__(
+        self,
+        plant: Plant,
+        filter: ExtendedKalmanFilter,
+        reference: ReferenceSamples,
+        times: Tensor,
+        x0: Tensor,
+        noise: NoiseStream,
+        initial_estimate: Tensor | None = None,
+        jacobian_every: int = 1,
+    ) -> None:
+        if jacobian_every < 1:
+            raise ValueError(f"EstimatedClosedLoop: jacobian_every must be >= 1, got {jacobian_every}")
+        self.jacobian_every = int(jacobian_every)
+        self.plant = plant
+        self.filter = filter
+        self.sensor = filter.sensor
+        self.reference = reference
+        self.times = times
+        self.x0 = x0
+        self.noise = noise
+        self.initial_estimate = initial_estimate
+        self.last_covariances: Tensor | None = None
+
+    def __call__(self, controller: Controller) -> ClosedLoopTrajectory:
+        times = self.times
+        num_samples = times.shape[0]
+        state_dim = self.x0.shape[-1]
+        batch = batch_size_of(self.x0, self.reference, controller, state_dim)
+        if batch == 1:  # shared gains, one x0: the noise stream sets the trial count
+            batch = self.noise.num_trials
+        if batch != self.noise.num_trials:
+            raise ValueError(f"EstimatedClosedLoop: {batch} trials but a noise stream for {self.noise.num_trials}")
+        reference = expand_reference(self.reference, batch)
+        per_step = [dict(zip(reference.keys(), values)) for values in zip(*(v.unbind(1) for v in reference.values()))]
+        x = self.x0.expand(batch, state_dim).clone()
+        x_hat = (self.initial_estimate if self.initial_estimate is not None else self.x0).expand(batch, state_dim).clone()
+        P = self.filter.initial_covariance(batch, x)
+        eps = self.noise.draw((num_samples, self.sensor.dim), dtype=x.dtype, device=x.device)
+        std = self.sensor.std.to(x)
+        dts = times.diff()
+        F = H = None
+        truth, estimates, controls = [x], [x_hat], []
+        with torch.no_grad():
+            for k in range(num_samples - 1):
+                u = controller(x_hat, per_step[k])
+                x = self.plant.advance(x, u, times[k], times[k + 1])
+                fresh = k % self.jacobian_every == 0
+                x_pred, P, F = self.filter.predict(x_hat, P, u, dts[k], None if fresh else F)
+                y = self.sensor.measure(x, u) + std * eps[:, k + 1]
+                x_hat, P, H = self.filter.update(x_pred, P, y, u, None if fresh else H)
+                truth.append(x)
+                estimates.append(x_hat)
+                controls.append(u)
+        self.last_covariances = P
+        return ClosedLoopTrajectory(
+            times=times,
+            states=torch.stack(estimates, dim=1),
+            controls=torch.stack(controls, dim=1),
+            reference=reference,
+            true_states=torch.stack(truth, dim=1),
+        )
+
+
+def true_rmse(trajectory: ClosedLoopTrajectory, loss: TrackingLoss) -> Tensor:
+    """``(B,)``: RMSE of the *true* states against the reference, weighted as in ``loss``.
+
+    With position weights this is the true position RMSE; falls back to the seen
+    states when the trajectory has no separate truth.
+    """
+    states = trajectory.true_states if trajectory.true_states is not None else trajectory.states
+    errors = loss.state_errors(states, trajectory.reference["state"].to(states))
+    return torch.sqrt((errors * errors).sum(dim=(1, 2)) / states.shape[1])
+
+
+class TrueRMSERecorder:
+    """A ``Tuner.run`` callback recording the *true* RMSE of every accepted iterate.
+
+    ``Tuner.history`` keeps only gains, loss and (seen-state) RMSE, so the truth
+    has to be read while the evaluation is current: pass the recorder as
+    ``callback`` (or call it from yours). ``history`` is ``(I+1, B)``;
+    :meth:`summary` gives results.json entries.
+    """
+
+    def __init__(self, loss: TrackingLoss) -> None:
+        self.loss = loss
+        self.rows: list[Tensor] = []
+
+    def __call__(self, tuner, iteration: int) -> None:
+        trajectory = tuner.evaluate().trajectory  # memoised: the current iterate, no new rollout
+        row = true_rmse(trajectory, self.loss)
+        del self.rows[iteration:]  # a resumed run overwrites what it repeats
+        self.rows.append(row)
+
+    @property
+    def history(self) -> Tensor:
+        return torch.stack(self.rows)
+
+    def summary(self) -> dict:
+        """``true_rmse_history`` (mean over trials per iteration), ``initial_true_rmse``,
+        ``final_true_rmse``, and with several trials ``true_rmse_history_std``, ``final_true_rmse_std``."""
+        if not self.rows:
+            return {}
+        history = self.history.double()
+        out = {
+            "true_rmse_history": [float(r.mean()) for r in history],
+            "initial_true_rmse": float(history[0].mean()),
+            "final_true_rmse": float(history[-1].mean()),
+        }
+        if history.shape[-1] > 1:
+            out["true_rmse_history_std"] = [float(r.std()) for r in history]
+            out["final_true_rmse_std"] = float(history[-1].std())
+        return out
+
+    def state_dict(self) -> dict:
+        return {"rows": [r.clone() for r in self.rows]}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.rows = [torch.as_tensor(r) for r in state["rows"]]
+
+
+def estimation_rmse(trajectory: ClosedLoopTrajectory, manifold: Manifold) -> Tensor:
+    """``(B, d)``: RMSE over time of each error coordinate of the estimate against the truth."""
+    if trajectory.true_states is None:
+        raise ValueError("estimation_rmse: the trajectory has no true states")
+    err = manifold.error(trajectory.states, trajectory.true_states)
+    return torch.sqrt((err * err).mean(dim=1))
+
+
+# -- Hydra hook: experiment.estimator --------------------------------------------------------------
+
+
+def ekf_in_the_loop(
+    sensor: Sensor,
+    process_std: Sequence[float] | float,
+    initial_std: Sequence[float] | float = 1e-3,
+    manifold: Manifold | str | None = None,
+    seed: int = 0,
+    jacobian_every: int = 1,
+) -> Callable:
+    """The factory ``experiment.estimator`` builds: ``(Experiment) -> EstimatedClosedLoop``.
+
+    The filter uses the experiment's *model* (nominal) and the loop its *plant*
+    (which may be a different system: ``experiment.plant.system``). ``manifold``
+    is a :class:`Manifold`, ``"quadrotor"``, or ``None`` (vector space). The
+    noise stream has one stream per trial, seeded from ``seed``; the built loop
+    is reachable as ``experiment.simulate`` and its stream as
+    ``experiment.simulate.noise`` (to checkpoint).
+    """
+    if isinstance(manifold, str):
+        if manifold != "quadrotor":
+            raise ValueError(f"ekf_in_the_loop: unknown manifold {manifold!r} (use 'quadrotor' or null)")
+        manifold = QuadrotorManifold()
+
+    def factory(experiment) -> EstimatedClosedLoop:
+        trials = experiment.x0.shape[0] if experiment.x0.ndim == 2 else (experiment.controller.num_trials or 1)
+        ekf = ExtendedKalmanFilter(experiment.model, sensor, process_std, initial_std, manifold)
+        return EstimatedClosedLoop(
+            experiment.plant, ekf, experiment.reference, experiment.times, experiment.x0, NoiseStream(seed, trials),
+            jacobian_every=jacobian_every,
+        )
+
+    return factory

@@ -1,0 +1,149 @@
+"""Monte Carlo tuning of the quadrotor with noisy sensors and an EKF, beside the noise-free run.
+
+For each trajectory and method: a noise-free run (one trial: it is
+deterministic) and a noisy run of ``--trials`` trials batched in one rollout,
+each trial with its own noise stream and its own gains. Writes one JSON per
+(trajectory, method) into ``--out`` with the per-iteration loss (mean, std),
+the true RMSE (mean, std), the tuned gains (mean, std) and the EKF's estimation
+RMSE. ``scripts/monte_carlo_tables.py`` turns them into the appendix tables.
+
+Full paper version (hours on a workstation):
+    python scripts/noisy_monte_carlo.py --trials 100 --iterations 100 --jacobian-every 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from difftune_torch.controllers.geometric import GeometricController
+from difftune_torch.estimation import (
+    EstimatedClosedLoop,
+    ExtendedKalmanFilter,
+    NoiseStream,
+    QuadrotorManifold,
+    QuadrotorSensor,
+    estimation_rmse,
+    TrueRMSERecorder,
+)
+from difftune_torch.loss import TrackingLoss
+from difftune_torch.optim import GaussNewton, LevenbergMarquardt, LineSearch
+from difftune_torch.rollout import ODEPlant
+from difftune_torch.systems.quadrotor import Quadrotor
+from difftune_torch.trajectories.base import sample_times
+from difftune_torch.trajectories.quadrotor import Circle3D, Figure8
+from difftune_torch.tuner import Tuner
+
+#: Per-step process noise of the quadrotor EKF (δp, δv, δΩ, δθ): see docs/noise_and_logged_data.md.
+PROCESS_STD = [1e-4] * 3 + [1e-3] * 3 + [1e-3] * 3 + [1e-4] * 3
+TRAJECTORIES = {"circle": Circle3D, "figure8": Figure8}
+
+
+def make_optimizer(method: str, controller):
+    groups = controller.gain_param_groups()
+    if method == "gd":
+        return torch.optim.SGD(groups, lr=1e-3)
+    if method == "gdm":
+        return torch.optim.SGD(groups, lr=1e-3, momentum=0.5)
+    if method == "ls":
+        return LineSearch(groups)
+    if method == "gn":
+        return GaussNewton(groups)
+    if method == "lm":
+        return LevenbergMarquardt(groups, damping=20.0)
+    raise ValueError(f"unknown method {method!r}")
+
+
+def run(trajectory: str, method: str, trials: int, iterations: int, noisy: bool, seed: int,
+        duration: float, jacobian_every: int, mass_factor: float = 1.0) -> dict:
+    model = Quadrotor()
+    plant_system = Quadrotor(mass=model.mass * mass_factor)
+    controller = GeometricController.for_system(model)
+    times = sample_times(duration, 0.0025)
+    reference = TRAJECTORIES[trajectory]()(times)
+    loss = TrackingLoss([1.0] * 3 + [0.0] * 15)
+    x0 = Quadrotor.hover_state()
+    batch = trials if noisy else 1
+    if batch > 1:
+        controller.batch_gains(batch)
+        x0 = x0.expand(batch, -1).clone()
+    optimizer = make_optimizer(method, controller)
+    plant = ODEPlant(plant_system)
+    simulate = None
+    if noisy:
+        ekf = ExtendedKalmanFilter(model, QuadrotorSensor(mass=model.mass), PROCESS_STD, 1e-3, QuadrotorManifold())
+        simulate = EstimatedClosedLoop(plant, ekf, reference, times, x0, NoiseStream(seed, batch),
+                                       jacobian_every=jacobian_every)
+    tuner = Tuner(model, controller, reference, times, x0, loss, optimizer,
+                  plant=None if noisy else plant, simulate=simulate)
+    started = time.perf_counter()
+    recorder = TrueRMSERecorder(loss)
+    result = tuner.run(iterations, callback=recorder)
+    wall = time.perf_counter() - started
+    loss_h = result.loss_history.double()
+    out = {
+        "trajectory": trajectory, "method": method, "noisy": noisy, "trials": batch,
+        "iterations": result.iterations, "status": result.status, "message": result.message,
+        "duration": duration, "jacobian_every": jacobian_every, "mass_factor": mass_factor,
+        "wall_time_s": wall, "gain_names": result.gain_names,
+        "loss_history_mean": loss_h.mean(-1).tolist(),
+        "loss_history_std": (loss_h.std(-1) if batch > 1 else torch.zeros(loss_h.shape[0])).tolist(),
+        "rmse_history_mean": result.rmse_history.double().mean(-1).tolist(),
+    }
+    final = result.final_gains.double()
+    if final.ndim == 2:
+        out["gains_mean"], out["gains_std"] = final.mean(0).tolist(), final.std(0).tolist()
+    else:
+        out["gains_mean"], out["gains_std"] = final.tolist(), [0.0] * final.numel()
+    if noisy:
+        true_h = recorder.history.double()
+        out["true_rmse_history_mean"] = true_h.mean(-1).tolist()
+        out["true_rmse_history_std"] = true_h.std(-1).tolist() if batch > 1 else [0.0] * true_h.shape[0]
+        est = estimation_rmse(tuner.evaluate().trajectory, QuadrotorManifold()).double().mean(0)
+        out["ekf_rmse_final"] = {
+            "position_m": float(est[0:3].norm()), "velocity_m_s": float(est[3:6].norm()),
+            "angular_velocity_rad_s": float(est[6:9].norm()), "attitude_rad": float(est[9:12].norm()),
+        }
+    else:
+        out["true_rmse_history_mean"] = out["rmse_history_mean"]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--trajectories", default="circle,figure8")
+    parser.add_argument("--methods", default="gd,gdm,ls,gn,lm")
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--iterations", type=int, default=100)
+    parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--jacobian-every", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--mass-factor", type=float, default=1.0, help="plant mass / model mass (model mismatch)")
+    parser.add_argument("--only", choices=["both", "noisy", "clean"], default="both")
+    parser.add_argument("--out", type=Path, default=Path("outputs/noisy_monte_carlo"))
+    args = parser.parse_args()
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    for trajectory in args.trajectories.split(","):
+        for method in args.methods.split(","):
+            record = {"command": vars(args) | {"out": str(args.out)}}
+            for noisy in (False, True):
+                if (args.only == "noisy" and not noisy) or (args.only == "clean" and noisy):
+                    continue
+                key = "noisy" if noisy else "noise_free"
+                record[key] = run(trajectory, method, args.trials, args.iterations, noisy, args.seed,
+                                  args.duration, args.jacobian_every, args.mass_factor)
+                print(f"{trajectory} {method} {key}: loss {record[key]['loss_history_mean'][0]:.4g} -> "
+                      f"{record[key]['loss_history_mean'][-1]:.4g}, true RMSE "
+                      f"{record[key]['true_rmse_history_mean'][-1]:.4f}, {record[key]['wall_time_s']:.0f} s",
+                      flush=True)
+                (args.out / f"{trajectory}_{method}.json").write_text(json.dumps(record, indent=1))
+
+
+if __name__ == "__main__":
+    main()
