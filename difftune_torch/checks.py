@@ -212,7 +212,17 @@ def _check_untouched(function: str, before: Mapping[str, tuple[int, Tensor]], te
             )
 
 
-def _eager(function: str, fn, what: str):
+_GENERIC_HINT = (
+    "see the message below; remember that states are indexed `x[..., i]`, gains read as "
+    "attributes (`self.k_p`) and reference entries by key (`ref['state']`)"
+)
+_BATCH_HINT = (
+    "it works on one sample but not on a batch: index components along the last dimension "
+    "(`x[..., i]`, not `x[i]`), slice with `x[..., a:b]` and stack/cat with `dim=-1`"
+)
+
+
+def _eager(function: str, fn, what: str, hint: str = _GENERIC_HINT):
     try:
         return fn()
     except ModelCheckError:
@@ -222,8 +232,7 @@ def _eager(function: str, fn, what: str):
         raise ModelCheckError(
             function,
             f"raised {type(error).__name__} when called on {what}",
-            "see the message below; remember that states are indexed `x[..., i]`, gains read as "
-            "attributes (`self.k_p`) and reference entries by key (`ref['state']`)",
+            hint,
             location,
             _first_line(error),
         ) from error
@@ -427,9 +436,38 @@ def check_model(
     if not torch.isfinite(x_next).all():
         raise ModelCheckError(step_name, f"returns non-finite states {x_next.tolist()} from x0 = {x.tolist()}")
 
-    # -- a batch, eagerly, against the single samples ---------------------------------------
+    # -- under torch.func, exactly as the sensitivities call them ------------------------------
+    def control_aux(xs, rs, th):
+        out = control(xs, rs, th)
+        return out, out
+
+    dts = dt_tensor.expand(batch)
+    trial_theta = theta.expand(batch, p)
+    try:
+        (dh_dx, dh_dtheta), U_func = vmap(jacrev(control_aux, argnums=(0, 2), has_aux=True))(X, refs, trial_theta)
+    except Exception as error:  # noqa: BLE001
+        raise _explain_func_error(error, controller_name) from error
+    try:
+        df_dx, df_du = vmap(jacrev(system.step, argnums=(0, 1)))(X, U_func, dts)
+    except Exception as error:  # noqa: BLE001
+        raise _explain_func_error(error, step_name) from error
+    try:  # the real path, once
+        _local_jacobians(system, controller)(X, refs, trial_theta, dts)
+    except Exception as error:  # noqa: BLE001
+        raise _explain_func_error(error, f"{ctrl_name}.forward or {step_name}") from error
     singles_u = torch.stack([control(X[b], _reference_at(refs, b), theta) for b in range(batch)])
-    U = _eager(controller_name, lambda: control(X, refs, theta), f"a batch (x of shape ({batch}, {n}))")
+    if not torch.allclose(U_func, singles_u, rtol=1e-6, atol=1e-9):
+        raise ModelCheckError(controller_name, "gives different controls under torch.func.vmap than when called directly",
+                              "avoid Python-side state and branches on tensor values")
+    for name, jac, fn in (("∂u/∂x", dh_dx, controller_name), ("∂u/∂θ", dh_dtheta, controller_name),
+                          ("∂x⁺/∂x", df_dx, step_name), ("∂x⁺/∂u", df_du, step_name)):
+        if not torch.isfinite(jac[0]).all():
+            raise ModelCheckError(fn, f"has a non-finite Jacobian {name} at x0 = {x.tolist()}",
+                                  "avoid functions that are not differentiable there (sqrt(0), norm of a zero vector, "
+                                  "division by zero); add a small epsilon or rewrite the expression")
+
+    # -- a batch, eagerly, against the single samples ---------------------------------------
+    U = _eager(controller_name, lambda: control(X, refs, theta), f"a batch (x of shape ({batch}, {n}))", _BATCH_HINT)
     _check_output(controller_name, U, (batch, m), x, f"a batch x of shape ({batch}, {n})", "(B, control_dim)")
     batch_hint = (
         "index along the last dimension (`x[..., i]`, `ref['state'][..., i]`) and reduce with `dim=-1`, "
@@ -439,7 +477,7 @@ def check_model(
         raise ModelCheckError(controller_name, "gives different controls for a batch than for its samples one by one",
                               batch_hint)
     singles_x = torch.stack([system.step(X[b], U[b], dt_tensor) for b in range(batch)])
-    X_next = _eager(step_name, lambda: system.step(X, U, dt_tensor), f"a batch (x of shape ({batch}, {n}))")
+    X_next = _eager(step_name, lambda: system.step(X, U, dt_tensor), f"a batch (x of shape ({batch}, {n}))", _BATCH_HINT)
     _check_output(step_name, X_next, (batch, n), x, f"a batch x of shape ({batch}, {n})", "(B, state_dim)")
     if not torch.allclose(X_next, singles_x, rtol=1e-6, atol=1e-9):
         raise ModelCheckError(step_name, "gives different states for a batch than for its samples one by one",
@@ -463,34 +501,6 @@ def check_model(
         if controller.num_trials is not None:
             raise ModelCheckError(controller_name, problem + " with per-trial gains", message)
         warn(message)
-
-    # -- under torch.func, exactly as the sensitivities call them ------------------------------
-    def control_aux(xs, rs, th):
-        out = control(xs, rs, th)
-        return out, out
-
-    dts = dt_tensor.expand(batch)
-    try:
-        (dh_dx, dh_dtheta), U_func = vmap(jacrev(control_aux, argnums=(0, 2), has_aux=True))(X, refs, trial_theta)
-    except Exception as error:  # noqa: BLE001
-        raise _explain_func_error(error, controller_name) from error
-    try:
-        df_dx, df_du = vmap(jacrev(system.step, argnums=(0, 1)))(X, U, dts)
-    except Exception as error:  # noqa: BLE001
-        raise _explain_func_error(error, step_name) from error
-    try:  # the real path, once
-        _local_jacobians(system, controller)(X, refs, trial_theta, dts)
-    except Exception as error:  # noqa: BLE001
-        raise _explain_func_error(error, f"{ctrl_name}.forward or {step_name}") from error
-    if not torch.allclose(U_func, U, rtol=1e-6, atol=1e-9):
-        raise ModelCheckError(controller_name, "gives different controls under torch.func.vmap than when called directly",
-                              "avoid Python-side state and branches on tensor values; " + batch_hint)
-    for name, jac, fn in (("∂u/∂x", dh_dx, controller_name), ("∂u/∂θ", dh_dtheta, controller_name),
-                          ("∂x⁺/∂x", df_dx, step_name), ("∂x⁺/∂u", df_du, step_name)):
-        if not torch.isfinite(jac[0]).all():
-            raise ModelCheckError(fn, f"has a non-finite Jacobian {name} at x0 = {x.tolist()}",
-                                  "avoid functions that are not differentiable there (sqrt(0), norm of a zero vector, "
-                                  "division by zero); add a small epsilon or rewrite the expression")
 
     # -- Jacobians against finite differences at sample 0 ------------------------------------
     fd_step = torch.finfo(x.dtype).eps ** (1.0 / 3.0)
@@ -625,6 +635,12 @@ def check_sensitivities(
         controller.set_gains_vector(theta)
         return rollout(plant, controller, reference, x0, times)
 
+    def loss_at(theta):  # the controls are recomputed from the gains set now: evaluate right away
+        trajectory = run(theta)
+        value = propagate_sensitivities(system, controller, trajectory.states, trajectory.reference, times, loss,
+                                        chunk_size=chunk_size).loss
+        return trajectory, value
+
     try:
         base = run(theta0)
         sens = propagate_sensitivities(system, controller, base.states, base.reference, times, loss,
@@ -633,11 +649,8 @@ def check_sensitivities(
             raise ValueError("check_sensitivities: the closed loop diverges at the current gains")
         analytic, numeric, rel, traj = [], [], [], []
         for d in dirs:
-            plus, minus = run(theta0 + h * d), run(theta0 - h * d)
-            loss_plus = propagate_sensitivities(system, controller, plus.states, plus.reference, times, loss,
-                                                chunk_size=chunk_size).loss
-            loss_minus = propagate_sensitivities(system, controller, minus.states, minus.reference, times, loss,
-                                                 chunk_size=chunk_size).loss
+            plus, loss_plus = loss_at(theta0 + h * d)
+            minus, loss_minus = loss_at(theta0 - h * d)
             fd = (loss_plus - loss_minus) / (2 * h)
             an = sens.grad @ d
             scale = torch.maximum(an.abs(), fd.abs()).clamp_min(1e-12 * float(sens.grad.norm(dim=-1).max()) + 1e-300)

@@ -1,0 +1,249 @@
+"""check_model turns interface mistakes into named errors; check_sensitivities is a FD self-check."""
+
+import math
+import time
+import warnings
+
+import pytest
+import torch
+
+from difftune_torch.checks import (
+    ModelCheckError,
+    ModelCheckWarning,
+    SensitivityCheck,
+    check_model,
+    check_sensitivities,
+)
+from difftune_torch.controllers import Controller
+from difftune_torch.loss import TrackingLoss
+from difftune_torch.trajectories import sample_times
+from examples.pendulum import Pendulum, PendulumPD, Swing
+
+from .dubins_setup import dubins_problem
+
+
+def _problem():
+    times = sample_times(1.0, 0.01)
+    return Swing()(times), torch.tensor([0.3, 0.0]), times
+
+
+def _check(system=None, controller=None, **kwargs):
+    reference, x0, _ = _problem()
+    return check_model(system or Pendulum(), controller or PendulumPD(), reference, x0, 0.01, **kwargs)
+
+
+def _raises(match_function, *matches, system=None, controller=None):
+    with pytest.raises(ModelCheckError) as info:
+        _check(system, controller)
+    message = str(info.value)
+    assert info.value.function == match_function, message
+    for text in matches:
+        assert text in message, message
+    return info.value
+
+
+# -- well-formed models pass, quickly -------------------------------------------------------------
+
+
+def test_good_models_pass_without_warnings_and_fast():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ModelCheckWarning)
+        report = _check()
+        assert report.gain_names == ["k_p", "k_d"] and report.warnings == []
+        model, controller, times, reference, x0, _ = dubins_problem()
+        check_model(model, controller, reference, x0, 0.01)  # warm-up of torch.func is paid once
+        started = time.perf_counter()
+        report = check_model(model, controller, reference, x0, times[1] - times[0])
+    assert time.perf_counter() - started < 1.0
+    assert report.system == "DubinsCar" and report.state_dim == 5 and report.control_dim == 2
+
+
+def test_accepts_batched_x0_reference_and_gains():
+    model, controller, times, reference, _, _ = dubins_problem(duration=1.0)
+    controller.batch_gains(3)
+    batched = {k: v.expand(3, *v.shape) for k, v in reference.items()}
+    check_model(model, controller, batched, torch.zeros(3, 5), 0.01)
+
+
+# -- torch.func problems -------------------------------------------------------------------------
+
+
+class ItemPendulum(Pendulum):
+    def rhs(self, x, u):
+        gain = x[..., 0].sum().item()
+        return torch.stack([x[..., 1], gain * x[..., 0] + u[..., 0]], dim=-1)
+
+
+class FloatPendulum(Pendulum):
+    def rhs(self, x, u):
+        accel = self.g_over_l * math.sin(x[..., 0]) + u[..., 0]
+        return torch.stack([x[..., 1], accel + 0 * x[..., 0]], dim=-1)
+
+
+class BranchPD(PendulumPD):
+    def forward(self, x, ref):
+        u = super().forward(x, ref)
+        if (x[..., 0] > 1.0).any():
+            return 0 * u
+        return u
+
+
+class PreallocatedPD(PendulumPD):
+    def forward(self, x, ref):
+        out = torch.zeros(*x.shape[:-1], 1)
+        out[..., 0] = self.k_p * (ref["state"][..., 0] - x[..., 0])
+        return out
+
+
+class MaskPD(PendulumPD):
+    def forward(self, x, ref):
+        error = ref["state"] - x
+        return (self.k_p * error[error.abs() > -1.0].sum() + 0 * x[..., 0]).unsqueeze(-1)
+
+
+def test_item_is_named_with_function_and_line():
+    error = _raises("ItemPendulum.step", ".item()", "x[..., i]", system=ItemPendulum())
+    assert error.location is not None and "test_checks.py" in error.location and "item()" in error.location
+
+
+def test_python_float_conversion():
+    _raises("FloatPendulum.step", "Python number", "torch.sin", system=FloatPendulum())
+
+
+def test_data_dependent_control_flow():
+    _raises("BranchPD.forward", "data-dependent Python control flow", "torch.where", controller=BranchPD())
+
+
+def test_in_place_write_into_a_preallocated_output():
+    _raises("PreallocatedPD.forward", "in place", "torch.stack", controller=PreallocatedPD())
+
+
+def test_boolean_mask_indexing():
+    _raises("MaskPD.forward", "boolean mask", controller=MaskPD())
+
+
+# -- shapes, batching, in-place on inputs, hidden dependencies -----------------------------------------
+
+
+class FirstIndexPendulum(Pendulum):
+    def rhs(self, x, u):  # x[0] instead of x[..., 0]
+        return torch.stack([x[1], self.g_over_l * torch.sin(x[0]) + u[0]], dim=-1)
+
+
+class ScalarPD(PendulumPD):
+    def forward(self, x, ref):
+        return super().forward(x, ref)[..., 0]
+
+
+class MutatingPendulum(Pendulum):
+    def step(self, x, u, dt):
+        x[..., 0] += 0.0
+        return super().step(x, u, dt)
+
+
+class DetachPendulum(Pendulum):
+    def rhs(self, x, u):
+        return super().rhs(x.detach(), u)
+
+
+class UnbatchedGainsPD(PendulumPD):
+    def forward(self, x, ref):
+        gains = torch.stack([self.k_p, self.k_d], dim=-1)  # (2,), or (B, 2) with per-trial gains
+        return ((ref["state"] - x) @ gains).unsqueeze(-1)  # a matrix product: wrong for (B, 2)
+
+
+def test_first_index_instead_of_last_dimension():
+    _raises("FirstIndexPendulum.step", "x[..., i]", system=FirstIndexPendulum())
+
+
+def test_wrong_output_shape():
+    _raises("ScalarPD.forward", "returns shape ()", "expected (1,)", controller=ScalarPD())
+
+
+def test_in_place_change_of_an_input():
+    _raises("MutatingPendulum.step", "modifies its input x in place", system=MutatingPendulum())
+
+
+def test_detach_hides_a_dependence():
+    _raises("DetachPendulum.step", "finite differences", ".detach()", system=DetachPendulum())
+
+
+def test_per_trial_gains_that_do_not_broadcast_warn_then_fail_when_batched():
+    with pytest.warns(ModelCheckWarning, match="trials > 1"):
+        _check(controller=UnbatchedGainsPD())
+    controller = UnbatchedGainsPD().batch_gains(2)
+    with pytest.raises(ModelCheckError, match="per-trial gains"):
+        _check(controller=controller)
+
+
+# -- gains -----------------------------------------------------------------------------------
+
+
+class NoGains(Controller):
+    def __init__(self):
+        super().__init__()
+        self.k = torch.nn.Parameter(torch.tensor(1.0))
+
+    def forward(self, x, ref):
+        return (self.k * x[..., 0]).unsqueeze(-1)
+
+
+class UnboundedPD(PendulumPD):
+    def __init__(self):
+        Controller.__init__(self)
+        self.add_gain("k_p", 12.0)
+        self.add_gain("k_d", 1.0, lower=0.0)
+
+
+def test_no_gains_is_an_error_that_points_at_add_gain():
+    with pytest.raises(ModelCheckError, match=r"declares no gains \(it has parameters \['k'\]") as info:
+        _check(controller=NoGains())
+    assert "add_gain" in str(info.value)
+
+
+def test_unbounded_gains_warn_and_fail_when_strict():
+    with pytest.warns(ModelCheckWarning, match=r"\['k_p'\] have no finite bound"):
+        report = _check(controller=UnboundedPD())
+    assert len(report.warnings) == 1
+    with pytest.raises(ModelCheckError, match="no finite bound"):
+        _check(controller=UnboundedPD(), strict=True)
+
+
+def test_gains_outside_bounds():
+    controller = PendulumPD()
+    controller.set_gains_vector(torch.tensor([1.0, 1.0]))
+    with pytest.raises(ModelCheckError, match=r"\['k_p'\] lie outside their bounds"):
+        _check(controller=controller)
+
+
+def test_model_check_error_is_a_value_error():
+    assert issubclass(ModelCheckError, ValueError)
+
+
+# -- finite-difference self-check ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("trials", [None, 2])
+def test_sensitivity_check_passes_with_control_penalty_and_per_trial_gains(trials):
+    reference, x0, times = _problem()
+    controller = PendulumPD()
+    if trials:
+        controller.batch_gains(trials)
+        controller.set_gains_vector(torch.tensor([[12.0, 1.0], [20.0, 3.0]]))
+    before = controller.gains_vector()
+    loss = TrackingLoss([1.0, 0.0], control_weight=1e-3)
+    check = check_sensitivities(Pendulum(), controller, reference, times, x0, loss, directions=2)
+    assert isinstance(check, SensitivityCheck) and check.passed, str(check)
+    assert check.max_error < 1e-7
+    assert check.analytic.shape == (2, trials or 1)
+    assert torch.equal(controller.gains_vector(), before)
+    check.raise_if_failed()
+
+
+def test_sensitivity_check_fails_when_a_jacobian_is_wrong():
+    reference, x0, times = _problem()
+    check = check_sensitivities(DetachPendulum(), PendulumPD(), reference, times, x0, TrackingLoss([1.0, 0.0]),
+                                directions=torch.eye(2))
+    assert not check.passed and "FAILED" in str(check)
+    with pytest.raises(AssertionError):
+        check.raise_if_failed()
