@@ -1,0 +1,32 @@
+"""The optional compiled rollout gives the eager path's numbers (within 1e-10)."""
+
+import pytest
+import torch
+
+from difftune_torch.rollout import DiscretePlant, ODEPlant, rollout
+
+from .dubins_setup import dubins_problem
+
+
+@pytest.mark.parametrize("kind", ["ode_rk4", "ode_rk4_substeps", "discrete"])
+def test_compiled_rollout_matches_eager_and_follows_gain_changes(kind):
+    model, controller, times, reference, _, _ = dubins_problem(duration=0.5)
+    make = {
+        "ode_rk4": lambda compile: ODEPlant(model, "rk4", compile=compile),
+        "ode_rk4_substeps": lambda compile: ODEPlant(model, "rk4", substeps=2, compile=compile),
+        "discrete": lambda compile: DiscretePlant(model, compile=compile),
+    }[kind]
+    eager, compiled = make(False), make(True)
+    x0 = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0], [0.1, -0.2, 0.3, 0.5, 0.0]])
+    for gains in ([5.0, 5.0, 5.0, 5.0], [8.0, 2.0, 4.0, 6.0]):  # new gains must not reuse stale constants
+        controller.set_gains_vector(torch.tensor(gains))
+        want = rollout(eager, controller, reference, x0, times)
+        got = rollout(compiled, controller, reference, x0, times)
+        torch.testing.assert_close(got.states, want.states, rtol=0, atol=1e-10)
+        torch.testing.assert_close(got.controls, want.controls, rtol=0, atol=1e-10)
+
+
+def test_compile_rejects_methods_it_does_not_replicate():
+    model, *_ = dubins_problem(duration=0.1)
+    with pytest.raises(ValueError, match="compile=True"):
+        ODEPlant(model, "dopri5", compile=True)
