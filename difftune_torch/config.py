@@ -231,10 +231,10 @@ def validate(cfg: DictConfig) -> None:
     if exp.estimator is not None and (not isinstance(exp.estimator, DictConfig) or "_target_" not in exp.estimator):
         _fail("experiment.estimator", "must be null or a mapping with a _target_ naming the factory to build")
     opt = cfg.optimizer
+    if isinstance(opt, DictConfig) and "_target_" in opt.keys() and OmegaConf.is_missing(opt, "_target_"):
+        _fail("optimizer._target_", "is missing: name the optimizer class, e.g. optimizer._target_=torch.optim.Adam")
     if not isinstance(opt, DictConfig) or "_target_" not in opt or "name" not in opt:
         _fail("optimizer", "must be a mapping with 'name' and '_target_' (pick one of configs/optimizer/)")
-    if OmegaConf.is_missing(opt, "_target_"):
-        _fail("optimizer._target_", "is missing: name the optimizer class, e.g. optimizer._target_=torch.optim.Adam")
     try:  # the presets interpolate experiment.hparams: fail now, not after the first rollout
         OmegaConf.to_container(opt, resolve=True, throw_on_missing=True)
     except Exception as error:

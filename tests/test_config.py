@@ -1,0 +1,183 @@
+"""Every preset and optimizer composes; wrong values fail before any computation, naming the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException, MissingConfigException
+from omegaconf import OmegaConf
+
+from difftune_torch.config import register_configs, validate
+from difftune_torch.experiment import build_experiment, build_optimizer, run_experiment
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+EXPERIMENTS = sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml"))
+OPTIMIZERS = sorted(p.stem for p in (CONFIG_DIR / "optimizer").glob("*.yaml") if p.stem != "custom")
+PAPER = {"dubins_circle": (2.0, 2.0, 0.99, 0.01), "quad_circle": (1e-3, 1e-3, 0.5, 20.0),
+         "quad_figure8": (1e-3, 1e-3, 0.5, 20.0)}
+
+
+def make_cfg(*overrides: str):
+    register_configs()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+def test_the_paper_presets_and_methods_exist():
+    assert {"dubins_circle", "quad_circle", "quad_figure8"} <= set(EXPERIMENTS)
+    assert {"gd", "gdm", "ls", "gn", "lm", "bfgs", "alm", "dbfgs"} <= set(OPTIMIZERS)
+
+
+def _composes(experiment: str, optimizer: str) -> None:
+    cfg = make_cfg(f"experiment={experiment}", f"optimizer={optimizer}")
+    validate(cfg)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    assert resolved["optimizer"]["name"] == optimizer
+    assert resolved["experiment"]["name"] == experiment
+    assert resolved["iterations"] == resolved["experiment"]["iterations"]
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_every_preset_composes(experiment):
+    # gd and lm read the experiment's paper hyperparameters: every preset must provide them
+    for optimizer in ("gd", "lm"):
+        _composes(experiment, optimizer)
+
+
+@pytest.mark.parametrize("optimizer", OPTIMIZERS)
+def test_every_optimizer_composes(optimizer):
+    _composes("quad_circle", optimizer)
+
+
+@pytest.mark.parametrize("experiment", sorted(PAPER))
+def test_paper_hyperparameters_follow_the_experiment(experiment):
+    gd_lr, gdm_lr, momentum, damping = PAPER[experiment]
+    assert make_cfg(f"experiment={experiment}", "optimizer=gd").optimizer.lr == gd_lr
+    gdm = make_cfg(f"experiment={experiment}", "optimizer=gdm").optimizer
+    assert (gdm.lr, gdm.momentum) == (gdm_lr, momentum)
+    assert make_cfg(f"experiment={experiment}", "optimizer=lm").optimizer.damping == damping
+    cfg = make_cfg(f"experiment={experiment}")
+    assert cfg.iterations == 100
+    assert cfg.rtol == (1e-4 if experiment == "dubins_circle" else 0.0)
+
+
+def test_quadrotor_presets_match_the_spec():
+    exp = make_cfg("experiment=quad_figure8").experiment
+    assert (exp.dt, exp.duration) == (0.0025, 10.0)
+    assert list(exp.x0) == [0.0] * 8 + [0.001] + [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
+    assert list(exp.loss.state_weights) == [1.0] * 3 + [0.0] * 15
+    assert (exp.controller.k_x, exp.controller.k_v, exp.controller.k_R, exp.controller.k_Omega) == (16, 5.6, 8.81, 2.54)
+    assert exp.controller.lower == 0.5
+
+
+@pytest.mark.parametrize("optimizer", OPTIMIZERS)
+def test_every_optimizer_builds_on_the_controllers_gains(optimizer):
+    cfg = make_cfg(f"optimizer={optimizer}", "experiment.duration=0.5")
+    experiment = build_experiment(cfg)
+    opt = build_optimizer(cfg, experiment.controller)
+    assert isinstance(opt, torch.optim.Optimizer)
+    assert [g["name"] for g in opt.param_groups] == ["k_p", "k_v", "k_psi", "k_omega"]
+
+
+def test_plant_group_overrides_the_preset_plant():
+    assert make_cfg("experiment=quad_circle").experiment.plant.kind == "ode"
+    cfg = make_cfg("experiment=quad_circle", "plant=discrete")
+    assert cfg.experiment.plant.kind == "discrete"
+    assert make_cfg("plant=ode_rk4_fine").experiment.plant.substeps == 4
+
+
+def test_logging_group():
+    cfg = make_cfg("logging=minimal")
+    assert not (cfg.logging.tensorboard or cfg.logging.figures or cfg.logging.checkpoint or cfg.logging.progress)
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("iterations=abc", "iterations"),
+        ("trials=1.5", "trials"),
+        ("experiment.dt=fast", "experiment.dt"),
+        ("optimizer.lr=big", "optimizer.lr"),
+        ("logging.figures=maybe", "logging.figures"),
+        ("experiment.plant.substeps=two", "experiment.plant.substeps"),
+    ],
+)
+def test_a_wrong_type_is_rejected_naming_the_key(override, key):
+    with pytest.raises(ConfigCompositionException) as info:
+        make_cfg(override)
+    assert f"full_key: {key}" in str(info.value.__cause__)
+
+
+def test_a_wrong_type_for_a_method_option_is_rejected():
+    with pytest.raises(ConfigCompositionException) as info:
+        make_cfg("optimizer=ls", "optimizer.safeguard=sometimes")
+    assert "optimizer.safeguard" in str(info.value.__cause__)
+
+
+def test_an_unknown_optimizer_lists_the_available_ones():
+    with pytest.raises(MissingConfigException) as info:
+        make_cfg("optimizer=adamw_typo")
+    message = str(info.value)
+    assert "optimizer/adamw_typo" in message
+    for name in ("gd", "lm", "alm", "dbfgs"):
+        assert f"\t{name}\n" in message
+    assert "schema" not in message.split("Config search path")[0]  # the schemas are not offered
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("trials=0", "trials"),
+        ("iterations=-1", "iterations"),
+        ("experiment.dt=-0.1", "experiment.dt"),
+        ("experiment.plant.kind=analog", "experiment.plant.kind"),
+        ("experiment.plant.method=rk5", "experiment.plant.method"),
+        ("dtype=float16", "dtype"),
+        ("~experiment.hparams.gd_lr", "optimizer.lr"),
+    ],
+)
+def test_a_wrong_value_is_rejected_before_any_computation(override, key):
+    cfg = make_cfg(override)
+    with pytest.raises(ValueError, match=f"config error at '{key}'"):
+        run_experiment(cfg)
+
+
+def test_custom_optimizer_without_target_is_rejected():
+    with pytest.raises(ValueError, match="config error at 'optimizer._target_'"):
+        run_experiment(make_cfg("optimizer=custom"))
+
+
+def test_a_users_optimizer_plugs_in_from_the_command_line():
+    cfg = make_cfg("optimizer=custom", "optimizer._target_=torch.optim.Adam", "+optimizer.lr=0.05",
+                   "experiment.duration=1.0", "iterations=2", "logging=minimal")
+    summary = run_experiment(cfg)
+    assert summary["optimizer"] == "custom" and summary["iterations"] == 2
+    assert summary["final_rmse"] < summary["initial_rmse"]
+
+
+def test_a_users_controller_plugs_in_by_target():
+    cfg = make_cfg("experiment.controller._target_=tests.test_config.HalfGainDubins", "experiment.duration=1.0",
+                   "iterations=1", "logging=minimal")
+    summary = run_experiment(cfg)
+    assert summary["initial_gains"]["k_p"] == 2.5
+
+
+def test_a_target_that_is_no_controller_is_rejected():
+    cfg = make_cfg("experiment.controller._target_=torch.nn.Identity", "~experiment.controller.k_p",
+                   "~experiment.controller.k_v", "~experiment.controller.k_psi", "~experiment.controller.k_omega",
+                   "~experiment.controller.lower", "~experiment.controller.mass", "~experiment.controller.inertia")
+    with pytest.raises(ValueError, match="config error at 'experiment.controller'"):
+        run_experiment(cfg)
+
+
+from difftune_torch.controllers import DubinsTrackingController  # noqa: E402
+
+
+class HalfGainDubins(DubinsTrackingController):
+    """A user's controller: the Dubins controller started at half the configured k_p."""
+
+    def __init__(self, k_p: float = 5.0, **kwargs):
+        super().__init__(k_p=k_p / 2, **kwargs)
