@@ -1,0 +1,70 @@
+"""Cost of one noisy tuning iteration (EKF closed loop + sensitivities) for 1 vs 100 batched trials.
+
+    python scripts/estimation_batch_cost.py --duration 0.5
+
+The quadrotor with the paper's sensors and the EKF, per-trial gains; the
+reported number is the best of ``--repeats`` wall-clock times of
+``simulate`` + ``propagate_sensitivities`` at each batch size, and their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from difftune_torch.controllers.geometric import GeometricController
+from difftune_torch.estimation import EstimatedClosedLoop, ExtendedKalmanFilter, NoiseStream, QuadrotorManifold, QuadrotorSensor
+from difftune_torch.loss import TrackingLoss
+from difftune_torch.rollout import ODEPlant
+from difftune_torch.sensitivity import propagate_sensitivities
+from difftune_torch.systems.quadrotor import Quadrotor
+from difftune_torch.trajectories.base import sample_times
+from difftune_torch.trajectories.quadrotor import Circle3D
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from noisy_monte_carlo import PROCESS_STD  # noqa: E402
+
+
+def iteration_time(batch: int, duration: float, repeats: int, jacobian_every: int) -> float:
+    model = Quadrotor()
+    controller = GeometricController.for_system(model)
+    times = sample_times(duration, 0.0025)
+    reference = Circle3D()(times)
+    loss = TrackingLoss([1.0] * 3 + [0.0] * 15)
+    x0 = Quadrotor.hover_state().expand(batch, -1).clone()
+    if batch > 1:
+        controller.batch_gains(batch)
+    ekf = ExtendedKalmanFilter(model, QuadrotorSensor(), PROCESS_STD, 1e-3, QuadrotorManifold())
+    loop = EstimatedClosedLoop(ODEPlant(model), ekf, reference, times, x0, NoiseStream(0, batch),
+                               jacobian_every=jacobian_every)
+    best = float("inf")
+    for _ in range(repeats):
+        started = time.perf_counter()
+        traj = loop(controller)
+        propagate_sensitivities(model, controller, traj.states, traj.reference, times, loss)
+        best = min(best, time.perf_counter() - started)
+    return best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--duration", type=float, default=0.5)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--jacobian-every", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(1)
+    one = iteration_time(1, args.duration, args.repeats, args.jacobian_every)
+    many = iteration_time(args.trials, args.duration, args.repeats, args.jacobian_every)
+    print(f"one iteration, {int(round(args.duration / 0.0025))} steps, jacobian_every={args.jacobian_every}: "
+          f"1 trial {one:.2f} s, {args.trials} trials {many:.2f} s, ratio {many / one:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,83 @@
+"""Tables in the format of the paper's appendix A.1/A.2 from scripts/noisy_monte_carlo.py's JSON files.
+
+    python scripts/monte_carlo_tables.py outputs/noisy_mc_reduced > tables.md
+
+Per trajectory: tuned gains, mean ± std over the noisy trials, per method, beside
+the paper's values; then the largest relative gap between the mean noisy loss
+and the noise-free loss per method, the true RMSE, and the EKF's estimation RMSE.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+METHODS = ["gd", "gdm", "ls", "gn", "lm"]
+AXES = ["x", "y", "z"]
+GROUPS = [("k_x", "k_p", 16), ("k_v", "k_v", 5.6), ("k_R", "k_R", 8.8), ("k_Omega", "k_ω", 2.54)]
+# Paper appendix tables A.1 (3D circle) and A.2 (3D figure 8): (mean, std) per gain, x/y/z, per method.
+PAPER = {
+    "circle": {
+        "gd": [(16.07, 0), (16.74, .002), (16.01, 0), (5.78, 0), (8.12, .004), (5.61, 0), (9.49, .001), (9.00, 0), (8.81, 0), (.5, 0), (1.84, 0), (2.54, 0)],
+        "gdm": [(16.10, 0), (17.18, .003), (16.01, 0), (5.88, 0), (9.48, .006), (5.61, 0), (9.86, .001), (9.10, 0), (8.81, 0), (.5, 0), (1.31, .001), (2.54, 0)],
+        "ls": [(16.18, .001), (19.61, .037), (16.01, .002), (6.11, .002), (14.15, .017), (5.72, .007), (11.80, .012), (9.29, .002), (8.81, 0), (.5, 0), (.5, 0), (2.55, 0)],
+        "gn": [(86.05, .242), (99.48, .084), (103.59, .259), (14.90, .063), (18.92, .029), (11.37, .050), (173.08, 2.316), (57.91, .556), (3.82, .016), (19.00, .289), (4.00, .038), (.5, 0)],
+        "lm": [(16.33, .001), (22.33, .018), (15.96, .003), (6.45, .002), (16.16, .015), (5.74, .006), (10.37, .002), (9.38, 0), (8.83, 0), (.5, 0), (.5, 0), (2.47, 0)],
+    },
+    "figure8": {
+        "gd": [(17.12, 0), (19.23, .009), (16.35, .001), (7.61, .001), (9.53, .009), (6.23, .002), (9.85, .002), (9.45, 0), (8.82, 0), (.5, 0), (.5, 0), (2.55, 0)],
+        "gdm": [(17.92, 0), (21.16, .015), (16.61, .002), (8.93, .001), (11.24, .011), (6.78, .003), (10.93, .003), (9.78, .001), (8.82, 0), (.5, 0), (.5, 0), (2.57, 0)],
+        "ls": [(18.38, .014), (22.53, .060), (16.74, .007), (9.45, .029), (12.10, .041), (6.85, .015), (11.88, .019), (9.96, .009), (8.81, 0), (.5, 0), (.5, 0), (2.59, 0)],
+        "gn": [(83.29, .752), (74.41, 1.282), (112.13, 17.798), (14.70, .320), (12.71, .517), (47.01, 8.629), (82.66, 63.496), (739.05, 148.869), (10.86, .336), (7.29, 4.968), (23.69, 3.283), (.93, .189)],
+        "lm": [(26.08, .003), (35.47, .034), (19.89, .008), (12.77, .003), (14.23, .020), (11.71, .011), (11.60, .007), (8.40, .002), (8.46, .002), (.5, 0), (.5, 0), (2.80, .004)],
+    },
+}
+TITLES = {"circle": "A.1 — 3D circle", "figure8": "A.2 — 3D figure 8"}
+
+
+def main(folder: Path) -> None:
+    runs = {}
+    for path in sorted(folder.glob("*.json")):
+        record = json.loads(path.read_text())
+        if "noisy" in record:
+            runs[(record["noisy"]["trajectory"], record["noisy"]["method"])] = record
+    for trajectory in ("circle", "figure8"):
+        methods = [m for m in METHODS if (trajectory, m) in runs]
+        if not methods:
+            continue
+        first = runs[(trajectory, methods[0])]["noisy"]
+        print(f"\n### Table {TITLES[trajectory]} (ours: {first['trials']} trials, {first['iterations']} iterations; "
+              f"paper: 100 trials, 100 iterations)\n")
+        print("| parameter | axis | " + " | ".join(f"{m.upper()} ours | {m.upper()} paper" for m in methods) + " |")
+        print("|---|---|" + "---|---|" * len(methods))
+        for g, (name, label, init) in enumerate(GROUPS):
+            for a, axis in enumerate(AXES):
+                i = 3 * g + a
+                cells = []
+                for m in methods:
+                    noisy = runs[(trajectory, m)]["noisy"]
+                    pm, ps = PAPER[trajectory][m][i]
+                    cells.append(f"{noisy['gains_mean'][i]:.2f} ± {noisy['gains_std'][i]:.3f} | {pm:.2f} ± {ps:.3f}")
+                head = f"{label} (init. {init})" if a == 0 else ""
+                print(f"| {head} | {axis} | " + " | ".join(cells) + " |")
+        print(f"\n#### Noisy vs noise-free, {trajectory}\n")
+        print("| method | loss noise-free (first → last) | mean noisy loss (first → last) | largest relative gap "
+              "| true RMSE noisy (m, last) | RMSE noise-free (m, last) | EKF RMSE p / v / Ω / θ | wall s (clean / noisy) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for m in methods:
+            clean, noisy = runs[(trajectory, m)].get("noise_free"), runs[(trajectory, m)]["noisy"]
+            lc, ln = clean["loss_history_mean"], noisy["loss_history_mean"]
+            n = min(len(lc), len(ln))
+            gap = max(abs(ln[k] - lc[k]) / lc[k] for k in range(n))
+            e = noisy["ekf_rmse_final"]
+            print(f"| {m.upper()} | {lc[0]:.2f} → {lc[n - 1]:.2f} | {ln[0]:.2f} → {ln[n - 1]:.2f} "
+                  f"(std {noisy['loss_history_std'][n - 1]:.2f}) | {100 * gap:.2f} % "
+                  f"| {noisy['true_rmse_history_mean'][n - 1]:.4f} ± {noisy['true_rmse_history_std'][n - 1]:.4f} "
+                  f"| {clean['rmse_history_mean'][n - 1]:.4f} "
+                  f"| {e['position_m']:.4f} m / {e['velocity_m_s']:.4f} m/s / {e['angular_velocity_rad_s']:.5f} rad/s "
+                  f"/ {e['attitude_rad']:.5f} rad | {clean['wall_time_s']:.0f} / {noisy['wall_time_s']:.0f} |")
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1] if len(sys.argv) > 1 else "outputs/noisy_mc_reduced"))
