@@ -1,0 +1,236 @@
+"""The ways to get the gradient (and Gram matrix) of the tracking loss, each as a setup returning a callable.
+
+Every ``make_*(problem, batch, device)`` builds its own controller and returns a
+zero-argument function that does one full measured unit of work.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.func import functional_call, jacfwd, jacrev, vmap
+from torchdiffeq import odeint_adjoint
+
+from difftune_torch.rollout import expand_reference, rollout
+from difftune_torch.sensitivity import propagate_sensitivities
+from difftune_torch.tuner import Tuner
+
+try:
+    from difftune_torch.optim import LineSearch as _StepOptimizer
+
+    STEP_NAME = "LineSearch"
+except ImportError:  # pragma: no cover
+    _StepOptimizer = None
+    STEP_NAME = "SGD"
+
+
+def _setup(problem, batch, device, per_trial=True):
+    controller = problem.make_controller().to(device)
+    if per_trial and batch > 1:
+        controller.batch_gains(batch)
+    times = problem.times.to(device)
+    reference = problem.reference_fn(times)
+    x0 = problem.batch_x0(batch, device)
+    return controller, times, reference, x0
+
+
+def _per_step(reference, batch):
+    ref = expand_reference(reference, batch)
+    return ref, [dict(zip(ref.keys(), v)) for v in zip(*(t.unbind(1) for t in ref.values()))]
+
+
+def _weighted_loss(problem, states, reference):
+    index, root_w = problem.loss.weighted_indices(states.shape[-1])
+    e = root_w.to(states) * (states[..., index.to(states.device)] - reference["state"][..., index.to(states.device)])
+    return (e * e).sum()
+
+
+# (1) the floor ---------------------------------------------------------------------------
+
+
+def make_rollout(problem, batch, device, plant="ode", compile=False):
+    controller, times, reference, x0 = _setup(problem, batch, device)
+    system = problem.system.to(device)
+    p = problem.plant(compile=compile) if plant == "ode" else problem.discrete_plant()
+    p.system = system
+    return lambda: rollout(p, controller, reference, x0, times)
+
+
+# (2) our tuning iteration ----------------------------------------------------------------
+
+
+def make_tuning_iteration(problem, batch, device):
+    """One iteration of ``Tuner.run``: the step (with the optimizer's trial evaluations) and the evaluation
+    (rollout + sensitivities, g, G) of the new gains, memoised when the accepted trial was already evaluated.
+
+    ``iteration.evaluations`` counts the rollouts + propagations it did.
+    """
+    controller, times, reference, x0 = _setup(problem, batch, device)
+    optimizer = _make_optimizer(controller)
+    tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss, optimizer,
+                  plant=problem.plant())
+    evaluations = []
+    simulate = tuner.simulate
+
+    def counted_simulate():
+        evaluations.append(1)
+        return simulate()
+
+    tuner.simulate = counted_simulate
+    tuner.run(0)
+
+    def iteration():
+        tuner.status = "running"
+        tuner.run(len(tuner.history))  # exactly one more iteration
+        del tuner.history[:-1]  # keep memory flat over the repeats
+        return tuner
+
+    iteration.evaluations = evaluations
+    return iteration
+
+
+def _make_optimizer(controller):
+    if _StepOptimizer is not None:
+        return _StepOptimizer(controller.gain_param_groups())
+    return torch.optim.SGD(controller.gain_param_groups(), lr=1e-3)
+
+
+def make_sensitivities_only(problem, batch, device):
+    controller, times, reference, x0 = _setup(problem, batch, device)
+    run = rollout(problem.plant(), controller, reference, x0, times)
+    return lambda: propagate_sensitivities(problem.system, controller, run.states, run.reference, times, problem.loss)
+
+
+# (3) per-step Jacobians inside the time loop --------------------------------------------
+
+
+def make_per_step_jacobians(problem, batch, device):
+    """The MATLAB reference's structure: at every step, simulate, call jacobian() on h and f, update S, g, G."""
+    controller, times, reference, x0 = _setup(problem, batch, device)
+    system, plant = problem.system, problem.plant()
+    ref, per_step = _per_step(reference, batch)
+    index, root_w = problem.loss.weighted_indices(system.state_dim)
+    theta = controller.gains_vector()
+    theta = theta.expand(batch, -1) if theta.ndim == 1 else theta
+    p = theta.shape[-1]
+
+    def control(x, r, th):
+        return controller.control_with_gains(x, r, th)
+
+    dh = vmap(jacrev(control, argnums=(0, 2)))
+    df = vmap(jacrev(system.step, argnums=(0, 1)), in_dims=(0, 0, None))
+
+    def run():
+        x = x0.clone()
+        S = x.new_zeros(batch, system.state_dim, p)
+        grad = x.new_zeros(batch, p)
+        gram = x.new_zeros(batch, p, p)
+        with torch.no_grad():
+            for k in range(times.shape[0] - 1):
+                r = per_step[k]
+                u = controller(x, r)
+                dt = times[k + 1] - times[k]
+                dh_dx, dh_dth = dh(x, r, theta)
+                df_dx, df_du = df(x, u, dt)
+                S = (df_dx + df_du @ dh_dx) @ S + df_du @ dh_dth
+                x = plant.advance(x, u, times[k], times[k + 1])
+                J = root_w[:, None] * S[:, index]
+                err = root_w * (x[:, index] - ref["state"][:, k + 1, index])
+                grad += 2 * (err[:, :, None] * J).sum(1)
+                gram += J.transpose(1, 2) @ J
+        return grad, gram
+
+    return run
+
+
+# (4) backprop through the unrolled rollout ------------------------------------------------
+
+
+def make_backprop(problem, batch, device):
+    """Autograd through the plant and controller: the gradient only (no Gram matrix for GN/LM)."""
+    controller, times, reference, x0 = _setup(problem, batch, device)
+    plant = problem.plant()
+    ref, per_step = _per_step(reference, batch)
+
+    def run():
+        controller.zero_grad(set_to_none=True)
+        with torch.enable_grad():
+            states, _ = plant.run_closed_loop(controller, per_step, x0.clone(), times)
+            loss = _weighted_loss(problem, torch.stack(states, 1), ref)
+            loss.backward()
+        return [g.grad for g in controller.gain_parameters()]
+
+    return run
+
+
+# (5) jacfwd of the whole rollout ----------------------------------------------------------
+
+
+def make_jacfwd(problem, batch, device):
+    """Forward-mode Jacobian of all states w.r.t. the shared gains θ (p tangents through the whole loop)."""
+    controller, times, reference, x0 = _setup(problem, batch, device, per_trial=False)
+    plant = problem.plant()
+    ref, per_step = _per_step(reference, batch)
+    index, root_w = problem.loss.weighted_indices(problem.system.state_dim)
+
+    def states_of(theta):
+        law = lambda x, r: controller.control_with_gains(x, r, theta)  # noqa: E731
+        states, _ = plant.run_closed_loop(law, per_step, x0.clone(), times)
+        return torch.stack(states, 1)
+
+    def run():
+        theta = controller.gains_vector()
+        with torch.no_grad():
+            J = jacfwd(states_of)(theta)  # (B, N, n, p)
+            states = states_of(theta)
+        e = root_w * (states[..., index] - ref["state"][..., index])
+        J = (root_w[:, None] * J[..., index, :]).reshape(batch, -1, theta.shape[0])
+        return 2 * torch.einsum("bq,bqp->p", e.reshape(batch, -1), J), (J.transpose(1, 2) @ J).sum(0)
+
+    return run
+
+
+# (6) torchdiffeq's adjoint on the continuous-time closed loop ----------------------------
+
+
+class _ContinuousClosedLoop(torch.nn.Module):
+    """``ẋ = rhs(x, h(x, ref(t), θ))``: the control not held, the reference sampled at ``t``."""
+
+    def __init__(self, system, controller, reference_fn, batch):
+        super().__init__()
+        self.system, self.controller, self.reference_fn, self.batch = system, controller, reference_fn, batch
+
+    def forward(self, t, x):
+        r = {k: v[0].expand(self.batch, *v.shape[1:]) for k, v in self.reference_fn(t.reshape(1)).items()}
+        return self.system.rhs(x, self.controller(x, r))
+
+
+def make_adjoint(problem, batch, device):
+    controller, times, reference, x0 = _setup(problem, batch, device)
+    ref = expand_reference(reference, batch)
+    func = _ContinuousClosedLoop(problem.system, controller, problem.reference_fn, batch)
+    params = tuple(controller.gain_parameters())
+
+    def run():
+        controller.zero_grad(set_to_none=True)
+        with torch.enable_grad():
+            solution = odeint_adjoint(func, x0.clone(), times, method="rk4", adjoint_params=params,
+                                      options={"grid_constructor": lambda f, y0, t: t})
+            loss = _weighted_loss(problem, solution.transpose(0, 1), ref)
+            loss.backward()
+        return [g.grad for g in params]
+
+    return run
+
+
+# (2') the Jacobian work of our propagation, per thread count --------------------------
+
+
+METHODS = {
+    "rollout": make_rollout,
+    "tuning_iteration": make_tuning_iteration,
+    "per_step_jacobians": make_per_step_jacobians,
+    "backprop": make_backprop,
+    "jacfwd": make_jacfwd,
+    "adjoint": make_adjoint,
+    "sensitivities_only": make_sensitivities_only,
+}

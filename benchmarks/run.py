@@ -1,0 +1,231 @@
+"""Side-by-side benchmark of a DiffTune tuning iteration against its floor and its peers.
+
+    python benchmarks/run.py            # the full run (about 20 min on 2 CPU cores), writes benchmarks/RESULTS.md
+    python benchmarks/run.py --quick    # a short smoke version (short horizons, batch 1 and 10)
+    python benchmarks/run.py --device cuda --batches 1 100 1000
+
+Every figure is the median wall time of ``--repeats`` runs after one warm-up
+run, all measured in this one process, so the ratios compare like with like.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks import methods, problems  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+
+#: (label, method key, kwargs) in table order; the ratio column divides by "ours".
+ROWS = [
+    ("(1) rollout, preset ODE plant (floor)", "rollout", {"plant": "ode"}),
+    ("(1d) rollout, discrete model", "rollout", {"plant": "discrete"}),
+    ("(1c) rollout, ODE plant compile=True", "rollout", {"plant": "ode", "compile": True}),
+    ("(2) ours: tuning iteration", "tuning_iteration", {}),
+    ("(2s) ours: sensitivities only", "sensitivities_only", {}),
+    ("(3) per-step Jacobians in the loop", "per_step_jacobians", {}),
+    ("(4) backprop through the rollout", "backprop", {}),
+    ("(5) jacfwd of the whole rollout", "jacfwd", {}),
+    ("(6) torchdiffeq adjoint, continuous loop", "adjoint", {}),
+]
+PEERS = {"per_step_jacobians", "backprop", "jacfwd", "adjoint"}
+
+
+def sync(device):
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def measure(fn, repeats, device, slow_after_s):
+    """Warm-up once, then the median of ``repeats`` runs (one run only when a run takes over ``slow_after_s``)."""
+    start = time.perf_counter()
+    fn()
+    sync(device)
+    warmup = time.perf_counter() - start
+    times = []
+    for _ in range(1 if warmup > slow_after_s else repeats):
+        start = time.perf_counter()
+        fn()
+        sync(device)
+        times.append(time.perf_counter() - start)
+    return {"median_s": statistics.median(times), "runs": len(times), "warmup_s": warmup, "all_s": times}
+
+
+def bench_problem(problem, batch, args, log):
+    out = {}
+    for label, key, kwargs in ROWS:
+        if kwargs.get("compile") and not args.compile:
+            continue
+        measured = problem
+        scale = 1.0
+        if key in PEERS and args.peer_samples and problem.num_samples > args.peer_samples:
+            measured = problem.truncated(args.peer_samples)
+            scale = (problem.num_samples - 1) / (measured.num_samples - 1)
+        try:
+            setup_start = time.perf_counter()
+            fn = methods.METHODS[key](measured, batch, args.device, **kwargs)
+            setup = time.perf_counter() - setup_start
+            record = measure(fn, args.repeats, args.device, args.slow_after)
+            record.update(setup_s=setup, scaled_from_samples=measured.num_samples if scale != 1.0 else None)
+            if hasattr(fn, "evaluations"):  # rollouts + propagations per tuning iteration (line-search trials)
+                record["evaluations_per_iteration"] = (len(fn.evaluations) - 1) / (1 + record["runs"])
+            record["median_s"] *= scale
+        except Exception as error:  # a peer that does not apply is reported, not fatal
+            record = {"median_s": None, "error": f"{type(error).__name__}: {error}"}
+        out[label] = record
+        log(f"  {problem.name} B={batch} {label}: {record.get('median_s')} "
+            f"({record.get('runs')} runs, warm-up {record.get('warmup_s', 0):.2f}s)")
+    return out
+
+
+def thread_study(problem, args, log):
+    """Our sensitivities and the plain rollout at 1 vs 2 threads, side by side."""
+    rows = {}
+    short = problem.truncated(min(problem.num_samples, args.peer_samples or problem.num_samples))
+    for batch in args.batches[:2]:
+        for label, key in (("rollout", "rollout"), ("sensitivities (vmap jacrev/jacfwd)", "sensitivities_only")):
+            for threads in (1, 2):
+                torch.set_num_threads(threads)
+                fn = methods.METHODS[key](short, batch, args.device)
+                rows[f"{problem.name} B={batch} {label} threads={threads}"] = measure(
+                    fn, args.repeats, args.device, args.slow_after
+                )
+                log(f"  threads={threads} {problem.name} B={batch} {label}: "
+                    f"{rows[f'{problem.name} B={batch} {label} threads={threads}']['median_s']:.4f}")
+    torch.set_num_threads(args.threads)
+    return {"samples": short.num_samples, "rows": rows}
+
+
+def compiled_equality(problem, batch, args):
+    """max |states(compile=True) − states(eager)| for the ODE plant."""
+    fast = methods.make_rollout(problem, batch, args.device, plant="ode", compile=True)()
+    slow = methods.make_rollout(problem, batch, args.device, plant="ode")()
+    return float((fast.states - slow.states).abs().max())
+
+
+def memory_probe(args):
+    """Peak RSS of 100-trial quadrotor tuning (subprocess, so the figure is its own)."""
+    cmd = [sys.executable, __file__, "--_memory-probe", str(args.memory_iterations), "--device", args.device,
+           "--threads", str(args.threads)]
+    if args.quick:
+        cmd.append("--quick")
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode:
+        return {"error": result.stderr[-2000:]}
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _run_memory_probe(iterations, args):
+    from difftune_torch.tuner import Tuner
+
+    problem = problems.quadrotor(0.5 if args.quick else 10.0)
+    batch = 10 if args.quick else 100
+    controller, times, reference, x0 = methods._setup(problem, batch, args.device)
+    tuner = Tuner(problem.system.to(args.device), controller, reference, times, x0, problem.loss,
+                  methods._make_optimizer(controller), plant=problem.plant())
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    rss = []
+    tuner.run(iterations, callback=lambda t, i: rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+    print(json.dumps({
+        "batch": batch, "samples": problem.num_samples, "iterations": iterations,
+        "peak_rss_mb_at_start": before / 1024, "peak_rss_mb_per_callback": [r / 1024 for r in rss],
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "cuda_peak_mb": torch.cuda.max_memory_allocated() / 2**20 if torch.cuda.is_available() else None,
+    }))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="short horizons, batches 1 and 10, 2 repeats")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (the app's default is 1)")
+    parser.add_argument("--batches", type=int, nargs="+", default=None)
+    parser.add_argument("--systems", nargs="+", default=list(problems.PROBLEMS))
+    parser.add_argument("--repeats", type=int, default=None)
+    parser.add_argument("--slow-after", type=float, default=20.0, help="a method whose warm-up run takes longer is timed once")
+    parser.add_argument("--peer-samples", type=int, default=None,
+                        help="time the peers (3)-(6) on this many samples and scale linearly to N (default: 1001; 0 = full)")
+    parser.add_argument("--no-compile", dest="compile", action="store_false", help="skip the compiled rollout")
+    parser.add_argument("--memory-iterations", type=int, default=2)
+    parser.add_argument("--out", default=None, help="JSON file (default benchmarks/results.json)")
+    parser.add_argument("--markdown", default=None, help="table file (default benchmarks/RESULTS.md)")
+    parser.add_argument("--_memory-probe", dest="memory_probe", type=int, default=None, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(args.threads)
+    if args.memory_probe is not None:
+        return _run_memory_probe(args.memory_probe, args)
+    args.batches = args.batches or ([1, 10] if args.quick else [1, 100])
+    args.repeats = args.repeats or (2 if args.quick else 3)
+    if args.peer_samples is None:
+        args.peer_samples = 101 if args.quick else 1001
+    durations = {"dubins": 1.0, "quadrotor": 0.25} if args.quick else {}
+    out_json = Path(args.out) if args.out else HERE / ("results_quick.json" if args.quick else "results.json")
+    out_md = Path(args.markdown) if args.markdown else HERE / ("RESULTS_quick.md" if args.quick else "RESULTS.md")
+
+    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
+    report = {
+        "environment": environment(args),
+        "settings": {k: v for k, v in vars(args).items() if k != "memory_probe"},
+        "results": {},
+    }
+    started = time.perf_counter()
+    for name in args.systems:
+        factory = problems.PROBLEMS[name]
+        problem = factory(durations[name]) if name in durations else factory()
+        report["results"][name] = {"samples": problem.num_samples, "batches": {}}
+        for batch in args.batches:
+            log(f"{name}, N = {problem.num_samples}, batch {batch}")
+            report["results"][name]["batches"][str(batch)] = bench_problem(problem, batch, args, log)
+        if args.compile:
+            report["results"][name]["compiled_max_abs_diff"] = {
+                str(b): compiled_equality(problem, b, args) for b in args.batches
+            }
+    log("thread study")
+    quad = problems.quadrotor(durations.get("quadrotor", 10.0))
+    report["threads"] = thread_study(quad, args, log)
+    log("memory probe")
+    report["memory"] = memory_probe(args)
+    report["total_wall_s"] = time.perf_counter() - started
+    out_json.write_text(json.dumps(report, indent=1))
+    from benchmarks.report import render
+
+    out_md.write_text(render(report))
+    log(f"wrote {out_json} and {out_md}")
+
+
+def environment(args):
+    cpu = platform.processor() or ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "machine": f"{platform.machine()} {cpu}, {os.cpu_count()} logical cores",
+        "threads": args.threads,
+        "device": args.device,
+        "cuda_available": torch.cuda.is_available(),
+        "gpu": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
+        "load_average_at_start": os.getloadavg(),
+        "step_optimizer": methods.STEP_NAME,
+    }
+
+
+if __name__ == "__main__":
+    main()
