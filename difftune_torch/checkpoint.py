@@ -46,9 +46,18 @@ def _differences(saved: Any, current: Any, prefix: str = "") -> list[str]:
     return [] if saved == current else [f"{prefix}: {saved!r} -> {current!r}"]
 
 
-def save_checkpoint(path: Path, tuner: Tuner, cfg: DictConfig) -> None:
-    """Write ``tuner.state_dict()`` to ``path`` atomically (a temporary file, then ``os.replace``)."""
-    payload = {"version": FORMAT_VERSION, "config": config_fingerprint(cfg), "tuner": tuner.state_dict()}
+def save_checkpoint(path: Path, tuner: Tuner, cfg: DictConfig, extras: dict[str, Any] | None = None) -> None:
+    """Write ``tuner.state_dict()`` to ``path`` atomically (a temporary file, then ``os.replace``).
+
+    ``extras`` maps names to objects with ``state_dict()`` that the run also
+    needs to resume exactly (a noise stream, a recorder of true RMSE).
+    """
+    payload = {
+        "version": FORMAT_VERSION,
+        "config": config_fingerprint(cfg),
+        "tuner": tuner.state_dict(),
+        "extras": {name: obj.state_dict() for name, obj in (extras or {}).items()},
+    }
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "wb") as handle:
@@ -58,8 +67,11 @@ def save_checkpoint(path: Path, tuner: Tuner, cfg: DictConfig) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path, cfg: DictConfig) -> dict[str, Any]:
-    """The tuner state saved in ``path``; refuses a checkpoint made with a different configuration."""
+def load_checkpoint(path: Path, cfg: DictConfig, extras: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The tuner state saved in ``path``; refuses a checkpoint made with a different configuration.
+
+    Objects in ``extras`` get their saved state back (``load_state_dict``).
+    """
     payload = torch.load(Path(path), map_location="cpu", weights_only=False)
     if payload.get("version") != FORMAT_VERSION:
         raise ValueError(f"config error at 'resume': {path} has checkpoint format {payload.get('version')!r}, "
@@ -71,4 +83,9 @@ def load_checkpoint(path: Path, cfg: DictConfig) -> dict[str, Any]:
             f"config error at 'resume': the checkpoint {path} was made with a different configuration "
             f"({shown}); only {', '.join(RESUMABLE_KEYS)} may change"
         )
+    saved_extras = payload.get("extras", {})
+    for name, obj in (extras or {}).items():
+        if name not in saved_extras:
+            raise ValueError(f"config error at 'resume': the checkpoint {path} has no state for {name!r}")
+        obj.load_state_dict(saved_extras[name])
     return payload["tuner"]

@@ -249,6 +249,7 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
     )
     initial_gains = experiment.controller.gains_vector()
     iterations = int(cfg.iterations)
+    extras, true_rmse = _stateful_parts(experiment)
     checkpoint = None
     resumed_at = None
     if output_dir is not None:
@@ -258,7 +259,7 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
         if checkpoint is None:
             raise ValueError("config error at 'resume': resuming needs the run directory that holds checkpoint.pt")
         if checkpoint.exists():
-            tuner.load_state_dict(load_checkpoint(checkpoint, cfg))
+            tuner.load_state_dict(load_checkpoint(checkpoint, cfg, extras))
             resumed_at = tuner.iteration
             if tuner.status == "max_iterations" and iterations > tuner.iteration:
                 tuner.status = "running"  # a larger budget extends a finished run
@@ -273,10 +274,12 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
         recorder.restore_totals(tuner)
 
         def after_iteration(t: Tuner, iteration: int) -> None:
+            if true_rmse is not None:
+                true_rmse(t, iteration)
             recorder.log_iteration(t, iteration)
             if save:
                 recorder.flush()
-                save_checkpoint(checkpoint, t, cfg)
+                save_checkpoint(checkpoint, t, cfg, extras)
             if iteration > 0:
                 bar.update(1)
             bar.set_postfix(rmse=f"{float(t.history[-1].rmse.double().mean()):.4g}", refresh=False)
@@ -285,16 +288,47 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
 
         result = tuner.run(iterations, rtol=float(cfg.rtol), callback=after_iteration)
         if save:
-            save_checkpoint(checkpoint, tuner, cfg)
+            save_checkpoint(checkpoint, tuner, cfg, extras)
     finally:
         bar.close()
         recorder.close()
     summary = summarise(cfg, experiment, result)
+    if true_rmse is not None:
+        summary.update(true_rmse.summary())
     if output_dir is not None:
         (output_dir / "results.json").write_text(json.dumps(_jsonable(summary), indent=2))
         if log.figures:
             write_figures(cfg, experiment, result, initial_gains, output_dir)
     return summary
+
+
+def _stateful_parts(experiment: Experiment) -> tuple[dict[str, Any], Any]:
+    """What besides the tuner a checkpoint must hold, and the true-RMSE recorder of an estimator loop.
+
+    A ``simulate`` with ``state_dict()``/``load_state_dict()`` is saved whole;
+    otherwise its ``noise`` stream, when it has one (the EKF hook's
+    :class:`~difftune_torch.estimation.NoiseStream`, which does not use torch's
+    global RNG). With an estimator in the loop the true (not seen) RMSE is
+    recorded per iteration and added to results.json.
+    """
+    simulate = experiment.simulate
+    extras: dict[str, Any] = {}
+    if simulate is None:
+        return extras, None
+    if callable(getattr(simulate, "state_dict", None)) and callable(getattr(simulate, "load_state_dict", None)):
+        extras["simulate"] = simulate
+    elif callable(getattr(getattr(simulate, "noise", None), "state_dict", None)):
+        extras["noise"] = simulate.noise
+    true_rmse = None
+    if hasattr(simulate, "noise"):
+        try:
+            from .estimation import TrueRMSERecorder
+        except ImportError:  # pragma: no cover - estimation package absent
+            TrueRMSERecorder = None
+        if TrueRMSERecorder is not None:
+            true_rmse = TrueRMSERecorder(experiment.loss)
+            extras["true_rmse"] = true_rmse
+    return extras, true_rmse
 
 
 def write_figures(cfg: DictConfig, experiment: Experiment, result: TuningResult, initial_gains: torch.Tensor,

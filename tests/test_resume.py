@@ -84,6 +84,17 @@ def test_killed_and_resumed_run_matches_the_uninterrupted_one(tmp_path, optimize
     assert json.loads((run_dir / "results.json").read_text())["final_rmse"] == reference["final_rmse"]
 
 
+def test_the_ekf_preset_resumes_exactly_with_its_own_noise_stream(tmp_path):
+    # dubins_circle_noisy: an EKF in the loop whose NoiseStream has its own generators (not torch's RNG).
+    overrides = ["experiment=dubins_circle_noisy", "optimizer=lm", "iterations=3", "experiment.duration=1.0",
+                 "logging.figures=false", "logging.progress=false"]
+    reference = run_experiment(make_cfg(*overrides), tmp_path / "straight")
+    assert "final_true_rmse" in reference and len(reference["true_rmse_history"]) == 4
+    with pytest.raises(Interrupt):
+        run_experiment(make_cfg(*overrides), tmp_path / "killed", callback=_kill_after(1))
+    _same(run_experiment(make_cfg(*overrides, "resume=true"), tmp_path / "killed"), reference)
+
+
 def test_resuming_a_finished_run_returns_its_results_and_can_extend_it(tmp_path):
     overrides = ["optimizer=ls", "iterations=2", *NOISY]
     first = run_experiment(make_cfg(*overrides), tmp_path)
