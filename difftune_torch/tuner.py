@@ -245,7 +245,9 @@ class Tuner:
         ``(L_prev − L) / L_prev``, lies in ``[0, rtol)``. A step after which the
         loop blows up is undone and ends the run with status ``"diverged"``.
         ``callback(tuner, iteration)`` runs after every iteration, including the
-        initial evaluation (iteration 0).
+        initial evaluation (iteration 0), once that iteration's status is settled,
+        so a checkpoint taken there (:meth:`state_dict`) resumes exactly. A run
+        restored with :meth:`load_state_dict` continues from its last iterate.
         """
         if iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")

@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO / "configs"
 
 CASES = ("dubins_circle", "quad_circle", "quad_figure8")
-METHODS = ("gd", "gdm", "lm", "ls", "gn", "bfgs", "alm", "dbfgs")
+METHODS = ("gd", "gdm", "lm", "ls", "gn", "bfgs", "ls_safe", "alm", "dbfgs")
 TITLES = {
     "dubins_circle": "Dubins car, circle",
     "quad_circle": "quadrotor, 3D circle",
@@ -141,22 +141,26 @@ def write_report(args: argparse.Namespace, run: dict, path: Path) -> None:
         "## Final RMSE [m] (paper Table 1 beside ours)",
         "",
     ]
-    header = "| method | " + " | ".join(f"{TITLES.get(c, c)}: paper | ours | iterations, status" for c in cases) + " |"
-    lines += [header, "|---|" + "---|---|---|" * len(cases)]
+    header = "| method | " + " | ".join(
+        f"{TITLES.get(c, c)}: paper | ours | best (at iteration) | iterations, status" for c in cases) + " |"
+    lines += [header, "|---|" + "---|---|---|---|" * len(cases)]
     for method in args.methods:
         cells = [method.upper()]
         for case in cases:
             res = results[case].get(method, {})
             paper = PAPER_RMSE.get(method, {}).get(case)
             if "error" in res:
-                cells += [_fmt(paper), "error", res["error"][:60]]
+                cells += [_fmt(paper), "error", "", res["error"][:60]]
                 continue
             ours = res.get("final_rmse")
             if args.noisy and "final_rmse_std" in res:
                 ours_txt = f"{_fmt(ours)} ± {_fmt(res['final_rmse_std'])}"
             else:
                 ours_txt = _fmt(ours)
-            cells += [_fmt(paper), ours_txt, f"{res.get('iterations', '–')}, {res.get('status', '–')}"]
+            history = res.get("rmse_history") or [None]
+            best = min(range(len(history)), key=lambda i: float("inf") if history[i] is None else history[i])
+            cells += [_fmt(paper), ours_txt, f"{_fmt(history[best])} ({best})",
+                      f"{res.get('iterations', '–')}, {res.get('status', '–')}"]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Initial RMSE: " + ", ".join(
         f"{TITLES.get(c, c)} {_fmt(next((r['initial_rmse'] for r in results[c].values() if 'initial_rmse' in r), None))} m"
