@@ -74,35 +74,65 @@ def compose_config(case: str, method: str, overrides: list[str]):
 
 
 def run_all(args: argparse.Namespace) -> dict:
+    """Every case × method, noise-free; with ``--noisy`` also the ``<case>_noisy`` Monte Carlo."""
     from difftune_torch.experiment import run_experiment
 
-    results: dict[str, dict[str, dict]] = {}
+    variants = ["clean", "noisy"] if args.noisy else ["clean"]
+    results: dict[str, dict[str, dict[str, dict]]] = {v: {} for v in variants}
     started = time.perf_counter()
-    for case in args.cases:
-        preset = f"{case}_noisy" if args.noisy else case
-        results[case] = {}
-        for method in args.methods:
-            run_dir = args.out / preset / method
-            overrides = [f"seed={args.seed}", "resume=true", *args.override]
-            if args.iterations is not None:
-                overrides.append(f"iterations={args.iterations}")
-            if args.noisy:
-                overrides.append(f"trials={args.trials}")
-            cfg = compose_config(preset, method, overrides)
-            t0 = time.perf_counter()
-            print(f"[{datetime.now():%H:%M:%S}] {preset} / {method} -> {run_dir}", flush=True)
-            try:
-                summary = run_experiment(cfg, run_dir)
-            except ValueError as error:  # a config or divergence error: report it, go on
-                print(f"  failed: {error}", flush=True)
-                results[case][method] = {"error": str(error)}
-                continue
-            summary["run_seconds"] = time.perf_counter() - t0
-            results[case][method] = summary
-            print(f"  {summary['iterations']} iterations, {summary['status']}, RMSE {summary['initial_rmse']:.4g}"
-                  f" -> {summary['final_rmse']:.4g} m ({summary['run_seconds']:.0f} s)", flush=True)
+    for variant in variants:
+        for case in args.cases:
+            preset = f"{case}_noisy" if variant == "noisy" else case
+            results[variant][case] = {}
+            for method in args.methods:
+                run_dir = args.out / preset / method
+                overrides = [f"seed={args.seed}", "resume=true", *args.override]
+                if args.iterations is not None:
+                    overrides.append(f"iterations={args.iterations}")
+                if variant == "noisy":
+                    overrides.append(f"trials={args.trials}")
+                cfg = compose_config(preset, method, overrides)
+                t0 = time.perf_counter()
+                print(f"[{datetime.now():%H:%M:%S}] {preset} / {method} -> {run_dir}", flush=True)
+                try:
+                    summary = run_experiment(cfg, run_dir)
+                except ValueError as error:  # a config or divergence error: report it, go on
+                    print(f"  failed: {error}", flush=True)
+                    results[variant][case][method] = {"error": str(error)}
+                    continue
+                summary["run_seconds"] = time.perf_counter() - t0
+                results[variant][case][method] = summary
+                print(f"  {summary['iterations']} iterations, {summary['status']}, RMSE {summary['initial_rmse']:.4g}"
+                      f" -> {summary['final_rmse']:.4g} m ({summary['run_seconds']:.0f} s)", flush=True)
     total = time.perf_counter() - started
     return {"results": results, "total_seconds": total}
+
+
+def tracking_runs(case: str, results: dict[str, dict], overrides: list[str]):
+    """The noise-free closed loop of ``case`` at the initial gains and at each method's tuned gains."""
+    import torch
+
+    from difftune_torch.experiment import build_experiment
+    from difftune_torch.rollout import rollout
+
+    exp = build_experiment(compose_config(case, "gd", overrides))
+    controller = exp.controller
+    names = controller.gain_names()
+    runs = {}
+    first = next((r for r in results.values() if "gains" in r), None)
+    if first is None:
+        return None, runs, exp
+    todo = {"initial": first["initial_gains"], **{m: r["gains"] for m, r in results.items() if "gains" in r}}
+    for label, gains in todo.items():
+        flat = []
+        for value in gains.values():
+            flat.extend(value if isinstance(value, list) else [value])
+        controller.set_gains_vector(torch.tensor(flat, dtype=controller.gains_vector().dtype))
+        run = rollout(exp.plant, controller, exp.reference, exp.x0, exp.times)
+        runs[label] = run.states[0].numpy()
+    assert len(flat) == len(names)
+    reference = run.reference["state"][0].numpy()
+    return reference, runs, exp
 
 
 def _fmt(value) -> str:
@@ -129,10 +159,13 @@ def _gain_cells(gains: dict) -> list[str]:
 def write_report(args: argparse.Namespace, run: dict, path: Path) -> None:
     from difftune_torch.figures import loss_reduction_figure
 
-    results = run["results"]
+    from difftune_torch.figures import paper_case_figure
+
+    results = run["results"]["clean"]
+    noisy_results = run["results"].get("noisy", {})
     cases = [c for c in args.cases if c in results]
     lines = [
-        "# DiffTune+ paper reproduction" + (" (noisy Monte Carlo)" if args.noisy else ""),
+        "# DiffTune+ paper reproduction" + (" (with the noisy Monte Carlo)" if args.noisy else ""),
         "",
         f"Generated {datetime.now():%Y-%m-%d %H:%M} by `scripts/reproduce_paper.py "
         + " ".join(sys.argv[1:]) + "`.",
@@ -153,10 +186,7 @@ def write_report(args: argparse.Namespace, run: dict, path: Path) -> None:
                 cells += [_fmt(paper), "error", "", res["error"][:60]]
                 continue
             ours = res.get("final_rmse")
-            if args.noisy and "final_rmse_std" in res:
-                ours_txt = f"{_fmt(ours)} ± {_fmt(res['final_rmse_std'])}"
-            else:
-                ours_txt = _fmt(ours)
+            ours_txt = _fmt(ours)
             history = res.get("rmse_history") or [None]
             best = min(range(len(history)), key=lambda i: float("inf") if history[i] is None else history[i])
             cells += [_fmt(paper), ours_txt, f"{_fmt(history[best])} ({best})",
@@ -166,14 +196,38 @@ def write_report(args: argparse.Namespace, run: dict, path: Path) -> None:
         f"{TITLES.get(c, c)} {_fmt(next((r['initial_rmse'] for r in results[c].values() if 'initial_rmse' in r), None))} m"
         for c in cases) + ".", ""]
 
-    figure = path.parent / ("loss_reduction_noisy.png" if args.noisy else "loss_reduction.png")
+    if noisy_results:
+        lines += [f"## Noisy Monte Carlo ({args.trials} trials): final RMSE of the seen states, mean ± std [m]", "",
+                  "| method | " + " | ".join(f"{TITLES.get(c, c)}: seen | true" for c in cases) + " |",
+                  "|---|" + "---|---|" * len(cases)]
+        for method in args.methods:
+            cells = [method.upper()]
+            for case in cases:
+                res = noisy_results.get(case, {}).get(method, {})
+                if "final_rmse" not in res:
+                    cells += ["error" if "error" in res else "–", ""]
+                    continue
+                cells += [f"{_fmt(res['final_rmse'])} ± {_fmt(res.get('final_rmse_std'))}",
+                          f"{_fmt(res.get('final_true_rmse'))} ± {_fmt(res.get('final_true_rmse_std'))}"]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+
+    figure = path.parent / "loss_reduction.png"
     curves = {c: {m: r["loss_history"] for m, r in results[c].items() if "loss_history" in r} for c in cases}
-    bands = None
-    if args.noisy:
-        bands = {c: {m: r["loss_history_std"] for m, r in results[c].items() if "loss_history_std" in r}
-                 for c in cases}
-    loss_reduction_figure(curves, figure, titles=TITLES, bands=bands)
-    lines += ["## Loss reduction", "", f"![loss reduction]({figure.name})", ""]
+    loss_reduction_figure(curves, figure, titles=TITLES)
+    lines += ["## Loss reduction", "", f"![loss reduction, all cases]({figure.name})", ""]
+    overrides = list(args.override)
+    for case in cases:
+        reference, runs, exp = tracking_runs(case, results[case], overrides)
+        if reference is None:
+            continue
+        noisy = {m: (r["loss_history_mean"], r["loss_history_std"])
+                 for m, r in noisy_results.get(case, {}).items() if "loss_history_std" in r} or None
+        state_names = list(exp.model.state_names) or ["x", "y"]
+        case_png = path.parent / f"{case}.png"
+        paper_case_figure(curves[case], runs, reference, case_png, noisy=noisy, title=TITLES.get(case, case),
+                          names=state_names[:2])
+        lines += [f"![{case}]({case_png.name})", ""]
 
     lines += ["## Tuned gains (appendix-style)", ""]
     for case in cases:
@@ -182,14 +236,14 @@ def write_report(args: argparse.Namespace, run: dict, path: Path) -> None:
             continue
         first = next(iter(done.values()))
         names = list(first["gains"])
-        key = "gains_mean" if args.noisy and "gains_mean" in first else "gains"
+        key = "gains"
         lines += [f"### {TITLES.get(case, case)}", "", "| method | " + " | ".join(names) + " | final RMSE [m] | s |",
                   "|---|" + "---|" * (len(names) + 2)]
         lines.append("| initial | " + " | ".join(_gain_cells(first["initial_gains"])) + " | "
                      + _fmt(first["initial_rmse"]) + " | |")
         for method, res in done.items():
             lines.append(f"| {method.upper()} | " + " | ".join(_gain_cells(res[key])) + f" | {_fmt(res['final_rmse'])}"
-                         f" | {res.get('wall_time_s', 0):.0f} |")
+                         f" | {res.get('wall_time_s', 0):.1f} |")
         lines.append("")
     lines += ["Run directories (results.json, TensorBoard events, loss.png, tracking.png): "
               f"`{args.out}`.", ""]
