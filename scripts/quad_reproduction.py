@@ -212,16 +212,23 @@ def run_robust_method(key, iterations, save):
 
     tuner.simulate = counted
 
+    started = time.perf_counter()
+
+    def record(result, status, wall):
+        save(key, _record(
+            key, ROBUST_METHODS[key][0], result.gain_names, result.initial_gains.tolist(),
+            result.rmse_history.tolist(), result.loss_history.tolist(), result.final_gains.tolist(),
+            [status] * T, wall, rollouts[0],
+        ))
+
     def progress(tuner, it):
         rmse = tuner.history[-1].rmse
         print(f"{key} iteration {it}: " + " ".join(f"{t}={r:.4f}" for t, r in zip(refs, rmse.tolist())), flush=True)
+        if it and it % 10 == 0:
+            record(tuner.result(), "running", time.perf_counter() - started)
 
     result = tuner.run(iterations, callback=progress)
-    save(key, _record(
-        key, ROBUST_METHODS[key][0], result.gain_names, result.initial_gains.tolist(),
-        result.rmse_history.tolist(), result.loss_history.tolist(), result.final_gains.tolist(),
-        [result.status] * T, result.wall_time_s, rollouts[0],
-    ))
+    record(result, result.status, result.wall_time_s)
 
 
 def write_doc(results: dict, path: Path, iterations: int) -> None:
@@ -234,7 +241,7 @@ def write_doc(results: dict, path: Path, iterations: int) -> None:
         "the discrete model (Euler on p, v, Ω; `R_{k+1} = R_k exp(dt Ω_k^)`); geometric controller at",
         "`k_x = 16, k_v = 5.6, k_R = 8.81, k_Ω = 2.54` per axis, projection `θ ≥ 0.5`; loss",
         "`Σ_k ‖p_k − p_d,k‖²` over the 4001 samples of t = 0..10 s; RMSE = sqrt(loss / 4001).",
-        f"Every method runs {iterations} iterations from the same initial gains.",
+        f"Every method ran {iterations} iterations (or fewer where its row says so) from the same initial gains.",
         "",
         "The paper's one-evaluation variants (GD, GDM, LS, GN, LM, BFGS) ran together as the trials of one",
         "batched closed loop (per-trial gains), each method's optimizer seeing only its own trials; the",
@@ -254,7 +261,9 @@ def write_doc(results: dict, path: Path, iterations: int) -> None:
             ratio = f"{r['final_rmse'] / paper:.2f}" if paper else "–"
             cells += [f"{r['final_rmse']:.4f}", f"{paper:.3f}" if paper else "–", ratio, f"{r['max_gain_ratio']:.2f}"]
         statuses = {res[t]["status"] for t in TRAJECTORIES}
-        cells.append("; ".join(sorted(statuses)))
+        done = {res[t]["iterations"] for t in TRAJECTORIES}
+        note = "" if done == {iterations} else f" after {min(done)} iterations"
+        cells.append("; ".join(sorted(statuses)) + note)
         lines.append("| " + " | ".join(cells) + " |")
     initial = {t: next(iter(results.values()))[t]["initial_rmse"] for t in TRAJECTORIES}
     lines += [
@@ -287,7 +296,15 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=Path("results/quad_reproduction.json"))
     parser.add_argument("--doc", type=Path, default=Path("docs/quadrotor_reproduction.md"))
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--render", type=Path, nargs="+", default=None,
+                        help="only merge these result files and write --doc (no runs)")
     args = parser.parse_args()
+    if args.render:
+        merged = {}
+        for path in args.render:
+            merged.update(json.loads(path.read_text()))
+        write_doc(merged, args.doc, args.iterations)
+        return
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(args.threads)
 
