@@ -103,3 +103,42 @@ class Quadrotor(System):
                 torch.eye(3, dtype=dtype).flatten(),
             ]
         )
+
+
+def orthonormalize_rotation(x: Tensor, iterations: int = 1) -> Tensor:
+    """``x (..., 18)`` with ``R`` pulled back onto SO(3) by Newton–Schulz steps ``R ← R (3I − RᵀR)/2``.
+
+    Each step squares the orthogonality error (it converges to the polar factor
+    of ``R``), so one step takes a drift of 1e-7 to round-off.
+    """
+    p, v, omega, R = split_state(x)
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    for _ in range(iterations):
+        R = 0.5 * R @ (3.0 * eye - R.transpose(-1, -2) @ R)
+    return join_state(p, v, omega, R)
+
+
+class SO3ProjectedPlant:
+    """Wraps a quadrotor plant (an ``ODEPlant`` say) and re-orthonormalises ``R`` after every sample.
+
+    ``ODEPlant(quad, "rk4")`` keeps ``‖RᵀR − I‖`` below 1e-9 over 10 s at the
+    initial gains but not at large tuned gains (fast attitude loops: 5e-7 on the
+    figure 8 at the LS-tuned gains); the projection keeps it at round-off at the
+    cost of two 3×3 products per sample. A :class:`~difftune_torch.rollout.Plant`.
+    """
+
+    def __init__(self, plant, iterations: int = 1) -> None:
+        from ..rollout import Plant  # late import: rollout imports the controllers, which import this module
+
+        if not issubclass(SO3ProjectedPlant, Plant):
+            Plant.register(SO3ProjectedPlant)
+        self._plant_base = Plant
+        self.plant = plant
+        self.iterations = int(iterations)
+
+    def advance(self, x: Tensor, u: Tensor, t0: Tensor, t1: Tensor) -> Tensor:
+        return orthonormalize_rotation(self.plant.advance(x, u, t0, t1), self.iterations)
+
+    def run_closed_loop(self, controller, per_step, x: Tensor, times: Tensor):
+        """The default per-sample loop of :class:`~difftune_torch.rollout.Plant`, through :meth:`advance`."""
+        return self._plant_base.run_closed_loop(self, controller, per_step, x, times)

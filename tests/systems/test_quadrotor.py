@@ -126,3 +126,29 @@ def test_invalid_parameters():
         Quadrotor(mass=0.0)
     with pytest.raises(ValueError):
         Quadrotor(inertia=(1.0, 1.0))
+
+
+def test_projected_plant_keeps_r_on_so3():
+    from difftune_torch.controllers import GeometricController
+    from difftune_torch.rollout import ODEPlant, Plant, rollout
+    from difftune_torch.systems.quadrotor import SO3ProjectedPlant, orthonormalize_rotation
+    from difftune_torch.trajectories import Figure8, sample_times
+
+    gen = torch.Generator().manual_seed(4)
+    R = exp_so3(torch.randn(5, 3, generator=gen)) + 1e-6 * torch.randn(5, 3, 3, generator=gen)
+    x = join_state(torch.zeros(5, 3), torch.zeros(5, 3), torch.zeros(5, 3), R)
+    fixed = orthonormalize_rotation(x)
+    assert orthogonality_error(fixed[:, 9:].unflatten(-1, (3, 3))).max() < 1e-10  # the error is squared
+    twice = orthonormalize_rotation(x, iterations=2)
+    assert orthogonality_error(twice[:, 9:].unflatten(-1, (3, 3))).max() < 1e-14
+    assert torch.allclose(fixed[:, 9:], x[:, 9:], atol=1e-5)
+    quad = Quadrotor()
+    plant = SO3ProjectedPlant(ODEPlant(quad, "rk4"))
+    assert isinstance(plant, Plant)
+    times = sample_times(0.25, 0.0025)
+    reference = Figure8()(times)
+    gains = GeometricController(k_R=80.0, k_Omega=25.0)  # a fast attitude loop
+    projected = rollout(plant, gains, reference, Quadrotor.hover_state(), times).states[0]
+    plain = rollout(ODEPlant(quad, "rk4"), gains, reference, Quadrotor.hover_state(), times).states[0]
+    assert orthogonality_error(projected[:, 9:].unflatten(-1, (3, 3))).max() < 1e-14
+    assert torch.allclose(projected, plain, atol=1e-6)
