@@ -231,6 +231,54 @@ def run_robust_method(key, iterations, save):
     record(result, result.status, result.wall_time_s)
 
 
+NOTES = """## Notes on the setting (measured in float64 on the 2-core CPU box, shared with other jobs)
+
+- **Which plant the paper's numbers come from.** At the initial gains the ODE plant
+  (`ODEPlant(quad, "rk4")`, torchdiffeq's fixed-step RK4, one step per 2.5 ms sample, control held)
+  gives an RMSE of 0.28192 m on the circle and 0.57564 m on the figure 8 (paper 0.282 / 0.576); the
+  discrete model of the sensitivities (Euler on p, v, Ω, `R exp(dt Ω^)`) used as the plant gives
+  0.28330 / 0.57662. Both are within 2 %, the ODE plant matches to the quoted digits, so it is the
+  plant here (as for the Dubins car), and GD then lands on 0.1969 m, the paper's 0.197.
+- **R on SO(3).** `‖RᵀR − I‖` over the 10 s at the initial gains: ODE plant RK4, 1 substep,
+  1.8e-12 (circle) / 7.1e-10 (figure 8); 2 substeps 1.2e-13 / 3.1e-11; the discrete model stays at
+  round-off (2e-14). At large tuned gains (fast attitude loop) RK4 drifts more: 4.7e-9 (circle) and
+  4.9e-7 (figure 8) at the LS-tuned gains, 7.2e-8 (circle) at the BFGS-tuned gains, 2.6e-8 (figure 8,
+  LS gains) even with 2 substeps. `SO3ProjectedPlant(ODEPlant(quad, "rk4"))`
+  (`difftune_torch.systems.quadrotor`) re-orthonormalises R after every sample with one
+  Newton–Schulz step and keeps the drift at 8e-16 for ~8 % more rollout time, with the same RMSE to
+  6 digits (0.107700 at the LS figure-8 gains). A Baumgarte term `−(k/2) R (RᵀR − I)` in `Ṙ` was
+  tried and made the drift worse at this step size. The runs above used the plain RK4 plant (the
+  drift's effect on the RMSE is below 1e-6).
+- **Gradient check.** At the initial gains, N = 4001, the sensitivity gradient against a 4th-order
+  central difference (h = 1e-4 |θ|) of the loss of the discrete-model rollout, along 3 random unit
+  directions and the k_Ω[0] axis: relative errors 4e-12 … 6e-11 (circle), 1e-11 … 3e-11 (figure 8).
+- **GD through `Tuner`** (`torch.optim.SGD(controller.parameters(), lr=1e-3)`, 100 iterations, circle):
+  0.196862 m, the same as the batched run; final gains k_x = (16.07, 17.10, 16.01),
+  k_v = (5.76, 7.63, 5.62), k_R = (9.43, 8.99, 8.81), k_Ω = (0.50, 1.86, 2.54); the paper's
+  table A.1 (noisy system) has k_x = (16.07, 16.74, 16.01), k_v = (5.78, 8.12, 5.61), k_R[0] = 9.49.
+- **Where we differ from the paper.** GN's first step blows the circle loop up (the step is undone
+  and GN stops there), the paper reports large gains but a low loss; the paper's BFGS stops within
+  3 iterations on negative curvature, here sᵀy stayed positive for 100 iterations; LS (no
+  safeguard) ends far below the paper's value (0.054 vs 0.119 m, 0.108 vs 0.291 m) with gains
+  7–10× their initial values.
+- **Safeguarded methods.** They ran in the last ~45 minutes of the session, three processes side by
+  side on a box shared with other jobs, so LS-with-backtracking and damped BFGS are shown after the
+  iterations they had reached (rerun with `--group robust` for the full 100). The adaptive LM's
+  figure-8 problem stops improving after its second step (0.4614 m from iteration 2 on: every later
+  trial is rejected, its damping only grows) while its circle problem reaches 0.040 m: worth a look
+  by the optimizer's owner.
+- **Cost.** One plain rollout (N = 4001, circle, `torch.set_num_threads(1)`, box under load 3–7):
+  discrete model 4.0 s, ODE RK4 plant 6.3 s at B = 1; 6.7 s / 8.9 s for B = 100 trials
+  (dispatch-bound: 100 trials cost 1.4× one). `propagate_sensitivities`: 0.43 s at B = 1
+  (a tuning iteration ≈ 1.07× a plain rollout), 34 s at B = 100 (≈ 4.9×): the per-sample
+  `vmap(jacrev)` of the controller and of the step is compute-bound, linear in B·N (≈ 45 % controller,
+  55 % step at B = 100; the recurrence itself is negligible). Two threads did not help on this
+  2-core shared box: the same N = 401 runs took 1.7 s / 1.2 s (rollout / sensitivities) against
+  1.6 s / 0.18 s with one thread, and the B = 1, N = 4001 two-thread measurement did not finish in
+  15 minutes under the load (thread oversubscription).
+"""
+
+
 def write_doc(results: dict, path: Path, iterations: int) -> None:
     order = [k for k in (*PAPER_METHODS, *ROBUST_METHODS) if k in results]
     lines = [
@@ -283,7 +331,9 @@ def write_doc(results: dict, path: Path, iterations: int) -> None:
     lines += ["", "## Wall time", ""]
     for key in order:
         r = results[key]["circle"]
-        lines.append(f"- {key}: {r['wall_time_s']:.0f} s, rollouts: {r['rollouts']}")
+        how = r["rollouts"] if isinstance(r["rollouts"], str) else "through Tuner, both trajectories as one batch of 2"
+        lines.append(f"- {key}: {r['wall_time_s']:.0f} s ({how})")
+    lines += ["", NOTES]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
 
