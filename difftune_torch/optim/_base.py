@@ -316,11 +316,9 @@ class LeastSquaresOptimizer(Optimizer):
         self.prepare(model, theta0, st)
         g = model.grad
         pinned = ((theta0 <= lower) & (g > 0)) | ((theta0 >= upper) & (g < 0))
-        free = (~pinned).to(g.dtype)
-        masked = QuadraticModel(model.loss, g * free, model.gram * free[:, :, None] * free[:, None, :])
 
         nan = torch.full((batch,), math.nan, dtype=g.dtype, device=g.device)
-        converged = (masked.grad == 0).all(-1) | st.get("terminated", torch.zeros(batch, dtype=torch.bool, device=g.device))
+        converged = (g.masked_fill(pinned, 0.0) == 0).all(-1) | st.get("terminated", torch.zeros(batch, dtype=torch.bool, device=g.device))
         pending = ~converged
         theta = theta0.clone()
         accepted = torch.zeros(batch, dtype=torch.bool, device=g.device)
@@ -333,8 +331,7 @@ class LeastSquaresOptimizer(Optimizer):
         for _ in range(n_trials):
             if not pending.any():
                 break
-            raw = self.compute_step(masked, st) * free
-            raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
+            raw = self._bound_aware_step(model, st, theta0, lower, upper, pinned)
             s = self._project(theta0, raw, lower, upper, model)
             pred = _reduction(model, s)
             predicted = torch.where(pending, pred, predicted)
@@ -382,6 +379,29 @@ class LeastSquaresOptimizer(Optimizer):
         st["last_has_damping"] = "damping" in st
         st["last_batched"] = batched
         return model.loss.clone() if batched else model.loss[0].clone()
+
+    def _bound_aware_step(
+        self, model: QuadraticModel, st: dict, theta0: Tensor, lower: Tensor, upper: Tensor, pinned: Tensor
+    ) -> Tensor:
+        """The leaf's step with every component that sits on a bound and would be pushed
+        outward pinned (removed from the model), re-solving until none is.
+
+        A second-order step can push a component outward even where the gradient
+        points inward; clamping it would then bend the step, and the fraction of it
+        that stays feasible is zero, so without this the method stalls on the bound.
+        """
+        for _ in range(theta0.shape[-1] + 1):
+            free = (~pinned).to(model.grad.dtype)
+            masked = QuadraticModel(
+                model.loss, model.grad * free, model.gram * free[:, :, None] * free[:, None, :]
+            )
+            raw = self.compute_step(masked, st) * free
+            raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
+            outward = ((theta0 <= lower) & (raw < 0)) | ((theta0 >= upper) & (raw > 0))
+            if not outward.any():
+                break
+            pinned = pinned | outward
+        return raw
 
     def _check_current(self, model: QuadraticModel, batched: bool) -> None:
         ok = (

@@ -279,3 +279,27 @@ def test_minimal_leaf_gets_bounds_state_and_logging_from_the_base():
     info = opt.last_step_info()
     assert info.n_steps == 60 and info.step_length is None and info.actual_reduction is None
     assert Steepest([torch.nn.Parameter(torch.zeros(1))], lr=0.5).defaults["lr"] == 0.5
+
+
+@pytest.mark.parametrize("cls", [GN, ALM])
+def test_second_order_steps_do_not_stall_on_an_active_bound(cls):
+    # Start on the lower bound of a coupled linear problem whose unconstrained optimum
+    # lies outside the box. Where the gradient points inward for a component but the
+    # Newton-type step points outward, that component must be pinned and the step
+    # re-solved; clamping alone bends the step and can leave a zero feasible fraction.
+    stalled = []
+    for seed in range(40):
+        A, b = _linear(seed=seed, m=6, p=4, cond=30.0)
+        x = torch.nn.Parameter(torch.zeros(4, dtype=DT))
+        opt = cls([{"params": [x], "lower": 0.0}])
+        closure = lambda: A @ x - b  # noqa: E731
+        start = (closure() ** 2).sum().item()
+        grad = 2 * A.T @ (A @ x.detach() - b)
+        if not (grad < 0).any():  # already optimal on the bound: nothing to gain
+            continue
+        for _ in range(3):
+            opt.step(closure)
+        assert (x.detach() >= 0).all()
+        if (closure() ** 2).sum().item() >= start * (1 - 1e-9):
+            stalled.append(seed)
+    assert not stalled, f"no progress from the bound for seeds {stalled}"
