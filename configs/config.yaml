@@ -6,7 +6,7 @@ defaults:
   - run_schema
   - experiment: dubins_circle
   - plant: ode_rk4
-  - optimizer: gd
+  - optimizer: ls
   - logging: default
   - _self_
 

@@ -8,8 +8,9 @@ Config groups (``configs/``):
 
 - ``experiment``: the tuning problem (``dubins_circle``, ``quad_circle``, ``quad_figure8``
   and the noisy variants), typed by :class:`ExperimentConfig`;
-- ``optimizer``: ``gd``, ``gdm``, ``ls``, ``gn``, ``lm``, ``bfgs`` (the paper's methods),
-  ``ls_safe``, ``alm``, ``dbfgs`` (the robust ones) and ``custom`` (any ``_target_``),
+- ``optimizer``: ``gd``, ``gdm``, ``ls``, ``gn``, ``lm``, ``bfgs`` (the paper's methods; ``ls`` is
+  safeguarded, ``ls_paper`` takes every step unchecked), ``alm``, ``dbfgs`` (the robust
+  second-order ones) and ``custom`` (any ``_target_``),
   each typed by its schema below;
 - ``plant`` (packaged at ``experiment.plant``): how the loop is simulated;
 - ``estimator`` (packaged at ``experiment.estimator``): sensors and state estimator;

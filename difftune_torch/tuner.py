@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from .checks import check_model
 from .controllers.base import Controller
 from .loss import TrackingLoss
 from .optim.quadratic_model import QuadraticModel
@@ -118,6 +119,10 @@ class Tuner:
     estimator in the loop, a recorded system): it maps the controller to a
     :class:`ClosedLoopTrajectory`.
 
+    Before the first rollout, ``check=True`` runs :func:`~difftune_torch.checks.check_model`
+    on the model and controller (torch.func compatibility, shapes, bounds), so a
+    broken user model fails at once with a message naming the function.
+
     With per-trial gains (``controller.batch_gains(B)``) every trial is its own
     tuning problem; otherwise all trials share the gains and their losses add up.
     """
@@ -134,6 +139,7 @@ class Tuner:
         plant: Plant | None = None,
         simulate: Callable[[Controller], ClosedLoopTrajectory] | None = None,
         chunk_size: int | None = None,
+        check: bool = True,
     ) -> None:
         if plant is not None and simulate is not None:
             raise ValueError("Tuner: pass either plant or simulate, not both")
@@ -155,6 +161,7 @@ class Tuner:
         self.plant = plant if plant is not None else DiscretePlant(model)
         self._simulate = simulate
         self.chunk_size = chunk_size
+        self.check = check
         self.per_trial = controller.num_trials is not None
         self._cache: Evaluation | None = None
         #: The iterates so far, initial first (gains, loss and RMSE; see :class:`Iterate`).
@@ -255,6 +262,8 @@ class Tuner:
             raise ValueError(f"rtol must be >= 0, got {rtol}")
         started = time.perf_counter()
         if not self.history:
+            if self.check:  # torch.func, shape and bound checks before the first long rollout
+                check_model(self.model, self.controller, self.reference, self.x0, self.times[1] - self.times[0])
             first = self.evaluate()
             if first.sensitivities.diverged.any():
                 bad = torch.nonzero(first.sensitivities.diverged).flatten().tolist()

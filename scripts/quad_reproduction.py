@@ -56,6 +56,7 @@ PAPER = {  # final RMSE [m] after 100 iterations, paper table 2
     "gd": (0.197, 0.377),
     "gdm": (0.181, 0.346),
     "lm": (0.128, 0.260),
+    "ls_paper": (0.119, 0.291),
     "ls": (0.119, 0.291),
 }
 LOWER = 0.5
@@ -64,14 +65,14 @@ LOWER = 0.5
 PAPER_METHODS = {
     "gd": ("GD, lr 1e-3", lambda groups: torch.optim.SGD(groups, lr=1e-3)),
     "gdm": ("GDM, lr 1e-3, momentum 0.5", lambda groups: torch.optim.SGD(groups, lr=1e-3, momentum=0.5)),
-    "ls": ("LS (paper: no safeguard)", lambda groups: LineSearch(groups, safeguard=False)),
+    "ls_paper": ("LS (paper: no safeguard)", lambda groups: LineSearch(groups, safeguard=False)),
     "gn": ("GN", lambda groups: GaussNewton(groups)),
     "lm": ("LM, damping 20", lambda groups: LevenbergMarquardt(groups, damping=20.0)),
     "bfgs": ("BFGS (paper: stops on sᵀy ≤ 0)", lambda groups: BFGS(groups)),
 }
 #: The robust, hyperparameter-free variants: they evaluate trial points.
 ROBUST_METHODS = {
-    "ls_safe": ("LS with backtracking", lambda groups: LineSearch(groups, safeguard=True)),
+    "ls": ("LS with backtracking", lambda groups: LineSearch(groups, safeguard=True)),
     "alm": ("adaptive LM (gain-ratio damping)", lambda groups: AdaptiveLevenbergMarquardt(groups)),
     "dbfgs": ("damped BFGS, safeguarded", lambda groups: DampedBFGS(groups)),
 }

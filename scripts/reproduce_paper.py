@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO / "configs"
 
 CASES = ("dubins_circle", "quad_circle", "quad_figure8")
-METHODS = ("gd", "gdm", "lm", "ls", "gn", "bfgs", "ls_safe", "alm", "dbfgs")
+METHODS = ("gd", "gdm", "lm", "ls", "ls_paper", "gn", "bfgs", "alm", "dbfgs")
 TITLES = {
     "dubins_circle": "Dubins car, circle",
     "quad_circle": "quadrotor, 3D circle",
@@ -44,6 +44,7 @@ PAPER_RMSE = {
     "gdm": {"dubins_circle": 0.001, "quad_circle": 0.181, "quad_figure8": 0.346},
     "lm": {"dubins_circle": 0.01, "quad_circle": 0.128, "quad_figure8": 0.260},
     "ls": {"dubins_circle": 8.5e-5, "quad_circle": 0.119, "quad_figure8": 0.291},
+    "ls_paper": {"dubins_circle": 8.5e-5, "quad_circle": 0.119, "quad_figure8": 0.291},
 }
 
 

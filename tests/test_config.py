@@ -140,7 +140,7 @@ def test_an_unknown_optimizer_lists_the_available_ones():
     ],
 )
 def test_a_wrong_value_is_rejected_before_any_computation(override, key):
-    cfg = make_cfg(override)
+    cfg = make_cfg("optimizer=gd", override)
     with pytest.raises(ValueError, match=f"config error at '{key}'"):
         run_experiment(cfg)
 
