@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from ..lie import cross, dot, hat, vee
-from ..systems.quadrotor import split_state
+from ..systems.quadrotor import rigid_body_inertia, split_state
 from .base import Controller
 
 
@@ -69,14 +69,8 @@ class GeometricController(Controller):
         super().__init__()
         for name, value in zip(self.GAIN_NAMES, (k_x, k_v, k_R, k_Omega)):
             self.add_gain(name, value, lower=lower, upper=upper, shape=(3,))
-        inertia = torch.as_tensor(inertia, dtype=torch.get_default_dtype()).flatten()
-        if inertia.numel() != 3:
-            raise ValueError(f"inertia must be the 3 diagonal entries of J, got {inertia.tolist()}")
-        if mass <= 0 or (inertia <= 0).any():
-            raise ValueError(f"mass and inertia must be positive, got mass={mass}, inertia={inertia.tolist()}")
-        self.mass = float(mass)
-        self.gravity = float(gravity)
-        self.register_buffer("inertia", inertia)
+        self.mass, self.gravity = float(mass), float(gravity)
+        self.register_buffer("inertia", rigid_body_inertia(mass, inertia))
 
     @classmethod
     def for_system(cls, system, **gains) -> "GeometricController":

@@ -10,6 +10,16 @@ from torch import Tensor
 from ..lie import cross, exp_so3, hat
 from .base import System
 
+
+def rigid_body_inertia(mass: float, inertia: Sequence[float]) -> Tensor:
+    """The diagonal of J as a tensor, after checking that it and the mass are physical."""
+    diagonal = torch.as_tensor(inertia, dtype=torch.get_default_dtype()).flatten()
+    if diagonal.numel() != 3:
+        raise ValueError(f"inertia must be the 3 diagonal entries of J, got {diagonal.tolist()}")
+    if mass <= 0 or (diagonal <= 0).any():
+        raise ValueError(f"mass and inertia must be positive, got mass={mass}, inertia={diagonal.tolist()}")
+    return diagonal
+
 #: Slices of the 18-number state ``(p, v, Ω, R)``; ``R`` is stored row-major.
 POSITION = slice(0, 3)
 VELOCITY = slice(3, 6)
@@ -58,14 +68,8 @@ class Quadrotor(System):
         gravity: float = 9.81,
     ) -> None:
         super().__init__()
-        inertia = torch.as_tensor(inertia, dtype=torch.get_default_dtype()).flatten()
-        if inertia.numel() != 3:
-            raise ValueError(f"inertia must be the 3 diagonal entries of J, got {inertia.tolist()}")
-        if mass <= 0 or (inertia <= 0).any():
-            raise ValueError(f"mass and inertia must be positive, got mass={mass}, inertia={inertia.tolist()}")
-        self.mass = float(mass)
-        self.gravity = float(gravity)
-        self.register_buffer("inertia", inertia)
+        self.mass, self.gravity = float(mass), float(gravity)
+        self.register_buffer("inertia", rigid_body_inertia(mass, inertia))
 
     def _accelerations(self, x: Tensor, u: Tensor) -> tuple[Tensor, ...]:
         p, v, omega, R = split_state(x)
