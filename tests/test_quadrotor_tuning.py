@@ -24,14 +24,6 @@ REFERENCES = {"circle": Circle3D, "figure8": Figure8}
 PAPER_INITIAL_RMSE = {"circle": 0.282, "figure8": 0.576}
 
 
-@pytest.fixture(autouse=True)
-def _float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(DTYPE)
-    yield
-    torch.set_default_dtype(old)
-
-
 def position_loss() -> TrackingLoss:
     return TrackingLoss([1.0, 1.0, 1.0] + [0.0] * 15)
 

@@ -13,14 +13,6 @@ from difftune_torch.trajectories import Circle3D, Figure8
 DTYPE = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(DTYPE)
-    yield
-    torch.set_default_dtype(old)
-
-
 def _ref_at(reference, t):
     return {k: v[0] for k, v in reference.sample(torch.as_tensor([t], dtype=DTYPE)).items()}
 

@@ -11,14 +11,6 @@ from difftune_torch.systems.quadrotor import join_state, split_state
 DTYPE = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(DTYPE)
-    yield
-    torch.set_default_dtype(old)
-
-
 def test_hat_vee_and_cross():
     gen = torch.Generator().manual_seed(0)
     w, v = torch.randn(7, 3, generator=gen), torch.randn(7, 3, generator=gen)

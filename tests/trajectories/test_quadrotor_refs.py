@@ -12,14 +12,6 @@ from difftune_torch.trajectories.quadrotor import HEADING_KEYS, POSITION_KEYS
 DTYPE = torch.float64
 
 
-@pytest.fixture(autouse=True)
-def _float64():
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(DTYPE)
-    yield
-    torch.set_default_dtype(old)
-
-
 def circle(t):
     return torch.stack([2 * (1 - torch.cos(t)), 2 * torch.sin(t), 0.1 * torch.sin(t)])
 
