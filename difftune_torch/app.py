@@ -12,7 +12,15 @@ from omegaconf import DictConfig
 from .config import register_configs
 from .experiment import run_experiment
 
-_CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "configs")
+def config_dir() -> str:
+    """``configs/`` of a source checkout (editable install), else the copy inside the wheel."""
+    checkout = Path(__file__).resolve().parent.parent / "configs"
+    if (checkout / "config.yaml").is_file():
+        return str(checkout)
+    return str(Path(__file__).resolve().parent / "configs")
+
+
+_CONFIG_DIR = config_dir()
 
 register_configs()
 
