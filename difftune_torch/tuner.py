@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import random
 import time
 from collections.abc import Callable
@@ -404,10 +403,6 @@ def _as_dict(record) -> dict:
     if hasattr(record, "__dataclass_fields__"):
         return {name: getattr(record, name) for name in record.__dataclass_fields__}
     return dict(vars(record))
-
-
-def _finite(value: float) -> bool:
-    return math.isfinite(value)
 
 
 def _rng_state() -> dict:
