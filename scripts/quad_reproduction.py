@@ -65,16 +65,16 @@ LOWER = 0.5
 PAPER_METHODS = {
     "gd": ("GD, lr 1e-3", lambda groups: torch.optim.SGD(groups, lr=1e-3)),
     "gdm": ("GDM, lr 1e-3, momentum 0.5", lambda groups: torch.optim.SGD(groups, lr=1e-3, momentum=0.5)),
-    "ls_paper": ("LS (paper: no safeguard)", lambda groups: LineSearch(groups, safeguard=False)),
+    "ls_paper": ("LS unchecked (`ls_paper`, the paper)", lambda groups: LineSearch(groups, safeguard=False)),
     "gn": ("GN", lambda groups: GaussNewton(groups)),
     "lm": ("LM, damping 20", lambda groups: LevenbergMarquardt(groups, damping=20.0)),
     "bfgs": ("BFGS (paper: stops on sᵀy ≤ 0)", lambda groups: BFGS(groups)),
 }
 #: The robust, hyperparameter-free variants: they evaluate trial points.
 ROBUST_METHODS = {
-    "ls": ("LS with backtracking", lambda groups: LineSearch(groups, safeguard=True)),
-    "alm": ("adaptive LM (gain-ratio damping)", lambda groups: AdaptiveLevenbergMarquardt(groups)),
-    "dbfgs": ("damped BFGS, safeguarded", lambda groups: DampedBFGS(groups)),
+    "ls": ("LS safeguarded (`ls`)", lambda groups: LineSearch(groups, safeguard=True)),
+    "alm": ("adaptive LM (`alm`)", lambda groups: AdaptiveLevenbergMarquardt(groups)),
+    "dbfgs": ("damped BFGS (`dbfgs`)", lambda groups: DampedBFGS(groups)),
 }
 
 
@@ -262,12 +262,13 @@ NOTES = """## Notes on the setting (measured in float64 on the 2-core CPU box, s
   3 iterations on negative curvature, here sᵀy stayed positive for 100 iterations; LS (no
   safeguard) ends far below the paper's value (0.054 vs 0.119 m, 0.108 vs 0.291 m) with gains
   7–10× their initial values.
-- **Safeguarded methods.** They ran in the last ~45 minutes of the session, three processes side by
-  side on a box shared with other jobs, so LS-with-backtracking and damped BFGS are shown after the
-  iterations they had reached (rerun with `--group robust` for the full 100). The adaptive LM's
-  figure-8 problem stops improving after its second step (0.4614 m from iteration 2 on: every later
-  trial is rejected, its damping only grows) while its circle problem reaches 0.040 m: worth a look
-  by the optimizer's owner.
+- **Safeguarded methods** (`ls`, `alm`, `dbfgs`) ran for the full 100 iterations after the
+  optimizers' bound fix (a component on a bound that the second-order step pushed outward used to
+  zero the whole step: adaptive LM then sat at 0.4614 m on the figure 8 from iteration 2 on). The
+  adaptive LM now reaches the lowest RMSE of all methods on both trajectories, but with gains far
+  from their initial values (see max θ/θ₀): the loss has no control penalty and Θ no upper bound, so
+  higher gains always track better on a perfect model. Bound Θ from above or add λ‖u‖² to keep the
+  gains in a range a real vehicle tolerates.
 - **Cost.** One plain rollout (N = 4001, circle, `torch.set_num_threads(1)`, box under load 3–7):
   discrete model 4.0 s, ODE RK4 plant 6.3 s at B = 1; 6.7 s / 8.9 s for B = 100 trials
   (dispatch-bound: 100 trials cost 1.4× one). `propagate_sensitivities`: 0.43 s at B = 1
