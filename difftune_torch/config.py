@@ -46,6 +46,9 @@ class PlantConfig:
     # A different system for the plant than the model the sensitivities use
     # (model mismatch): a _target_ node, or null for the model itself.
     system: Any = None
+    # Wraps the built plant: a _target_ node with _partial_: true called with the plant,
+    # e.g. difftune_torch.systems.quadrotor.SO3ProjectedPlant (plant=ode_rk4_so3).
+    wrapper: Any = None
 
 
 @dataclass

@@ -107,6 +107,14 @@ def build_experiment(cfg: DictConfig) -> Experiment:
         )
     else:
         plant = DiscretePlant(plant_system)
+    if exp.plant.wrapper is not None:
+        wrap = _build(exp.plant.wrapper, "experiment.plant.wrapper")
+        try:
+            plant = wrap(plant)
+        except Exception as error:
+            raise ValueError(f"config error at 'experiment.plant.wrapper': wrapping the plant failed: {error}") from error
+        if not isinstance(plant, Plant):
+            raise ValueError("config error at 'experiment.plant.wrapper': must build a Plant around the plant")
     loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight))
     loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
     if cfg.trials > 1:

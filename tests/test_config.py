@@ -181,3 +181,25 @@ class HalfGainDubins(DubinsTrackingController):
 
     def __init__(self, k_p: float = 5.0, **kwargs):
         super().__init__(k_p=k_p / 2, **kwargs)
+
+
+def test_the_so3_plant_keeps_the_attitude_orthonormal_at_large_gains():
+    # Plain RK4 drifts to ~5e-7 over 10 s at the LS-tuned figure-8 gains; the wrapped
+    # plant re-orthonormalises R after every sample, so round-off is all that is left.
+    from difftune_torch.lie import orthogonality_error
+    from difftune_torch.rollout import rollout
+    from difftune_torch.systems.quadrotor import SO3ProjectedPlant
+
+    experiment = build_experiment(make_cfg("experiment=quad_figure8", "plant=ode_rk4_so3", "experiment.duration=0.5"))
+    assert isinstance(experiment.plant, SO3ProjectedPlant)
+    experiment.controller.set_gains_vector(
+        torch.tensor([81.8, 95.3, 20.0, 56.1, 52.7, 25.3, 53.8, 17.2, 10.1, 0.62, 0.5, 5.46])
+    )
+    run = rollout(experiment.plant, experiment.controller, experiment.reference, experiment.x0, experiment.times)
+    R = run.states[..., 9:].reshape(*run.states.shape[:-1], 3, 3)
+    assert orthogonality_error(R).max() < 1e-13
+
+
+def test_a_plant_wrapper_that_builds_no_plant_is_rejected():
+    with pytest.raises(ValueError, match="config error at 'experiment.plant.wrapper'"):
+        build_experiment(make_cfg("+experiment.plant.wrapper._target_=builtins.dict", "+experiment.plant.wrapper._partial_=true"))
