@@ -14,8 +14,9 @@ iterations: ${experiment.iterations}
 rtol: ${experiment.rtol}
 trials: 1
 seed: 0
-# Intra-op threads: 1 is fastest for the many small per-step kernels (see benchmarks/).
-threads: 1
+# Intra-op threads; null picks 1 for a single trial (thousands of tiny kernels) and every
+# core for a batch of trials (see the thread study in benchmarks/RESULTS.md).
+threads: null
 device: cpu
 dtype: float64
 chunk_size: null

@@ -178,7 +178,7 @@ class RunConfig:
     trials: int = 1
     seed: int = 0
     rtol: float = 0.0
-    threads: int = 1
+    threads: int | None = None
     device: str = "cpu"
     dtype: str = "float64"
     chunk_size: Optional[int] = None
@@ -207,7 +207,7 @@ def validate(cfg: DictConfig) -> None:
         _fail("trials", f"must be >= 1, got {cfg.trials}")
     if cfg.rtol < 0:
         _fail("rtol", f"must be >= 0, got {cfg.rtol}")
-    if cfg.threads < 1:
+    if cfg.threads is not None and cfg.threads < 1:
         _fail("threads", f"must be >= 1, got {cfg.threads}")
     if cfg.dtype not in DTYPES:
         _fail("dtype", f"must be one of {DTYPES}, got {cfg.dtype!r}")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import os
 import random
 import sys
 from collections.abc import Callable
@@ -191,6 +192,17 @@ def _named(controller: Controller, theta: torch.Tensor) -> dict[str, Any]:
     return out
 
 
+def default_threads(trials: int) -> int:
+    """Intra-op threads when the config leaves them open.
+
+    One trial runs thousands of tiny kernels, where extra threads only add overhead;
+    a batch of trials makes the per-sample Jacobians big enough to split
+    (benchmarks/RESULTS.md, thread study: 2 threads took 0.63× the time at batch
+    100, 1.11× at batch 1).
+    """
+    return 1 if trials == 1 else (os.cpu_count() or 1)
+
+
 @contextmanager
 def job_state(seed: int, threads: int):
     """One job's global state: seeds python/numpy/torch and sets the thread count, then restores both.
@@ -231,7 +243,7 @@ def run_experiment(
     With ``output_dir=None`` nothing is written. Returns the results.json payload.
     """
     validate(cfg)
-    with job_state(int(cfg.seed), int(cfg.threads)):
+    with job_state(int(cfg.seed), default_threads(cfg.trials) if cfg.threads is None else int(cfg.threads)):
         return _run(cfg, None if output_dir is None else Path(output_dir), callback)
 
 
