@@ -19,7 +19,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from difftune_torch.config import register_configs
-from difftune_torch.experiment import build_experiment
+from difftune_torch.experiment import build_experiment, default_threads
 from difftune_torch.recordings import METHODS, RecordingError, read_recordings, tune_from_recordings, write_gains
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     register_configs()
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
         cfg = compose("config", overrides=[f"experiment={args.experiment}", "trials=1", *args.overrides])
-    torch.set_num_threads(int(cfg.threads))
+    torch.set_num_threads(default_threads(1) if cfg.threads is None else int(cfg.threads))
     experiment = build_experiment(cfg)
     hparams = cfg.experiment.hparams
     lr = args.lr if args.lr is not None else float(hparams.get("gd_lr", 1e-3))
