@@ -208,12 +208,11 @@ def main(argv=None):
 
 
 def environment(args):
-    cpu = platform.processor() or ""
     try:
         with open("/proc/cpuinfo") as f:
             cpu = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
+    except (OSError, StopIteration):  # not Linux, or no model line: the platform's own name
+        cpu = platform.processor() or ""
     return {
         "torch": torch.__version__,
         "python": platform.python_version(),

@@ -125,6 +125,8 @@ class LeastSquaresOptimizer(Optimizer):
     max_trials: int = 1
 
     def __init__(self, params: Iterable, defaults: dict[str, Any]):
+        if type(self).compute_step is LeastSquaresOptimizer.compute_step:
+            raise TypeError(f"{type(self).__name__} must override compute_step(model, state) with its update rule")
         defaults = dict(defaults)
         defaults.setdefault("lower", -math.inf)
         defaults.setdefault("upper", math.inf)
@@ -282,8 +284,11 @@ class LeastSquaresOptimizer(Optimizer):
         before the first :meth:`compute_step`.  Default: nothing."""
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
-        """Return the step ε ``(B, p)`` for the (batched, pinned-masked) model."""
-        raise NotImplementedError
+        """Return the step ε ``(B, p)`` for the (batched, pinned-masked) model.
+
+        Every leaf overrides this (checked in ``__init__``); it is the one method a new
+        update rule has to write."""
+        return torch.zeros_like(model.grad)
 
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
         """Decide on trial points; return the accepted mask ``(B,)``.

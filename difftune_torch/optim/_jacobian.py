@@ -65,9 +65,9 @@ def jacobian(r: Tensor, params: Sequence[Tensor]) -> Tensor:
     m = r.numel()
     if not r.requires_grad:
         return torch.zeros(m, p, dtype=r.dtype, device=r.device)
-    if m > p:
-        try:
-            return _cols(r, params)
-        except RuntimeError:  # not twice differentiable: fall back to rows
-            pass
-    return _rows(r, params)
+    if m <= p:
+        return _rows(r, params)
+    try:
+        return _cols(r, params)
+    except RuntimeError:  # not twice differentiable: fall back to rows
+        return _rows(r, params)

@@ -303,3 +303,13 @@ def test_second_order_steps_do_not_stall_on_an_active_bound(cls):
         if (closure() ** 2).sum().item() >= start * (1 - 1e-9):
             stalled.append(seed)
     assert not stalled, f"no progress from the bound for seeds {stalled}"
+
+
+def test_a_leaf_without_an_update_rule_is_rejected_at_construction():
+    from difftune_torch.optim import LeastSquaresOptimizer
+
+    class NoRule(LeastSquaresOptimizer):
+        pass
+
+    with pytest.raises(TypeError, match="NoRule must override compute_step"):
+        NoRule([torch.nn.Parameter(torch.zeros(2, dtype=DT))], {})
