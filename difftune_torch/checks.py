@@ -42,7 +42,7 @@ from torch.func import jacrev, vmap
 from .controllers.base import Controller
 from .loss import TrackingLoss
 from .rollout import DiscretePlant, rollout
-from .sensitivity import _local_jacobians, propagate_sensitivities
+from .sensitivity import LocalJacobians, propagate_sensitivities
 from .systems.base import System
 from .trajectories.base import Reference, ReferenceSamples
 
@@ -452,7 +452,7 @@ def check_model(
     except Exception as error:  # noqa: BLE001
         raise _explain_func_error(error, step_name) from error
     try:  # the real path, once
-        _local_jacobians(system, controller)(X, refs, trial_theta, dts)
+        LocalJacobians(system, controller)(X, refs, trial_theta, dts)
     except Exception as error:  # noqa: BLE001
         raise _explain_func_error(error, f"{ctrl_name}.forward or {step_name}") from error
     singles_u = torch.stack([control(X[b], _reference_at(refs, b), theta) for b in range(batch)])

@@ -182,6 +182,9 @@ class RunConfig:
     device: str = "cpu"
     dtype: str = "float64"
     chunk_size: Optional[int] = None
+    #: torch.compile the closed-loop step, the EKF step and the sensitivities' Jacobians
+    #: (a one-time compilation of about a minute; pays off for long runs, see docs/runner.md).
+    compile: bool = False
     #: Continue from ``checkpoint.pt`` in the run directory (start afresh when there is none).
     resume: bool = False
 

@@ -66,6 +66,15 @@ def _build(node: DictConfig, key: str, **kwargs: Any):
         raise ValueError(f"config error at '{key}': could not build {node.get('_target_')!r}: {error}") from error
 
 
+def _plant_compile(cfg: DictConfig, supported: bool) -> dict[str, bool]:
+    if cfg.compile and not supported:
+        raise ValueError(
+            f"config error at 'compile': compile=true needs plant method euler or rk4, "
+            f"got experiment.plant.method={cfg.experiment.plant.method!r}"
+        )
+    return {"compile": bool(cfg.compile)}
+
+
 def build_experiment(cfg: DictConfig) -> Experiment:
     exp = cfg.experiment
     dtype = _DTYPES[cfg.dtype]
@@ -101,9 +110,10 @@ def build_experiment(cfg: DictConfig) -> Experiment:
             substeps=exp.plant.substeps,
             rtol=exp.plant.rtol,
             atol=exp.plant.atol,
+            **_plant_compile(cfg, exp.plant.method in ("euler", "rk4")),
         )
     else:
-        plant = DiscretePlant(plant_system)
+        plant = DiscretePlant(plant_system, compile=cfg.compile)
     if exp.plant.wrapper is not None:
         wrap = _build(exp.plant.wrapper, "experiment.plant.wrapper")
         try:
@@ -262,6 +272,7 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
         plant=None if experiment.simulate is not None else experiment.plant,
         simulate=experiment.simulate,
         chunk_size=cfg.chunk_size,
+        compile=cfg.compile,
     )
     initial_gains = experiment.controller.gains_vector()
     iterations = int(cfg.iterations)

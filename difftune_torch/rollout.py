@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import abc
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import torch
@@ -46,6 +46,13 @@ class Plant(abc.ABC):
             states.append(x)
         return states, controls
 
+    def step_function(self) -> Callable[[Tensor, Tensor, Tensor], Tensor] | None:
+        """A traceable ``(x, u, dt) -> x_next`` giving what :meth:`advance` gives over an
+        interval ``dt``, for loops that :func:`torch.compile` the whole step (the EKF in the
+        loop); ``None`` (the default) when the plant has none, e.g. a time-varying or
+        adaptive-step simulator or a real system."""
+        return None
+
 
 class DiscretePlant(Plant):
     """Steps the system's discrete model ``x_{k+1} = f(x_k, u_k)``.
@@ -64,6 +71,9 @@ class DiscretePlant(Plant):
 
     def _step(self, x: Tensor, u: Tensor, dt: Tensor) -> Tensor:
         return self.system.step(x, u, dt)
+
+    def step_function(self):
+        return self._step
 
     def run_closed_loop(self, controller, per_step, x, times):
         if self._compiled is not None:
@@ -131,6 +141,12 @@ class ODEPlant(Plant):
         for _ in range(self.substeps):
             x = x + stage(lambda y: self.system.rhs(y, u), x, h)
         return x
+
+    def step_function(self):
+        """The fixed-grid ``euler``/``rk4`` step with torchdiffeq's formulas (no ``options``); else ``None``."""
+        if self.method in _COMPILED_STEPS and not self.options:
+            return self._step
+        return None
 
     def _one_call_grid(self, times: Tensor) -> tuple[Tensor, list[bool]]:
         """The solver grid of every interval as :meth:`advance` builds it, end to end,

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 from torch.func import jacfwd, jacrev, vmap
+from torch.fx.experimental.proxy_tensor import make_fx
 
 from .controllers.base import Controller
 from .loss import TrackingLoss
@@ -58,28 +59,81 @@ class Sensitivities:
         return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0))
 
 
-def _local_jacobians(system: System, controller: Controller):
-    """A function of one sample returning ``(u, ∇x h, ∇θ h, ∇x f, ∇u f)``.
+class LocalJacobians:
+    """The local Jacobians of rows of samples: ``(x, ref, θ, dt) -> (u, ∇x h, ∇θ h, ∇x f, ∇u f)``.
 
     ``h`` has few outputs (``m``) and many inputs (``n + p``): reverse mode.
     ``f`` has about as many inputs (``n + m``) as outputs (``n``): forward mode,
     which skips building and walking a backward graph (measured 1.6× faster
-    for the quadrotor, whose step exponentiates on SO(3)).
+    for the quadrotor, whose step exponentiates on SO(3)). Both are vmapped
+    over the rows.
+
+    ``compile=True`` traces the vmapped Jacobians into a graph of plain ATen
+    operations (:func:`~torch.fx.experimental.proxy_tensor.make_fx`, which
+    unrolls the torch.func transforms) and compiles it with inductor for blocks
+    of ``block_rows`` rows (a short last block is padded, so there is one
+    compiled shape per dtype and device; small blocks keep the fused kernels'
+    intermediates in cache). The model's and the
+    controller's attributes other than the gains are baked into the graph as
+    constants: build a new ``LocalJacobians`` after changing them. Measured on
+    the quadrotor (1 CPU thread): about 4× faster at batch 1 and 1.5× at batch
+    100; the one-time compilation takes 30–60 s cold on 2 cores (seconds once
+    inductor's on-disk cache is warm).
     """
 
-    def control(x, ref, theta):
-        u = controller.control_with_gains(x, ref, theta)
+    def __init__(
+        self, system: System, controller: Controller, compile: bool = False, block_rows: int = 128
+    ) -> None:
+        if block_rows < 1:
+            raise ValueError(f"LocalJacobians: block_rows must be >= 1, got {block_rows}")
+        self.block_rows = int(block_rows)
+        self.system = system
+        self.controller = controller
+        self.compile = bool(compile)
+        self._vmapped = vmap(self._jacobians)
+        self._compiled: dict[tuple, object] = {}
+
+    def _control(self, x, ref, theta):
+        u = self.controller.control_with_gains(x, ref, theta)
         return u, u
 
-    def step(x, u, dt):
-        return system.step(x, u, dt)
-
-    def jacobians(x, ref, theta, dt):
-        (dh_dx, dh_dtheta), u = jacrev(control, argnums=(0, 2), has_aux=True)(x, ref, theta)
-        df_dx, df_du = jacfwd(step, argnums=(0, 1))(x, u, dt)
+    def _jacobians(self, x, ref, theta, dt):
+        (dh_dx, dh_dtheta), u = jacrev(self._control, argnums=(0, 2), has_aux=True)(x, ref, theta)
+        df_dx, df_du = jacfwd(self.system.step, argnums=(0, 1))(x, u, dt)
         return u, dh_dx, dh_dtheta, df_dx, df_du
 
-    return vmap(jacobians)
+    def __call__(self, x: Tensor, ref: ReferenceSamples, theta: Tensor, dt: Tensor) -> tuple[Tensor, ...]:
+        """``x (R, n)``, ``ref`` entries ``(R, ...)``, ``theta (R, p)``, ``dt (R,)`` -> per-row Jacobians."""
+        if not self.compile:
+            return self._vmapped(x, ref, theta, dt)
+        rows = x.shape[0]
+        pieces = []
+        for start in range(0, rows, self.block_rows):
+            stop = min(start + self.block_rows, rows)
+            block = {key: value[start:stop] for key, value in ref.items()}
+            pieces.append(self._compiled_block(x[start:stop], block, theta[start:stop], dt[start:stop]))
+        return tuple(torch.cat(parts) for parts in zip(*pieces))
+
+    def _compiled_block(self, x: Tensor, ref: ReferenceSamples, theta: Tensor, dt: Tensor) -> tuple[Tensor, ...]:
+        rows = x.shape[0]
+        pad = self.block_rows - rows
+        if pad:  # pad with copies of the last row (a valid sample, no NaN): one compiled shape
+
+            def padded(t: Tensor) -> Tensor:
+                return torch.cat([t, t[-1:].expand(pad, *t.shape[1:])])
+
+            x, theta, dt = padded(x), padded(theta), padded(dt)
+            ref = {key: padded(value) for key, value in ref.items()}
+        inputs = (x.contiguous(), {k: v.contiguous() for k, v in ref.items()}, theta.contiguous(), dt.contiguous())
+        key = (x.dtype, x.device, theta.shape[-1], tuple((k, v.shape[1:], v.dtype) for k, v in ref.items()))
+        if key not in self._compiled:
+
+            def vmapped(x, ref, theta, dt):  # a plain function: make_fx reads its signature
+                return self._vmapped(x, ref, theta, dt)
+
+            self._compiled[key] = torch.compile(make_fx(vmapped)(*inputs), dynamic=False)
+        out = self._compiled[key](*inputs)
+        return tuple(t[:rows] for t in out) if pad else tuple(out)
 
 
 def propagate_sensitivities(
@@ -91,6 +145,7 @@ def propagate_sensitivities(
     loss: TrackingLoss,
     keep_sensitivities: bool = False,
     chunk_size: int | None = None,
+    jacobians: LocalJacobians | None = None,
 ) -> Sensitivities:
     """Loss, RMSE, ``g`` and ``G`` of the tracking loss along the seen ``states (B, N, n)``.
 
@@ -98,7 +153,8 @@ def propagate_sensitivities(
     current gains (shared ``(p,)`` or per trial ``(B, p)``). ``reference`` holds
     ``(N, ...)`` or ``(B, N, ...)`` entries at ``times (N,)``. ``chunk_size`` is
     the number of time steps whose Jacobians are held at once (default: as many
-    as fit a fixed memory budget).
+    as fit a fixed memory budget). ``jacobians`` reuses a :class:`LocalJacobians`
+    (a compiled one, say) for ``system`` and ``controller``.
     """
     if states.ndim != 3:
         raise ValueError(f"states must be (B, N, n), got shape {tuple(states.shape)}")
@@ -136,7 +192,10 @@ def propagate_sensitivities(
     if chunk_size is None:
         per_step = batch * state_dim * (2 * state_dim + 3 * p + control_dim)
         chunk_size = max(1, min(steps, _CHUNK_ELEMENTS // max(per_step, 1)))
-    jacobians = _local_jacobians(system, controller)
+    if jacobians is None:
+        jacobians = LocalJacobians(system, controller)
+    elif jacobians.system is not system or jacobians.controller is not controller:
+        raise ValueError("propagate_sensitivities: jacobians were built for another system or controller")
     dts = times.diff()
 
     S = states.new_zeros(batch, state_dim, p)

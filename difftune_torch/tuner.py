@@ -16,7 +16,7 @@ from .controllers.base import Controller
 from .loss import TrackingLoss
 from .optim.quadratic_model import QuadraticModel
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
-from .sensitivity import Sensitivities, propagate_sensitivities
+from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
 from .systems.base import System
 from .trajectories.base import ReferenceSamples
 
@@ -140,6 +140,7 @@ class Tuner:
         simulate: Callable[[Controller], ClosedLoopTrajectory] | None = None,
         chunk_size: int | None = None,
         check: bool = True,
+        compile: bool = False,
     ) -> None:
         if plant is not None and simulate is not None:
             raise ValueError("Tuner: pass either plant or simulate, not both")
@@ -162,6 +163,7 @@ class Tuner:
         self._simulate = simulate
         self.chunk_size = chunk_size
         self.check = check
+        self.jacobians = LocalJacobians(model, controller, compile=compile)
         self.per_trial = controller.num_trials is not None
         self._cache: Evaluation | None = None
         #: The iterates so far, initial first (gains, loss and RMSE; see :class:`Iterate`).
@@ -194,6 +196,7 @@ class Tuner:
             trajectory.times,
             self.loss,
             chunk_size=self.chunk_size,
+            jacobians=self.jacobians,
         )
         self._cache = Evaluation(gains=gains, trajectory=trajectory, sensitivities=sens)
         return self._cache

@@ -203,3 +203,13 @@ def test_the_so3_plant_keeps_the_attitude_orthonormal_at_large_gains():
 def test_a_plant_wrapper_that_builds_no_plant_is_rejected():
     with pytest.raises(ValueError, match="config error at 'experiment.plant.wrapper'"):
         build_experiment(make_cfg("+experiment.plant.wrapper._target_=builtins.dict", "+experiment.plant.wrapper._partial_=true"))
+
+
+def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
+    exp = build_experiment(make_cfg("experiment=dubins_circle_noisy", "compile=true"))
+    assert exp.plant.compile and exp.simulate.compile
+    exp = build_experiment(make_cfg("experiment=dubins_circle", "plant=discrete", "compile=true"))
+    assert exp.plant.compile
+    with pytest.raises(ValueError, match="'compile'.*dopri5"):
+        build_experiment(make_cfg("experiment=dubins_circle", "plant=ode_dopri5", "compile=true"))
+    assert not build_experiment(make_cfg("experiment=quad_circle_noisy")).simulate.compile

@@ -30,3 +30,15 @@ def test_compile_rejects_methods_it_does_not_replicate():
     model, *_ = dubins_problem(duration=0.1)
     with pytest.raises(ValueError, match="compile=True"):
         ODEPlant(model, "dopri5", compile=True)
+
+
+def test_step_function_gives_advance_for_fixed_grid_plants_only():
+    model, controller, times, reference, _, _ = dubins_problem(duration=0.1)
+    x = torch.tensor([[0.1, -0.2, 0.3, 0.5, 0.1]])
+    u = torch.tensor([[0.7, -0.4]])
+    t0, t1 = times[0], times[1]
+    for plant in (ODEPlant(model, "rk4"), ODEPlant(model, "euler", substeps=3), DiscretePlant(model)):
+        step = plant.step_function()
+        torch.testing.assert_close(step(x, u, t1 - t0), plant.advance(x, u, t0, t1), rtol=0, atol=1e-13)
+    assert ODEPlant(model, "dopri5").step_function() is None
+    assert ODEPlant(model, "rk4", options={"perturb": False}).step_function() is None

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from difftune_torch.rollout import DiscretePlant, ODEPlant, rollout
-from difftune_torch.sensitivity import propagate_sensitivities
+from difftune_torch.sensitivity import LocalJacobians, propagate_sensitivities
 
 from .dubins_setup import dubins_problem
 
@@ -113,3 +113,35 @@ def test_rejects_malformed_inputs_with_clear_messages():
         from difftune_torch.loss import TrackingLoss
 
         propagate_sensitivities(model, controller, run.states, reference, times, TrackingLoss([1.0, 1.0]))
+
+
+def test_compiled_local_jacobians_match_eager_with_padded_blocks():
+    # 60 samples in blocks of 16: three full blocks and a padded one of 12 rows.
+    model, controller, times, reference, x0, loss = dubins_problem(duration=0.6)
+    controller.batch_gains(2)
+    controller.set_gains_vector(torch.tensor([[5.0, 5.0, 5.0, 5.0], [8.0, 2.0, 4.0, 6.0]]))
+    run = rollout(ODEPlant(model), controller, reference, torch.zeros(2, 5), times)
+    eager = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
+    compiled_jacobians = LocalJacobians(model, controller, compile=True, block_rows=16)
+    got = propagate_sensitivities(model, controller, run.states, run.reference, times, loss,
+                                  jacobians=compiled_jacobians, chunk_size=30)
+    torch.testing.assert_close(got.grad, eager.grad, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(got.gram, eager.gram, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(got.loss, eager.loss, rtol=1e-14, atol=0)
+    assert len(compiled_jacobians._compiled) == 1  # the padded block reused the compiled shape
+    # new gains are inputs of the graph, not constants
+    controller.set_gains_vector(torch.tensor([[6.0, 4.0, 5.0, 3.0], [7.0, 7.0, 2.0, 5.0]]))
+    again = propagate_sensitivities(model, controller, run.states, run.reference, times, loss,
+                                    jacobians=compiled_jacobians)
+    want = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
+    torch.testing.assert_close(again.grad, want.grad, rtol=1e-12, atol=1e-14)
+
+
+def test_jacobians_for_another_controller_are_refused():
+    model, controller, times, reference, x0, loss = dubins_problem(duration=0.1)
+    run = rollout(ODEPlant(model), controller, reference, x0, times)
+    other = LocalJacobians(model, type(controller)())
+    with pytest.raises(ValueError, match="another system or controller"):
+        propagate_sensitivities(model, controller, run.states, run.reference, times, loss, jacobians=other)
+    with pytest.raises(ValueError, match="block_rows"):
+        LocalJacobians(model, controller, compile=True, block_rows=0)

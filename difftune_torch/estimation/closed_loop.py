@@ -39,6 +39,15 @@ class EstimatedClosedLoop:
     per trial; checkpoint ``noise.state_dict()`` to resume reproducibly).
     ``jacobian_every`` > 1 reuses the filter's ``F`` and ``H`` for that many steps
     (a cheaper, approximate EKF; 1, the default, is the exact EKF).
+
+    ``compile=True`` runs each sample through one :func:`torch.compile`-d function
+    (controller, the plant's :meth:`~difftune_torch.rollout.Plant.step_function`,
+    EKF predict with its ``jacfwd`` Jacobian, sensors, update). The per-sample
+    work is hundreds of tiny operations, so fusing them pays: measured 19 ms → 1.9 ms
+    per sample for 100 quadrotor trials on one CPU thread (10×), states equal to
+    the eager loop's to round-off. The one-time compilation takes about 40 s cold on
+    2 CPU cores (a second graph when ``jacobian_every`` > 1). The plant must have a
+    step function (``ODEPlant`` with ``euler``/``rk4``, ``DiscretePlant``).
     """
 
     def __init__(
@@ -51,9 +60,18 @@ class EstimatedClosedLoop:
         noise: NoiseStream,
         initial_estimate: Tensor | None = None,
         jacobian_every: int = 1,
+        compile: bool = False,
     ) -> None:
         if jacobian_every < 1:
             raise ValueError(f"EstimatedClosedLoop: jacobian_every must be >= 1, got {jacobian_every}")
+        self.compile = bool(compile)
+        self._plant_step = plant.step_function() if self.compile else None
+        if self.compile and self._plant_step is None:
+            raise ValueError(
+                f"EstimatedClosedLoop(compile=True): the plant {type(plant).__name__} has no step_function() "
+                "to compile (use an ODEPlant with method euler or rk4 and no options, or a DiscretePlant)"
+            )
+        self._compiled: dict[int, Callable] = {}
         self.jacobian_every = int(jacobian_every)
         self.plant = plant
         self.filter = filter
@@ -84,14 +102,20 @@ class EstimatedClosedLoop:
         dts = times.diff()
         F = H = None
         truth, estimates, controls = [x], [x_hat], []
+        compiled_step = self._compiled_step(controller) if self.compile else None
         with torch.no_grad():
             for k in range(num_samples - 1):
-                u = controller(x_hat, per_step[k])
-                x = self.plant.advance(x, u, times[k], times[k + 1])
                 fresh = k % self.jacobian_every == 0
-                x_pred, P, F = self.filter.predict(x_hat, P, u, dts[k], None if fresh else F)
-                y = self.sensor.measure(x, u) + std * eps[:, k + 1]
-                x_hat, P, H = self.filter.update(x_pred, P, y, u, None if fresh else H)
+                if compiled_step is not None:
+                    x, x_hat, P, u, F, H = compiled_step(
+                        x, x_hat, P, per_step[k], eps[:, k + 1], dts[k], None if fresh else F, None if fresh else H
+                    )
+                else:
+                    u = controller(x_hat, per_step[k])
+                    x = self.plant.advance(x, u, times[k], times[k + 1])
+                    x_pred, P, F = self.filter.predict(x_hat, P, u, dts[k], None if fresh else F)
+                    y = self.sensor.measure(x, u) + std * eps[:, k + 1]
+                    x_hat, P, H = self.filter.update(x_pred, P, y, u, None if fresh else H)
                 truth.append(x)
                 estimates.append(x_hat)
                 controls.append(u)
@@ -104,6 +128,23 @@ class EstimatedClosedLoop:
             true_states=torch.stack(truth, dim=1),
         )
 
+
+    def _compiled_step(self, controller: Controller) -> Callable:
+        """One sample of the loop as a compiled function (gains read from the controller at call time)."""
+        key = id(controller)
+        if key not in self._compiled:
+            plant_step, ekf, sensor = self._plant_step, self.filter, self.sensor
+
+            def closed_loop_step(x, x_hat, P, ref, eps, dt, F, H):
+                u = controller(x_hat, ref)
+                x = plant_step(x, u, dt)
+                x_pred, P, F = ekf.predict(x_hat, P, u, dt, F)
+                y = sensor.measure(x, u) + sensor.std.to(x) * eps
+                x_hat, P, H = ekf.update(x_pred, P, y, u, H)
+                return x, x_hat, P, u, F, H
+
+            self._compiled = {key: torch.compile(closed_loop_step, dynamic=False)}
+        return self._compiled[key]
 
 def true_rmse(trajectory: ClosedLoopTrajectory, loss: TrackingLoss) -> Tensor:
     """``(B,)``: RMSE of the *true* states against the reference, weighted as in ``loss``.
@@ -180,6 +221,7 @@ def ekf_in_the_loop(
     manifold: Manifold | str | None = None,
     seed: int = 0,
     jacobian_every: int = 1,
+    compile: bool = False,
 ) -> Callable:
     """The factory ``experiment.estimator`` builds: ``(Experiment) -> EstimatedClosedLoop``.
 
@@ -188,7 +230,8 @@ def ekf_in_the_loop(
     is a :class:`Manifold`, ``"quadrotor"``, or ``None`` (vector space). The
     noise stream has one stream per trial, seeded from ``seed``; the built loop
     is reachable as ``experiment.simulate`` and its stream as
-    ``experiment.simulate.noise`` (to checkpoint).
+    ``experiment.simulate.noise`` (to checkpoint). ``compile`` is
+    :class:`EstimatedClosedLoop`'s (the runner's top-level ``compile`` flag).
     """
     if isinstance(manifold, str):
         if manifold != "quadrotor":
@@ -200,7 +243,7 @@ def ekf_in_the_loop(
         ekf = ExtendedKalmanFilter(experiment.model, sensor, process_std, initial_std, manifold)
         return EstimatedClosedLoop(
             experiment.plant, ekf, experiment.reference, experiment.times, experiment.x0, NoiseStream(seed, trials),
-            jacobian_every=jacobian_every,
+            jacobian_every=jacobian_every, compile=compile,
         )
 
     return factory

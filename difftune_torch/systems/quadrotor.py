@@ -143,6 +143,13 @@ class SO3ProjectedPlant:
     def advance(self, x: Tensor, u: Tensor, t0: Tensor, t1: Tensor) -> Tensor:
         return orthonormalize_rotation(self.plant.advance(x, u, t0, t1), self.iterations)
 
+    def step_function(self):
+        """The wrapped plant's step, projected; ``None`` when the wrapped plant has none."""
+        inner = self.plant.step_function()
+        if inner is None:
+            return None
+        return lambda x, u, dt: orthonormalize_rotation(inner(x, u, dt), self.iterations)
+
     def run_closed_loop(self, controller, per_step, x: Tensor, times: Tensor):
         """The default per-sample loop of :class:`~difftune_torch.rollout.Plant`, through :meth:`advance`."""
         return self._plant_base.run_closed_loop(self, controller, per_step, x, times)

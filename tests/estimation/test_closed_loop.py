@@ -98,3 +98,31 @@ def test_presets_build_the_estimator():
             assert cfg.experiment.estimator.sensor.position_std == 0.014
             assert cfg.experiment.name == name
             assert cfg.experiment.dt == 0.0025  # the noise-free preset underneath
+
+
+@pytest.mark.parametrize("jacobian_every", [1, 3])
+def test_compiled_loop_matches_eager_and_follows_gain_changes(jacobian_every):
+    model, controller, times, reference, x0, loss = dubins_problem(duration=0.3)
+    controller.batch_gains(2)
+
+    def loop(compile):
+        sensor = StateSensor([0, 1, 2, 3, 4], [0.02] * 5, angle_indices=(2,))
+        ekf = ExtendedKalmanFilter(model, sensor, [1e-4, 1e-4, 1e-4, 1e-3, 1e-3], 1e-3)
+        return EstimatedClosedLoop(ODEPlant(model), ekf, reference, times, x0.expand(2, 5), NoiseStream(7, 2),
+                                   jacobian_every=jacobian_every, compile=compile)
+
+    eager, compiled = loop(False), loop(True)
+    for gains in ([[5.0, 5.0, 5.0, 5.0], [8.0, 2.0, 4.0, 6.0]], [[6.0, 4.0, 5.0, 3.0], [7.0, 7.0, 2.0, 5.0]]):
+        controller.set_gains_vector(torch.tensor(gains))
+        want, got = eager(controller), compiled(controller)
+        for name in ("states", "true_states", "controls"):
+            torch.testing.assert_close(getattr(got, name), getattr(want, name), rtol=0, atol=1e-10)
+        torch.testing.assert_close(compiled.last_covariances, eager.last_covariances, rtol=0, atol=1e-12)
+
+
+def test_compiled_loop_needs_a_plant_step_function():
+    model, controller, times, reference, x0, loss = dubins_problem(duration=0.1)
+    sensor = StateSensor([0, 1, 2, 3, 4], [0.02] * 5, angle_indices=(2,))
+    ekf = ExtendedKalmanFilter(model, sensor, 1e-3, 1e-3)
+    with pytest.raises(ValueError, match="step_function"):
+        EstimatedClosedLoop(ODEPlant(model, "dopri5"), ekf, reference, times, x0, NoiseStream(0, 1), compile=True)
