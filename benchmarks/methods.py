@@ -6,12 +6,14 @@ zero-argument function that does one full measured unit of work.
 
 from __future__ import annotations
 
+import time
+
 import torch
 from torch.func import functional_call, jacfwd, jacrev, vmap
 from torchdiffeq import odeint_adjoint
 
 from difftune_torch.rollout import expand_reference, rollout
-from difftune_torch.sensitivity import propagate_sensitivities
+from difftune_torch.sensitivity import LocalJacobians, propagate_sensitivities
 from difftune_torch.tuner import Tuner
 
 try:
@@ -58,16 +60,17 @@ def make_rollout(problem, batch, device, plant="ode", compile=False):
 # (2) our tuning iteration ----------------------------------------------------------------
 
 
-def make_tuning_iteration(problem, batch, device):
+def make_tuning_iteration(problem, batch, device, compile=False):
     """One iteration of ``Tuner.run``: the step (with the optimizer's trial evaluations) and the evaluation
     (rollout + sensitivities, g, G) of the new gains, memoised when the accepted trial was already evaluated.
 
-    ``iteration.evaluations`` counts the rollouts + propagations it did.
+    ``iteration.evaluations`` counts the rollouts + propagations it did. ``compile=True``: the runner's
+    ``compile=true`` (compiled closed-loop step and compiled Jacobians).
     """
     controller, times, reference, x0 = _setup(problem, batch, device)
     optimizer = _make_optimizer(controller)
     tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss, optimizer,
-                  plant=problem.plant())
+                  plant=problem.plant(compile=compile), compile=compile)
     evaluations = []
     simulate = tuner.simulate
 
@@ -94,10 +97,29 @@ def _make_optimizer(controller):
     return torch.optim.SGD(controller.gain_param_groups(), lr=1e-3)
 
 
-def make_sensitivities_only(problem, batch, device):
+def make_sensitivities_only(problem, batch, device, compile=False):
     controller, times, reference, x0 = _setup(problem, batch, device)
     run = rollout(problem.plant(), controller, reference, x0, times)
-    return lambda: propagate_sensitivities(problem.system, controller, run.states, run.reference, times, problem.loss)
+    jacobians = LocalJacobians(problem.system, controller, compile=compile)
+    return lambda: propagate_sensitivities(problem.system, controller, run.states, run.reference, times, problem.loss,
+                                           jacobians=jacobians)
+
+
+def ls_tuning_run(problem, iterations, device, compile):
+    """Wall time of ``iterations`` LS iterations from the initial gains (one trial), as the runner does them;
+    the first evaluation (and with ``compile`` the one-time compilation) is timed apart."""
+    controller, times, reference, x0 = _setup(problem, 1, device)
+    tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss,
+                  _make_optimizer(controller), plant=problem.plant(compile=compile), compile=compile)
+    start = time.perf_counter()
+    tuner.evaluate()
+    first = time.perf_counter() - start
+    start = time.perf_counter()
+    result = tuner.run(iterations)
+    tuning = time.perf_counter() - start
+    return {"compile": compile, "iterations": result.iterations, "status": result.status,
+            "first_evaluation_s": first, "tuning_s": tuning, "total_s": first + tuning,
+            "final_rmse": float(result.final_rmse.mean()), "initial_rmse": float(result.initial_rmse.mean())}
 
 
 # (3) per-step Jacobians inside the time loop --------------------------------------------

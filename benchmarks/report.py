@@ -6,6 +6,7 @@ OURS = "(2) ours: tuning iteration"
 FLOOR = "(1) rollout, preset ODE plant (floor)"
 COMPILED = "(1c) rollout, ODE plant compile=True"
 SENS = "(2s) ours: sensitivities only"
+OURS_COMPILED = "(2c) ours, compile=True: tuning iteration"
 
 
 def _fmt(seconds):
@@ -66,6 +67,10 @@ def render(report):
             warm = [data["batches"][b].get(COMPILED, {}).get("warmup_s") for b in batches]
             lines.append("compile=True first call (one-time compile, includes one rollout): " +
                          ", ".join(f"batch {b}: {_fmt(w)}" for b, w in zip(batches, warm)))
+            warm = [data["batches"][b].get(OURS_COMPILED, {}).get("warmup_s") for b in batches]
+            if any(warm):
+                lines.append("(2c) warm-up (compiles the loop and the Jacobians, with inductor's on-disk cache as it "
+                             "was): " + ", ".join(f"batch {b}: {_fmt(w)}" for b, w in zip(batches, warm)))
         lines.append("")
 
     lines += ["## Targets", "", "| target | figure | status |", "|---|---|---|"]
@@ -74,6 +79,10 @@ def render(report):
             ours, floor = _median(results, system, b, OURS), _median(results, system, b, FLOOR)
             if ours and floor:
                 lines.append(f"| {system} B={b}: (2)/(1) ≤ 1.3 | {ours / floor:.2f} | {_check(ours / floor <= 1.3)} |")
+            ours_c, floor_c = _median(results, system, b, OURS_COMPILED), _median(results, system, b, COMPILED)
+            if ours_c and floor_c:
+                lines.append(f"| {system} B={b}, both compiled: (2c)/(1c) ≤ 1.3 | {ours_c / floor_c:.2f} | "
+                             f"{_check(ours_c / floor_c <= 1.3)} |")
             for label, bound in (("(3)", 10), ("(4)", 3), ("(5)", 10)):
                 key = next((k for k in results[system]["batches"][b] if k.startswith(label)), None)
                 peer = _median(results, system, b, key) if key else None
@@ -85,6 +94,10 @@ def render(report):
             one, big = _median(results, system, bs[0], OURS), _median(results, system, bs[-1], OURS)
             if one and big:
                 lines.append(f"| {system}: (2) at batch {bs[-1]} ≤ 2× batch {bs[0]} | {big / one:.2f}× | "
+                             f"{_check(big / one <= 2)} |")
+            one, big = _median(results, system, bs[0], OURS_COMPILED), _median(results, system, bs[-1], OURS_COMPILED)
+            if one and big:
+                lines.append(f"| {system}: (2c) at batch {bs[-1]} ≤ 2× batch {bs[0]} | {big / one:.2f}× | "
                              f"{_check(big / one <= 2)} |")
         floor, comp = _median(results, system, bs[-1], FLOOR), _median(results, system, bs[-1], COMPILED)
         diff = results[system].get("compiled_max_abs_diff", {}).get(bs[-1])
@@ -105,6 +118,12 @@ def render(report):
                 est_c = 100 * (comp + sens)
                 lines.append(f"| … with compile=True (estimated 100 × ((1c) + (2s)) + compile once) | "
                              f"{est_c:.0f} s + {q[COMPILED]['warmup_s']:.0f} s | {_check(est_c + q[COMPILED]['warmup_s'] <= 60)} |")
+    for run in report.get("ls_run", []):
+        lines.append(f"| quadrotor LS tuning, {run['iterations']} iterations ≤ 60 s, measured, compile={run['compile']} "
+                     f"| {run['total_s']:.0f} s ({run['first_evaluation_s']:.0f} s first evaluation"
+                     f"{' incl. compilation' if run['compile'] else ''} + {run['tuning_s']:.0f} s tuning; "
+                     f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']}) "
+                     f"| {_check(run['total_s'] <= 60) if run['iterations'] >= 100 else 'n/a (short run)'} |")
     mem = report.get("memory", {})
     if "peak_rss_mb" in mem:
         per = mem["peak_rss_mb_per_callback"]

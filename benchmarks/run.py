@@ -36,6 +36,8 @@ ROWS = [
     ("(1c) rollout, ODE plant compile=True", "rollout", {"plant": "ode", "compile": True}),
     ("(2) ours: tuning iteration", "tuning_iteration", {}),
     ("(2s) ours: sensitivities only", "sensitivities_only", {}),
+    ("(2c) ours, compile=True: tuning iteration", "tuning_iteration", {"compile": True}),
+    ("(2sc) ours, compile=True: sensitivities only", "sensitivities_only", {"compile": True}),
     ("(3) per-step Jacobians in the loop", "per_step_jacobians", {}),
     ("(4) backprop through the rollout", "backprop", {}),
     ("(5) jacfwd of the whole rollout", "jacfwd", {}),
@@ -158,7 +160,10 @@ def main(argv=None):
     parser.add_argument("--slow-after", type=float, default=20.0, help="a method whose warm-up run takes longer is timed once")
     parser.add_argument("--peer-samples", type=int, default=None,
                         help="time the peers (3)-(6) on this many samples and scale linearly to N (default: 1001; 0 = full)")
-    parser.add_argument("--no-compile", dest="compile", action="store_false", help="skip the compiled rollout")
+    parser.add_argument("--no-compile", dest="compile", action="store_false",
+                        help="skip the compiled rows (1c), (2c), (2sc) and the compiled LS run")
+    parser.add_argument("--ls-iterations", type=int, default=None,
+                        help="iterations of the timed quadrotor LS run (default 100; --quick 5; 0 skips it)")
     parser.add_argument("--memory-iterations", type=int, default=2)
     parser.add_argument("--out", default=None, help="JSON file (default benchmarks/results.json)")
     parser.add_argument("--markdown", default=None, help="table file (default benchmarks/RESULTS.md)")
@@ -194,8 +199,15 @@ def main(argv=None):
             report["results"][name]["compiled_max_abs_diff"] = {
                 str(b): compiled_equality(problem, b, args) for b in args.batches
             }
-    log("thread study")
     quad = problems.quadrotor(durations.get("quadrotor", 10.0))
+    ls_iterations = args.ls_iterations if args.ls_iterations is not None else (5 if args.quick else 100)
+    if ls_iterations and "quadrotor" in args.systems:
+        report["ls_run"] = []
+        for compile in ((False, True) if args.compile else (False,)):
+            log(f"quadrotor LS run, {ls_iterations} iterations, compile={compile}")
+            report["ls_run"].append(methods.ls_tuning_run(quad, ls_iterations, args.device, compile))
+            log(f"  {report['ls_run'][-1]}")
+    log("thread study")
     report["threads"] = thread_study(quad, args, log)
     log("memory probe")
     report["memory"] = memory_probe(args)

@@ -1,0 +1,38 @@
+"""difftune-torch: auto-tune feedback-controller gains by differentiating the closed loop (DiffTune+).
+
+The public surface; the subpackages hold the rest (``optim``, ``estimation``,
+``systems``, ``controllers``, ``trajectories``)::
+
+    rollout(plant, controller, reference, x0, times) -> ClosedLoopTrajectory
+    propagate_sensitivities(model, controller, states, reference, times, loss) -> Sensitivities
+    Tuner(model, controller, reference, times, x0, loss, optimizer).run(iterations) -> TuningResult
+"""
+
+from .checks import check_model, check_sensitivities
+from .controllers import Controller
+from .loss import TrackingLoss
+from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant, rollout
+from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
+from .systems import System
+from .trajectories import Reference, sample_times
+from .tuner import Tuner, TuningResult
+
+__all__ = [
+    "ClosedLoopTrajectory",
+    "Controller",
+    "DiscretePlant",
+    "LocalJacobians",
+    "ODEPlant",
+    "Plant",
+    "Reference",
+    "Sensitivities",
+    "System",
+    "TrackingLoss",
+    "Tuner",
+    "TuningResult",
+    "check_model",
+    "check_sensitivities",
+    "propagate_sensitivities",
+    "rollout",
+    "sample_times",
+]

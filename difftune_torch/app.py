@@ -41,9 +41,16 @@ def main(cfg: DictConfig) -> None:
         f"{summary['experiment']} / {summary['optimizer']}: {summary['iterations']} iterations, "
         f"status {summary['status']}, RMSE {summary['initial_rmse']:.4g} -> {summary['final_rmse']:.4g} m "
         f"in {summary['wall_time_s']:.1f} s\n"
-        f"gains: {summary['gains']}\n"
+        f"{_gains_line(summary)}\n"
         f"results: {output_dir / 'results.json'}"
     )
+
+
+def _gains_line(summary: dict) -> str:
+    """The tuned gains; with several trials their mean and std (results.json has every trial's)."""
+    if "gains_mean" not in summary:
+        return f"gains: {summary['gains']}"
+    return f"gains (mean over {summary['trials']} trials): {summary['gains_mean']}, std: {summary['gains_std']}"
 
 
 if __name__ == "__main__":

@@ -7,6 +7,9 @@ each trial with its own noise stream and its own gains. Writes one JSON per
 the true RMSE (mean, std), the tuned gains (mean, std) and the EKF's estimation
 RMSE. ``scripts/monte_carlo_tables.py`` turns them into the appendix tables.
 
+The JSON is rewritten after every iteration (``"partial": true`` until a run ends),
+so an interrupted sweep keeps what it computed.
+
 Full paper version (hours on a workstation):
     python scripts/noisy_monte_carlo.py --trials 100 --iterations 100 --jacobian-every 1
 """
@@ -59,7 +62,9 @@ def make_optimizer(method: str, controller):
 
 
 def run(trajectory: str, method: str, trials: int, iterations: int, noisy: bool, seed: int,
-        duration: float, jacobian_every: int, mass_factor: float = 1.0) -> dict:
+        duration: float, jacobian_every: int, mass_factor: float = 1.0, compile: bool = True,
+        on_iteration=None) -> dict:
+    """One tuning run; ``on_iteration(summary)`` gets the summary so far after every iteration."""
     model = Quadrotor()
     plant_system = Quadrotor(mass=model.mass * mass_factor)
     controller = GeometricController.for_system(model)
@@ -72,23 +77,35 @@ def run(trajectory: str, method: str, trials: int, iterations: int, noisy: bool,
         controller.batch_gains(batch)
         x0 = x0.expand(batch, -1).clone()
     optimizer = make_optimizer(method, controller)
-    plant = ODEPlant(plant_system)
+    plant = ODEPlant(plant_system, compile=compile and not noisy)
     simulate = None
     if noisy:
         ekf = ExtendedKalmanFilter(model, QuadrotorSensor(mass=model.mass), PROCESS_STD, 1e-3, QuadrotorManifold())
         simulate = EstimatedClosedLoop(plant, ekf, reference, times, x0, NoiseStream(seed, batch),
-                                       jacobian_every=jacobian_every)
+                                       jacobian_every=jacobian_every, compile=compile)
     tuner = Tuner(model, controller, reference, times, x0, loss, optimizer,
-                  plant=None if noisy else plant, simulate=simulate)
+                  plant=None if noisy else plant, simulate=simulate, compile=compile)
     started = time.perf_counter()
     recorder = TrueRMSERecorder(loss)
-    result = tuner.run(iterations, callback=recorder)
-    wall = time.perf_counter() - started
+    settings = {"trajectory": trajectory, "method": method, "noisy": noisy, "trials": batch, "duration": duration,
+                "jacobian_every": jacobian_every, "mass_factor": mass_factor, "compile": compile}
+
+    def callback(t: Tuner, iteration: int) -> None:
+        recorder(t, iteration)
+        if on_iteration is not None:
+            on_iteration(summarise(t, recorder, settings, time.perf_counter() - started, partial=True))
+
+    tuner.run(iterations, callback=callback)
+    return summarise(tuner, recorder, settings, time.perf_counter() - started, partial=False)
+
+
+def summarise(tuner: Tuner, recorder: TrueRMSERecorder, settings: dict, wall: float, partial: bool) -> dict:
+    result = tuner.result()
+    batch, noisy = settings["trials"], settings["noisy"]
     loss_h = result.loss_history.double()
-    out = {
-        "trajectory": trajectory, "method": method, "noisy": noisy, "trials": batch,
-        "iterations": result.iterations, "status": result.status, "message": result.message,
-        "duration": duration, "jacobian_every": jacobian_every, "mass_factor": mass_factor,
+    out = dict(settings) | {
+        "iterations": result.iterations, "status": "running" if partial else result.status,
+        "message": result.message, "partial": partial,
         "wall_time_s": wall, "gain_names": result.gain_names,
         "loss_history_mean": loss_h.mean(-1).tolist(),
         "loss_history_std": (loss_h.std(-1) if batch > 1 else torch.zeros(loss_h.shape[0])).tolist(),
@@ -125,6 +142,8 @@ def main() -> None:
     parser.add_argument("--mass-factor", type=float, default=1.0, help="plant mass / model mass (model mismatch)")
     parser.add_argument("--only", choices=["both", "noisy", "clean"], default="both")
     parser.add_argument("--out", type=Path, default=Path("outputs/noisy_monte_carlo"))
+    parser.add_argument("--no-compile", dest="compile", action="store_false",
+                        help="eager loops (no one-time compilation; ~10x slower per EKF sample)")
     args = parser.parse_args()
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
@@ -136,8 +155,14 @@ def main() -> None:
                 if (args.only == "noisy" and not noisy) or (args.only == "clean" and noisy):
                     continue
                 key = "noisy" if noisy else "noise_free"
+                path = args.out / f"{trajectory}_{method}.json"
+
+                def save_partial(summary, key=key, path=path, record=record):
+                    record[key] = summary
+                    path.write_text(json.dumps(record, indent=1))
+
                 record[key] = run(trajectory, method, args.trials, args.iterations, noisy, args.seed,
-                                  args.duration, args.jacobian_every, args.mass_factor)
+                                  args.duration, args.jacobian_every, args.mass_factor, args.compile, save_partial)
                 print(f"{trajectory} {method} {key}: loss {record[key]['loss_history_mean'][0]:.4g} -> "
                       f"{record[key]['loss_history_mean'][-1]:.4g}, true RMSE "
                       f"{record[key]['true_rmse_history_mean'][-1]:.4f}, {record[key]['wall_time_s']:.0f} s",

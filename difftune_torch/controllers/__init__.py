@@ -2,6 +2,6 @@
 
 from .base import Controller, GainSpec
 from .dubins import DubinsTrackingController
+from .geometric import GeometricController
 
-__all__ = ["Controller", "GainSpec", "DubinsTrackingController"]
-from .geometric import GeometricController; __all__ += ["GeometricController"]  # noqa: E402,E702
+__all__ = ["Controller", "GainSpec", "DubinsTrackingController", "GeometricController"]

@@ -2,6 +2,6 @@
 
 from .base import System
 from .dubins import DubinsCar
+from .quadrotor import Quadrotor
 
-__all__ = ["System", "DubinsCar"]
-from .quadrotor import Quadrotor; __all__ += ["Quadrotor"]  # noqa: E402,E702
+__all__ = ["System", "DubinsCar", "Quadrotor"]
