@@ -451,6 +451,24 @@ def check_model(
         df_dx, df_du = vmap(jacrev(system.step, argnums=(0, 1)))(X, U_func, dts)
     except Exception as error:  # noqa: BLE001
         raise _explain_func_error(error, step_name) from error
+    if type(system).step_jacobians is not System.step_jacobians:  # hand-derived: must agree with torch.func
+        own_name = f"{type(system).__name__}.step_jacobians"
+        try:
+            own_dx, own_du = vmap(system.step_jacobians)(X, U_func, dts)
+        except Exception as error:  # noqa: BLE001
+            raise _explain_func_error(error, own_name) from error
+        own_tol = 1e-8 if x.dtype == torch.float64 else 1e-4
+        for name, own, auto in (("∂x⁺/∂x", own_dx, df_dx), ("∂x⁺/∂u", own_du, df_du)):
+            if own.shape != auto.shape:
+                raise ModelCheckError(own_name, f"returns {name} of shape {tuple(own.shape[1:])}, step's is "
+                                      f"{tuple(auto.shape[1:])}", "return (∂f/∂x (n, n), ∂f/∂u (n, m)) for one sample")
+            error = _relative(own, auto)
+            if not error <= own_tol:
+                raise ModelCheckError(
+                    own_name,
+                    f"gives {name} that differs from torch.func's Jacobian of step() (relative error {error:.2g})",
+                    "fix the hand-derived formula, or delete the override to let torch.func differentiate step()",
+                )
     try:  # the real path, once
         LocalJacobians(system, controller)(X, refs, trial_theta, dts)
     except Exception as error:  # noqa: BLE001

@@ -68,6 +68,21 @@ def exp_so3(w: Tensor) -> Tensor:
     return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
 
 
+def right_jacobian_so3(w: Tensor) -> Tensor:
+    """``J_r(w) = I − c w^ + d (w^)²`` with ``c = (1 − cos θ)/θ²``, ``d = (θ − sin θ)/θ³``, ``θ = ‖w‖``:
+    ``exp((w + δ)^) = exp(w^) exp((J_r(w) δ)^) + O(δ²)``; ``(..., 3, 3)``, Taylor series near 0."""
+    theta_sq = dot(w, w)
+    small = theta_sq < _TAYLOR_THRESHOLD
+    safe_sq = torch.where(small, torch.ones_like(theta_sq), theta_sq)
+    theta = torch.sqrt(safe_sq)
+    c = torch.where(small, 0.5 - theta_sq / 24.0 + theta_sq * theta_sq / 720.0, (1.0 - torch.cos(theta)) / safe_sq)
+    d = torch.where(small, 1.0 / 6.0 - theta_sq / 120.0 + theta_sq * theta_sq / 5040.0,
+                    (theta - torch.sin(theta)) / (safe_sq * theta))
+    W = hat(w)
+    eye = torch.eye(3, dtype=w.dtype, device=w.device)
+    return eye - c[..., None, None] * W + d[..., None, None] * (W @ W)
+
+
 def orthogonality_error(R: Tensor) -> Tensor:
     """``‖RᵀR − I‖_F`` of ``R (..., 3, 3)``."""
     eye = torch.eye(3, dtype=R.dtype, device=R.device)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
-from torch.func import jacfwd, jacrev, vmap
+from torch.func import jacrev, vmap
 from torch.fx.experimental.proxy_tensor import make_fx
 
 from .controllers.base import Controller
@@ -63,10 +63,11 @@ class LocalJacobians:
     """The local Jacobians of rows of samples: ``(x, ref, θ, dt) -> (u, ∇x h, ∇θ h, ∇x f, ∇u f)``.
 
     ``h`` has few outputs (``m``) and many inputs (``n + p``): reverse mode.
-    ``f`` has about as many inputs (``n + m``) as outputs (``n``): forward mode,
-    which skips building and walking a backward graph (measured 1.6× faster
-    for the quadrotor, whose step exponentiates on SO(3)). Both are vmapped
-    over the rows.
+    ``f``'s come from :meth:`System.step_jacobians
+    <difftune_torch.systems.base.System.step_jacobians>`: forward mode by
+    default (``f`` has about as many inputs, ``n + m``, as outputs, ``n``;
+    measured 1.6× faster than reverse mode for the quadrotor), or the system's
+    own hand-derived ones. Both are vmapped over the rows.
 
     ``compile=True`` traces the vmapped Jacobians into a graph of plain ATen
     operations (:func:`~torch.fx.experimental.proxy_tensor.make_fx`, which
@@ -99,7 +100,7 @@ class LocalJacobians:
 
     def _jacobians(self, x, ref, theta, dt):
         (dh_dx, dh_dtheta), u = jacrev(self._control, argnums=(0, 2), has_aux=True)(x, ref, theta)
-        df_dx, df_du = jacfwd(self.system.step, argnums=(0, 1))(x, u, dt)
+        df_dx, df_du = self.system.step_jacobians(x, u, dt)
         return u, dh_dx, dh_dtheta, df_dx, df_du
 
     def __call__(self, x: Tensor, ref: ReferenceSamples, theta: Tensor, dt: Tensor) -> tuple[Tensor, ...]:

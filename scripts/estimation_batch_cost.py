@@ -18,7 +18,7 @@ from difftune_torch.controllers.geometric import GeometricController
 from difftune_torch.estimation import EstimatedClosedLoop, ExtendedKalmanFilter, NoiseStream, QuadrotorManifold, QuadrotorSensor
 from difftune_torch.loss import TrackingLoss
 from difftune_torch.rollout import ODEPlant
-from difftune_torch.sensitivity import propagate_sensitivities
+from difftune_torch.sensitivity import LocalJacobians, propagate_sensitivities
 from difftune_torch.systems.quadrotor import Quadrotor
 from difftune_torch.trajectories.base import sample_times
 from difftune_torch.trajectories.quadrotor import Circle3D
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from noisy_monte_carlo import PROCESS_STD  # noqa: E402
 
 
-def iteration_time(batch: int, duration: float, repeats: int, jacobian_every: int) -> float:
+def iteration_time(batch: int, duration: float, repeats: int, jacobian_every: int, compile: bool = False) -> float:
     model = Quadrotor()
     controller = GeometricController.for_system(model)
     times = sample_times(duration, 0.0025)
@@ -41,13 +41,15 @@ def iteration_time(batch: int, duration: float, repeats: int, jacobian_every: in
         controller.batch_gains(batch)
     ekf = ExtendedKalmanFilter(model, QuadrotorSensor(), PROCESS_STD, 1e-3, QuadrotorManifold())
     loop = EstimatedClosedLoop(ODEPlant(model), ekf, reference, times, x0, NoiseStream(0, batch),
-                               jacobian_every=jacobian_every)
+                               jacobian_every=jacobian_every, compile=compile)
+    jacobians = LocalJacobians(model, controller, compile=compile)
     best = float("inf")
-    for _ in range(repeats):
+    for run in range(repeats + int(compile)):  # with compile, the first run compiles: not counted
         started = time.perf_counter()
         traj = loop(controller)
-        propagate_sensitivities(model, controller, traj.states, traj.reference, times, loss)
-        best = min(best, time.perf_counter() - started)
+        propagate_sensitivities(model, controller, traj.states, traj.reference, times, loss, jacobians=jacobians)
+        if not (compile and run == 0):
+            best = min(best, time.perf_counter() - started)
     return best
 
 
@@ -57,13 +59,16 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--jacobian-every", type=int, default=1)
+    parser.add_argument("--compile", action="store_true", help="compiled EKF loop and Jacobians (runner's compile=true)")
+    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_default_dtype(torch.float64)
-    torch.set_num_threads(1)
-    one = iteration_time(1, args.duration, args.repeats, args.jacobian_every)
-    many = iteration_time(args.trials, args.duration, args.repeats, args.jacobian_every)
-    print(f"one iteration, {int(round(args.duration / 0.0025))} steps, jacobian_every={args.jacobian_every}: "
-          f"1 trial {one:.2f} s, {args.trials} trials {many:.2f} s, ratio {many / one:.2f}")
+    torch.set_num_threads(args.threads)
+    one = iteration_time(1, args.duration, args.repeats, args.jacobian_every, args.compile)
+    many = iteration_time(args.trials, args.duration, args.repeats, args.jacobian_every, args.compile)
+    print(f"one iteration, {int(round(args.duration / 0.0025))} steps, jacobian_every={args.jacobian_every}, "
+          f"compile={args.compile}, threads={args.threads}: "
+          f"1 trial {one:.3f} s, {args.trials} trials {many:.3f} s, ratio {many / one:.2f}")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """Tables in the format of the paper's appendix A.1/A.2 from scripts/noisy_monte_carlo.py's JSON files.
 
     python scripts/monte_carlo_tables.py outputs/noisy_mc_reduced > tables.md
+    python scripts/monte_carlo_tables.py results/noisy_mc_100x20 --figure docs/figures/noisy_vs_clean.png
 
 Per trajectory: tuned gains, mean ± std over the noisy trials, per method, beside
 the paper's values; then the largest relative gap between the mean noisy loss
@@ -9,8 +10,8 @@ and the noise-free loss per method, the true RMSE, and the EKF's estimation RMSE
 
 from __future__ import annotations
 
+import argparse
 import json
-import sys
 from pathlib import Path
 
 METHODS = ["gd", "gdm", "ls", "gn", "lm"]
@@ -36,12 +37,54 @@ PAPER = {
 TITLES = {"circle": "A.1 — 3D circle", "figure8": "A.2 — 3D figure 8"}
 
 
-def main(folder: Path) -> None:
+def load(folder: Path) -> dict:
     runs = {}
     for path in sorted(folder.glob("*.json")):
         record = json.loads(path.read_text())
         if "noisy" in record:
             runs[(record["noisy"]["trajectory"], record["noisy"]["method"])] = record
+    return runs
+
+
+def figure(runs: dict, path: Path) -> None:
+    """Per trajectory and method: the noise-free loss and the mean noisy loss ± 3 std over the trials."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trajectories = [t for t in ("circle", "figure8") if any(key[0] == t for key in runs)]
+    fig, axes = plt.subplots(len(trajectories), len(METHODS), figsize=(3.2 * len(METHODS), 2.8 * len(trajectories)),
+                             squeeze=False)
+    for row, trajectory in enumerate(trajectories):
+        for col, method in enumerate(METHODS):
+            ax = axes[row][col]
+            ax.set_title(f"{trajectory}, {method.upper()}", fontsize=9)
+            if (trajectory, method) not in runs:
+                ax.set_axis_off()
+                continue
+            record = runs[(trajectory, method)]
+            noisy = record["noisy"]
+            mean = noisy["loss_history_mean"]
+            std = noisy["loss_history_std"]
+            k = range(len(mean))
+            ax.fill_between(k, [m - 3 * s for m, s in zip(mean, std)], [m + 3 * s for m, s in zip(mean, std)],
+                            alpha=0.3, label="noisy mean ± 3 std")
+            ax.plot(k, mean, label=f"noisy mean ({noisy['trials']} trials)")
+            if "noise_free" in record:
+                ax.plot(record["noise_free"]["loss_history_mean"], "k--", label="noise-free")
+            ax.set_xlabel("iteration", fontsize=8)
+            ax.set_ylabel("loss", fontsize=8)
+            ax.tick_params(labelsize=7)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(folder: Path) -> None:
+    runs = load(folder)
     for trajectory in ("circle", "figure8"):
         methods = [m for m in METHODS if (trajectory, m) in runs]
         if not methods:
@@ -62,16 +105,17 @@ def main(folder: Path) -> None:
                 head = f"{label} (init. {init})" if a == 0 else ""
                 print(f"| {head} | {axis} | " + " | ".join(cells) + " |")
         print(f"\n#### Noisy vs noise-free, {trajectory}\n")
-        print("| method | loss noise-free (first → last) | mean noisy loss (first → last) | largest relative gap "
+        print("| method | iterations noise-free / noisy (status) | loss noise-free (first → last) | mean noisy loss (first → last) | largest relative gap "
               "| true RMSE noisy (m, last) | RMSE noise-free (m, last) | EKF RMSE p / v / Ω / θ | wall s (clean / noisy) |")
-        print("|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|")
         for m in methods:
             clean, noisy = runs[(trajectory, m)].get("noise_free"), runs[(trajectory, m)]["noisy"]
             lc, ln = clean["loss_history_mean"], noisy["loss_history_mean"]
             n = min(len(lc), len(ln))
             gap = max(abs(ln[k] - lc[k]) / lc[k] for k in range(n))
             e = noisy["ekf_rmse_final"]
-            print(f"| {m.upper()} | {lc[0]:.2f} → {lc[n - 1]:.2f} | {ln[0]:.2f} → {ln[n - 1]:.2f} "
+            print(f"| {m.upper()} | {clean['iterations']} / {noisy['iterations']} ({clean['status']} / {noisy['status']}) "
+                  f"| {lc[0]:.2f} → {lc[n - 1]:.2f} | {ln[0]:.2f} → {ln[n - 1]:.2f} "
                   f"(std {noisy['loss_history_std'][n - 1]:.2f}) | {100 * gap:.2f} % "
                   f"| {noisy['true_rmse_history_mean'][n - 1]:.4f} ± {noisy['true_rmse_history_std'][n - 1]:.4f} "
                   f"| {clean['rmse_history_mean'][n - 1]:.4f} "
@@ -80,4 +124,10 @@ def main(folder: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "outputs/noisy_mc_reduced"))
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("folder", type=Path, nargs="?", default=Path("results/noisy_mc_100x20"))
+    parser.add_argument("--figure", type=Path, default=None, help="also write the loss curves as a PNG")
+    args = parser.parse_args()
+    main(args.folder)
+    if args.figure is not None:
+        figure(load(args.folder), args.figure)

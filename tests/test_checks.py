@@ -247,3 +247,25 @@ def test_sensitivity_check_fails_when_a_jacobian_is_wrong():
     assert not check.passed and "FAILED" in str(check)
     with pytest.raises(AssertionError):
         check.raise_if_failed()
+
+
+class WrongJacobianPendulum(Pendulum):
+    """A hand-derived step Jacobian with a sign error."""
+
+    def step_jacobians(self, x, u, dt):
+        df_dx, df_du = super().step_jacobians(x, u, dt)
+        return df_dx, -df_du
+
+
+def test_hand_derived_step_jacobians_are_checked_against_torch_func():
+    _raises("WrongJacobianPendulum.step_jacobians", "∂x⁺/∂u", "differs from torch.func", system=WrongJacobianPendulum())
+
+
+def test_quadrotor_hand_derived_jacobians_pass_the_model_check():
+    from difftune_torch.controllers.geometric import GeometricController
+    from difftune_torch.systems.quadrotor import Quadrotor
+    from difftune_torch.trajectories.quadrotor import Circle3D
+
+    quad = Quadrotor()
+    times = sample_times(0.05, 0.0025)
+    check_model(quad, GeometricController.for_system(quad), Circle3D()(times), Quadrotor.hover_state(), 0.0025)

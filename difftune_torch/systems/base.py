@@ -5,6 +5,7 @@ from __future__ import annotations
 import abc
 
 from torch import Tensor, nn
+from torch.func import jacfwd
 
 
 class System(nn.Module, abc.ABC):
@@ -31,6 +32,17 @@ class System(nn.Module, abc.ABC):
     def step(self, x: Tensor, u: Tensor, dt: float) -> Tensor:
         """Discrete model used for the sensitivities (forward Euler by default)."""
         return x + dt * self.rhs(x, u)
+
+    def step_jacobians(self, x: Tensor, u: Tensor, dt: Tensor) -> tuple[Tensor, Tensor]:
+        """``(∂f/∂x (n, n), ∂f/∂u (n, m))`` of :meth:`step` at one sample ``x (n,)``, ``u (m,)``.
+
+        The sensitivities call it under ``vmap``. The default differentiates
+        :meth:`step` with ``torch.func.jacfwd``; a system with hand-derived
+        Jacobians may override it to go faster (the quadrotor's is ~5× faster),
+        and :func:`~difftune_torch.checks.check_model` compares an override with
+        ``jacfwd`` before the first rollout.
+        """
+        return jacfwd(self.step, argnums=(0, 1))(x, u, dt)
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
         return self.rhs(x, u)

@@ -144,3 +144,19 @@ def test_projected_plant_keeps_r_on_so3():
     plain = rollout(ODEPlant(quad, "rk4"), gains, reference, Quadrotor.hover_state(), times).states[0]
     assert orthogonality_error(projected[:, 9:].unflatten(-1, (3, 3))).max() < 1e-14
     assert torch.allclose(projected, plain, atol=1e-6)
+
+
+@pytest.mark.parametrize("rate_scale", [0.0, 1e-6, 1.0, 30.0])
+def test_hand_derived_step_jacobians_match_jacfwd(rate_scale):
+    # rate 0 and 1e-6 exercise the Taylor branch of the right Jacobian, 30 rad/s the exact one
+    quad = Quadrotor()
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(16, 18, generator=gen, dtype=torch.float64)
+    x[:, 6:9] *= rate_scale
+    x[:, 9:] = exp_so3(torch.randn(16, 3, generator=gen, dtype=torch.float64)).flatten(-2)
+    u = torch.randn(16, 4, generator=gen, dtype=torch.float64) * 10
+    dt = torch.full((16,), 0.0025, dtype=torch.float64)
+    want = vmap(jacfwd(quad.step, argnums=(0, 1)))(x, u, dt)
+    for got in (vmap(quad.step_jacobians)(x, u, dt), quad.step_jacobians(x, u, dt), quad.step_jacobians(x, u, 0.0025)):
+        torch.testing.assert_close(got[0], want[0], rtol=0, atol=1e-13)
+        torch.testing.assert_close(got[1], want[1], rtol=0, atol=1e-13)
