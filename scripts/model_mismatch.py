@@ -46,6 +46,8 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--noisy", action="store_true")
     parser.add_argument("--out", type=Path, default=Path("outputs/model_mismatch.json"))
+    parser.add_argument("--jacobian-every", type=int, default=1, help="EKF Jacobian refresh (with --noisy)")
+    parser.add_argument("--no-compile", dest="compile", action="store_false", help="eager loops and Jacobians")
     args = parser.parse_args()
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
@@ -57,13 +59,14 @@ def main() -> None:
     reference = (Circle3D if args.trajectory == "circle" else Figure8)()(times)
     loss = TrackingLoss([1.0] * 3 + [0.0] * 15)
     x0 = Quadrotor.hover_state()
-    plant = ODEPlant(plant_system)
+    plant = ODEPlant(plant_system, compile=args.compile and not args.noisy)
     simulate = None
     if args.noisy:
         ekf = ExtendedKalmanFilter(model, QuadrotorSensor(mass=model.mass), PROCESS_STD, 1e-3, QuadrotorManifold())
-        simulate = EstimatedClosedLoop(plant, ekf, reference, times, x0, NoiseStream(0, 1), jacobian_every=10)
+        simulate = EstimatedClosedLoop(plant, ekf, reference, times, x0, NoiseStream(0, 1),
+                                       jacobian_every=args.jacobian_every, compile=args.compile)
     tuner = Tuner(model, controller, reference, times, x0, loss, make_optimizer(args.method, controller),
-                  plant=None if args.noisy else plant, simulate=simulate)
+                  plant=None if args.noisy else plant, simulate=simulate, compile=args.compile)
     recorder = TrueRMSERecorder(loss)
     started = time.perf_counter()
     result = tuner.run(args.iterations, callback=recorder)

@@ -1,5 +1,6 @@
 # The quad_circle preset with noisy sensors and an EKF in the loop (paper section 5.2, appendix B):
-#   python -m difftune_torch experiment=quad_circle_noisy optimizer=lm trials=100
+#   python -m difftune_torch experiment=quad_circle_noisy optimizer=lm trials=100 compile=true
+# (compile=true: about a minute of one-time compilation, then an EKF sample ~10x cheaper)
 # The tuning loss is the squared *estimated* position error against the reference;
 # results.json reports the true tracking error beside it.
 defaults:
