@@ -47,9 +47,11 @@ def render(report):
     for system, data in results.items():
         batches = list(data["batches"])
         lines += [f"## {system} (N = {data['samples']})", ""]
+        compiled = any(OURS_COMPILED in data["batches"][b] for b in batches)
         lines.append("| method | " + " | ".join(f"batch {b}" for b in batches) + " | " +
-                     " | ".join(f"÷ (2), batch {b}" for b in batches) + " |")
-        lines.append("|---" * (1 + 2 * len(batches)) + "|")
+                     " | ".join(f"÷ (2), batch {b}" for b in batches) +
+                     ("".join(f" | ÷ (2c), batch {b}" for b in batches) if compiled else "") + " |")
+        lines.append("|---" * (1 + (3 if compiled else 2) * len(batches)) + "|")
         labels = list(next(iter(data["batches"].values())))
         for label in labels:
             cells, ratios = [], []
@@ -60,6 +62,11 @@ def render(report):
                 cells.append(_fmt(m) + mark if "error" not in row else "error: " + row["error"][:60])
                 ours = data["batches"][b].get(OURS, {}).get("median_s")
                 ratios.append(f"{m / ours:.2f}" if m and ours else "n/a")
+            if compiled:
+                for b in batches:
+                    m = data["batches"][b].get(label, {}).get("median_s")
+                    ours = data["batches"][b].get(OURS_COMPILED, {}).get("median_s")
+                    ratios.append(f"{m / ours:.2f}" if m and ours else "n/a")
             lines.append(f"| {label} | " + " | ".join(cells) + " | " + " | ".join(ratios) + " |")
         if "compiled_max_abs_diff" in data:
             diffs = ", ".join(f"batch {b}: {d:.1e}" for b, d in data["compiled_max_abs_diff"].items())
