@@ -70,9 +70,9 @@ def figure(runs: dict, path: Path) -> None:
             k = range(len(mean))
             ax.fill_between(k, [m - 3 * s for m, s in zip(mean, std)], [m + 3 * s for m, s in zip(mean, std)],
                             alpha=0.3, label="noisy mean ± 3 std")
-            ax.plot(k, mean, label=f"noisy mean ({noisy['trials']} trials)")
+            ax.plot(k, mean, marker="o", markersize=2, label=f"noisy mean ({noisy['trials']} trials)")
             if "noise_free" in record:
-                ax.plot(record["noise_free"]["loss_history_mean"], "k--", label="noise-free")
+                ax.plot(record["noise_free"]["loss_history_mean"], "k--", marker="x", markersize=3, label="noise-free")
             ax.set_xlabel("iteration", fontsize=8)
             ax.set_ylabel("loss", fontsize=8)
             ax.tick_params(labelsize=7)
