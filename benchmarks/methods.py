@@ -105,19 +105,34 @@ def make_sensitivities_only(problem, batch, device, compile=False):
                                            jacobians=jacobians)
 
 
-def ls_tuning_run(problem, iterations, device, compile):
+def ls_tuning_run(problem, iterations, device, compile, max_seconds=None):
     """Wall time of ``iterations`` LS iterations from the initial gains (one trial), as the runner does them;
-    the first evaluation (and with ``compile`` the one-time compilation) is timed apart."""
+    the first evaluation (and with ``compile`` the one-time compilation) is timed apart. Stops early, with
+    status ``"time_limit"``, once the tuning has run ``max_seconds``; counts the rollouts + propagations."""
     controller, times, reference, x0 = _setup(problem, 1, device)
     tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss,
                   _make_optimizer(controller), plant=problem.plant(compile=compile), compile=compile)
+    evaluations = []
+    simulate = tuner.simulate
+
+    def counted_simulate():
+        evaluations.append(1)
+        return simulate()
+
+    tuner.simulate = counted_simulate
     start = time.perf_counter()
     tuner.evaluate()
     first = time.perf_counter() - start
     start = time.perf_counter()
-    result = tuner.run(iterations)
+
+    def stop_at_limit(t, iteration):
+        if max_seconds is not None and t.status == "running" and time.perf_counter() - start > max_seconds:
+            t.status, t.message = "time_limit", f"stopped after {max_seconds:g} s"
+
+    result = tuner.run(iterations, callback=stop_at_limit)
     tuning = time.perf_counter() - start
-    return {"compile": compile, "iterations": result.iterations, "status": result.status,
+    return {"compile": compile, "iterations": result.iterations, "requested_iterations": iterations,
+            "status": result.status, "evaluations": len(evaluations),
             "first_evaluation_s": first, "tuning_s": tuning, "total_s": first + tuning,
             "final_rmse": float(result.final_rmse.mean()), "initial_rmse": float(result.initial_rmse.mean())}
 

@@ -126,11 +126,14 @@ def render(report):
                 lines.append(f"| … with compile=True (estimated 100 × ((1c) + (2s)) + compile once) | "
                              f"{est_c:.0f} s + {q[COMPILED]['warmup_s']:.0f} s | {_check(est_c + q[COMPILED]['warmup_s'] <= 60)} |")
     for run in report.get("ls_run", []):
-        lines.append(f"| quadrotor LS tuning, {run['iterations']} iterations ≤ 60 s, measured, compile={run['compile']} "
-                     f"| {run['total_s']:.0f} s ({run['first_evaluation_s']:.0f} s first evaluation"
+        requested = run.get("requested_iterations", run["iterations"])
+        done = run["iterations"] >= requested or run["status"] == "converged"
+        verdict = _check(done and run["total_s"] <= 60) if requested >= 100 else "n/a (short run)"
+        lines.append(f"| quadrotor LS tuning, {requested} iterations ≤ 60 s, measured, compile={run['compile']} "
+                     f"| {run['total_s']:.0f} s for {run['iterations']} iterations, {run.get('evaluations', '?')} "
+                     f"rollouts ({run['first_evaluation_s']:.0f} s first evaluation"
                      f"{' incl. compilation' if run['compile'] else ''} + {run['tuning_s']:.0f} s tuning; "
-                     f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']}) "
-                     f"| {_check(run['total_s'] <= 60) if run['iterations'] >= 100 else 'n/a (short run)'} |")
+                     f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']}) | {verdict} |")
     mem = report.get("memory", {})
     if "peak_rss_mb" in mem:
         per = mem["peak_rss_mb_per_callback"]

@@ -164,6 +164,9 @@ def main(argv=None):
                         help="skip the compiled rows (1c), (2c), (2sc) and the compiled LS run")
     parser.add_argument("--ls-iterations", type=int, default=None,
                         help="iterations of the timed quadrotor LS run (default 100; --quick 5; 0 skips it)")
+    parser.add_argument("--ls-eager", action="store_true",
+                        help="also time the eager LS run (its lower bound, 100 x (1), is reported anyway)")
+    parser.add_argument("--ls-max-seconds", type=float, default=300.0, help="stop a timed LS run after this long")
     parser.add_argument("--memory-iterations", type=int, default=2)
     parser.add_argument("--out", default=None, help="JSON file (default benchmarks/results.json)")
     parser.add_argument("--markdown", default=None, help="table file (default benchmarks/RESULTS.md)")
@@ -203,9 +206,11 @@ def main(argv=None):
     ls_iterations = args.ls_iterations if args.ls_iterations is not None else (5 if args.quick else 100)
     if ls_iterations and "quadrotor" in args.systems:
         report["ls_run"] = []
-        for compile in ((False, True) if args.compile else (False,)):
+        modes = ([False] if args.ls_eager or not args.compile else []) + ([True] if args.compile else [])
+        for compile in modes:
             log(f"quadrotor LS run, {ls_iterations} iterations, compile={compile}")
-            report["ls_run"].append(methods.ls_tuning_run(quad, ls_iterations, args.device, compile))
+            report["ls_run"].append(methods.ls_tuning_run(quad, ls_iterations, args.device, compile,
+                                                          args.ls_max_seconds))
             log(f"  {report['ls_run'][-1]}")
     log("thread study")
     report["threads"] = thread_study(quad, args, log)
