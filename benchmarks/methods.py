@@ -71,14 +71,7 @@ def make_tuning_iteration(problem, batch, device, compile=False):
     optimizer = _make_optimizer(controller)
     tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss, optimizer,
                   plant=problem.plant(compile=compile), compile=compile)
-    evaluations = []
-    simulate = tuner.simulate
-
-    def counted_simulate():
-        evaluations.append(1)
-        return simulate()
-
-    tuner.simulate = counted_simulate
+    evaluations = _count_rollouts(tuner)
     tuner.run(0)
 
     def iteration():
@@ -89,6 +82,19 @@ def make_tuning_iteration(problem, batch, device, compile=False):
 
     iteration.evaluations = evaluations
     return iteration
+
+
+def _count_rollouts(tuner):
+    """Make ``tuner`` append to the returned list at every rollout (+ propagation) it does."""
+    evaluations = []
+    simulate = tuner.simulate
+
+    def counted_simulate():
+        evaluations.append(1)
+        return simulate()
+
+    tuner.simulate = counted_simulate
+    return evaluations
 
 
 def _make_optimizer(controller):
@@ -112,14 +118,7 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None):
     controller, times, reference, x0 = _setup(problem, 1, device)
     tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss,
                   _make_optimizer(controller), plant=problem.plant(compile=compile), compile=compile)
-    evaluations = []
-    simulate = tuner.simulate
-
-    def counted_simulate():
-        evaluations.append(1)
-        return simulate()
-
-    tuner.simulate = counted_simulate
+    evaluations = _count_rollouts(tuner)
     start = time.perf_counter()
     tuner.evaluate()
     first = time.perf_counter() - start
