@@ -77,8 +77,8 @@ class LocalJacobians:
     intermediates in cache). The model's and the
     controller's attributes other than the gains are baked into the graph as
     constants: build a new ``LocalJacobians`` after changing them. Measured on
-    the quadrotor (1 CPU thread): about 4× faster at batch 1 and 1.5× at batch
-    100; the one-time compilation takes 30–60 s cold on 2 cores (seconds once
+    the quadrotor (1 CPU thread, hand-derived step Jacobians): 1.45× faster at
+    batch 1 and 1.76× at batch 100 (benchmarks/RESULTS.md, rows (2s)/(2sc)); the one-time compilation takes 30–60 s cold on 2 cores (seconds once
     inductor's on-disk cache is warm).
     """
 
