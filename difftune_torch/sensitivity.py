@@ -74,12 +74,13 @@ class LocalJacobians:
     unrolls the torch.func transforms) and compiles it with inductor for blocks
     of ``block_rows`` rows (a short last block is padded, so there is one
     compiled shape per dtype and device; small blocks keep the fused kernels'
-    intermediates in cache). The model's and the
-    controller's attributes other than the gains are baked into the graph as
-    constants: build a new ``LocalJacobians`` after changing them. Measured on
-    the quadrotor (1 CPU thread, hand-derived step Jacobians): 1.45× faster at
-    batch 1 and 1.76× at batch 100 (benchmarks/RESULTS.md, rows (2s)/(2sc)); the one-time compilation takes 30–60 s cold on 2 cores (seconds once
-    inductor's on-disk cache is warm).
+    intermediates in cache). The model's and the controller's attributes other
+    than the gains are baked into the graph as constants: build a new
+    ``LocalJacobians`` after changing them. Measured on the quadrotor (1 CPU
+    thread, hand-derived step Jacobians): 1.45× faster at batch 1 and 1.76× at
+    batch 100 (benchmarks/RESULTS.md, rows (2s)/(2sc)); the one-time
+    compilation takes 30–60 s cold on 2 cores (seconds once inductor's on-disk
+    cache is warm).
     """
 
     def __init__(
