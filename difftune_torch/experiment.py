@@ -66,11 +66,12 @@ def _build(node: DictConfig, key: str, **kwargs: Any):
         raise ValueError(f"config error at '{key}': could not build {node.get('_target_')!r}: {error}") from error
 
 
-def _plant_compile(cfg: DictConfig, supported: bool) -> dict[str, bool]:
-    if cfg.compile and not supported:
+def _plant_compile(cfg: DictConfig) -> dict[str, bool]:
+    method = cfg.experiment.plant.method
+    if cfg.compile and method not in ODEPlant.COMPILABLE_METHODS:
         raise ValueError(
-            f"config error at 'compile': compile=true needs plant method euler or rk4, "
-            f"got experiment.plant.method={cfg.experiment.plant.method!r}"
+            f"config error at 'compile': compile=true needs plant method one of {ODEPlant.COMPILABLE_METHODS}, "
+            f"got experiment.plant.method={method!r}"
         )
     return {"compile": bool(cfg.compile)}
 
@@ -110,7 +111,7 @@ def build_experiment(cfg: DictConfig) -> Experiment:
             substeps=exp.plant.substeps,
             rtol=exp.plant.rtol,
             atol=exp.plant.atol,
-            **_plant_compile(cfg, exp.plant.method in ("euler", "rk4")),
+            **_plant_compile(cfg),
         )
     else:
         plant = DiscretePlant(plant_system, compile=cfg.compile)

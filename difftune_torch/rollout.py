@@ -104,6 +104,9 @@ class ODEPlant(Plant):
     warm. Off by default.
     """
 
+    #: Methods ``compile=True`` and :meth:`step_function` replicate.
+    COMPILABLE_METHODS = ("euler", "rk4")
+
     _FIXED_GRID = {"euler", "midpoint", "rk4", "explicit_adams", "implicit_adams", "heun3", "heun2", "rk3"}
 
     def __init__(
@@ -127,9 +130,9 @@ class ODEPlant(Plant):
         self.compile = bool(compile)
         self._compiled = None
         if self.compile:
-            if method not in _COMPILED_STEPS or self.options:
+            if method not in self.COMPILABLE_METHODS or self.options:
                 raise ValueError(
-                    f"ODEPlant(compile=True) supports methods {sorted(_COMPILED_STEPS)} without options, "
+                    f"ODEPlant(compile=True) supports methods {list(self.COMPILABLE_METHODS)} without options, "
                     f"got method={method!r}, options={self.options}"
                 )
             self._compiled = _CompiledLoop(self._step)
@@ -144,7 +147,7 @@ class ODEPlant(Plant):
 
     def step_function(self):
         """The fixed-grid ``euler``/``rk4`` step with torchdiffeq's formulas (no ``options``); else ``None``."""
-        if self.method in _COMPILED_STEPS and not self.options:
+        if self.method in self.COMPILABLE_METHODS and not self.options:
             return self._step
         return None
 

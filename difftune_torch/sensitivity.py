@@ -73,8 +73,9 @@ class LocalJacobians:
     operations (:func:`~torch.fx.experimental.proxy_tensor.make_fx`, which
     unrolls the torch.func transforms) and compiles it with inductor for blocks
     of ``block_rows`` rows (a short last block is padded, so there is one
-    compiled shape per dtype and device; small blocks keep the fused kernels'
-    intermediates in cache). The model's and the controller's attributes other
+    compiled shape per dtype and device; 128 rows was the fastest of 32, 64,
+    128 and 512 in a one-off measurement on the quadrotor at batch 1, not part
+    of the benchmark suite). The model's and the controller's attributes other
     than the gains are baked into the graph as constants: build a new
     ``LocalJacobians`` after changing them. Measured on the quadrotor (1 CPU
     thread, hand-derived step Jacobians): 1.45× faster at batch 1 and 1.76× at

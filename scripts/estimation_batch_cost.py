@@ -30,7 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from noisy_monte_carlo import PROCESS_STD  # noqa: E402
 
 
-def iteration_time(batch: int, duration: float, repeats: int, jacobian_every: int, compile: bool = False) -> float:
+def iteration_time(batch: int, duration: float, repeats: int, jacobian_every: int,
+                   compile: bool = False) -> dict[str, float]:
+    """Best wall times of the EKF loop, the sensitivities and both (one iteration)."""
     model = Quadrotor()
     controller = GeometricController.for_system(model)
     times = sample_times(duration, 0.0025)
@@ -43,13 +45,17 @@ def iteration_time(batch: int, duration: float, repeats: int, jacobian_every: in
     loop = EstimatedClosedLoop(ODEPlant(model), ekf, reference, times, x0, NoiseStream(0, batch),
                                jacobian_every=jacobian_every, compile=compile)
     jacobians = LocalJacobians(model, controller, compile=compile)
-    best = float("inf")
+    best = {"loop": float("inf"), "sensitivities": float("inf"), "iteration": float("inf")}
     for run in range(repeats + int(compile)):  # with compile, the first run compiles: not counted
         started = time.perf_counter()
         traj = loop(controller)
+        looped = time.perf_counter()
         propagate_sensitivities(model, controller, traj.states, traj.reference, times, loss, jacobians=jacobians)
+        done = time.perf_counter()
         if not (compile and run == 0):
-            best = min(best, time.perf_counter() - started)
+            for key, value in (("loop", looped - started), ("sensitivities", done - looped),
+                               ("iteration", done - started)):
+                best[key] = min(best[key], value)
     return best
 
 
@@ -66,10 +72,14 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     one = iteration_time(1, args.duration, args.repeats, args.jacobian_every, args.compile)
     many = iteration_time(args.trials, args.duration, args.repeats, args.jacobian_every, args.compile)
-    print(f"one iteration, {int(round(args.duration / 0.0025))} steps, jacobian_every={args.jacobian_every}, "
+    steps = int(round(args.duration / 0.0025))
+    print(f"one iteration, {steps} steps, jacobian_every={args.jacobian_every}, "
           f"compile={args.compile}, threads={args.threads}: "
-          f"1 trial {one:.3f} s, {args.trials} trials {many:.3f} s, ratio {many / one:.2f}")
-
+          f"1 trial {one['iteration']:.3f} s, {args.trials} trials {many['iteration']:.3f} s, "
+          f"ratio {many['iteration'] / one['iteration']:.2f}")
+    for name, times in (("1 trial", one), (f"{args.trials} trials", many)):
+        print(f"  {name}: EKF loop {times['loop'] / steps * 1e3:.2f} ms per sample, "
+              f"sensitivities {times['sensitivities']:.3f} s")
 
 if __name__ == "__main__":
     main()

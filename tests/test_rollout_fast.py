@@ -42,3 +42,10 @@ def test_step_function_gives_advance_for_fixed_grid_plants_only():
         torch.testing.assert_close(step(x, u, t1 - t0), plant.advance(x, u, t0, t1), rtol=0, atol=1e-13)
     assert ODEPlant(model, "dopri5").step_function() is None
     assert ODEPlant(model, "rk4", options={"perturb": False}).step_function() is None
+
+
+def test_compilable_methods_are_the_replicated_steps():
+    import importlib
+
+    rollout_module = importlib.import_module("difftune_torch.rollout")
+    assert set(ODEPlant.COMPILABLE_METHODS) == set(rollout_module._COMPILED_STEPS)

@@ -43,8 +43,9 @@ class EstimatedClosedLoop:
     ``compile=True`` runs each sample through one :func:`torch.compile`-d function
     (controller, the plant's :meth:`~difftune_torch.rollout.Plant.step_function`,
     EKF predict with its ``jacfwd`` Jacobian, sensors, update). The per-sample
-    work is hundreds of tiny operations, so fusing them pays: measured 19 ms → 1.9 ms
-    per sample for 100 quadrotor trials on one CPU thread (10×), states equal to
+    work is hundreds of tiny operations, so fusing them pays: measured 22.2 ms → 2.06 ms
+    per sample for 100 quadrotor trials on one CPU thread (10.8×,
+    ``scripts/estimation_batch_cost.py``), states equal to
     the eager loop's to round-off. The one-time compilation takes about 40 s cold on
     2 CPU cores (a second graph when ``jacobian_every`` > 1). The plant must have a
     step function (``ODEPlant`` with ``euler``/``rk4``, ``DiscretePlant``).
@@ -128,7 +129,6 @@ class EstimatedClosedLoop:
             true_states=torch.stack(truth, dim=1),
         )
 
-
     def _compiled_step(self, controller: Controller) -> Callable:
         """One sample of the loop as a compiled function (gains read from the controller at call time)."""
         key = id(controller)
@@ -145,6 +145,7 @@ class EstimatedClosedLoop:
 
             self._compiled = {key: torch.compile(closed_loop_step, dynamic=False)}
         return self._compiled[key]
+
 
 def true_rmse(trajectory: ClosedLoopTrajectory, loss: TrackingLoss) -> Tensor:
     """``(B,)``: RMSE of the *true* states against the reference, weighted as in ``loss``.

@@ -38,7 +38,8 @@ class System(nn.Module, abc.ABC):
 
         The sensitivities call it under ``vmap``. The default differentiates
         :meth:`step` with ``torch.func.jacfwd``; a system with hand-derived
-        Jacobians may override it to go faster (the quadrotor's is ~5× faster),
+        Jacobians may override it to go faster (the quadrotor's: 8.5–9.4× faster,
+        ``benchmarks/step_jacobians.py``),
         and :func:`~difftune_torch.checks.check_model` compares an override with
         ``jacfwd`` before the first rollout.
         """

@@ -92,7 +92,9 @@ class Quadrotor(System):
         return join_state(p + dt_v * v, v + dt_v * dv, omega + dt_v * domega, R_next)
 
     def step_jacobians(self, x: Tensor, u: Tensor, dt) -> tuple[Tensor, Tensor]:
-        """:meth:`step`'s Jacobians by hand, for one sample or a batch ``(..., 18)`` (5× faster than ``jacfwd``).
+        """:meth:`step`'s Jacobians by hand, for one sample or a batch ``(..., 18)``.
+
+        8.5–9.4× faster than ``jacfwd`` per sample (``benchmarks/step_jacobians.py``).
 
         With ``E = exp(dt Ω^)`` and ``R' = R E``: ``∂p'/∂v = dt I``;
         ``∂v'/∂R_{i2} = −dt f/m``, ``∂v'/∂f = −(dt/m) R e3``;
