@@ -12,7 +12,7 @@ import torch
 from torch.func import functional_call, jacfwd, jacrev, vmap
 from torchdiffeq import odeint_adjoint
 
-from difftune_torch.rollout import expand_reference, rollout
+from difftune_torch.rollout import expand_reference, per_sample_reference, rollout
 from difftune_torch.sensitivity import LocalJacobians, propagate_sensitivities
 from difftune_torch.tuner import Tuner
 
@@ -37,7 +37,7 @@ def _setup(problem, batch, device, per_trial=True):
 
 def _per_step(reference, batch):
     ref = expand_reference(reference, batch)
-    return ref, [dict(zip(ref.keys(), v)) for v in zip(*(t.unbind(1) for t in ref.values()))]
+    return ref, per_sample_reference(ref)
 
 
 def _weighted_loss(problem, states, reference):
@@ -185,13 +185,13 @@ def make_backprop(problem, batch, device):
     """Autograd through the plant and controller: the gradient only (no Gram matrix for GN/LM)."""
     controller, times, reference, x0 = _setup(problem, batch, device)
     plant = problem.plant()
-    ref, per_step = _per_step(reference, batch)
+    ref = expand_reference(reference, batch)
 
     def run():
         controller.zero_grad(set_to_none=True)
         with torch.enable_grad():
-            states, _ = plant.run_closed_loop(controller, per_step, x0.clone(), times)
-            loss = _weighted_loss(problem, torch.stack(states, 1), ref)
+            states, _ = plant.run_closed_loop(controller, ref, x0.clone(), times)
+            loss = _weighted_loss(problem, states, ref)
             loss.backward()
         return [g.grad for g in controller.gain_parameters()]
 
@@ -205,13 +205,13 @@ def make_jacfwd(problem, batch, device):
     """Forward-mode Jacobian of all states w.r.t. the shared gains θ (p tangents through the whole loop)."""
     controller, times, reference, x0 = _setup(problem, batch, device, per_trial=False)
     plant = problem.plant()
-    ref, per_step = _per_step(reference, batch)
+    ref = expand_reference(reference, batch)
     index, root_w = problem.loss.weighted_indices(problem.system.state_dim)
 
     def states_of(theta):
         law = lambda x, r: controller.control_with_gains(x, r, theta)  # noqa: E731
-        states, _ = plant.run_closed_loop(law, per_step, x0.clone(), times)
-        return torch.stack(states, 1)
+        states, _ = plant.run_closed_loop(law, ref, x0.clone(), times)
+        return states
 
     def run():
         theta = controller.gains_vector()

@@ -30,21 +30,22 @@ class Plant(abc.ABC):
         """State at ``t1``."""
 
     def run_closed_loop(
-        self, controller: Controller, per_step: list[ReferenceSamples], x: Tensor, times: Tensor
-    ) -> tuple[list[Tensor], list[Tensor]]:
-        """The states ``x_0 .. x_{N-1}`` and controls ``u_0 .. u_{N-2}`` of the closed loop from ``x``.
+        self, controller: Controller, reference: ReferenceSamples, x: Tensor, times: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """The states ``(B, N, n)`` (``x_0 .. x_{N-1}``) and controls ``(B, N-1, m)`` of the closed loop from ``x``.
 
-        ``per_step[k]`` is the reference at ``times[k]``. The default calls
-        :meth:`advance` once per sample interval; plants override it with a
-        faster loop that gives the same numbers.
+        ``reference`` has every entry ``(B, N, ...)`` (:func:`expand_reference`).
+        The default calls :meth:`advance` once per sample interval; plants
+        override it with a faster loop that gives the same numbers.
         """
+        per_step = per_sample_reference(reference)
         states, controls = [x], []
         for k in range(times.shape[0] - 1):
             u = controller(x, per_step[k])
             x = self.advance(x, u, times[k], times[k + 1])
             controls.append(u)
             states.append(x)
-        return states, controls
+        return torch.stack(states, dim=1), torch.stack(controls, dim=1)
 
     def step_function(self) -> Callable[[Tensor, Tensor, Tensor], Tensor] | None:
         """A traceable ``(x, u, dt) -> x_next`` giving what :meth:`advance` gives over an
@@ -75,10 +76,10 @@ class DiscretePlant(Plant):
     def step_function(self):
         return self._step
 
-    def run_closed_loop(self, controller, per_step, x, times):
+    def run_closed_loop(self, controller, reference, x, times):
         if self._compiled is not None:
-            return self._compiled.run(controller, per_step, x, times)
-        return super().run_closed_loop(controller, per_step, x, times)
+            return self._compiled.run(controller, reference, x, times)
+        return super().run_closed_loop(controller, reference, x, times)
 
 
 class ODEPlant(Plant):
@@ -168,17 +169,17 @@ class ODEPlant(Plant):
             starts += [True] + [False] * (grid.shape[0] - 2)
         return torch.cat(pieces), starts
 
-    def run_closed_loop(self, controller, per_step, x, times):
+    def run_closed_loop(self, controller, reference, x, times):
         if self._compiled is not None:
-            return self._compiled.run(controller, per_step, x, times)
+            return self._compiled.run(controller, reference, x, times)
         if self.method not in self._FIXED_GRID or "step_size" in self.options or "grid_constructor" in self.options:
-            return super().run_closed_loop(controller, per_step, x, times)
+            return super().run_closed_loop(controller, reference, x, times)
         grid, starts = self._one_call_grid(times)
-        loop = _HeldControlLoop(self.system, controller, per_step, starts)
+        loop = _HeldControlLoop(self.system, controller, per_sample_reference(reference), starts)
         options = dict(self.options)
         options["grid_constructor"] = lambda func, y0, t: grid
         solution = odeint(loop, x, times, method=self.method, rtol=self.rtol, atol=self.atol, options=options)
-        return list(solution.unbind(0)), loop.controls
+        return solution.transpose(0, 1), torch.stack(loop.controls, dim=1)
 
     def advance(self, x: Tensor, u: Tensor, t0: Tensor, t1: Tensor) -> Tensor:
         options = dict(self.options)
@@ -243,36 +244,89 @@ _COMPILED_STEPS = {"euler": _euler_increment, "rk4": _rk4_increment}
 
 
 class _CompiledLoop:
-    """The closed loop through one :func:`torch.compile`-d step ``(x, ref_k, dt) -> (x_{k+1}, u_k)``.
+    """The whole closed loop as one compiled program.
+
+    The loop over the samples is torch's ``scan`` operator, whose body is the
+    closed-loop step ``(x_k, ref_k, dt_k) -> (x_{k+1}, u_k)``; inductor lowers
+    it to a while-loop, and with its C++ wrapper (``cpp_wrapper``) the loop
+    itself runs in C++: no Python, no dispatcher and no guard checks per sample.
+    Measured on the quadrotor at batch 1 (2-core CPU): ~32 µs a sample against
+    ~165 µs for a compiled step called from a Python loop and ~820 µs eager.
+
+    Where this torch has no ``scan`` the step alone is compiled and called
+    once per sample (the same numbers, slower).
 
     The gains are read from the controller's parameters at call time (inputs of
-    the graph, not constants), so changing them needs no recompilation.
+    the graph, not constants), so changing them needs no recompilation; a new
+    horizon, batch size or dtype does.
     """
+
+    _OPTIONS = {"cpp_wrapper": True}
 
     def __init__(self, plant_step) -> None:
         self.plant_step = plant_step
         self._compiled: dict[int, object] = {}
 
+    def _closed_loop_step(self, controller: Controller):
+        def closed_loop_step(x, ref, dt):
+            u = controller(x, ref)
+            return self.plant_step(x, u, dt), u
+
+        return closed_loop_step
+
     def _function(self, controller: Controller):
         key = id(controller)
         if key not in self._compiled:
+            step = self._closed_loop_step(controller)
+            if _scan is None:
+                function = torch.compile(step, dynamic=False)
+            else:
 
-            def closed_loop_step(x, ref, dt):
-                u = controller(x, ref)
-                return self.plant_step(x, u, dt), u
+                def body(x, inputs):
+                    x_next, u = step(x, *inputs)
+                    return x_next, (x_next.clone(), u)  # scan forbids an output aliasing the carry
 
-            self._compiled = {key: torch.compile(closed_loop_step, dynamic=False)}
+                def closed_loop(x, refs, dts):
+                    _, (states, controls) = _scan(body, x, (refs, dts))
+                    return states, controls
+
+                function = torch.compile(closed_loop, dynamic=False, options=self._OPTIONS)
+            self._compiled = {key: function}
         return self._compiled[key]
 
-    def run(self, controller, per_step, x, times):
-        step = self._function(controller)
-        dts = times.diff().unbind(0)
-        states, controls = [x], []
-        for k, dt in enumerate(dts):
-            x, u = step(x, per_step[k], dt)
-            controls.append(u)
-            states.append(x)
-        return states, controls
+    def run(self, controller, reference, x, times):
+        function = self._function(controller)
+        dts = times.diff()
+        if _scan is None:
+            per_step = per_sample_reference(reference)
+            states, controls = [x], []
+            for k in range(dts.shape[0]):
+                x, u = function(x, per_step[k], dts[k])
+                controls.append(u)
+                states.append(x)
+            return torch.stack(states, dim=1), torch.stack(controls, dim=1)
+        # scan runs over the leading dimension: the reference time-major, without its last sample
+        refs = {key: value[:, :-1].movedim(1, 0).contiguous() for key, value in reference.items()}
+        # inductor turns scan into a while-loop indexed by a tensor's .item()
+        with torch._dynamo.config.patch(capture_scalar_outputs=True):
+            states, controls = function(x, refs, dts)
+        return torch.cat([x.unsqueeze(1), states.movedim(0, 1)], dim=1), controls.movedim(0, 1)
+
+
+def _import_scan():
+    try:
+        from torch._higher_order_ops.scan import scan
+    except ImportError:  # torch without the scan operator: the compiled step runs in a Python loop
+        return None
+    return scan
+
+
+_scan = _import_scan()
+
+
+def per_sample_reference(reference: ReferenceSamples) -> list[ReferenceSamples]:
+    """``reference`` (entries ``(B, N, ...)``) as ``N`` per-sample dicts with entries ``(B, ...)`` (views)."""
+    return [dict(zip(reference.keys(), values)) for values in zip(*(v.unbind(1) for v in reference.values()))]
 
 
 @dataclass
@@ -367,10 +421,7 @@ def rollout(
     state_dim = x0.shape[-1]
     batch = batch_size_of(x0, reference, controller, state_dim)
     reference = expand_reference(reference, batch)
-    per_step = [dict(zip(reference.keys(), values)) for values in zip(*(v.unbind(1) for v in reference.values()))]
     x = x0.expand(batch, state_dim).clone() if x0.ndim == 1 or x0.shape[0] != batch else x0.clone()
     with torch.no_grad():
-        states, controls = plant.run_closed_loop(controller, per_step, x, times)
-    return ClosedLoopTrajectory(
-        times=times, states=torch.stack(states, dim=1), controls=torch.stack(controls, dim=1), reference=reference
-    )
+        states, controls = plant.run_closed_loop(controller, reference, x, times)
+    return ClosedLoopTrajectory(times=times, states=states, controls=controls, reference=reference)

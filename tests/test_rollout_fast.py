@@ -26,6 +26,41 @@ def test_compiled_rollout_matches_eager_and_follows_gain_changes(kind):
         torch.testing.assert_close(got.controls, want.controls, rtol=0, atol=1e-10)
 
 
+def test_compiled_step_loop_without_scan_matches_eager(monkeypatch):
+    """Where torch has no ``scan`` the compiled step is called once per sample: the same numbers."""
+    import importlib
+
+    monkeypatch.setattr(importlib.import_module("difftune_torch.rollout"), "_scan", None)
+    model, controller, times, reference, _, _ = dubins_problem(duration=0.2)
+    x0 = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0], [0.1, -0.2, 0.3, 0.5, 0.0]])
+    want = rollout(ODEPlant(model, "rk4"), controller, reference, x0, times)
+    got = rollout(ODEPlant(model, "rk4", compile=True), controller, reference, x0, times)
+    torch.testing.assert_close(got.states, want.states, rtol=0, atol=1e-10)
+    torch.testing.assert_close(got.controls, want.controls, rtol=0, atol=1e-10)
+
+
+def test_compiled_quadrotor_loop_matches_eager_per_trial_gains():
+    """The geometric controller and the SE(3) model through the compiled loop, per-trial gains."""
+    from difftune_torch.controllers.geometric import GeometricController
+    from difftune_torch.systems.quadrotor import Quadrotor
+    from difftune_torch.trajectories import sample_times
+    from difftune_torch.trajectories.quadrotor import Circle3D
+
+    system = Quadrotor()
+    controller = GeometricController.for_system(system)
+    controller.batch_gains(2)
+    with torch.no_grad():
+        controller.gain_parameters()[0][1].mul_(1.5)
+    times = sample_times(0.1, 0.0025)
+    reference = Circle3D()(times)
+    x0 = Quadrotor.hover_state()
+    want = rollout(ODEPlant(system, "rk4"), controller, reference, x0, times)
+    got = rollout(ODEPlant(system, "rk4", compile=True), controller, reference, x0, times)
+    assert not torch.equal(want.states[0], want.states[1])
+    torch.testing.assert_close(got.states, want.states, rtol=0, atol=1e-10)
+    torch.testing.assert_close(got.controls, want.controls, rtol=0, atol=1e-10)
+
+
 def test_compile_rejects_methods_it_does_not_replicate():
     model, *_ = dubins_problem(duration=0.1)
     with pytest.raises(ValueError, match="compile=True"):

@@ -24,7 +24,7 @@ from torch import Tensor
 
 from ..controllers.base import Controller
 from ..loss import TrackingLoss
-from ..rollout import ClosedLoopTrajectory, Plant, batch_size_of, expand_reference
+from ..rollout import ClosedLoopTrajectory, Plant, batch_size_of, expand_reference, per_sample_reference
 from ..trajectories.base import ReferenceSamples
 from .ekf import ExtendedKalmanFilter, Manifold, QuadrotorManifold
 from .sensors import NoiseStream, Sensor
@@ -94,7 +94,7 @@ class EstimatedClosedLoop:
         if batch != self.noise.num_trials:
             raise ValueError(f"EstimatedClosedLoop: {batch} trials but a noise stream for {self.noise.num_trials}")
         reference = expand_reference(self.reference, batch)
-        per_step = [dict(zip(reference.keys(), values)) for values in zip(*(v.unbind(1) for v in reference.values()))]
+        per_step = per_sample_reference(reference)
         x = self.x0.expand(batch, state_dim).clone()
         x_hat = (self.initial_estimate if self.initial_estimate is not None else self.x0).expand(batch, state_dim).clone()
         P = self.filter.initial_covariance(batch, x)

@@ -198,6 +198,6 @@ class SO3ProjectedPlant:
             return None
         return lambda x, u, dt: orthonormalize_rotation(inner(x, u, dt), self.iterations)
 
-    def run_closed_loop(self, controller, per_step, x: Tensor, times: Tensor):
+    def run_closed_loop(self, controller, reference, x: Tensor, times: Tensor):
         """The default per-sample loop of :class:`~difftune_torch.rollout.Plant`, through :meth:`advance`."""
-        return self._plant_base.run_closed_loop(self, controller, per_step, x, times)
+        return self._plant_base.run_closed_loop(self, controller, reference, x, times)
