@@ -64,14 +64,13 @@ def make_tuning_iteration(problem, batch, device, compile=False):
     """One iteration of ``Tuner.run``: the step (with the optimizer's trial evaluations) and the evaluation
     (rollout + sensitivities, g, G) of the new gains, memoised when the accepted trial was already evaluated.
 
-    ``iteration.evaluations`` counts the rollouts + propagations it did. ``compile=True``: the runner's
-    ``compile=true`` (compiled closed-loop step and compiled Jacobians).
+    ``iteration.tuner`` is the tuner (its ``num_rollouts`` and ``num_propagations`` count the work done).
+    ``compile=True``: the runner's ``compile=true`` (compiled closed loop and compiled Jacobians).
     """
     controller, times, reference, x0 = _setup(problem, batch, device)
     optimizer = _make_optimizer(controller)
     tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss, optimizer,
                   plant=problem.plant(compile=compile), compile=compile)
-    evaluations = _count_rollouts(tuner)
     tuner.run(0)
 
     def iteration():
@@ -80,21 +79,8 @@ def make_tuning_iteration(problem, batch, device, compile=False):
         del tuner.history[:-1]  # keep memory flat over the repeats
         return tuner
 
-    iteration.evaluations = evaluations
+    iteration.tuner = tuner
     return iteration
-
-
-def _count_rollouts(tuner):
-    """Make ``tuner`` append to the returned list at every rollout (+ propagation) it does."""
-    evaluations = []
-    simulate = tuner.simulate
-
-    def counted_simulate():
-        evaluations.append(1)
-        return simulate()
-
-    tuner.simulate = counted_simulate
-    return evaluations
 
 
 def _make_optimizer(controller):
@@ -114,11 +100,10 @@ def make_sensitivities_only(problem, batch, device, compile=False):
 def ls_tuning_run(problem, iterations, device, compile, max_seconds=None):
     """Wall time of ``iterations`` LS iterations from the initial gains (one trial), as the runner does them;
     the first evaluation (and with ``compile`` the one-time compilation) is timed apart. Stops early, with
-    status ``"time_limit"``, once the tuning has run ``max_seconds``; counts the rollouts + propagations."""
+    status ``"time_limit"``, once the tuning has run ``max_seconds``; counts the rollouts and the propagations."""
     controller, times, reference, x0 = _setup(problem, 1, device)
     tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss,
                   _make_optimizer(controller), plant=problem.plant(compile=compile), compile=compile)
-    evaluations = _count_rollouts(tuner)
     start = time.perf_counter()
     tuner.evaluate()
     first = time.perf_counter() - start
@@ -131,7 +116,7 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None):
     result = tuner.run(iterations, callback=stop_at_limit)
     tuning = time.perf_counter() - start
     return {"compile": compile, "iterations": result.iterations, "requested_iterations": iterations,
-            "status": result.status, "evaluations": len(evaluations),
+            "status": result.status, "rollouts": tuner.num_rollouts, "propagations": tuner.num_propagations,
             "first_evaluation_s": first, "tuning_s": tuning, "total_s": first + tuning,
             "final_rmse": float(result.final_rmse.mean()), "initial_rmse": float(result.initial_rmse.mean())}
 

@@ -82,8 +82,10 @@ def bench_problem(problem, batch, args, log):
             setup = time.perf_counter() - setup_start
             record = measure(fn, args.repeats, args.device, args.slow_after)
             record.update(setup_s=setup, scaled_from_samples=measured.num_samples if scale != 1.0 else None)
-            if hasattr(fn, "evaluations"):  # rollouts + propagations per tuning iteration (line-search trials)
-                record["evaluations_per_iteration"] = (len(fn.evaluations) - 1) / (1 + record["runs"])
+            if hasattr(fn, "tuner"):  # rollouts and propagations per tuning iteration (line-search trials)
+                iterations = 1 + record["runs"]  # the warm-up and the timed runs
+                record["rollouts_per_iteration"] = (fn.tuner.num_rollouts - 1) / iterations
+                record["propagations_per_iteration"] = (fn.tuner.num_propagations - 1) / iterations
             record["median_s"] *= scale
         except Exception as error:  # a peer that does not apply is reported, not fatal
             record = {"median_s": None, "error": f"{type(error).__name__}: {error}"}

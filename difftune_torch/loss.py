@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:  # rollout imports the controllers and systems; the loss needs none of them at run time
+    from .rollout import ClosedLoopTrajectory
 
 
 @dataclass
@@ -47,3 +51,18 @@ class TrackingLoss:
         index, root = self.weighted_indices(states.shape[-1])
         root = root.to(states)
         return root * (states[..., index.to(states.device)] - desired[..., index.to(states.device)])
+
+    def __call__(self, trajectory: "ClosedLoopTrajectory") -> Tensor:
+        """``(B,)``: the loss of every trial of a closed-loop run (its seen states and controls).
+
+        ``inf`` for a trial that blew up (see :attr:`ClosedLoopTrajectory.diverged`),
+        as in the :class:`~difftune_torch.sensitivity.Sensitivities`; no
+        sensitivities are computed (what a line search needs at a trial point).
+        """
+        states = trajectory.states
+        errors = self.state_errors(states, trajectory.reference["state"].to(states))
+        total = (errors * errors).sum(dim=(1, 2))
+        if self.control_weight > 0:
+            total = total + self.control_weight * (trajectory.controls * trajectory.controls).sum(dim=(1, 2))
+        unusable = trajectory.diverged | ~torch.isfinite(total)
+        return torch.where(unusable, torch.full_like(total, float("inf")), total)

@@ -31,12 +31,14 @@ class Evaluation:
     """The closed loop at one gain vector: the run and its sensitivities.
 
     ``trajectory`` is ``None`` for an evaluation restored from a checkpoint
-    (only the sensitivities, which the next step needs, are saved).
+    (only the sensitivities, which the next step needs, are saved);
+    ``sensitivities`` is ``None`` until they are asked for (a line search's
+    trial point needs only the loss).
     """
 
     gains: Tensor
     trajectory: ClosedLoopTrajectory | None
-    sensitivities: Sensitivities
+    sensitivities: Sensitivities | None
 
 
 @dataclass
@@ -166,6 +168,9 @@ class Tuner:
         self.jacobians = LocalJacobians(model, controller, compile=compile)
         self.per_trial = controller.num_trials is not None
         self._cache: Evaluation | None = None
+        #: Closed-loop runs and sensitivity propagations done so far (the two costs of tuning).
+        self.num_rollouts = 0
+        self.num_propagations = 0
         #: The iterates so far, initial first (gains, loss and RMSE; see :class:`Iterate`).
         self.history: list[Iterate] = []
         #: The evaluation of the last accepted iterate (what the next step uses).
@@ -182,27 +187,50 @@ class Tuner:
             return self._simulate(self.controller)
         return rollout(self.plant, self.controller, self.reference, self.x0, self.times)
 
-    def evaluate(self) -> Evaluation:
-        """Roll out and propagate at the current gains; memoised on the gain values."""
-        gains = self.controller.gains_vector()
-        if self._cache is not None and torch.equal(self._cache.gains, gains):
-            return self._cache
-        trajectory = self.simulate()
-        sens = propagate_sensitivities(
-            self.model,
-            self.controller,
-            trajectory.states,
-            trajectory.reference,
-            trajectory.times,
-            self.loss,
-            chunk_size=self.chunk_size,
-            jacobians=self.jacobians,
-        )
-        self._cache = Evaluation(gains=gains, trajectory=trajectory, sensitivities=sens)
-        return self._cache
+    def evaluate(self, sensitivities: bool = True) -> Evaluation:
+        """Roll out and (unless ``sensitivities=False``) propagate at the current gains.
 
-    def quadratic_model(self) -> QuadraticModel:
-        """The closure handed to a :class:`LeastSquaresOptimizer`."""
+        Memoised on the gain values (the last evaluation and the accepted
+        iterate's): the sensitivities of a run evaluated without them are
+        computed from the same run when first asked for.
+        """
+        gains = self.controller.gains_vector()
+        if self._cache is None or not torch.equal(self._cache.gains, gains):
+            if self._current is not None and torch.equal(self._current.gains, gains):
+                self._cache = self._current  # back at the accepted iterate after a rejected trial
+            else:
+                self._cache = Evaluation(gains=gains, trajectory=self.simulate(), sensitivities=None)
+                self.num_rollouts += 1
+        evaluation = self._cache
+        if sensitivities and evaluation.sensitivities is None:
+            trajectory = evaluation.trajectory
+            evaluation.sensitivities = propagate_sensitivities(
+                self.model,
+                self.controller,
+                trajectory.states,
+                trajectory.reference,
+                trajectory.times,
+                self.loss,
+                chunk_size=self.chunk_size,
+                jacobians=self.jacobians,
+            )
+            self.num_propagations += 1
+        return evaluation
+
+    def quadratic_model(self, loss_only: bool = False) -> QuadraticModel | Tensor:
+        """The closure handed to a :class:`LeastSquaresOptimizer`.
+
+        At a trial point the optimizer asks for the loss alone
+        (``loss_only=True``): the rollout, without the sensitivities, which
+        are computed only if the trial is accepted.
+        """
+        if loss_only:
+            evaluation = self.evaluate(sensitivities=False)
+            if evaluation.trajectory is None:  # restored from a checkpoint: only its sensitivities are kept
+                loss = evaluation.sensitivities.loss
+            else:
+                loss = self.loss(evaluation.trajectory)
+            return loss if self.per_trial else loss.sum()
         return self.evaluate().sensitivities.quadratic_model(self.per_trial)
 
     # -- the loop ------------------------------------------------------------------------

@@ -99,3 +99,18 @@ def test_line_search_reaches_the_papers_level_and_adaptive_lm_gets_there_sooner(
         first_below[name] = int(below[0])
         assert tuner.step_info and "decision" in tuner.step_info[-1]
     assert first_below["alm"] < first_below["ls"], first_below
+
+
+def test_line_search_trials_cost_a_rollout_and_no_sensitivities():
+    from difftune_torch.optim import LineSearch
+
+    class Overshooting(LineSearch):  # every step's first trial 8 α*: backtracks at every step
+        def prepare(self, model, theta, state):
+            state["scale"] = torch.full_like(model.loss, 8.0)
+
+    tuner, _ = _tuner(lambda c: Overshooting(c.gain_param_groups()))
+    result = tuner.run(6)
+    trials = sum(info["n_evals"] - 1 for info in result.step_info)
+    assert trials > result.iterations  # some steps backtracked
+    assert tuner.num_propagations == result.iterations + 1  # the accepted points only
+    assert tuner.num_rollouts == 1 + trials  # every trial once: the accepted one is not simulated again

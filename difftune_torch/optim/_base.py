@@ -5,6 +5,7 @@ Public names are re-exported from :mod:`difftune_torch.optim`.
 
 from __future__ import annotations
 
+import inspect
 import math
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Optional, Union
@@ -96,6 +97,12 @@ class LeastSquaresOptimizer(Optimizer):
       autograd) and ``g = 2Jᵀr``, ``G = JᵀJ`` (unbatched only); or
     * a :class:`QuadraticModel` (no autograd graph needed).  ``loss = +inf``
       marks a point that could not be evaluated.
+
+    At a trial point only the loss is read. A closure with a keyword argument
+    ``loss_only`` is called there as ``closure(loss_only=True)`` and may return
+    just the loss, a tensor of shape ``()`` or ``(B,)`` (or what it returns
+    otherwise): it can then skip the work that only ``g`` and ``G`` need, the
+    sensitivities in DiffTune.
 
     Bounds: every group may set ``lower`` and ``upper`` (default ∓inf), a
     number or a tensor broadcastable to each parameter of the group.  After
@@ -213,10 +220,14 @@ class LeastSquaresOptimizer(Optimizer):
     def _evaluate(self, closure: Closure, with_model: bool):
         """Call the closure; return a batched-form model (loss (B,), grad (B,p), gram (B,p,p)) and
         whether it was batched, or, with ``with_model=False``, only the loss (B,)."""
+        loss_only = not with_model and _takes_loss_only(closure)
         with torch.enable_grad():
-            out = closure()
+            out = closure(loss_only=True) if loss_only else closure()
         params = self._params()
         ref = params[0]
+        if loss_only and isinstance(out, Tensor):
+            loss = out.detach().to(ref.dtype).reshape(-1)
+            return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
         if isinstance(out, QuadraticModel):
             batched = out.batched
             batch = out.loss.shape[0] if batched else 1
@@ -355,6 +366,12 @@ class LeastSquaresOptimizer(Optimizer):
                 break
             self._scatter(cand, batched, batch)
             trial = self._evaluate(closure, with_model=False)
+            if trial.shape != model.loss.shape:
+                self._scatter(theta0, batched, batch)
+                raise ValueError(
+                    f"{type(self).__name__}: the closure gave {trial.numel()} loss value(s) at the trial point "
+                    f"and {batch} at the start point; the parameters were restored"
+                )
             n_evals += 1
             act = torch.where(torch.isfinite(trial), model.loss - trial, torch.full_like(trial, -math.inf))
             actual = torch.where(pending, act, actual)
@@ -471,6 +488,14 @@ class LeastSquaresOptimizer(Optimizer):
             n_accepted=out(st["n_accepted"]),
             n_rejected=out(st["n_rejected"]),
         )
+
+
+def _takes_loss_only(closure: Closure) -> bool:
+    try:
+        parameters = inspect.signature(closure).parameters
+    except (TypeError, ValueError):  # a builtin or C callable: no signature to read
+        return False
+    return "loss_only" in parameters
 
 
 def _kw(ref: Tensor) -> dict:

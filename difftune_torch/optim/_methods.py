@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from . import _linalg as la
-from ._base import LeastSquaresOptimizer
+from ._base import REJECTED, LeastSquaresOptimizer
 from .quadratic_model import QuadraticModel
 
 
@@ -49,24 +49,51 @@ class LineSearch(LeastSquaresOptimizer):
 
     where ``α*`` minimises the predicted loss ``L̃(θ − αg)``.  With
     ``safeguard=True`` (default) the trial point is evaluated; if the loss
-    rises (or is inf/NaN) the step is rejected and ``α`` halved, at most
+    rises (or is inf/NaN) the step is rejected and ``α`` shrunk, at most
     ``max_backtracks`` times; if every trial fails θ is kept and the step is
-    marked rejected.  ``safeguard=False`` is the paper's variant (no trial
-    evaluation, one closure call per step).
+    marked rejected.  The shrink factor is the minimiser of the parabola through
+    the loss at θ, its slope ``gᵀs`` along the rejected step ``s`` and the
+    loss at the trial (safeguarded quadratic interpolation; Nocedal & Wright,
+    *Numerical Optimization*, §3.5):
+
+    .. math::
+        r = \operatorname{clip}\Big(\frac{g^\top s}{2\,(g^\top s + \Delta)},\ 0.1,\ 0.5\Big),
+        \qquad \alpha \leftarrow r\,\alpha,
+
+    with ``Δ = L(θ) − L(θ + s) < 0`` the actual reduction; an inf/NaN trial
+    halves ``α``.
+
+    With ``warm_start=True`` (default, safeguarded only) a step's first trial
+    is ``σ α*`` with ``σ = min(1, 2 σ_prev)``, ``σ_prev`` the fraction of
+    ``α*`` the previous step accepted (1 at the first step), instead of ``α*``
+    itself. Where the gradient or ``G`` are off by a steady factor, as near
+    the optimum of a plant that the Jacobians' model only approximates (the
+    quadrotor: RK4 plant, discrete-model Jacobians, accepted fractions 1/8 to
+    1/4 for tens of steps), this saves the same backtracks at every step; the
+    fraction doubles back towards 1 while the full step keeps working.
+    ``safeguard=False`` is the paper's variant (no trial evaluation, one
+    closure call per step).
 
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         safeguard: test the step and backtrack (default ``True``).
-        max_backtracks: halvings of α after the first trial (default 10).
+        max_backtracks: reductions of α after the first trial (default 10).
+        warm_start: start from twice the last accepted fraction of α*
+            (default ``True``; no effect without ``safeguard``).
         lower, upper: default bounds for groups that set none (∓inf).
     """
 
+    #: the interpolated shrink factor is kept in ``[MIN_SHRINK, MAX_SHRINK]`` (N&W §3.5)
+    MIN_SHRINK, MAX_SHRINK = 0.1, 0.5
+
     def __init__(self, params: Iterable, *, safeguard: bool = True, max_backtracks: int = 10,
-                 lower: Any = -math.inf, upper: Any = math.inf):
-        if not isinstance(safeguard, bool):
-            raise ValueError(f"'safeguard' must be a bool, got {safeguard!r}")
+                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf):
+        for name, flag in (("safeguard", safeguard), ("warm_start", warm_start)):
+            if not isinstance(flag, bool):
+                raise ValueError(f"'{name}' must be a bool, got {flag!r}")
         _positive_int(max_backtracks, "max_backtracks")
-        super().__init__(params, dict(safeguard=safeguard, max_backtracks=max_backtracks, lower=lower, upper=upper))
+        super().__init__(params, dict(safeguard=safeguard, max_backtracks=max_backtracks, warm_start=warm_start,
+                                      lower=lower, upper=upper))
 
     @property
     def evaluates_trials(self) -> bool:  # type: ignore[override]
@@ -77,22 +104,47 @@ class LineSearch(LeastSquaresOptimizer):
         return self.defaults["max_backtracks"] + 1
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
-        state["scale"] = torch.ones_like(model.loss)
+        start = torch.ones_like(model.loss)
+        if self.defaults["safeguard"] and self.defaults["warm_start"] and "accepted_scale" in state:
+            start = (2.0 * state["accepted_scale"].to(start)).clamp(max=1.0)
+        state["scale"] = start
 
     def direction(self, model: QuadraticModel, state: dict) -> Tensor:
         """The search direction ``d`` ``(B, p)``; LS: ``−g``."""
         return -model.grad
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
-        d = self.direction(model, state)
+        return self._scaled_step(model, self.direction(model, state), state)
+
+    def _scaled_step(self, model: QuadraticModel, d: Tensor, state: dict) -> Tensor:
+        """``α d`` with ``α`` the model's minimiser along ``d`` times the backtracking scale."""
         alpha = _ls_length(model, d) * state["scale"]
+        step = alpha[:, None] * d
         state["step_length"] = alpha
-        return alpha[:, None] * d
+        state["slope"] = la.bdot(model.grad, step)
+        return step
 
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
         ok = pending & torch.isfinite(actual) & (actual >= 0)
-        state["scale"] = torch.where(pending & ~ok, 0.5 * state["scale"], state["scale"])
+        slope = state["slope"]
+        interpolated = slope / (2.0 * (slope + actual))
+        usable = torch.isfinite(actual) & (slope < 0) & (actual < 0)
+        shrink = torch.where(
+            usable,
+            interpolated.nan_to_num(self.MAX_SHRINK).clamp(self.MIN_SHRINK, self.MAX_SHRINK),
+            torch.full_like(slope, 0.5),
+        )
+        if "accepted_scale" not in state:
+            state["accepted_scale"] = torch.ones_like(slope)
+        state["accepted_scale"] = torch.where(ok, state["scale"], state["accepted_scale"])
+        state["scale"] = torch.where(pending & ~ok, shrink * state["scale"], state["scale"])
         return ok
+
+    def finish(self, state: dict, decision: Tensor) -> None:
+        if "accepted_scale" in state:
+            # every trial failed: the next step (same θ, same model) goes on below the last trial
+            failed = decision == REJECTED
+            state["accepted_scale"] = torch.where(failed, 0.5 * state["scale"], state["accepted_scale"])
 
 
 class GaussNewton(LeastSquaresOptimizer):
@@ -249,14 +301,15 @@ class BFGS(LineSearch):
 
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
-        safeguard: evaluate the trial point and halve α while the loss rises
-            (default ``False``).
-        max_backtracks: halvings of α (default 10).
+        safeguard: evaluate the trial point and shrink α while the loss rises,
+            as :class:`LineSearch` does (default ``False``).
+        max_backtracks: reductions of α (default 10).
     """
 
     def __init__(self, params: Iterable, *, safeguard: bool = False, max_backtracks: int = 10,
-                 lower: Any = -math.inf, upper: Any = math.inf):
-        super().__init__(params, safeguard=safeguard, max_backtracks=max_backtracks, lower=lower, upper=upper)
+                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf):
+        super().__init__(params, safeguard=safeguard, max_backtracks=max_backtracks, warm_start=warm_start,
+                         lower=lower, upper=upper)
 
     def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
         """Return the mask of problems to update and the ``y`` to use; terminate on ``sᵀy ≤ 0``."""
@@ -309,9 +362,7 @@ class BFGS(LineSearch):
         d = self.direction(model, state)
         # pinned components were zeroed in g (and hence in G); zero them in d too
         d = torch.where(model.grad == 0, torch.zeros_like(d), d)
-        alpha = _ls_length(model, d) * state["scale"]
-        state["step_length"] = alpha
-        return alpha[:, None] * d
+        return self._scaled_step(model, d, state)
 
 
 class DampedBFGS(BFGS):
@@ -327,18 +378,20 @@ class DampedBFGS(BFGS):
         \qquad y \leftarrow \phi\,y + (1-\phi)\,B s,
 
     which keeps ``sᵀy ≥ 0.2 sᵀBs > 0`` and ``H`` positive definite.  The trial
-    point is evaluated and α halved while the loss rises (``safeguard=True``,
-    at most ``max_backtracks`` halvings); if every trial fails, ``H`` is reset
+    point is evaluated and α shrunk while the loss rises, as in :class:`LineSearch`
+    (``safeguard=True``, at most ``max_backtracks`` times); if every trial fails, ``H`` is reset
     to ``I`` so the next step is an LS step.
 
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
-        max_backtracks: halvings of α (default 10).
+        max_backtracks: reductions of α (default 10).
+        warm_start: as in :class:`LineSearch` (default ``True``).
     """
 
-    def __init__(self, params: Iterable, *, max_backtracks: int = 10,
+    def __init__(self, params: Iterable, *, max_backtracks: int = 10, warm_start: bool = True,
                  lower: Any = -math.inf, upper: Any = math.inf):
-        LineSearch.__init__(self, params, safeguard=True, max_backtracks=max_backtracks, lower=lower, upper=upper)
+        LineSearch.__init__(self, params, safeguard=True, max_backtracks=max_backtracks, warm_start=warm_start,
+                            lower=lower, upper=upper)
 
     def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
         H = state["inv_hessian"]
@@ -352,8 +405,7 @@ class DampedBFGS(BFGS):
         return update, y
 
     def finish(self, state: dict, decision: Tensor) -> None:
-        from ._base import REJECTED
-
+        super().finish(state, decision)
         failed = decision == REJECTED
         if failed.any():
             p = state["inv_hessian"].shape[-1]

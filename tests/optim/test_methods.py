@@ -313,3 +313,98 @@ def test_a_leaf_without_an_update_rule_is_rejected_at_construction():
 
     with pytest.raises(TypeError, match="NoRule must override compute_step"):
         NoRule([torch.nn.Parameter(torch.zeros(2, dtype=DT))], {})
+
+
+def _one_dimensional(loss_of, grad, gram, calls=None):
+    """A closure on x (1,) whose model is fixed (g, G) and whose true loss is ``loss_of(x)``."""
+
+    def closure():
+        if calls is not None:
+            calls.append(x.item())
+        return QuadraticModel(torch.tensor(loss_of(x.item()), dtype=DT), torch.tensor([grad], dtype=DT),
+                              torch.tensor([[gram]], dtype=DT))
+
+    x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
+    return x, closure
+
+
+def test_line_search_backtrack_is_the_parabola_minimiser():
+    # true loss 1 − x + 4x² (minimiser 1/8); the model's curvature 1/4 of it: α* = 0.5 (x = 0.5, loss rises).
+    # The parabola through L(0) = 1, slope gᵀs = −0.5 and L(0.5) = 1.5 is the true loss: r = 1/4, x = 1/8.
+    x, closure = _one_dimensional(lambda v: 1 - v + 4 * v * v, -1.0, 1.0)
+    opt = LS([x], warm_start=False)
+    opt.step(closure)
+    info = opt.last_step_info()
+    assert info.accepted and info.n_evals == 3
+    assert x.item() == pytest.approx(0.125, rel=1e-12)
+
+
+def test_line_search_backtrack_factor_is_clamped_to_a_tenth_and_a_half():
+    # a tiny rise gives r → 0.5⁻ (halving), a huge one r → 0⁺, clamped at 0.1
+    x, closure = _one_dimensional(lambda v: 1 + 1e-9 if v > 0.4 else 1 - v, -1.0, 1.0)
+    opt = LS([x], warm_start=False)
+    opt.step(closure)
+    assert x.item() == pytest.approx(0.25)  # α* = 0.5 rejected, r = 0.5 / (2 (0.5 + 1e-9)), 0.25 accepted
+    x, closure = _one_dimensional(lambda v: 1 - v + (1e6 * v * v if v > 0.1 else 0.0), -1.0, 1.0)
+    opt = LS([x], warm_start=False)
+    opt.step(closure)
+    assert x.item() == pytest.approx(0.05)  # 0.5 rejected, r ≈ 2e-6 → 0.1; 0.05 is below the cliff
+
+
+def test_line_search_warm_start_begins_at_twice_the_last_accepted_fraction():
+    # the true curvature is 8 times the model's at every point, so α* overshoots 8-fold every step
+    true_curvature = 8.0
+
+    def loss_of(v):
+        return 1 - v + true_curvature * v * v
+
+    calls = []
+    x, closure = _one_dimensional(loss_of, -1.0, 1.0, calls)
+    opt = LS([x])
+    opt.step(closure)  # α* = 0.5 rejected, the parabola gives the true minimiser 1/16: fraction 1/8
+    first = opt.last_step_info()
+    fraction = opt.state[x]["accepted_scale"].item()
+    assert first.accepted and fraction < 0.25
+    calls.clear()
+    x.data.zero_()
+    opt.step(closure)
+    # the next step's first trial is 2 × fraction × α* (x measured from 0 again)
+    assert calls[1] == pytest.approx(2 * fraction * 0.5)
+    off = LS([x], warm_start=False)
+    calls.clear()
+    x.data.zero_()
+    off.step(closure)
+    assert calls[1] == pytest.approx(0.5)
+
+
+def test_line_search_after_a_failed_step_starts_below_its_last_trial():
+    x, closure = _one_dimensional(lambda v: 1.0 if v == 0.0 else 2.0, -1.0, 1.0)
+    opt = LS([x], max_backtracks=2)
+    calls = []
+    opt.step(lambda: (calls.append(x.item()), closure())[1])
+    tried = calls[1:]
+    assert opt.last_step_info().decision == "rejected" and len(tried) == 3
+    calls.clear()
+    opt.step(lambda: (calls.append(x.item()), closure())[1])
+    assert 0 < calls[1] < min(tried)  # not the same failing points again
+
+
+def test_trial_points_are_evaluated_loss_only_when_the_closure_can():
+    x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
+    asked = []
+
+    def closure(loss_only=False):
+        asked.append(loss_only)
+        loss = torch.tensor(1 - x.item() + x.item() ** 2, dtype=DT)
+        if loss_only:
+            return loss
+        return QuadraticModel(loss, torch.tensor([-1.0 + 2 * x.item()], dtype=DT), torch.tensor([[1.0]], dtype=DT))
+
+    opt = LS([x])
+    opt.step(closure)
+    assert asked == [False, True] and opt.last_step_info().accepted
+    x.data.zero_()
+    bad = LS([x])
+    with pytest.raises(ValueError, match="trial point"):
+        bad.step(lambda loss_only=False: torch.zeros(3, dtype=DT) if loss_only else closure())
+    assert x.item() == 0.0  # restored
