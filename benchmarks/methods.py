@@ -12,7 +12,7 @@ import torch
 from torch.func import functional_call, jacfwd, jacrev, vmap
 from torchdiffeq import odeint_adjoint
 
-from difftune_torch.rollout import expand_reference, per_sample_reference, rollout
+from difftune_torch.rollout import DiscretePlant, expand_reference, per_sample_reference, rollout
 from difftune_torch.sensitivity import LocalJacobians, propagate_sensitivities
 from difftune_torch.tuner import Tuner
 
@@ -97,13 +97,15 @@ def make_sensitivities_only(problem, batch, device, compile=False):
                                            jacobians=jacobians)
 
 
-def ls_tuning_run(problem, iterations, device, compile, max_seconds=None):
+def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant="ode"):
     """Wall time of ``iterations`` LS iterations from the initial gains (one trial), as the runner does them;
     the first evaluation (and with ``compile`` the one-time compilation) is timed apart. Stops early, with
-    status ``"time_limit"``, once the tuning has run ``max_seconds``; counts the rollouts and the propagations."""
+    status ``"time_limit"``, once the tuning has run ``max_seconds``; counts the rollouts, the propagations
+    and the accepted steps. ``plant``: ``"ode"`` (the preset's) or ``"discrete"`` (the model's own step)."""
     controller, times, reference, x0 = _setup(problem, 1, device)
+    simulator = problem.plant(compile=compile) if plant == "ode" else DiscretePlant(problem.system, compile=compile)
     tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss,
-                  _make_optimizer(controller), plant=problem.plant(compile=compile), compile=compile)
+                  _make_optimizer(controller), plant=simulator, compile=compile)
     start = time.perf_counter()
     tuner.evaluate()
     first = time.perf_counter() - start
@@ -115,7 +117,8 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None):
 
     result = tuner.run(iterations, callback=stop_at_limit)
     tuning = time.perf_counter() - start
-    return {"compile": compile, "iterations": result.iterations, "requested_iterations": iterations,
+    accepted = sum(1 for info in result.step_info if info.get("accepted"))
+    return {"compile": compile, "plant": plant, "accepted_steps": accepted, "iterations": result.iterations, "requested_iterations": iterations,
             "status": result.status, "rollouts": tuner.num_rollouts, "propagations": tuner.num_propagations,
             "first_evaluation_s": first, "tuning_s": tuning, "total_s": first + tuning,
             "final_rmse": float(result.final_rmse.mean()), "initial_rmse": float(result.initial_rmse.mean())}

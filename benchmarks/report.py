@@ -129,8 +129,10 @@ def render(report):
         requested = run.get("requested_iterations", run["iterations"])
         done = run["iterations"] >= requested or run["status"] == "converged"
         verdict = _check(done and run["total_s"] <= 60) if requested >= 100 else "n/a (short run)"
-        lines.append(f"| quadrotor LS tuning, {requested} iterations ≤ 60 s, measured, compile={run['compile']} "
-                     f"| {run['total_s']:.0f} s for {run['iterations']} iterations, {run.get('rollouts', '?')} "
+        lines.append(f"| quadrotor LS tuning, {requested} iterations ≤ 60 s, measured, compile={run['compile']}, "
+                     f"plant={run.get('plant', 'ode')} "
+                     f"| {run['total_s']:.0f} s for {run['iterations']} iterations ({run.get('accepted_steps', '?')} "
+                     f"steps accepted), {run.get('rollouts', '?')} "
                      f"rollouts and {run.get('propagations', '?')} propagations ({run['first_evaluation_s']:.0f} s first evaluation"
                      f"{' incl. compilation' if run['compile'] else ''} + {run['tuning_s']:.0f} s tuning; "
                      f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']}) | {verdict} |")

@@ -96,13 +96,14 @@ class ODEPlant(Plant):
     torchdiffeq's per-call setup (about 450 µs a call).
 
     ``compile=True`` (``euler`` and ``rk4`` only, no ``options``) instead runs
-    the loop through a :func:`torch.compile`-d step: the controller and the
-    solver's stages fused into one graph, the same formulas as torchdiffeq's
-    (states within ~1e-13 of the eager path). It pays off where dispatch
-    dominates (a heavy controller: the quadrotor's is ~3× faster) and costs a
-    one-time compilation per batch shape and dtype: ~30–70 s cold on 2 CPU
-    cores for the quadrotor, a few seconds once inductor's on-disk cache is
-    warm. Off by default.
+    the whole loop as one compiled program (see :class:`_CompiledLoop`): the
+    controller and the solver's stages, the same formulas as torchdiffeq's
+    (states within ~1e-14 of the eager path), with the time loop itself in
+    C++. Quadrotor, 1 thread: 39 µs a sample against 794 µs eager at batch 1
+    (20×), ``benchmarks/compiled_paths.py``. It costs a one-time compilation
+    per horizon, batch shape and dtype: about 15–40 s on 2 CPU cores for the
+    quadrotor, a few seconds less once inductor's on-disk cache is warm. Off
+    by default.
     """
 
     #: Methods ``compile=True`` and :meth:`step_function` replicate.
@@ -250,8 +251,9 @@ class _CompiledLoop:
     closed-loop step ``(x_k, ref_k, dt_k) -> (x_{k+1}, u_k)``; inductor lowers
     it to a while-loop, and with its C++ wrapper (``cpp_wrapper``) the loop
     itself runs in C++: no Python, no dispatcher and no guard checks per sample.
-    Measured on the quadrotor at batch 1 (2-core CPU): ~32 µs a sample against
-    ~165 µs for a compiled step called from a Python loop and ~820 µs eager.
+    Measured on the quadrotor at batch 1 (1 thread, ``benchmarks/compiled_paths.py``):
+    39 µs a sample against 214 µs for the compiled step called from a Python
+    loop and 794 µs eager.
 
     Where this torch has no ``scan`` the step alone is compiled and called
     once per sample (the same numbers, slower).

@@ -73,19 +73,18 @@ class LocalJacobians:
     operations (:func:`~torch.fx.experimental.proxy_tensor.make_fx`, which
     unrolls the torch.func transforms) and compiles it with inductor for blocks
     of ``block_rows`` rows (a short last block is padded, so there is one
-    compiled shape per dtype and device; 128 rows was the fastest of 32, 64,
-    128 and 512 in a one-off measurement on the quadrotor at batch 1, not part
-    of the benchmark suite). The model's and the controller's attributes other
-    than the gains are baked into the graph as constants: build a new
-    ``LocalJacobians`` after changing them. Measured on the quadrotor (1 CPU
-    thread, hand-derived step Jacobians): 1.45× faster at batch 1 and 1.76× at
-    batch 100 (benchmarks/RESULTS.md, rows (2s)/(2sc)); the one-time
-    compilation takes 30–60 s cold on 2 cores (seconds once inductor's on-disk
-    cache is warm).
+    compiled shape per dtype and device). The model's and the controller's
+    attributes other than the gains are baked into the graph as constants:
+    build a new ``LocalJacobians`` after changing them. Measured on the
+    quadrotor (1 CPU thread, hand-derived step Jacobians,
+    ``benchmarks/compiled_paths.py``): 8.1 µs a row against 18.0 µs eager on
+    4000 rows, 10.0 against 21.7 µs on 40 000; blocks of 128 rows took 11.3 and
+    13.2 µs, of 2048 rows 9.5 and 8.2 µs. The one-time compilation takes
+    30–60 s cold on 2 cores (seconds once inductor's on-disk cache is warm).
     """
 
     def __init__(
-        self, system: System, controller: Controller, compile: bool = False, block_rows: int = 128
+        self, system: System, controller: Controller, compile: bool = False, block_rows: int = 512
     ) -> None:
         if block_rows < 1:
             raise ValueError(f"LocalJacobians: block_rows must be >= 1, got {block_rows}")
