@@ -14,7 +14,6 @@ Medians of ``--repeats`` runs after one warm-up run (which includes the compilat
 from __future__ import annotations
 
 import argparse
-import importlib
 import statistics
 import sys
 import time
@@ -28,7 +27,7 @@ from benchmarks import methods, problems  # noqa: E402
 from difftune_torch.rollout import rollout  # noqa: E402
 from difftune_torch.sensitivity import LocalJacobians  # noqa: E402
 
-_rollout_module = importlib.import_module("difftune_torch.rollout")
+from difftune_torch import _scan_loops  # noqa: E402
 
 
 def median_time(fn, repeats: int) -> tuple[float, float]:
@@ -48,18 +47,18 @@ def closed_loops(problem, batch: int, repeats: int) -> None:
     controller, times, reference, x0 = methods._setup(problem, batch, "cpu")
     eager = rollout(problem.plant(), controller, reference, x0, times).states
     steps = problem.num_samples - 1
-    scan = _rollout_module._scan
+    scan = _scan_loops.scan
     paths = [("eager", problem.plant(), scan), ("compiled step, Python loop", problem.plant(compile=True), None),
              ("compiled scan (default)", problem.plant(compile=True), scan)]
     baseline = None
     for label, plant, scan_operator in paths:
 
         def run(plant=plant, scan_operator=scan_operator):
-            _rollout_module._scan = scan_operator  # which compiled path the loop takes is read per call
+            _scan_loops.scan = scan_operator  # which compiled path the loop takes is read per call
             try:
                 return rollout(plant, controller, reference, x0, times)
             finally:
-                _rollout_module._scan = scan
+                _scan_loops.scan = scan
 
         warmup, median = median_time(run, repeats)
         baseline = baseline or median

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 from torchdiffeq import odeint
 
+from . import _scan_loops
 from .controllers.base import Controller
 from .systems.base import System
 from .trajectories.base import ReferenceSamples
@@ -263,8 +264,6 @@ class _CompiledLoop:
     horizon, batch size or dtype does.
     """
 
-    _OPTIONS = {"cpp_wrapper": True}
-
     def __init__(self, plant_step) -> None:
         self.plant_step = plant_step
         self._compiled: dict[int, object] = {}
@@ -280,7 +279,7 @@ class _CompiledLoop:
         key = id(controller)
         if key not in self._compiled:
             step = self._closed_loop_step(controller)
-            if _scan is None:
+            if _scan_loops.scan is None:
                 function = torch.compile(step, dynamic=False)
             else:
 
@@ -289,17 +288,17 @@ class _CompiledLoop:
                     return x_next, (x_next.clone(), u)  # scan forbids an output aliasing the carry
 
                 def closed_loop(x, refs, dts):
-                    _, (states, controls) = _scan(body, x, (refs, dts))
+                    _, (states, controls) = _scan_loops.scan(body, x, (refs, dts))
                     return states, controls
 
-                function = torch.compile(closed_loop, dynamic=False, options=self._OPTIONS)
+                function = _scan_loops.compile_loop(closed_loop)
             self._compiled = {key: function}
         return self._compiled[key]
 
     def run(self, controller, reference, x, times):
         function = self._function(controller)
         dts = times.diff()
-        if _scan is None:
+        if _scan_loops.scan is None:
             per_step = per_sample_reference(reference)
             states, controls = [x], []
             for k in range(dts.shape[0]):
@@ -309,21 +308,8 @@ class _CompiledLoop:
             return torch.stack(states, dim=1), torch.stack(controls, dim=1)
         # scan runs over the leading dimension: the reference time-major, without its last sample
         refs = {key: value[:, :-1].movedim(1, 0).contiguous() for key, value in reference.items()}
-        # inductor turns scan into a while-loop indexed by a tensor's .item()
-        with torch._dynamo.config.patch(capture_scalar_outputs=True):
-            states, controls = function(x, refs, dts)
+        states, controls = function(x, refs, dts)
         return torch.cat([x.unsqueeze(1), states.movedim(0, 1)], dim=1), controls.movedim(0, 1)
-
-
-def _import_scan():
-    try:
-        from torch._higher_order_ops.scan import scan
-    except ImportError:  # torch without the scan operator: the compiled step runs in a Python loop
-        return None
-    return scan
-
-
-_scan = _import_scan()
 
 
 def per_sample_reference(reference: ReferenceSamples) -> list[ReferenceSamples]:

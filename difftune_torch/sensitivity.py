@@ -22,6 +22,7 @@ from torch import Tensor
 from torch.func import jacrev, vmap
 from torch.fx.experimental.proxy_tensor import make_fx
 
+from . import _scan_loops
 from .controllers.base import Controller
 from .loss import TrackingLoss
 from .optim.quadratic_model import QuadraticModel
@@ -133,9 +134,78 @@ class LocalJacobians:
             def vmapped(x, ref, theta, dt):  # a plain function: make_fx reads its signature
                 return self._vmapped(x, ref, theta, dt)
 
-            self._compiled[key] = torch.compile(make_fx(vmapped)(*inputs), dynamic=False)
+            graph = _small_matmuls_as_sums(make_fx(vmapped)(*inputs))
+            self._compiled[key] = torch.compile(graph, dynamic=False)
         out = self._compiled[key](*inputs)
         return tuple(t[:rows] for t in out) if pad else tuple(out)
+
+
+def _small_matmuls_as_sums(graph: torch.fx.GraphModule, max_inner: int = 8) -> torch.fx.GraphModule:
+    """Rewrite every batched product of small matrices (3×3 rotations, say) in ``graph`` as
+    ``(a[..., :, :, None] * b[..., None, :, :]).sum(-2)``.
+
+    Inductor leaves ``bmm`` to an external kernel, one call each; as pointwise work the
+    products fuse with their neighbours. On the quadrotor's Jacobians (21 such products a
+    row) this halves the time per row.
+    """
+    aten = torch.ops.aten
+    for node in list(graph.graph.nodes):
+        if node.target is not aten.bmm.default:
+            continue
+        left, right = node.args
+        left_shape, right_shape = left.meta["val"].shape, right.meta["val"].shape
+        if left_shape[-1] > max_inner or left_shape[-2] * right_shape[-1] > max_inner * max_inner:
+            continue
+        with graph.graph.inserting_before(node):
+            rows = graph.graph.call_function(aten.unsqueeze.default, (left, -1))
+            columns = graph.graph.call_function(aten.unsqueeze.default, (right, -3))
+            products = graph.graph.call_function(aten.mul.Tensor, (rows, columns))
+            total = graph.graph.call_function(aten.sum.dim_IntList, (products, [-2]))
+        node.replace_all_uses_with(total)
+        graph.graph.erase_node(node)
+    graph.recompile()
+    return graph
+
+
+def _recursion(S: Tensor, closed_loop: Tensor, forcing: Tensor, compile: bool, padded_length: int) -> Tensor:
+    """``S_start .. S_end`` ``(B, T+1, n, p)`` of ``S_{k+1} = A_k S_k + F_k`` over one chunk.
+
+    ``compile=True`` runs the recursion as one compiled ``scan`` (the loop in C++);
+    a chunk shorter than ``padded_length`` is padded with zero steps (discarded), so
+    that every chunk has one compiled shape.
+    """
+    length = closed_loop.shape[1]
+    if not compile or _scan_loops.scan is None:
+        chunk = [S]
+        for j in range(length):
+            S = torch.baddbmm(forcing[:, j], closed_loop[:, j], S)
+            chunk.append(S)
+        return torch.stack(chunk, dim=1)
+    pad = padded_length - length
+    steps = (closed_loop.movedim(1, 0), forcing.movedim(1, 0))  # time-major, as scan runs
+    if pad > 0:
+        steps = tuple(torch.cat([t, t.new_zeros(pad, *t.shape[1:])]) for t in steps)
+    key = (tuple(S.shape), padded_length, S.dtype, S.device)
+    if key not in _COMPILED_RECURSIONS:
+        _COMPILED_RECURSIONS[key] = _scan_loops.compile_loop(_scanned_recursion)
+    # scan wants the carry's strides to be the step's output's: a fresh contiguous copy
+    start = S.clone(memory_format=torch.contiguous_format)
+    later = _COMPILED_RECURSIONS[key](start, steps[0].contiguous(), steps[1].contiguous())  # (T', B, n, p)
+    return torch.cat([S.unsqueeze(1), later[:length].movedim(0, 1)], dim=1)
+
+
+def _scanned_recursion(S: Tensor, closed_loop: Tensor, forcing: Tensor) -> Tensor:
+    def step(S, inputs):
+        A, F = inputs
+        S = torch.baddbmm(F, A, S)
+        return S, S.clone()  # scan forbids an output aliasing the carry
+
+    _, later = _scan_loops.scan(step, S, (closed_loop, forcing))
+    return later
+
+
+#: One compiled recursion per (S shape, chunk length, dtype, device): no model constants inside.
+_COMPILED_RECURSIONS: dict[tuple, object] = {}
 
 
 def propagate_sensitivities(
@@ -219,12 +289,8 @@ def propagate_sensitivities(
         )
         closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
         forcing = df_du @ dh_dtheta  # (B, T, n, p)
-
-        chunk = [S]
-        for j in range(length):
-            S = torch.baddbmm(forcing[:, j], closed_loop[:, j], S)
-            chunk.append(S)
-        chunk = torch.stack(chunk, dim=1)  # (B, T+1, n, p): S_start .. S_end
+        chunk = _recursion(S, closed_loop, forcing, jacobians.compile, chunk_size)  # (B, T+1, n, p)
+        S = chunk[:, -1]
 
         J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end
         r_x = errors[:, start + 1 : end + 1]

@@ -28,9 +28,9 @@ def test_compiled_rollout_matches_eager_and_follows_gain_changes(kind):
 
 def test_compiled_step_loop_without_scan_matches_eager(monkeypatch):
     """Where torch has no ``scan`` the compiled step is called once per sample: the same numbers."""
-    import importlib
+    from difftune_torch import _scan_loops
 
-    monkeypatch.setattr(importlib.import_module("difftune_torch.rollout"), "_scan", None)
+    monkeypatch.setattr(_scan_loops, "scan", None)
     model, controller, times, reference, _, _ = dubins_problem(duration=0.2)
     x0 = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0], [0.1, -0.2, 0.3, 0.5, 0.0]])
     want = rollout(ODEPlant(model, "rk4"), controller, reference, x0, times)

@@ -137,6 +137,19 @@ def test_compiled_local_jacobians_match_eager_with_padded_blocks():
     torch.testing.assert_close(again.grad, want.grad, rtol=1e-12, atol=1e-14)
 
 
+def test_compiled_recursion_matches_eager_for_one_trial_over_several_chunks():
+    # batch 1 (size-1 strides) and a short padded last chunk: 49 steps in chunks of 20
+    model, controller, times, reference, x0, loss = dubins_problem(duration=0.5, control_weight=1e-3)
+    run = rollout(ODEPlant(model), controller, reference, x0, times)
+    eager = propagate_sensitivities(model, controller, run.states, run.reference, times, loss,
+                                    chunk_size=20, keep_sensitivities=True)
+    got = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, chunk_size=20,
+                                  keep_sensitivities=True, jacobians=LocalJacobians(model, controller, compile=True))
+    torch.testing.assert_close(got.state_sensitivities, eager.state_sensitivities, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(got.grad, eager.grad, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(got.gram, eager.gram, rtol=1e-12, atol=1e-14)
+
+
 def test_jacobians_for_another_controller_are_refused():
     model, controller, times, reference, x0, loss = dubins_problem(duration=0.1)
     run = rollout(ODEPlant(model), controller, reference, x0, times)
@@ -145,3 +158,19 @@ def test_jacobians_for_another_controller_are_refused():
         propagate_sensitivities(model, controller, run.states, run.reference, times, loss, jacobians=other)
     with pytest.raises(ValueError, match="block_rows"):
         LocalJacobians(model, controller, compile=True, block_rows=0)
+
+
+def test_small_matrix_products_are_rewritten_as_pointwise_sums_and_large_ones_kept():
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    from difftune_torch.sensitivity import _small_matmuls_as_sums
+
+    def products(a, b, big):
+        return a @ b, torch.bmm(a.transpose(1, 2), b), big @ big
+
+    a, b, big = torch.randn(7, 3, 3), torch.randn(7, 3, 3), torch.randn(2, 20, 20)
+    graph = _small_matmuls_as_sums(make_fx(products)(a, b, big))
+    bmms = [n for n in graph.graph.nodes if n.target is torch.ops.aten.bmm.default]
+    assert len(bmms) == 1 and bmms[0].meta["val"].shape == (2, 20, 20)
+    for got, want in zip(graph(a, b, big), products(a, b, big)):
+        torch.testing.assert_close(got, want, rtol=1e-14, atol=1e-14)
