@@ -5,7 +5,6 @@ from __future__ import annotations
 OURS = "(2) ours: tuning iteration"
 FLOOR = "(1) rollout, preset ODE plant (floor)"
 COMPILED = "(1c) rollout, ODE plant compile=True"
-SENS = "(2s) ours: sensitivities only"
 OURS_COMPILED = "(2c) ours, compile=True: tuning iteration"
 
 
@@ -120,11 +119,12 @@ def render(report):
             est = 100 * ours
             lines.append(f"| quadrotor LS tuning, 100 iterations ≤ 60 s (eager, estimated 100 × (2)) | "
                          f"{est:.0f} s | {_check(est <= 60)} |")
-            comp, sens = q.get(COMPILED, {}).get("median_s"), q.get(SENS, {}).get("median_s")
-            if comp and sens:
-                est_c = 100 * (comp + sens)
-                lines.append(f"| … with compile=True (estimated 100 × ((1c) + (2s)) + compile once) | "
-                             f"{est_c:.0f} s + {q[COMPILED]['warmup_s']:.0f} s | {_check(est_c + q[COMPILED]['warmup_s'] <= 60)} |")
+            ours_c = q.get(OURS_COMPILED, {}).get("median_s")
+            if ours_c:
+                est_c = 100 * ours_c
+                compile_s = q.get(COMPILED, {}).get("warmup_s", 0)
+                lines.append(f"| … with compile=True (estimated 100 × (2c) + the (1c) warm-up) | "
+                             f"{est_c:.0f} s + {compile_s:.0f} s | {_check(est_c + compile_s <= 60)} |")
     for run in report.get("ls_run", []):
         requested = run.get("requested_iterations", run["iterations"])
         done = run["iterations"] >= requested or run["status"] == "converged"

@@ -20,9 +20,10 @@ threads: null
 device: cpu
 dtype: float64
 chunk_size: null
-# torch.compile the closed-loop step, the EKF step and the sensitivities' Jacobians:
-# a one-time compilation (about a minute cold on 2 CPU cores), then several times faster
-# per iteration for the quadrotor (benchmarks/RESULTS.md). Needs plant method euler or rk4.
+# torch.compile the closed loop (the whole time loop, in C++), the EKF step and the
+# sensitivities (Jacobians and recursion): a one-time compilation (seconds to a minute on
+# 2 CPU cores), then several times faster per iteration (benchmarks/RESULTS.md).
+# Needs plant method euler or rk4.
 compile: false
 # Continue from checkpoint.pt in the run directory: resume=true hydra.run.dir=<the run's dir>
 resume: false

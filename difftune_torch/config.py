@@ -182,8 +182,8 @@ class RunConfig:
     device: str = "cpu"
     dtype: str = "float64"
     chunk_size: Optional[int] = None
-    #: torch.compile the closed-loop step, the EKF step and the sensitivities' Jacobians
-    #: (a one-time compilation of about a minute; pays off for long runs, see docs/runner.md).
+    #: torch.compile the closed loop, the EKF step and the sensitivities (a one-time
+    #: compilation of seconds to a minute; pays off for long runs, see docs/runner.md).
     compile: bool = False
     #: Continue from ``checkpoint.pt`` in the run directory (start afresh when there is none).
     resume: bool = False
