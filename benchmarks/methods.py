@@ -14,6 +14,7 @@ from torchdiffeq import odeint_adjoint
 
 from difftune_torch.rollout import DiscretePlant, expand_reference, per_sample_reference, rollout
 from difftune_torch.sensitivity import LocalJacobians, propagate_sensitivities
+from difftune_torch.systems import IntegratedSystem
 from difftune_torch.tuner import Tuner
 
 try:
@@ -97,14 +98,18 @@ def make_sensitivities_only(problem, batch, device, compile=False):
                                            jacobians=jacobians)
 
 
-def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant="ode"):
+def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant="ode", model_step="system"):
     """Wall time of ``iterations`` LS iterations from the initial gains (one trial), as the runner does them;
     the first evaluation (and with ``compile`` the one-time compilation) is timed apart. Stops early, with
     status ``"time_limit"``, once the tuning has run ``max_seconds``; counts the rollouts, the propagations
-    and the accepted steps. ``plant``: ``"ode"`` (the preset's) or ``"discrete"`` (the model's own step)."""
+    and the accepted steps. ``plant``: ``"ode"`` (the preset's) or ``"discrete"`` (the model's own step);
+    ``model_step="plant"`` gives the sensitivities the ODE plant's integrator (``IntegratedSystem``)."""
     controller, times, reference, x0 = _setup(problem, 1, device)
     simulator = problem.plant(compile=compile) if plant == "ode" else DiscretePlant(problem.system, compile=compile)
-    tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss,
+    model = problem.system.to(device)
+    if model_step == "plant":
+        model = IntegratedSystem(model, problem.plant_kwargs["method"], problem.plant_kwargs["substeps"])
+    tuner = Tuner(model, controller, reference, times, x0, problem.loss,
                   _make_optimizer(controller), plant=simulator, compile=compile)
     start = time.perf_counter()
     tuner.evaluate()
@@ -118,7 +123,7 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant=
     result = tuner.run(iterations, callback=stop_at_limit)
     tuning = time.perf_counter() - start
     accepted = sum(1 for info in result.step_info if info.get("accepted"))
-    return {"compile": compile, "plant": plant, "accepted_steps": accepted, "iterations": result.iterations, "requested_iterations": iterations,
+    return {"compile": compile, "plant": plant, "model_step": model_step, "accepted_steps": accepted, "iterations": result.iterations, "requested_iterations": iterations,
             "status": result.status, "rollouts": tuner.num_rollouts, "propagations": tuner.num_propagations,
             "first_evaluation_s": first, "tuning_s": tuning, "total_s": first + tuning,
             "final_rmse": float(result.final_rmse.mean()), "initial_rmse": float(result.initial_rmse.mean())}

@@ -130,12 +130,13 @@ def render(report):
         done = run["iterations"] >= requested or run["status"] == "converged"
         verdict = _check(done and run["total_s"] <= 60) if requested >= 100 else "n/a (short run)"
         lines.append(f"| quadrotor LS tuning, {requested} iterations ≤ 60 s, measured, compile={run['compile']}, "
-                     f"plant={run.get('plant', 'ode')} "
+                     f"plant={run.get('plant', 'ode')}, model_step={run.get('model_step', 'system')} "
                      f"| {run['total_s']:.0f} s for {run['iterations']} iterations ({run.get('accepted_steps', '?')} "
                      f"steps accepted), {run.get('rollouts', '?')} "
                      f"rollouts and {run.get('propagations', '?')} propagations ({run['first_evaluation_s']:.0f} s first evaluation"
                      f"{' incl. compilation' if run['compile'] else ''} + {run['tuning_s']:.0f} s tuning; "
-                     f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']}) | {verdict} |")
+                     f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']})"
+                     f"{'; ' + run['note'] if run.get('note') else ''} | {verdict} |")
     mem = report.get("memory", {})
     if "peak_rss_mb" in mem:
         per = mem["peak_rss_mb_per_callback"]

@@ -209,12 +209,16 @@ def main(argv=None):
     if ls_iterations and "quadrotor" in args.systems:
         report["ls_run"] = []
         modes = ([False] if args.ls_eager or not args.compile else []) + ([True] if args.compile else [])
-        # the preset's RK4 plant, and the discrete model the Jacobians come from (there the gradient is exact)
-        runs = [(compile, "ode") for compile in modes] + ([(True, "discrete")] if args.compile else [])
-        for compile, plant in runs:
-            log(f"quadrotor LS run, {ls_iterations} iterations, compile={compile}, plant={plant}")
+        # the preset's RK4 plant; the discrete model the Jacobians come from (there the gradient is exact);
+        # the RK4 plant with the Jacobians of its own integrator step (exact too)
+        runs = [(compile, "ode", "system") for compile in modes]
+        if args.compile:
+            runs += [(True, "discrete", "system"), (True, "ode", "plant")]
+        for compile, plant, model_step in runs:
+            log(f"quadrotor LS run, {ls_iterations} iterations, compile={compile}, plant={plant}, "
+                f"model_step={model_step}")
             report["ls_run"].append(methods.ls_tuning_run(quad, ls_iterations, args.device, compile,
-                                                          args.ls_max_seconds, plant=plant))
+                                                          args.ls_max_seconds, plant=plant, model_step=model_step))
             log(f"  {report['ls_run'][-1]}")
     log("thread study")
     report["threads"] = thread_study(quad, args, log)

@@ -7,6 +7,7 @@ kernel calls, not a Python iteration, a dispatch per operation and a guard check
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 
 import torch
@@ -25,12 +26,37 @@ scan = _import_scan()
 
 
 def compile_loop(function: Callable) -> Callable:
-    """``function`` (which calls :data:`scan`) compiled for static shapes with the C++ wrapper."""
+    """``function`` (which calls :data:`scan`) compiled for static shapes with the C++ wrapper.
+
+    ``scan`` is a prototype operator: where this torch cannot compile the program
+    (an older inductor, say), the first call warns and from then on ``function``
+    runs uncompiled (``scan`` then loops in Python: the same numbers, slower).
+    An error that the uncompiled function raises too is the caller's and propagates.
+    """
     compiled = torch.compile(function, dynamic=False, options={"cpp_wrapper": True})
+    state = {"compiled": True, "built": False}
 
     def run(*args):
-        # inductor turns scan into a while-loop that indexes with a tensor's .item()
-        with torch._dynamo.config.patch(capture_scalar_outputs=True):
-            return compiled(*args)
+        if not state["compiled"]:
+            return function(*args)
+        try:
+            # inductor turns scan into a while-loop that indexes with a tensor's .item()
+            with torch._dynamo.config.patch(capture_scalar_outputs=True):
+                result = compiled(*args)
+        except Exception as error:
+            if state["built"]:
+                raise
+            result = function(*args)  # raises the caller's own errors
+            state["compiled"] = False
+            warnings.warn(
+                f"compile=True: torch {torch.__version__} could not compile the {function.__name__} loop "
+                f"({type(error).__name__}: {str(error).splitlines()[0] if str(error) else ''}); "
+                "it runs uncompiled instead",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            return result
+        state["built"] = True
+        return result
 
     return run

@@ -25,7 +25,12 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from .integrators import INCREMENTS
+
 PLANT_KINDS = ("ode", "discrete")
+#: Where the model's discrete step comes from: its own ``step``, or the plant's integrator
+#: applied to its ``rhs`` (:class:`~difftune_torch.systems.IntegratedSystem`).
+MODEL_STEPS = ("system", "plant")
 DTYPES = ("float32", "float64")
 
 try:  # the integrators torchdiffeq knows
@@ -67,6 +72,10 @@ class ExperimentConfig:
     duration: float = MISSING
     x0: list[float] = MISSING
     plant: PlantConfig = field(default_factory=PlantConfig)
+    # The discrete model whose Jacobians drive the sensitivities: "system" (the system's own
+    # step) or "plant" (its rhs integrated as the ODE plant does: exact gradients of the
+    # simulated loss; needs plant.kind=ode with method euler or rk4).
+    model_step: str = "system"
     loss: LossConfig = field(default_factory=LossConfig)
     iterations: int = 100
     rtol: float = 0.0
@@ -106,6 +115,7 @@ class LineSearchConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.LineSearch"
     safeguard: bool = False
     max_backtracks: int = 10
+    warm_start: bool = True
 
 
 @dataclass
@@ -133,12 +143,14 @@ class BFGSConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.BFGS"
     safeguard: bool = False
     max_backtracks: int = 10
+    warm_start: bool = True
 
 
 @dataclass
 class DampedBFGSConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.DampedBFGS"
     max_backtracks: int = 10
+    warm_start: bool = True
 
 
 OPTIMIZER_SCHEMAS = {
@@ -227,6 +239,14 @@ def validate(cfg: DictConfig) -> None:
         _fail("experiment.plant.method", f"must be a torchdiffeq method {ODE_METHODS}, got {exp.plant.method!r}")
     if exp.plant.substeps < 1:
         _fail("experiment.plant.substeps", f"must be >= 1, got {exp.plant.substeps}")
+    if exp.model_step not in MODEL_STEPS:
+        _fail("experiment.model_step", f"must be one of {MODEL_STEPS}, got {exp.model_step!r}")
+    if exp.model_step == "plant" and (exp.plant.kind != "ode" or exp.plant.method not in INCREMENTS):
+        _fail(
+            "experiment.model_step",
+            f"'plant' integrates the model as the plant does, which needs experiment.plant.kind=ode with method "
+            f"one of {sorted(INCREMENTS)}; got kind={exp.plant.kind!r}, method={exp.plant.method!r}",
+        )
     if any(w < 0 for w in exp.loss.state_weights):
         _fail("experiment.loss.state_weights", f"must be >= 0, got {list(exp.loss.state_weights)}")
     if exp.loss.control_weight < 0:

@@ -27,7 +27,7 @@ from .controllers.base import Controller
 from .loss import TrackingLoss
 from .recording import Recorder
 from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant, rollout
-from .systems.base import System
+from .systems.base import IntegratedSystem, System
 from .trajectories.base import ReferenceSamples, sample_times
 from .tuner import Tuner, TuningResult, _rng_state, _set_rng_state
 
@@ -123,6 +123,8 @@ def build_experiment(cfg: DictConfig) -> Experiment:
             raise ValueError(f"config error at 'experiment.plant.wrapper': wrapping the plant failed: {error}") from error
         if not isinstance(plant, Plant):
             raise ValueError("config error at 'experiment.plant.wrapper': must build a Plant around the plant")
+    if exp.model_step == "plant":  # the sensitivities' model: the model's rhs, integrated as the plant does
+        model = IntegratedSystem(model, exp.plant.method, exp.plant.substeps)
     loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight))
     loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
     if cfg.trials > 1:

@@ -12,6 +12,7 @@ from torchdiffeq import odeint
 
 from . import _scan_loops
 from .controllers.base import Controller
+from .integrators import fixed_grid_step
 from .systems.base import System
 from .trajectories.base import ReferenceSamples
 
@@ -100,11 +101,11 @@ class ODEPlant(Plant):
     the whole loop as one compiled program (see :class:`_CompiledLoop`): the
     controller and the solver's stages, the same formulas as torchdiffeq's
     (states within ~1e-14 of the eager path), with the time loop itself in
-    C++. Quadrotor, 1 thread: 39 µs a sample against 794 µs eager at batch 1
-    (20×), ``benchmarks/compiled_paths.py``. It costs a one-time compilation
-    per horizon, batch shape and dtype: about 15–40 s on 2 CPU cores for the
-    quadrotor, a few seconds less once inductor's on-disk cache is warm. Off
-    by default.
+    C++. Quadrotor, 1 thread: 34 µs a sample against 821 µs eager at batch 1
+    (24×), ``benchmarks/compiled_paths.py``. It costs a one-time compilation
+    per horizon, batch shape and dtype: measured 12–18 s on 2 CPU cores for
+    the quadrotor with a cold cache, 6–8 s once inductor's on-disk cache is
+    warm. Off by default.
     """
 
     #: Methods ``compile=True`` and :meth:`step_function` replicate.
@@ -142,11 +143,7 @@ class ODEPlant(Plant):
 
     def _step(self, x: Tensor, u: Tensor, dt: Tensor) -> Tensor:
         """One sample interval of the fixed-grid method (the compiled path)."""
-        h = dt / self.substeps
-        stage = _COMPILED_STEPS[self.method]
-        for _ in range(self.substeps):
-            x = x + stage(lambda y: self.system.rhs(y, u), x, h)
-        return x
+        return fixed_grid_step(self.system.rhs, x, u, dt, self.method, self.substeps)
 
     def step_function(self):
         """The fixed-grid ``euler``/``rk4`` step with torchdiffeq's formulas (no ``options``); else ``None``."""
@@ -228,23 +225,6 @@ class _HeldControlLoop(torch.nn.Module):
         return self.system.rhs(x, self.u)
 
 
-def _euler_increment(f, x: Tensor, h: Tensor) -> Tensor:
-    return h * f(x)
-
-
-def _rk4_increment(f, x: Tensor, h: Tensor) -> Tensor:
-    """torchdiffeq's ``rk4`` (the 3/8-rule variant, ``rk4_alt_step_func``), term for term."""
-    k1 = f(x)
-    k2 = f(x + h * k1 * _ONE_THIRD)
-    k3 = f(x + h * (k2 - k1 * _ONE_THIRD))
-    k4 = f(x + h * (k1 - k2 + k3))
-    return (k1 + 3 * (k2 + k3) + k4) * h * 0.125
-
-
-_ONE_THIRD = 1 / 3
-_COMPILED_STEPS = {"euler": _euler_increment, "rk4": _rk4_increment}
-
-
 class _CompiledLoop:
     """The whole closed loop as one compiled program.
 
@@ -253,8 +233,8 @@ class _CompiledLoop:
     it to a while-loop, and with its C++ wrapper (``cpp_wrapper``) the loop
     itself runs in C++: no Python, no dispatcher and no guard checks per sample.
     Measured on the quadrotor at batch 1 (1 thread, ``benchmarks/compiled_paths.py``):
-    39 µs a sample against 214 µs for the compiled step called from a Python
-    loop and 794 µs eager.
+    34 µs a sample against 216 µs for the compiled step called from a Python
+    loop and 821 µs eager.
 
     Where this torch has no ``scan`` the step alone is compiled and called
     once per sample (the same numbers, slower).

@@ -78,10 +78,11 @@ class LocalJacobians:
     attributes other than the gains are baked into the graph as constants:
     build a new ``LocalJacobians`` after changing them. Measured on the
     quadrotor (1 CPU thread, hand-derived step Jacobians,
-    ``benchmarks/compiled_paths.py``): 8.1 µs a row against 18.0 µs eager on
-    4000 rows, 10.0 against 21.7 µs on 40 000; blocks of 128 rows took 11.3 and
-    13.2 µs, of 2048 rows 9.5 and 8.2 µs. The one-time compilation takes
-    30–60 s cold on 2 cores (seconds once inductor's on-disk cache is warm).
+    ``benchmarks/compiled_paths.py``): 5.6 µs a row against 17.0 µs eager on
+    4000 rows, 7.0 against 20.6 µs on 40 000; blocks of 128 rows took 9.7 and
+    9.7 µs, of 2048 rows 7.8 and 5.7 µs (the sensitivities call it on about
+    2900 to 4000 rows at a time). The one-time compilation takes 30–60 s cold
+    on 2 cores (seconds once inductor's on-disk cache is warm).
     """
 
     def __init__(
@@ -289,7 +290,7 @@ def propagate_sensitivities(
         )
         closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
         forcing = df_du @ dh_dtheta  # (B, T, n, p)
-        chunk = _recursion(S, closed_loop, forcing, jacobians.compile, chunk_size)  # (B, T+1, n, p)
+        chunk = _recursion(S, closed_loop, forcing, jacobians.compile, min(chunk_size, steps))  # (B, T+1, n, p)
         S = chunk[:, -1]
 
         J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end

@@ -137,10 +137,12 @@ def test_an_unknown_optimizer_lists_the_available_ones():
         ("experiment.plant.method=rk5", "experiment.plant.method"),
         ("dtype=float16", "dtype"),
         ("~experiment.hparams.gd_lr", "optimizer.lr"),
+        ("experiment.model_step=exact", "experiment.model_step"),
+        ("plant=discrete experiment.model_step=plant", "experiment.model_step"),
     ],
 )
 def test_a_wrong_value_is_rejected_before_any_computation(override, key):
-    cfg = make_cfg("optimizer=gd", override)
+    cfg = make_cfg("optimizer=gd", *override.split())
     with pytest.raises(ValueError, match=f"config error at '{key}'"):
         run_experiment(cfg)
 
@@ -213,3 +215,13 @@ def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
     with pytest.raises(ValueError, match="'compile'.*dopri5"):
         build_experiment(make_cfg("experiment=dubins_circle", "plant=ode_dopri5", "compile=true"))
     assert not build_experiment(make_cfg("experiment=quad_circle_noisy")).simulate.compile
+
+
+def test_model_step_plant_gives_the_sensitivities_the_plants_integrator():
+    from difftune_torch.systems import IntegratedSystem, Quadrotor
+
+    exp = build_experiment(make_cfg("experiment=quad_circle", "experiment.model_step=plant", "experiment.plant.substeps=2"))
+    assert isinstance(exp.model, IntegratedSystem) and isinstance(exp.model.system, Quadrotor)
+    assert (exp.model.method, exp.model.substeps) == ("rk4", 2)
+    assert isinstance(exp.plant.system, Quadrotor)  # the plant still integrates the system itself
+    assert not isinstance(build_experiment(make_cfg("experiment=quad_circle")).model, IntegratedSystem)

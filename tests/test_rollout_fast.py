@@ -80,7 +80,37 @@ def test_step_function_gives_advance_for_fixed_grid_plants_only():
 
 
 def test_compilable_methods_are_the_replicated_steps():
-    import importlib
+    from difftune_torch.integrators import INCREMENTS
 
-    rollout_module = importlib.import_module("difftune_torch.rollout")
-    assert set(ODEPlant.COMPILABLE_METHODS) == set(rollout_module._COMPILED_STEPS)
+    assert set(ODEPlant.COMPILABLE_METHODS) == set(INCREMENTS)
+
+
+def test_a_loop_torch_cannot_compile_runs_uncompiled_with_a_warning(monkeypatch):
+    from difftune_torch import _scan_loops
+
+    real_compile = torch.compile
+
+    def failing_compile(function, **kwargs):
+        if "cpp_wrapper" not in kwargs.get("options", {}):  # torch's own uses (eager scan traces with it)
+            return real_compile(function, **kwargs)
+
+        def compiled(*args):
+            raise RuntimeError("inductor cannot lower this")
+
+        return compiled
+
+    monkeypatch.setattr(torch, "compile", failing_compile)
+    model, controller, times, reference, _, _ = dubins_problem(duration=0.2)
+    x0 = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0], [0.1, -0.2, 0.3, 0.5, 0.0]])
+    want = rollout(ODEPlant(model, "rk4"), controller, reference, x0, times)
+    plant = ODEPlant(model, "rk4", compile=True)
+    with pytest.warns(RuntimeWarning, match="could not compile the closed_loop loop"):
+        got = rollout(plant, controller, reference, x0, times)
+    torch.testing.assert_close(got.states, want.states, rtol=0, atol=1e-10)
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        again = rollout(plant, controller, reference, x0, times)
+    assert not [w for w in caught if "could not compile" in str(w.message)]  # warned once
+    torch.testing.assert_close(again.states, want.states, rtol=0, atol=1e-10)

@@ -6,3 +6,4 @@ defaults:
 name: dbfgs
 _target_: difftune_torch.optim.DampedBFGS
 max_backtracks: 10
+warm_start: true

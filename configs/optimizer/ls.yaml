@@ -1,5 +1,7 @@
 # DiffTune+ line search (paper eq. 15) with the safeguard: the trial point is evaluated and
-# alpha halved while the loss rises, so a rising step is never taken. ls_paper drops the check.
+# alpha shrunk (quadratic interpolation, factor 0.1-0.5) while the loss rises, so a rising step
+# is never taken; warm_start begins each step at twice the fraction of alpha* the last one
+# accepted. ls_paper drops the check.
 defaults:
   - schema/ls@_here_
   - _self_
@@ -8,3 +10,4 @@ name: ls
 _target_: difftune_torch.optim.LineSearch
 safeguard: true
 max_backtracks: 10
+warm_start: true

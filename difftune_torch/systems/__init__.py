@@ -1,7 +1,7 @@
 """Plant models."""
 
-from .base import System
+from .base import IntegratedSystem, System
 from .dubins import DubinsCar
 from .quadrotor import Quadrotor
 
-__all__ = ["System", "DubinsCar", "Quadrotor"]
+__all__ = ["System", "IntegratedSystem", "DubinsCar", "Quadrotor"]

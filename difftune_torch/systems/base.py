@@ -7,6 +7,8 @@ import abc
 from torch import Tensor, nn
 from torch.func import jacfwd
 
+from ..integrators import INCREMENTS, fixed_grid_step
+
 
 class System(nn.Module, abc.ABC):
     """A controlled dynamical system ``ẋ = rhs(x, u)``.
@@ -47,3 +49,36 @@ class System(nn.Module, abc.ABC):
 
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
         return self.rhs(x, u)
+
+
+class IntegratedSystem(System):
+    """``system`` whose discrete model is the fixed-grid integration of its ``rhs``.
+
+    ``step`` is ``substeps`` steps of ``method`` (``"euler"`` or ``"rk4"``, torchdiffeq's
+    formulas) on ``system.rhs``: the step that ``ODEPlant(system, method, substeps)``
+    simulates. As the :class:`~difftune_torch.Tuner`'s model next to that plant, the
+    sensitivities are the exact derivatives of the simulated loss, where the system's own
+    ``step`` (forward Euler, or the quadrotor's ``R exp(dtΩ^)``) is another discretisation:
+    on the quadrotor at tuned gains the two disagree by 5.7× on the slope along the
+    gradient (docs/optimizers.md). The Jacobians come from ``jacfwd`` of this step, about
+    four ``rhs`` Jacobians a sample.
+    """
+
+    def __init__(self, system: System, method: str = "rk4", substeps: int = 1) -> None:
+        super().__init__()
+        if method not in INCREMENTS:
+            raise ValueError(f"IntegratedSystem: method must be one of {sorted(INCREMENTS)}, got {method!r}")
+        if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+            raise ValueError(f"IntegratedSystem: substeps must be an integer >= 1, got {substeps!r}")
+        self.system = system
+        self.method = method
+        self.substeps = substeps
+        self.state_dim = system.state_dim
+        self.control_dim = system.control_dim
+        self.state_names = system.state_names
+
+    def rhs(self, x: Tensor, u: Tensor) -> Tensor:
+        return self.system.rhs(x, u)
+
+    def step(self, x: Tensor, u: Tensor, dt: float) -> Tensor:
+        return fixed_grid_step(self.system.rhs, x, u, dt, self.method, self.substeps)
