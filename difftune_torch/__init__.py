@@ -6,6 +6,9 @@ The public surface; the subpackages hold the rest (``optim``, ``estimation``,
     rollout(plant, controller, reference, x0, times) -> ClosedLoopTrajectory
     propagate_sensitivities(model, controller, states, reference, times, loss) -> Sensitivities
     Tuner(model, controller, reference, times, x0, loss, optimizer).run(iterations) -> TuningResult
+
+``IntegratedSystem(system, "rk4")`` as the Tuner's model next to ``ODEPlant(system, "rk4")``
+makes the sensitivities the exact derivatives of the simulated loss.
 """
 
 from .checks import check_model, check_sensitivities
@@ -13,7 +16,7 @@ from .controllers import Controller
 from .loss import TrackingLoss
 from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant, rollout
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
-from .systems import System
+from .systems import IntegratedSystem, System
 from .trajectories import Reference, sample_times
 from .tuner import Tuner, TuningResult
 
@@ -21,6 +24,7 @@ __all__ = [
     "ClosedLoopTrajectory",
     "Controller",
     "DiscretePlant",
+    "IntegratedSystem",
     "LocalJacobians",
     "ODEPlant",
     "Plant",
