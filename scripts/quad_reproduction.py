@@ -204,22 +204,13 @@ def run_robust_method(key, iterations, save):
     reference = stack_references(list(refs.values()))
     optimizer = ROBUST_METHODS[key][1](controller.gain_param_groups())
     tuner = Tuner(quad, controller, reference, times, x0, loss, optimizer, plant=plant)
-    rollouts = [0]
-    simulate = tuner.simulate
-
-    def counted():
-        rollouts[0] += 1
-        return simulate()
-
-    tuner.simulate = counted
-
     started = time.perf_counter()
 
     def record(result, status, wall):
         save(key, _record(
             key, ROBUST_METHODS[key][0], result.gain_names, result.initial_gains.tolist(),
             result.rmse_history.tolist(), result.loss_history.tolist(), result.final_gains.tolist(),
-            [status] * T, wall, rollouts[0],
+            [status] * T, wall, tuner.num_rollouts,
         ))
 
     def progress(tuner, it):
