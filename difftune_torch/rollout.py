@@ -103,9 +103,10 @@ class ODEPlant(Plant):
     (states within ~1e-14 of the eager path), with the time loop itself in
     C++. Quadrotor, 1 thread: 34 µs a sample against 821 µs eager at batch 1
     (24×), ``benchmarks/compiled_paths.py``. It costs a one-time compilation
-    per horizon, batch shape and dtype: measured 12–18 s on 2 CPU cores for
-    the quadrotor with a cold cache, 6–8 s once inductor's on-disk cache is
-    warm. Off by default.
+    per horizon, batch shape and dtype: 5.6–10.3 s for the quadrotor on 2 CPU
+    cores with inductor's on-disk cache as it was (the "first call" line of
+    benchmarks/RESULTS.md, the warm-ups of ``compiled_paths.py``); a cold
+    cache adds the C++ build. Off by default.
     """
 
     #: Methods ``compile=True`` and :meth:`step_function` replicate.

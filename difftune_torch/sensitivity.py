@@ -147,7 +147,8 @@ def _small_matmuls_as_sums(graph: torch.fx.GraphModule, max_inner: int = 8) -> t
 
     Inductor leaves ``bmm`` to an external kernel, one call each; as pointwise work the
     products fuse with their neighbours. On the quadrotor's Jacobians (21 such products a
-    row) this halves the time per row.
+    row) ``benchmarks/compiled_paths.py`` gave 8.1 µs a row before this rewrite and 5.6 after
+    (4000 rows, 512-row blocks).
     """
     aten = torch.ops.aten
     for node in list(graph.graph.nodes):
@@ -258,7 +259,7 @@ def propagate_sensitivities(
     root_w = root_w.to(states)
     root_lambda = float(loss.control_weight) ** 0.5
     desired = reference["state"]
-    errors = root_w * (states[..., index] - desired[..., index])  # (B, N, q)
+    errors = loss.state_errors(states, desired)  # (B, N, q), as TrackingLoss(trajectory) computes them
     state_loss = (errors * errors).sum(dim=(1, 2))
 
     steps = num_samples - 1

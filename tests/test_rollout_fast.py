@@ -1,5 +1,7 @@
 """The optional compiled rollout gives the eager path's numbers (within 1e-10)."""
 
+import warnings
+
 import pytest
 import torch
 
@@ -107,8 +109,6 @@ def test_a_loop_torch_cannot_compile_runs_uncompiled_with_a_warning(monkeypatch)
     with pytest.warns(RuntimeWarning, match="could not compile the closed_loop loop"):
         got = rollout(plant, controller, reference, x0, times)
     torch.testing.assert_close(got.states, want.states, rtol=0, atol=1e-10)
-    import warnings
-
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         again = rollout(plant, controller, reference, x0, times)

@@ -67,10 +67,12 @@ class LineSearch(LeastSquaresOptimizer):
     is ``σ α*`` with ``σ = min(1, 2 σ_prev)``, ``σ_prev`` the fraction of
     ``α*`` the previous step accepted (1 at the first step), instead of ``α*``
     itself. Where the gradient or ``G`` are off by a steady factor, as near
-    the optimum of a plant that the Jacobians' model only approximates (the
-    quadrotor: RK4 plant, discrete-model Jacobians, accepted fractions 1/8 to
-    1/4 for tens of steps), this saves the same backtracks at every step; the
-    fraction doubles back towards 1 while the full step keeps working.
+    the optimum of a plant that the Jacobians' model only approximates, this
+    saves the same backtracks at every step; the fraction doubles back towards
+    1 while the full step keeps working. The quadrotor LS run of
+    ``benchmarks/run.py`` (RK4 plant, discrete-model Jacobians) took 50
+    rollouts for 100 steps with both rules, against 263 for 67 steps with
+    halving from ``α*`` (the previous RESULTS.md).
     ``safeguard=False`` is the paper's variant (no trial evaluation, one
     closure call per step).
 
@@ -131,7 +133,7 @@ class LineSearch(LeastSquaresOptimizer):
         usable = torch.isfinite(actual) & (slope < 0) & (actual < 0)
         shrink = torch.where(
             usable,
-            interpolated.nan_to_num(self.MAX_SHRINK).clamp(self.MIN_SHRINK, self.MAX_SHRINK),
+            interpolated.clamp(self.MIN_SHRINK, self.MAX_SHRINK),
             torch.full_like(slope, 0.5),
         )
         if "accepted_scale" not in state:

@@ -60,8 +60,8 @@ class IntegratedSystem(System):
     sensitivities are the exact derivatives of the simulated loss, where the system's own
     ``step`` (forward Euler, or the quadrotor's ``R exp(dtΩ^)``) is another discretisation:
     on the quadrotor at tuned gains the two disagree by 5.7× on the slope along the
-    gradient (docs/optimizers.md). The Jacobians come from ``jacfwd`` of this step, about
-    four ``rhs`` Jacobians a sample.
+    gradient (``scripts/model_step_slopes.py``). The Jacobians come from ``jacfwd``
+    through every stage of this step (no hand-derived ``step_jacobians``).
     """
 
     def __init__(self, system: System, method: str = "rk4", substeps: int = 1) -> None:
