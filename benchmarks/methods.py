@@ -41,9 +41,15 @@ def _per_step(reference, batch):
     return ref, per_sample_reference(ref)
 
 
+def _loss_weights(problem, like):
+    """The loss's weighted state indices and their root weights, on ``like``'s device and dtype."""
+    index, root_w = problem.loss.weighted_indices(problem.system.state_dim)
+    return index.to(like.device), root_w.to(like)
+
+
 def _weighted_loss(problem, states, reference):
-    index, root_w = problem.loss.weighted_indices(states.shape[-1])
-    e = root_w.to(states) * (states[..., index.to(states.device)] - reference["state"][..., index.to(states.device)])
+    index, root_w = _loss_weights(problem, states)
+    e = root_w * (states[..., index] - reference["state"][..., index])
     return (e * e).sum()
 
 
@@ -135,9 +141,9 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant=
 def make_per_step_jacobians(problem, batch, device):
     """The MATLAB reference's structure: at every step, simulate, call jacobian() on h and f, update S, g, G."""
     controller, times, reference, x0 = _setup(problem, batch, device)
-    system, plant = problem.system, problem.plant()
+    system, plant = problem.system.to(device), problem.plant()
     ref, per_step = _per_step(reference, batch)
-    index, root_w = problem.loss.weighted_indices(system.state_dim)
+    index, root_w = _loss_weights(problem, x0)
     theta = controller.gains_vector()
     theta = theta.expand(batch, -1) if theta.ndim == 1 else theta
     p = theta.shape[-1]
@@ -197,9 +203,10 @@ def make_backprop(problem, batch, device):
 def make_jacfwd(problem, batch, device):
     """Forward-mode Jacobian of all states w.r.t. the shared gains θ (p tangents through the whole loop)."""
     controller, times, reference, x0 = _setup(problem, batch, device, per_trial=False)
+    problem.system.to(device)
     plant = problem.plant()
     ref = expand_reference(reference, batch)
-    index, root_w = problem.loss.weighted_indices(problem.system.state_dim)
+    index, root_w = _loss_weights(problem, x0)
 
     def states_of(theta):
         law = lambda x, r: controller.control_with_gains(x, r, theta)  # noqa: E731

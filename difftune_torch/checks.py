@@ -390,9 +390,9 @@ def check_model(
     if x0.shape[-1:] != (n,) or x0.ndim > 2:
         raise ModelCheckError("x0", f"has shape {tuple(x0.shape)}, expected ({n},) or (B, {n}) for {sys_name}")
     x = x0.reshape(-1, n)[0].to(theta)
-    dt_tensor = torch.as_tensor(dt, dtype=x.dtype).reshape(-1)[0]
+    dt_tensor = torch.as_tensor(dt, dtype=x.dtype, device=x.device).reshape(-1)[0]
     if isinstance(reference, Reference):
-        reference = reference(torch.arange(max(batch + 1, 2), dtype=x.dtype) * dt_tensor)
+        reference = reference(torch.arange(max(batch + 1, 2), dtype=x.dtype, device=x.device) * dt_tensor)
     if not isinstance(reference, Mapping) or "state" not in reference:
         raise ModelCheckError("reference", "must be a dict of sampled tensors with a 'state' entry",
                               "sample it: `reference = MyReference()(times)`")
@@ -409,8 +409,9 @@ def check_model(
             raise ModelCheckError("reference", f"entry {key!r} is not a tensor with {num_samples} samples")
     reference = {key: value.to(x) if value.is_floating_point() else value for key, value in reference.items()}
     generator = torch.Generator().manual_seed(seed)
-    indices = torch.linspace(0, max(num_samples - 2, 0), batch).round().long()
-    noise = torch.randn(batch, n, generator=generator, dtype=x.dtype) * 1e-2 * (1.0 + x.abs())
+    indices = torch.linspace(0, max(num_samples - 2, 0), batch, device=x.device).round().long()
+    # drawn on the CPU generator, so that the check's states are the same on every device
+    noise = torch.randn(batch, n, generator=generator, dtype=x.dtype).to(x.device) * 1e-2 * (1.0 + x.abs())
     noise[0] = 0.0
     X = x + noise
     refs = _reference_batch(reference, indices)
@@ -638,9 +639,9 @@ def check_sensitivities(
         if directions < 1:
             raise ValueError(f"directions must be >= 1, got {directions}")
         generator = torch.Generator().manual_seed(seed)
-        dirs = torch.randn(directions, p, generator=generator, dtype=dtype)
+        dirs = torch.randn(directions, p, generator=generator, dtype=dtype).to(theta0.device)
     else:
-        dirs = torch.as_tensor(directions, dtype=dtype).reshape(-1, p)
+        dirs = torch.as_tensor(directions, dtype=dtype, device=theta0.device).reshape(-1, p)
     dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
     if step is None:
         step = torch.finfo(dtype).eps ** (1.0 / 3.0)

@@ -24,6 +24,7 @@ from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
+import torch
 
 from .integrators import INCREMENTS
 
@@ -214,6 +215,18 @@ def _fail(key: str, problem: str) -> None:
     raise ValueError(f"config error at '{key}': {problem}")
 
 
+def _validate_device(name: str) -> None:
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError) as error:
+        _fail("device", f"{name!r} is not a torch device ({error})")
+    available = {"cuda": torch.cuda.is_available, "mps": lambda: torch.backends.mps.is_available()}
+    if device.type in available and not available[device.type]():
+        _fail("device", f"{name!r} requested, but this torch ({torch.__version__}) sees no {device.type} device")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        _fail("device", f"{name!r} requested, but there are {torch.cuda.device_count()} cuda devices")
+
+
 def validate(cfg: DictConfig) -> None:
     """Reject values that type checks cannot catch, naming the key."""
     if cfg.iterations < 0:
@@ -224,6 +237,7 @@ def validate(cfg: DictConfig) -> None:
         _fail("rtol", f"must be >= 0, got {cfg.rtol}")
     if cfg.threads is not None and cfg.threads < 1:
         _fail("threads", f"must be >= 1, got {cfg.threads}")
+    _validate_device(cfg.device)
     if cfg.dtype not in DTYPES:
         _fail("dtype", f"must be one of {DTYPES}, got {cfg.dtype!r}")
     if cfg.chunk_size is not None and cfg.chunk_size < 1:

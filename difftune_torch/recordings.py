@@ -373,24 +373,26 @@ def tune_from_recordings(
         if rec.states.shape[-1] != model.state_dim:
             raise RecordingError(f"{path_name}: experiment {rec.name}: {rec.states.shape[-1]} states, the model has {model.state_dim}")
         check_compatible(rec, controller, path_name)
-    dtype = next(iter(controller.gain_parameters())).dtype
+    like = next(iter(controller.gain_parameters()))  # the logs are read on the CPU: go to the gains' device
+    dtype, device = like.dtype, like.device
     lower, upper = controller.bounds()
-    theta = recordings[0].gains.to(dtype).clone()
+    theta = recordings[0].gains.to(dtype=dtype, device=device).clone()
     initial = theta.clone()
     velocity = torch.zeros_like(theta)
     steps = []
     for rec in recordings:
-        used = rec.gains.to(dtype)
+        used = rec.gains.to(dtype=dtype, device=device)
         controller.set_gains_vector(used)
-        states = rec.states.to(dtype)
-        reference = {k: v.to(dtype) for k, v in rec.reference.items()}
-        sens = propagate_sensitivities(model, controller, states[None], reference, rec.time.to(dtype), loss)
+        states = rec.states.to(dtype=dtype, device=device)
+        reference = {k: v.to(dtype=dtype, device=device) for k, v in rec.reference.items()}
+        times = rec.time.to(dtype=dtype, device=device)
+        sens = propagate_sensitivities(model, controller, states[None], reference, times, loss)
         if bool(sens.diverged[0]):
             raise RecordingError(f"{path_name}: experiment {rec.name}: the loss or its gradient is not finite")
         g, G = sens.grad[0], sens.gram[0]
         with torch.no_grad():
             recomputed = controller(states[:-1], {k: v[:-1] for k, v in reference.items()})
-        mismatch = float((recomputed - rec.controls[:-1].to(dtype)).abs().max())
+        mismatch = float((recomputed - rec.controls[:-1].to(recomputed)).abs().max())
         if method == "gd":
             delta = -lr * g
         elif method == "gdm":
@@ -399,7 +401,7 @@ def tune_from_recordings(
         elif method == "gn":
             delta = -0.5 * torch.linalg.pinv(G) @ g
         else:
-            delta = -0.5 * torch.linalg.solve(G + damping * torch.eye(G.shape[0], dtype=G.dtype), g)
+            delta = -0.5 * torch.linalg.solve(G + damping * torch.eye(G.shape[0], dtype=G.dtype, device=G.device), g)
         before = theta.clone()
         theta = torch.minimum(torch.maximum(theta + delta, lower), upper)
         steps.append({

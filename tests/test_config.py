@@ -139,6 +139,8 @@ def test_an_unknown_optimizer_lists_the_available_ones():
         ("~experiment.hparams.gd_lr", "optimizer.lr"),
         ("experiment.model_step=exact", "experiment.model_step"),
         ("plant=discrete experiment.model_step=plant", "experiment.model_step"),
+        ("device=gpu", "device"),
+        ("device=cuda:99", "device"),  # no machine has that many (or, on a CPU-only torch, any)
     ],
 )
 def test_a_wrong_value_is_rejected_before_any_computation(override, key):

@@ -1,0 +1,90 @@
+"""Device handling without a GPU: every entry point runs with its tensors on a simulated device.
+
+``tests/simulated_device.py`` makes tensors report another device while computing on the CPU,
+and raises where a CPU tensor meets them, as a CUDA run would. A run there must also give the
+CPU's results exactly, since the arithmetic is the same. (The numbers of a real GPU, and the
+compiled paths, are for ``python benchmarks/run.py --device cuda`` on a machine that has one.)
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from benchmarks import methods, problems
+from difftune_torch.checks import check_sensitivities
+from difftune_torch.experiment import run_experiment
+from difftune_torch.recordings import Recording, tune_from_recordings
+from difftune_torch.rollout import ODEPlant, rollout
+from tests.dubins_setup import dubins_problem
+from tests.simulated_device import SIMULATED, DeviceMismatch, OnSimulatedDevice, SimulatedDevice
+from tests.test_config import make_cfg
+
+
+def test_the_simulated_device_refuses_what_cuda_refuses():
+    with SimulatedDevice():
+        x = torch.ones(3, device=SIMULATED)
+        assert isinstance(x, OnSimulatedDevice) and x.device == SIMULATED
+        assert torch.zeros(2, device=x.device).device == SIMULATED
+        assert torch.tensor([1.0, 2.0], device=x.device).device == SIMULATED
+        assert (x * 2).sum().item() == 6.0 and (x + torch.tensor(1.0)).device == SIMULATED  # CPU scalars mix
+        assert (x[torch.tensor([0, 2])]).device == SIMULATED  # so do CPU indices
+        with pytest.raises(DeviceMismatch, match="aten.add.Tensor"):
+            x + torch.ones(3)
+        with pytest.raises(DeviceMismatch, match="CPU generator"):
+            torch.randn(3, generator=torch.Generator(), device=SIMULATED)
+        assert x.cpu().device.type == "cpu" and (x.cpu() + torch.ones(3)).tolist() == [2.0, 2.0, 2.0]
+        w = torch.nn.Parameter(torch.ones(3, device=SIMULATED))
+        (w * x).sum().backward()
+        assert w.grad.device == SIMULATED and w.grad.tolist() == [1.0, 1.0, 1.0]
+        w.data.clamp_(max=0.5)
+        assert w.tolist() == [0.5, 0.5, 0.5]
+        jac = torch.func.vmap(torch.func.jacfwd(lambda v: v / 2.0))(x[None])
+        assert jac.device == SIMULATED and torch.equal(jac.cpu(), 0.5 * torch.eye(3)[None])
+
+
+@pytest.mark.parametrize("overrides", [
+    ["experiment=dubins_circle", "optimizer=lm", "experiment.duration=0.3"],
+    ["experiment=quad_circle", "optimizer=ls", "experiment.duration=0.3"],
+    ["experiment=dubins_circle_noisy", "optimizer=gd", "trials=3", "experiment.duration=0.3"],
+    ["experiment=quad_circle_noisy", "optimizer=lm", "trials=2", "experiment.duration=0.1"],
+], ids=["dubins-lm", "quad-ls", "dubins-ekf-3-trials", "quad-ekf-2-trials"])
+def test_the_runner_gives_the_cpu_results_on_another_device(overrides):
+    """The whole runner (model check, rollout, EKF, sensitivities, optimizer step) with device=<simulated>."""
+    common = [*overrides, "iterations=2", "logging.progress=false"]
+    on_cpu = run_experiment(make_cfg(*common), None)
+    with SimulatedDevice():
+        on_device = run_experiment(make_cfg(*common, f"device={SIMULATED.type}"), None)
+    assert on_device["gains"] == on_cpu["gains"]
+    assert on_device["final_rmse"] == on_cpu["final_rmse"] and on_device["loss_history"] == on_cpu["loss_history"]
+
+
+@pytest.mark.parametrize("method", sorted(methods.METHODS))
+@pytest.mark.parametrize("problem", ["dubins", "quadrotor"])
+def test_every_benchmark_method_runs_with_device(problem, method):
+    """`benchmarks/run.py --device cuda` builds each method with the device; none may leave a tensor behind."""
+    with SimulatedDevice():
+        result = methods.METHODS[method](problems.PROBLEMS[problem]().truncated(21), 2, SIMULATED)()
+    leaves = result if isinstance(result, (tuple, list)) else getattr(result, "states", None)
+    if leaves is not None:
+        for leaf in leaves if isinstance(leaves, (tuple, list)) else [leaves]:
+            assert leaf.device == SIMULATED
+
+
+def test_logged_data_and_the_gradient_check_run_on_the_gains_device():
+    """Logs are read on the CPU; tuning from them and check_sensitivities follow the controller's device."""
+    model, controller, times, reference, x0, loss = dubins_problem(duration=0.5)
+    trajectory = rollout(ODEPlant(model), controller, reference, x0, times)
+    logs = [Recording.from_trajectory(trajectory, controller.gains_vector())]
+    theta0 = controller.gains_vector()
+    on_cpu = tune_from_recordings(logs, model, controller, loss, "lm", damping=0.01)
+    controller.set_gains_vector(theta0)
+    with SimulatedDevice():
+        model.to(SIMULATED), controller.to(SIMULATED)
+        on_device = tune_from_recordings(logs, model, controller, loss, "lm", damping=0.01)
+        assert on_device.gains.device == SIMULATED
+        gains = on_device.gains.cpu()
+        report = check_sensitivities(model, controller, {k: v.to(SIMULATED) for k, v in reference.items()},
+                                     times.to(SIMULATED), x0.to(SIMULATED), loss)
+    assert torch.equal(gains, on_cpu.gains)
+    assert report.passed
