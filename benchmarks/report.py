@@ -23,6 +23,24 @@ def _check(ok):
     return "n/a" if ok is None else ("**met**" if ok else "**MISSED**")
 
 
+#: The device target: the device's states, L, g and G equal the CPU's within this (float64).
+DEVICE_TOLERANCE = 1e-9
+
+
+def _device_rows(report) -> list[str]:
+    """The device-vs-CPU target rows; one "not measured" row for a CPU-only run."""
+    device = report["environment"]["device"]
+    rows = []
+    for system, data in report["results"].items():
+        for b, d in data.get("device_equality", {}).items():
+            worst = max(d["max_abs_state"], d["rel_loss"], d["rel_grad"], d["rel_gram"])
+            rows.append(f"| {system} B={b}: device={device} equal to the CPU within {DEVICE_TOLERANCE:g} | "
+                        f"max abs Δ state {d['max_abs_state']:.1e}; relative Δ L {d['rel_loss']:.1e}, "
+                        f"g {d['rel_grad']:.1e}, G {d['rel_gram']:.1e} | {_check(worst <= DEVICE_TOLERANCE)} |")
+    return rows or [f"| device=cuda equal to CPU within {DEVICE_TOLERANCE:g}; batch 1000 on GPU | "
+                    "not measured (no GPU) | n/a |"]
+
+
 def render(report):
     env, results, settings = report["environment"], report["results"], report["settings"]
     lines = [
@@ -147,7 +165,7 @@ def render(report):
                      f"{_check(projected <= 2048)} |")
     elif mem:
         lines.append(f"| peak memory | probe failed: {mem.get('error', '')[:80]} | n/a |")
-    lines.append("| device=cuda equal to CPU within 1e-9; batch 1000 on GPU | not measured (no GPU) | n/a |")
+    lines += _device_rows(report)
 
     th = report.get("threads", {}).get("rows", {})
     if th:

@@ -26,6 +26,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import methods, problems  # noqa: E402
+from difftune_torch.rollout import rollout  # noqa: E402
+from difftune_torch.sensitivity import propagate_sensitivities  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 
@@ -120,6 +122,31 @@ def compiled_equality(problem, batch, args):
     return float((fast.states - slow.states).abs().max())
 
 
+def device_equality(make_problem, batch: int, device) -> dict:
+    """The preset's rollout and sensitivities on ``device`` against the CPU's, float64, same start and gains.
+
+    ``make_problem()`` builds a fresh problem for each device (moving a problem's system moves it in place).
+    Returns the device the second run's states were on, the largest |Δ state| and the largest differences of L, g and G, each relative to the largest
+    CPU magnitude of that quantity.
+    """
+    outputs = []
+    for where in ("cpu", device):
+        problem = make_problem()
+        controller, times, reference, x0 = methods._setup(problem, batch, where)
+        system = problem.system.to(where)
+        run = rollout(problem.plant(), controller, reference, x0, times)
+        sens = propagate_sensitivities(system, controller, run.states, run.reference, times, problem.loss)
+        ran_on = str(run.states.device)
+        outputs.append([t.detach().cpu() for t in (run.states, sens.loss, sens.grad, sens.gram)])
+    (states, loss, grad, gram), (states_d, loss_d, grad_d, gram_d) = outputs
+
+    def relative(on_device, on_cpu):
+        return float((on_device - on_cpu).abs().max() / on_cpu.abs().max().clamp_min(torch.finfo(on_cpu.dtype).tiny))
+
+    return {"device": ran_on, "max_abs_state": float((states_d - states).abs().max()), "rel_loss": relative(loss_d, loss),
+            "rel_grad": relative(grad_d, grad), "rel_gram": relative(gram_d, gram)}
+
+
 def memory_probe(args):
     """Peak RSS of 100-trial quadrotor tuning (subprocess, so the figure is its own)."""
     cmd = [sys.executable, __file__, "--_memory-probe", str(args.memory_iterations), "--device", args.device,
@@ -200,6 +227,12 @@ def main(argv=None):
         for batch in args.batches:
             log(f"{name}, N = {problem.num_samples}, batch {batch}")
             report["results"][name]["batches"][str(batch)] = bench_problem(problem, batch, args, log)
+        if torch.device(args.device).type != "cpu":
+            log(f"{name}: {args.device} against the CPU")
+            fresh = lambda: factory(durations[name]) if name in durations else factory()  # noqa: E731
+            report["results"][name]["device_equality"] = {
+                str(b): device_equality(fresh, b, args.device) for b in args.batches
+            }
         if args.compile:
             report["results"][name]["compiled_max_abs_diff"] = {
                 str(b): compiled_equality(problem, b, args) for b in args.batches

@@ -88,3 +88,30 @@ def test_logged_data_and_the_gradient_check_run_on_the_gains_device():
                                      times.to(SIMULATED), x0.to(SIMULATED), loss)
     assert torch.equal(gains, on_cpu.gains)
     assert report.passed
+
+
+def test_the_benchmark_compares_the_device_with_the_cpu():
+    """`benchmarks/run.py --device cuda` reports the device's states, L, g and G against the CPU's."""
+    from benchmarks import report, run
+
+    with SimulatedDevice():
+        equality = run.device_equality(lambda: problems.quadrotor().truncated(21), 2, SIMULATED)
+    assert equality == {"device": str(SIMULATED), "max_abs_state": 0.0, "rel_loss": 0.0, "rel_grad": 0.0, "rel_gram": 0.0}
+    results = {"environment": {"device": "cuda"}, "results": {"quadrotor": {"device_equality": {"2": equality}}}}
+    assert "**met**" in report._device_rows(results)[0]
+    results["results"]["quadrotor"]["device_equality"]["2"] = dict(equality, rel_grad=2e-9)
+    assert "**MISSED**" in report._device_rows(results)[0]
+    assert "not measured" in report._device_rows({"environment": {"device": "cpu"}, "results": {"dubins": {}}})[0]
+
+
+def test_outputs_and_resume_work_on_another_device(tmp_path):
+    """Checkpoint, TensorBoard events and figures are written from the device, and a resumed run there ends
+    where an uninterrupted CPU run ends."""
+    common = ["experiment=dubins_circle", "optimizer=lm", "experiment.duration=0.3", "logging.progress=false"]
+    uninterrupted = run_experiment(make_cfg(*common, "iterations=3"), None)
+    with SimulatedDevice():
+        run_experiment(make_cfg(*common, "iterations=2", f"device={SIMULATED.type}"), tmp_path)
+        resumed = run_experiment(make_cfg(*common, "iterations=3", "resume=true", f"device={SIMULATED.type}"), tmp_path)
+    assert {"checkpoint.pt", "results.json", "loss.png", "tracking.png"} <= {p.name for p in tmp_path.iterdir()}
+    assert list(tmp_path.glob("events.out.tfevents.*"))
+    assert resumed["gains"] == uninterrupted["gains"] and resumed["iterations"] == 3
