@@ -401,16 +401,18 @@ class Tuner:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore a :meth:`state_dict`: the run continues as if it had never stopped."""
+        device = self.controller.gains_vector().device  # a checkpoint is read onto the CPU
         self.controller.set_gains_vector(state["gains"].to(self.controller.gains_vector()))
         self.optimizer.load_state_dict(state["optimizer"])
         hist = state["history"]
-        self.history = [Iterate(g, l, r) for g, l, r in zip(hist["gains"], hist["loss"], hist["rmse"])]
+        self.history = [Iterate(g.to(device), l.to(device), r.to(device))
+                        for g, l, r in zip(hist["gains"], hist["loss"], hist["rmse"])]
         self._current = None
         self._cache = None
         current = state.get("current")
         if current is not None:
-            sens = Sensitivities(**{name: current[name] for name in _SENSITIVITY_FIELDS})
-            self._current = Evaluation(gains=current["gains"], trajectory=None, sensitivities=sens)
+            sens = Sensitivities(**{name: current[name].to(device) for name in _SENSITIVITY_FIELDS})
+            self._current = Evaluation(gains=current["gains"].to(device), trajectory=None, sensitivities=sens)
             self._cache = self._current
         self.step_info = list(state["step_info"])
         self.status = state["status"]

@@ -7,7 +7,8 @@ a tensor with a CPU tensor of one or more dimensions raises :class:`DeviceMismat
 naming the operation: the mistake a CUDA run would stop at ("Expected all tensors to be
 on the same device"). As in CUDA, 0-dimensional CPU tensors, CPU index tensors and
 copies between the devices are allowed, and a CPU random generator that draws straight
-onto the device is refused. The arithmetic is the CPU's, so results must equal a CPU
+onto the device is refused. ``torch.load(map_location="cpu")`` brings saved device tensors
+back on the CPU, as it does CUDA tensors. The arithmetic is the CPU's, so results must equal a CPU
 run's exactly. ``torch.compile`` is not supported under it.
 """
 
@@ -44,12 +45,24 @@ class OnSimulatedDevice(torch.Tensor):
     def tolist(self):
         return self.cpu_data.tolist()
 
+    def __reduce_ex__(self, protocol):
+        return _rebuild, (self.cpu_data,)
+
     def __repr__(self) -> str:
         return f"OnSimulatedDevice({self.cpu_data!r})"
 
     @classmethod
     def __torch_dispatch__(cls, func, types, args=(), kwargs=None):
         raise RuntimeError(f"{func} on a simulated-device tensor outside SimulatedDevice()")
+
+
+#: Whether the ``torch.load`` in progress maps storages to the CPU (its ``map_location``).
+_loading_to_cpu = False
+
+
+def _rebuild(cpu_data: torch.Tensor) -> torch.Tensor:
+    """Unpickle: on the CPU under ``torch.load(map_location="cpu")``, as a CUDA tensor would be; else on the device."""
+    return cpu_data if _loading_to_cpu else OnSimulatedDevice(cpu_data)
 
 
 def _is_simulated(device) -> bool:
@@ -66,12 +79,26 @@ class SimulatedDevice(TorchDispatchMode):
         self._saved = {name: getattr(torch, name) for name in self._CONSTRUCTORS}
         for name, constructor in self._saved.items():
             setattr(torch, name, self._moving(constructor))
+        self._saved["load"] = torch.load
+        torch.load = self._mapping_load(torch.load)
         return super().__enter__()
 
     def __exit__(self, *exc):
         for name, constructor in self._saved.items():
             setattr(torch, name, constructor)
         return super().__exit__(*exc)
+
+    @staticmethod
+    def _mapping_load(load):
+        def load_mapped(*args, map_location=None, **kwargs):
+            global _loading_to_cpu
+            saved, _loading_to_cpu = _loading_to_cpu, map_location is not None and torch.device(map_location).type == "cpu"
+            try:
+                return load(*args, map_location=map_location, **kwargs)
+            finally:
+                _loading_to_cpu = saved
+
+        return load_mapped
 
     @staticmethod
     def _moving(constructor):

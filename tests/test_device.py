@@ -104,10 +104,13 @@ def test_the_benchmark_compares_the_device_with_the_cpu():
     assert "not measured" in report._device_rows({"environment": {"device": "cpu"}, "results": {"dubins": {}}})[0]
 
 
-def test_outputs_and_resume_work_on_another_device(tmp_path):
-    """Checkpoint, TensorBoard events and figures are written from the device, and a resumed run there ends
-    where an uninterrupted CPU run ends."""
-    common = ["experiment=dubins_circle", "optimizer=lm", "experiment.duration=0.3", "logging.progress=false"]
+@pytest.mark.parametrize("overrides", [["experiment=dubins_circle", "optimizer=lm"],
+                                       ["experiment=dubins_circle_noisy", "optimizer=gd", "trials=2"]],
+                         ids=["lm", "ekf-2-trials"])
+def test_outputs_and_resume_work_on_another_device(tmp_path, overrides):
+    """Checkpoint, TensorBoard events and figures are written from the device, and a run resumed there (its
+    checkpoint read onto the CPU, as ``map_location="cpu"`` does) ends where an uninterrupted CPU run ends."""
+    common = [*overrides, "experiment.duration=0.3", "logging.progress=false"]
     uninterrupted = run_experiment(make_cfg(*common, "iterations=3"), None)
     with SimulatedDevice():
         run_experiment(make_cfg(*common, "iterations=2", f"device={SIMULATED.type}"), tmp_path)
@@ -115,3 +118,4 @@ def test_outputs_and_resume_work_on_another_device(tmp_path):
     assert {"checkpoint.pt", "results.json", "loss.png", "tracking.png"} <= {p.name for p in tmp_path.iterdir()}
     assert list(tmp_path.glob("events.out.tfevents.*"))
     assert resumed["gains"] == uninterrupted["gains"] and resumed["iterations"] == 3
+    assert resumed.get("true_rmse_history") == uninterrupted.get("true_rmse_history")

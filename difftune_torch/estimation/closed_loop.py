@@ -175,7 +175,7 @@ class TrueRMSERecorder:
         trajectory = tuner.evaluate().trajectory  # memoised: the current iterate, no new rollout
         row = true_rmse(trajectory, self.loss)
         del self.rows[iteration:]  # a resumed run overwrites what it repeats
-        self.rows.append(row)
+        self.rows.append(row.detach().cpu())  # for reports only: on the CPU, as a checkpoint brings them back
 
     @property
     def history(self) -> Tensor:
