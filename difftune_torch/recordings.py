@@ -17,7 +17,8 @@ File formats (both ordinary, both documented in ``docs/noise_and_logged_data.md`
 time in seconds, strictly increasing within an experiment; ``x[i]`` the seen
 state; ``u[i]`` the control applied from this sample to the next (the last
 row's control is not used); ``ref.<key>[j]`` the flattened reference entries the
-controller and the loss read (always ``ref.state[0..n-1]``; for the quadrotor
+controller and the loss read (``ref.<key>`` alone for an entry of one number a sample, read as
+``(N,)``: the Dubins car's ``dv`` and ``domega``) (always ``ref.state[0..n-1]``; for the quadrotor
 also ``ref.p_d[0..2]``, ``ref.v_d``, ``ref.a_d``, ``ref.j_d``, ``ref.s_d``, ``ref.b1d``,
 ``ref.b1d_dot``, ``ref.b1d_ddot``); ``gain.<name>`` the gains used, by flat name
 (``gain.k_x[0]``), constant within an experiment.
@@ -52,7 +53,7 @@ from .loss import TrackingLoss
 from .sensitivity import propagate_sensitivities
 from .systems.base import System
 
-_REF_COLUMN = re.compile(r"^ref\.(?P<key>[A-Za-z_][\w]*)\[(?P<index>\d+)\]$")
+_REF_COLUMN = re.compile(r"^ref\.(?P<key>[A-Za-z_][\w]*)(\[(?P<index>\d+)\])?$")
 
 
 class RecordingError(ValueError):
@@ -73,16 +74,21 @@ class Recording:
 
     @classmethod
     def from_trajectory(cls, trajectory, gains: Tensor, trial: int = 0, name: str | None = None) -> "Recording":
-        """The seen states, controls and reference of one trial of a :class:`ClosedLoopTrajectory`."""
+        """The seen states, controls and reference of one trial of a :class:`ClosedLoopTrajectory`,
+        copied to the CPU (where logs are written and read)."""
         controls = trajectory.controls[trial]
         controls = torch.cat([controls, controls[-1:]], dim=0)  # the last sample's control repeats the last held one
         gains = gains[trial] if gains.ndim == 2 else gains
+
+        def logged(t: Tensor) -> Tensor:
+            return t.detach().to("cpu", copy=True)
+
         return cls(
-            time=trajectory.times.clone(),
-            states=trajectory.states[trial].clone(),
-            controls=controls.clone(),
-            reference={k: v[trial].clone() for k, v in trajectory.reference.items()},
-            gains=gains.clone(),
+            time=logged(trajectory.times),
+            states=logged(trajectory.states[trial]),
+            controls=logged(controls),
+            reference={k: logged(v[trial]) for k, v in trajectory.reference.items()},
+            gains=logged(gains),
             name=str(trial) if name is None else name,
         )
 
@@ -121,7 +127,8 @@ def write_recordings(path: str | Path, recordings: Sequence[Recording], gain_nam
     header += [f"x[{i}]" for i in range(first.states.shape[1])]
     header += [f"u[{i}]" for i in range(first.controls.shape[1])]
     for key in keys:
-        header += [f"ref.{key}[{j}]" for j in range(first.reference[key][0].numel())]
+        per_sample = first.reference[key][0]
+        header += [f"ref.{key}"] if per_sample.ndim == 0 else [f"ref.{key}[{j}]" for j in range(per_sample.numel())]
     header += [f"gain.{name}" for name in gain_names]
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
@@ -176,10 +183,17 @@ def _read_csv(path: Path, n: int, m: int, gain_names: list[str]) -> list[Recordi
     if extra_u:
         raise RecordingError(f"{name}: column '{extra_u[0]}': wrong shape, the model has {m} controls")
     ref_columns: dict[str, list[tuple[int, int]]] = {}
+    scalar_refs: dict[str, int] = {}  # ref.<key> without an index: one number a sample, read as (N,)
     for i, h in enumerate(header):
         match = _REF_COLUMN.match(h)
-        if match:
+        if match and match["index"] is None:
+            scalar_refs[match["key"]] = i
+        elif match:
             ref_columns.setdefault(match["key"], []).append((int(match["index"]), i))
+    both = sorted(set(scalar_refs) & set(ref_columns))
+    if both:
+        raise RecordingError(f"{name}: column 'ref.{both[0]}' and columns 'ref.{both[0]}[j]': "
+                             "give a reference entry either one unindexed column or indexed ones")
     for key, cols in ref_columns.items():
         indices = sorted(j for j, _ in cols)
         if indices != list(range(len(indices))):
@@ -237,6 +251,7 @@ def _read_csv(path: Path, n: int, m: int, gain_names: list[str]) -> list[Recordi
         reference = {
             key: torch.from_numpy(block[:, [i for _, i in sorted(cols)]].copy()) for key, cols in ref_columns.items()
         }
+        reference.update({key: torch.from_numpy(block[:, i].copy()) for key, i in scalar_refs.items()})
         recordings.append(
             Recording(
                 time=torch.from_numpy(t.copy()),
@@ -335,9 +350,9 @@ def check_compatible(recording: Recording, controller: Controller, path_name: st
             f"{path_name}: column 'gain.{controller.gain_names()[g]}', experiment {recording.name}: "
             f"{float(gains[g])} lies outside [{float(lower[g])}, {float(upper[g])}]"
         )
-    ref0 = {k: v[0] for k, v in recording.reference.items()}
+    ref0 = {k: v[0].to(lower.device) for k, v in recording.reference.items()}
     try:
-        controller.control_with_gains(recording.states[0], ref0, gains)
+        controller.control_with_gains(recording.states[0].to(lower), ref0, gains)
     except KeyError as error:
         key = error.args[0]
         raise RecordingError(

@@ -14,7 +14,7 @@ import torch
 from benchmarks import methods, problems
 from difftune_torch.checks import check_sensitivities
 from difftune_torch.experiment import run_experiment
-from difftune_torch.recordings import Recording, tune_from_recordings
+from difftune_torch.recordings import Recording, read_recordings, tune_from_recordings, write_recordings
 from difftune_torch.rollout import ODEPlant, rollout
 from tests.dubins_setup import dubins_problem
 from tests.simulated_device import SIMULATED, DeviceMismatch, OnSimulatedDevice, SimulatedDevice
@@ -71,22 +71,29 @@ def test_every_benchmark_method_runs_with_device(problem, method):
             assert leaf.device == SIMULATED
 
 
-def test_logged_data_and_the_gradient_check_run_on_the_gains_device():
-    """Logs are read on the CPU; tuning from them and check_sensitivities follow the controller's device."""
+@pytest.mark.parametrize("suffix", [".csv", ".npz"])
+def test_logged_data_and_the_gradient_check_run_on_the_gains_device(tmp_path, suffix):
+    """A run on the device is logged (to the CPU), written and read back; tuning from the log and
+    check_sensitivities follow the controller's device and give the CPU's gains."""
     model, controller, times, reference, x0, loss = dubins_problem(duration=0.5)
-    trajectory = rollout(ODEPlant(model), controller, reference, x0, times)
-    logs = [Recording.from_trajectory(trajectory, controller.gains_vector())]
     theta0 = controller.gains_vector()
+    logs = [Recording.from_trajectory(rollout(ODEPlant(model), controller, reference, x0, times), theta0)]
     on_cpu = tune_from_recordings(logs, model, controller, loss, "lm", damping=0.01)
     controller.set_gains_vector(theta0)
+    path = tmp_path / f"log{suffix}"
     with SimulatedDevice():
         model.to(SIMULATED), controller.to(SIMULATED)
-        on_device = tune_from_recordings(logs, model, controller, loss, "lm", damping=0.01)
-        assert on_device.gains.device == SIMULATED
-        gains = on_device.gains.cpu()
-        report = check_sensitivities(model, controller, {k: v.to(SIMULATED) for k, v in reference.items()},
-                                     times.to(SIMULATED), x0.to(SIMULATED), loss)
-    assert torch.equal(gains, on_cpu.gains)
+        reference_d, times_d, x0_d = {k: v.to(SIMULATED) for k, v in reference.items()}, times.to(SIMULATED), x0.to(SIMULATED)
+        trajectory = rollout(ODEPlant(model), controller, reference_d, x0_d, times_d)
+        write_recordings(path, [Recording.from_trajectory(trajectory, controller.gains_vector())],
+                         controller.gain_names())
+        from_log = tune_from_recordings(read_recordings(path, 5, 2, controller.gain_names()), model, controller,
+                                        loss, "lm", damping=0.01)
+        assert from_log.gains.device == SIMULATED
+        gains = from_log.gains.cpu()
+        controller.set_gains_vector(theta0.to(SIMULATED))
+        report = check_sensitivities(model, controller, reference_d, times_d, x0_d, loss)
+    torch.testing.assert_close(gains, on_cpu.gains, rtol=0, atol=1e-12)  # the CSV holds repr() floats: exact
     assert report.passed
 
 

@@ -41,6 +41,21 @@ def test_roundtrip(tmp_path, logged, suffix):
         torch.testing.assert_close(a.time, b.time, check_dtype=False)
         torch.testing.assert_close(a.gains, b.gains, check_dtype=False)
         assert set(a.reference) == set(b.reference)
+        for key in a.reference:  # shapes too: the Dubins car's dv and domega are one number a sample, (N,)
+            torch.testing.assert_close(a.reference[key], b.reference[key], check_dtype=False)
+    tuned = tune_from_recordings(back, model, controller, loss, "lm", damping=0.01).gains
+    controller.set_gains_vector(recs[0].gains)
+    assert torch.equal(tuned, tune_from_recordings(recs, model, controller, loss, "lm", damping=0.01).gains)
+    controller.set_gains_vector(recs[0].gains)
+
+
+def test_a_reference_entry_in_both_column_forms_is_refused(tmp_path, logged):
+    path, rows = _csv(tmp_path, logged)
+    assert "ref.dv" in rows[0] and "ref.dv[0]" not in rows[0]
+    col = rows[0].index("ref.dv")
+    _rewrite(path, [rows[0] + ["ref.dv[0]"]] + [r + [r[col]] for r in rows[1:]])
+    with pytest.raises(RecordingError, match=r"column 'ref.dv' and columns 'ref.dv\[j\]'"):
+        read_recordings(path, 5, 2, logged[1].gain_names())
 
 
 def test_one_step_per_experiment_matches_sensitivities(logged):
