@@ -17,11 +17,11 @@ File formats (both ordinary, both documented in ``docs/noise_and_logged_data.md`
 time in seconds, strictly increasing within an experiment; ``x[i]`` the seen
 state; ``u[i]`` the control applied from this sample to the next (the last
 row's control is not used); ``ref.<key>[j]`` the flattened reference entries the
-controller and the loss read (``ref.<key>`` alone for an entry of one number a sample, read as
-``(N,)``: the Dubins car's ``dv`` and ``domega``) (always ``ref.state[0..n-1]``; for the quadrotor
+controller and the loss read (always ``ref.state[0..n-1]``; for the quadrotor
 also ``ref.p_d[0..2]``, ``ref.v_d``, ``ref.a_d``, ``ref.j_d``, ``ref.s_d``, ``ref.b1d``,
-``ref.b1d_dot``, ``ref.b1d_ddot``); ``gain.<name>`` the gains used, by flat name
-(``gain.k_x[0]``), constant within an experiment.
+``ref.b1d_dot``, ``ref.b1d_ddot``), and ``ref.<key>`` without an index for an entry of one
+number a sample, read back as ``(N,)`` (the Dubins car's ``dv`` and ``domega``);
+``gain.<name>`` the gains used, by flat name (``gain.k_x[0]``), constant within an experiment.
 
 **NPZ** (``numpy.savez``): ``time (E, N)``, ``states (E, N, n)``, ``controls (E, N, m)``,
 ``gains (E, p)``, ``ref/<key> (E, N, ...)``, and optionally ``gain_names (p,)``
