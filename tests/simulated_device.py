@@ -8,8 +8,8 @@ naming the operation: the mistake a CUDA run would stop at ("Expected all tensor
 on the same device"). As in CUDA, 0-dimensional CPU tensors, CPU index tensors and
 copies between the devices are allowed, and a CPU random generator that draws straight
 onto the device is refused. ``torch.load(map_location="cpu")`` brings saved device tensors
-back on the CPU, as it does CUDA tensors. The arithmetic is the CPU's, so results must equal a CPU
-run's exactly. ``torch.compile`` is not supported under it.
+back on the CPU, as it does CUDA tensors. The arithmetic is the CPU's, so results must equal
+a CPU run's exactly. ``torch.compile`` is not supported under it.
 """
 
 from __future__ import annotations
@@ -92,7 +92,8 @@ class SimulatedDevice(TorchDispatchMode):
     def _mapping_load(load):
         def load_mapped(*args, map_location=None, **kwargs):
             global _loading_to_cpu
-            saved, _loading_to_cpu = _loading_to_cpu, map_location is not None and torch.device(map_location).type == "cpu"
+            saved = _loading_to_cpu
+            _loading_to_cpu = isinstance(map_location, (str, torch.device)) and torch.device(map_location).type == "cpu"
             try:
                 return load(*args, map_location=map_location, **kwargs)
             finally:

@@ -83,7 +83,8 @@ def test_logged_data_and_the_gradient_check_run_on_the_gains_device(tmp_path, su
     path = tmp_path / f"log{suffix}"
     with SimulatedDevice():
         model.to(SIMULATED), controller.to(SIMULATED)
-        reference_d, times_d, x0_d = {k: v.to(SIMULATED) for k, v in reference.items()}, times.to(SIMULATED), x0.to(SIMULATED)
+        reference_d = {k: v.to(SIMULATED) for k, v in reference.items()}
+        times_d, x0_d = times.to(SIMULATED), x0.to(SIMULATED)
         trajectory = rollout(ODEPlant(model), controller, reference_d, x0_d, times_d)
         write_recordings(path, [Recording.from_trajectory(trajectory, controller.gains_vector())],
                          controller.gain_names())
@@ -103,7 +104,8 @@ def test_the_benchmark_compares_the_device_with_the_cpu():
 
     with SimulatedDevice():
         equality = run.device_equality(lambda: problems.quadrotor().truncated(21), 2, SIMULATED)
-    assert equality == {"device": str(SIMULATED), "max_abs_state": 0.0, "rel_loss": 0.0, "rel_grad": 0.0, "rel_gram": 0.0}
+    assert equality == {"device": str(SIMULATED), "max_abs_state": 0.0, "rel_loss": 0.0, "rel_grad": 0.0,
+                        "rel_gram": 0.0}
     results = {"environment": {"device": "cuda"}, "results": {"quadrotor": {"device_equality": {"2": equality}}}}
     assert "**met**" in report._device_rows(results)[0]
     results["results"]["quadrotor"]["device_equality"]["2"] = dict(equality, rel_grad=2e-9)
