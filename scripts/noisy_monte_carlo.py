@@ -36,6 +36,7 @@ from difftune_torch.estimation import (
 from difftune_torch.loss import TrackingLoss
 from difftune_torch.optim import GaussNewton, LevenbergMarquardt, LineSearch
 from difftune_torch.rollout import ODEPlant
+from difftune_torch.systems import IntegratedSystem
 from difftune_torch.systems.quadrotor import Quadrotor
 from difftune_torch.trajectories.base import sample_times
 from difftune_torch.trajectories.quadrotor import Circle3D, Figure8
@@ -63,8 +64,12 @@ def make_optimizer(method: str, controller):
 
 def run(trajectory: str, method: str, trials: int, iterations: int, noisy: bool, seed: int,
         duration: float, jacobian_every: int, mass_factor: float = 1.0, compile: bool = True,
-        on_iteration=None) -> dict:
-    """One tuning run; ``on_iteration(summary)`` gets the summary so far after every iteration."""
+        on_iteration=None, model_step: str = "system") -> dict:
+    """One tuning run; ``on_iteration(summary)`` gets the summary so far after every iteration.
+
+    ``model_step="plant"``: the sensitivities use the RK4 step the plant integrates
+    (``IntegratedSystem``), the exact gradient of the simulated loss; the EKF keeps the model's own.
+    """
     model = Quadrotor()
     plant_system = Quadrotor(mass=model.mass * mass_factor)
     controller = GeometricController.for_system(model)
@@ -83,12 +88,14 @@ def run(trajectory: str, method: str, trials: int, iterations: int, noisy: bool,
         ekf = ExtendedKalmanFilter(model, QuadrotorSensor(mass=model.mass), PROCESS_STD, 1e-3, QuadrotorManifold())
         simulate = EstimatedClosedLoop(plant, ekf, reference, times, x0, NoiseStream(seed, batch),
                                        jacobian_every=jacobian_every, compile=compile)
-    tuner = Tuner(model, controller, reference, times, x0, loss, optimizer,
+    sensitivity_model = IntegratedSystem(model, "rk4", 1) if model_step == "plant" else model
+    tuner = Tuner(sensitivity_model, controller, reference, times, x0, loss, optimizer,
                   plant=None if noisy else plant, simulate=simulate, compile=compile)
     started = time.perf_counter()
     recorder = TrueRMSERecorder(loss)
     settings = {"trajectory": trajectory, "method": method, "noisy": noisy, "trials": batch, "duration": duration,
-                "jacobian_every": jacobian_every, "mass_factor": mass_factor, "compile": compile}
+                "jacobian_every": jacobian_every, "mass_factor": mass_factor, "compile": compile,
+                "model_step": model_step}
 
     def callback(t: Tuner, iteration: int) -> None:
         recorder(t, iteration)
@@ -142,6 +149,8 @@ def main() -> None:
     parser.add_argument("--mass-factor", type=float, default=1.0, help="plant mass / model mass (model mismatch)")
     parser.add_argument("--only", choices=["both", "noisy", "clean"], default="both")
     parser.add_argument("--out", type=Path, default=Path("outputs/noisy_monte_carlo"))
+    parser.add_argument("--model-step", choices=["system", "plant"], default="system",
+                        help="the sensitivities' model: the system's own step (the paper's) or the plant's RK4 step")
     parser.add_argument("--no-compile", dest="compile", action="store_false",
                         help="eager loops (no one-time compilation; ~10x slower per EKF sample)")
     args = parser.parse_args()
@@ -162,7 +171,8 @@ def main() -> None:
                     path.write_text(json.dumps(record, indent=1))
 
                 record[key] = run(trajectory, method, args.trials, args.iterations, noisy, args.seed,
-                                  args.duration, args.jacobian_every, args.mass_factor, args.compile, save_partial)
+                                  args.duration, args.jacobian_every, args.mass_factor, args.compile, save_partial,
+                                  args.model_step)
                 print(f"{trajectory} {method} {key}: loss {record[key]['loss_history_mean'][0]:.4g} -> "
                       f"{record[key]['loss_history_mean'][-1]:.4g}, true RMSE "
                       f"{record[key]['true_rmse_history_mean'][-1]:.4f}, {record[key]['wall_time_s']:.0f} s",
