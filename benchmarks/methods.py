@@ -48,8 +48,7 @@ def _loss_weights(problem, like):
 
 
 def _weighted_loss(problem, states, reference):
-    index, root_w = _loss_weights(problem, states)
-    e = root_w * (states[..., index] - reference["state"][..., index])
+    e = problem.loss.state_errors(states, reference["state"])
     return (e * e).sum()
 
 
@@ -169,7 +168,7 @@ def make_per_step_jacobians(problem, batch, device):
                 S = (df_dx + df_du @ dh_dx) @ S + df_du @ dh_dth
                 x = plant.advance(x, u, times[k], times[k + 1])
                 J = root_w[:, None] * S[:, index]
-                err = root_w * (x[:, index] - ref["state"][:, k + 1, index])
+                err = problem.loss.state_errors(x, ref["state"][:, k + 1])
                 grad += 2 * (err[:, :, None] * J).sum(1)
                 gram += J.transpose(1, 2) @ J
         return grad, gram
@@ -218,7 +217,7 @@ def make_jacfwd(problem, batch, device):
         with torch.no_grad():
             J = jacfwd(states_of)(theta)  # (B, N, n, p)
             states = states_of(theta)
-        e = root_w * (states[..., index] - ref["state"][..., index])
+        e = problem.loss.state_errors(states, ref["state"])
         J = (root_w[:, None] * J[..., index, :]).reshape(batch, -1, theta.shape[0])
         return 2 * torch.einsum("bq,bqp->p", e.reshape(batch, -1), J), (J.transpose(1, 2) @ J).sum(0)
 

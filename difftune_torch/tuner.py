@@ -401,8 +401,9 @@ class Tuner:
 
     def load_state_dict(self, state: dict) -> None:
         """Restore a :meth:`state_dict`: the run continues as if it had never stopped."""
-        device = self.controller.gains_vector().device  # a checkpoint is read onto the CPU
-        self.controller.set_gains_vector(state["gains"].to(self.controller.gains_vector()))
+        like = self.controller.gains_vector()  # a checkpoint is read onto the CPU: back to the gains' device
+        device = like.device
+        self.controller.set_gains_vector(state["gains"].to(like))
         self.optimizer.load_state_dict(state["optimizer"])
         hist = state["history"]
         self.history = [Iterate(g.to(device), l.to(device), r.to(device))
