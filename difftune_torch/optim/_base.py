@@ -63,6 +63,9 @@ class StepInfo:
     n_steps: int  #: steps taken so far (calls of step())
     n_accepted: Any  #: accepted steps so far
     n_rejected: Any  #: rejected steps so far
+    status: Any = "running"  #: "running", "converged" or "stalled" (a tuple of B strings when batched)
+    stop_test: Any = None  #: the test that fired: "ftol", "xtol", "gtol" (converged) or a stall cause, else None
+    message: Any = ""  #: one sentence saying what happened (a tuple of B strings when batched)
 
 
 def _check_bound(value: Any, name: str) -> Any:
@@ -241,8 +244,13 @@ class LeastSquaresOptimizer(Optimizer):
             if not with_model:
                 return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
             grad = out.grad.detach().to(**kw).reshape(batch, p)
-            gram = out.gram.detach().to(**kw).reshape(batch, p, p)
-            return QuadraticModel(loss, grad, gram), batched
+            gram = None if out._gram is None else out._gram.detach().to(**kw).reshape(batch, p, p)
+            factor = qtr = None
+            if out.factor is not None:
+                factor = out.factor.detach().to(**kw).reshape(batch, -1, p)
+                if out.qtr is not None:
+                    qtr = out.qtr.detach().to(**kw).reshape(batch, -1)
+            return QuadraticModel(loss, grad, gram, factor, qtr), batched
         if isinstance(out, Tensor):
             if out.ndim != 1:
                 raise ValueError(
@@ -414,9 +422,7 @@ class LeastSquaresOptimizer(Optimizer):
         """
         for _ in range(theta0.shape[-1] + 1):
             free = (~pinned).to(model.grad.dtype)
-            masked = QuadraticModel(
-                model.loss, model.grad * free, model.gram * free[:, :, None] * free[:, None, :]
-            )
+            masked = _masked(model, free)
             raw = self.compute_step(masked, st) * free
             raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
             outward = ((theta0 <= lower) & (raw < 0)) | ((theta0 >= upper) & (raw > 0))
@@ -429,8 +435,13 @@ class LeastSquaresOptimizer(Optimizer):
         ok = (
             torch.isfinite(model.loss)
             & torch.isfinite(model.grad).all(-1)
-            & torch.isfinite(model.gram).flatten(1).all(-1)
         )
+        if model._gram is not None:
+            ok = ok & torch.isfinite(model._gram).flatten(1).all(-1)
+        if model.factor is not None:
+            ok = ok & torch.isfinite(model.factor).flatten(1).all(-1)
+        if model.qtr is not None:
+            ok = ok & torch.isfinite(model.qtr).all(-1)
         if not ok.all():
             bad = [int(i) for i in torch.nonzero(~ok).flatten()]
             where = f" for problem(s) {bad}" if batched else ""
@@ -487,7 +498,24 @@ class LeastSquaresOptimizer(Optimizer):
             n_steps=int(st["n_steps"]),
             n_accepted=out(st["n_accepted"]),
             n_rejected=out(st["n_rejected"]),
+            **_status_fields(dec, batched),
         )
+
+
+def _status_fields(dec: Tensor, batched: bool) -> dict:
+    status, tests, messages = [], [], []
+    for d in dec.tolist():
+        if d == CONVERGED:
+            status.append("converged")
+            tests.append("gtol")
+            messages.append("converged: the projected gradient is zero")
+        else:
+            status.append("running")
+            tests.append(None)
+            messages.append(f"step {_DECISIONS[d]}")
+    if batched:
+        return dict(status=tuple(status), stop_test=tuple(tests), message=tuple(messages))
+    return dict(status=status[0], stop_test=tests[0], message=messages[0])
 
 
 def _takes_loss_only(closure: Closure) -> bool:
@@ -504,4 +532,12 @@ def _kw(ref: Tensor) -> dict:
 
 def _reduction(model: QuadraticModel, s: Tensor) -> Tensor:
     """Predicted reduction ``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` (without adding and removing ``L``)."""
-    return -(la.bdot(model.grad, s) + la.quad(model.gram, s))
+    return -(la.bdot(model.grad, s) + model.curvature(s))
+
+
+def _masked(model: QuadraticModel, free: Tensor) -> QuadraticModel:
+    """The model with the components where ``free == 0`` removed (their entries of g, rows and
+    columns of G and columns of the factor zeroed)."""
+    gram = None if model._gram is None else model._gram * free[:, :, None] * free[:, None, :]
+    factor = None if model.factor is None else model.factor * free[:, None, :]
+    return QuadraticModel(model.loss, model.grad * free, gram, factor, model.qtr)

@@ -35,7 +35,7 @@ def _ls_length(model: QuadraticModel, d: Tensor) -> Tensor:
     0 where the model has no positive curvature along ``d`` or ``d`` is not a
     descent direction (the caller then sees a zero step)."""
     slope = la.bdot(model.grad, d)
-    curv = la.quad(model.gram, d)
+    curv = model.curvature(d)
     ok = (curv > 0) & (slope < 0)
     return torch.where(ok, -slope / (2.0 * torch.where(ok, curv, torch.ones_like(curv))), torch.zeros_like(curv))
 
@@ -251,7 +251,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         if "damping" not in state:
-            diag = torch.diagonal(model.gram, dim1=-2, dim2=-1).amax(-1)
+            diag = model.gram_diagonal().amax(-1)
             tiny = torch.finfo(model.loss.dtype).tiny
             state["damping"] = (self.defaults["tau"] * diag).clamp_min(tiny ** 0.5)
             state["nu"] = torch.full_like(model.loss, 2.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from torch import Tensor
@@ -20,6 +21,16 @@ class QuadraticModel:
     In the batched case every parameter of the optimizer carries the same leading
     dimension ``B`` and problem ``b`` owns slice ``b`` of every parameter.
 
+    Square-root form (optional): ``factor`` ``R`` of shape ``(..., k, p)`` with
+    ``gram = Rᵀ R`` (the ``R`` of a QR of the stacked Jacobian, or ``J`` itself
+    with ``k = M``), and ``qtr`` of shape ``(..., k)`` with ``grad = 2 Rᵀ qtr``
+    (``Qᵀ r``, or ``r`` itself when ``factor = J``) when the model is an exact
+    Gauss-Newton model.  The optimizers then solve on ``R`` (its singular
+    values are those of ``J``) instead of on ``gram``, whose condition number is
+    the square of ``J``'s.  When ``factor`` is given ``gram`` may be omitted
+    (``None``): it is then formed as ``Rᵀ R`` on first access only, so a solver
+    that works on the factor never builds the ``p × p`` matrix.
+
     θ is the concatenation, in ``param_groups`` order, of every parameter
     flattened (per problem, in the batched case).
 
@@ -29,10 +40,12 @@ class QuadraticModel:
 
     loss: Tensor
     grad: Tensor
-    gram: Tensor
+    gram: Optional[Tensor] = None
+    factor: Optional[Tensor] = None
+    qtr: Optional[Tensor] = None
 
     def __post_init__(self) -> None:
-        loss, grad, gram = self.loss, self.grad, self.gram
+        loss, grad, gram, factor, qtr = self.loss, self.grad, self._gram, self.factor, self.qtr
         if loss.ndim not in (0, 1):
             raise ValueError(f"QuadraticModel.loss must be a scalar or (B,), got shape {tuple(loss.shape)}")
         batch = tuple(loss.shape)
@@ -41,25 +54,72 @@ class QuadraticModel:
                 f"QuadraticModel.grad must have shape {batch + ('p',)}, got {tuple(grad.shape)}"
             )
         p = grad.shape[-1]
-        if tuple(gram.shape) != batch + (p, p):
+        if gram is None and factor is None:
+            raise ValueError("QuadraticModel needs 'gram' (G = JᵀJ) or 'factor' (R with RᵀR = G)")
+        if gram is not None and tuple(gram.shape) != batch + (p, p):
             raise ValueError(
                 f"QuadraticModel.gram must have shape {batch + (p, p)}, got {tuple(gram.shape)}"
             )
+        if factor is not None:
+            if factor.ndim != grad.ndim + 1 or tuple(factor.shape[:-2]) != batch or factor.shape[-1] != p:
+                raise ValueError(
+                    f"QuadraticModel.factor must have shape {batch + ('k', p)}, got {tuple(factor.shape)}"
+                )
+        if qtr is not None:
+            if factor is None:
+                raise ValueError("QuadraticModel.qtr (Qᵀr) needs 'factor' (the R it goes with)")
+            k = factor.shape[-2]
+            if tuple(qtr.shape) != batch + (k,):
+                raise ValueError(f"QuadraticModel.qtr must have shape {batch + (k,)}, got {tuple(qtr.shape)}")
 
     @property
     def batched(self) -> bool:
         return self.loss.ndim == 1
 
+    def curvature(self, step: Tensor) -> Tensor:
+        """``stepᵀ gram step``, computed as ``‖R step‖²`` when the model carries a factor."""
+        if self.factor is not None and self._gram is None:
+            rs = (self.factor @ step.unsqueeze(-1)).squeeze(-1)
+            return (rs * rs).sum(-1)
+        return (step * (self.gram @ step.unsqueeze(-1)).squeeze(-1)).sum(-1)
+
+    def gram_diagonal(self) -> Tensor:
+        """``diag(gram)`` ``(..., p)``: the squared column norms of the factor when it is given."""
+        if self.factor is not None and self._gram is None:
+            return (self.factor * self.factor).sum(-2)
+        return torch.diagonal(self.gram, dim1=-2, dim2=-1)
+
     def predicted_loss(self, step: Tensor) -> Tensor:
         """``L̃(θ + step)``; ``step`` has the shape of ``grad``."""
         linear = (self.grad * step).sum(-1)
-        quadratic = (step * (self.gram @ step.unsqueeze(-1)).squeeze(-1)).sum(-1)
-        return self.loss + linear + quadratic
+        return self.loss + linear + self.curvature(step)
 
     @classmethod
-    def from_residuals(cls, residuals: Tensor, jacobian: Tensor) -> "QuadraticModel":
-        """Build the model from ``r (..., M)`` and ``J = ∂r/∂θ (..., M, p)``."""
+    def from_residuals(cls, residuals: Tensor, jacobian: Tensor, square_root: bool = False) -> "QuadraticModel":
+        """Build the model from ``r (..., M)`` and ``J = ∂r/∂θ (..., M, p)``.
+
+        With ``square_root=True`` the model also carries ``factor = R`` and
+        ``qtr = Qᵀ r`` from a reduced QR ``J = Q R`` (``k = min(M, p)`` rows)."""
         loss = (residuals * residuals).sum(-1)
         grad = 2.0 * torch.einsum("...m,...mp->...p", residuals, jacobian)
         gram = torch.einsum("...mp,...mq->...pq", jacobian, jacobian)
-        return cls(loss=loss, grad=grad, gram=gram)
+        if not square_root:
+            return cls(loss=loss, grad=grad, gram=gram)
+        q, r = torch.linalg.qr(jacobian, mode="reduced")
+        qtr = torch.einsum("...mk,...m->...k", q, residuals)
+        return cls(loss=loss, grad=grad, gram=gram, factor=r, qtr=qtr)
+
+
+def _get_gram(self: QuadraticModel) -> Tensor:
+    if self._gram is None:
+        f = self.factor
+        self._gram = f.transpose(-1, -2) @ f
+    return self._gram
+
+
+def _set_gram(self: QuadraticModel, value: Optional[Tensor]) -> None:
+    self._gram = value
+
+
+# ``gram`` stays a dataclass field (positional, in repr and eq) but is formed lazily from ``factor``
+QuadraticModel.gram = property(_get_gram, _set_gram)  # type: ignore[assignment]

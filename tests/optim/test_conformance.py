@@ -21,7 +21,7 @@ from difftune_torch.optim import (
     QuadraticModel,
     StepInfo,
 )
-from helpers import DT, OPTIMIZERS, exp_fit_data, exp_model, exp_residuals
+from tests.optim.helpers import DT, OPTIMIZERS, exp_fit_data, exp_model, exp_residuals
 
 ALL = list(OPTIMIZERS)
 

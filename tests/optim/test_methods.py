@@ -18,8 +18,8 @@ from difftune_torch.optim import (
     QuadraticModel,
 )
 from difftune_torch.optim._jacobian import jacobian
-from helpers import DT
-from problems import PROBLEMS
+from tests.optim.helpers import DT
+from tests.optim.problems import PROBLEMS
 
 
 def _linear(seed=0, m=8, p=3, cond=None):

@@ -9,7 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from difftune_torch.optim import QuadraticModel
-from helpers import DT, OPTIMIZERS
+from tests.optim.helpers import DT, OPTIMIZERS
 
 SETTINGS = settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
