@@ -16,6 +16,15 @@ from ._methods import (
     LineSearch,
 )
 from .quadratic_model import QuadraticModel
+from .robust import (
+    CauchyLoss,
+    HuberLoss,
+    RobustLoss,
+    SoftL1Loss,
+    TrivialLoss,
+    irls_weights,
+    robust_loss,
+)
 
 LS = LineSearch
 GN = GaussNewton
@@ -37,4 +46,11 @@ __all__ = [
     "GN",
     "LM",
     "ALM",
+    "RobustLoss",
+    "TrivialLoss",
+    "HuberLoss",
+    "SoftL1Loss",
+    "CauchyLoss",
+    "robust_loss",
+    "irls_weights",
 ]
