@@ -20,7 +20,7 @@ from hydra import compose, initialize_config_dir
 
 from difftune_torch.config import register_configs
 from difftune_torch.experiment import build_experiment, default_threads
-from difftune_torch.recordings import METHODS, RecordingError, read_recordings, tune_from_recordings, write_gains
+from difftune_torch.logged_data import METHODS, RecordingError, read_recordings, tune_from_recordings, write_gains
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from difftune_torch.recordings import (
+from difftune_torch.logged_data import (
     Recording,
     RecordingError,
     read_recordings,
