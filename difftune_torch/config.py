@@ -61,6 +61,10 @@ class PlantConfig:
 class LossConfig:
     state_weights: list[float] = MISSING
     control_weight: float = 0.0
+    # The metric of the Gram matrix G apart from the loss (null: the loss's own weights,
+    # the exact Gauss-Newton matrix); L and g always use the loss weights.
+    gram_state_weights: Optional[list[float]] = None
+    gram_control_weight: Optional[float] = None
 
 
 @dataclass

@@ -125,7 +125,14 @@ def build_experiment(cfg: DictConfig) -> Experiment:
             raise ValueError("config error at 'experiment.plant.wrapper': must build a Plant around the plant")
     if exp.model_step == "plant":  # the sensitivities' model: the model's rhs, integrated as the plant does
         model = IntegratedSystem(model, exp.plant.method, exp.plant.substeps)
-    loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight))
+    gram_weights = exp.loss.get("gram_state_weights")
+    gram_control = exp.loss.get("gram_control_weight")
+    try:
+        loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight),
+                            gram_state_weights=None if gram_weights is None else list(gram_weights),
+                            gram_control_weight=None if gram_control is None else float(gram_control))
+    except ValueError as error:
+        raise ValueError(f"config error at 'experiment.loss': {error}") from error
     loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
     if cfg.trials > 1:
         controller.batch_gains(cfg.trials)

@@ -21,11 +21,23 @@ class TrackingLoss:
     from the loss); ``control_weight`` is λ. The RMSE reported beside the loss is
     ``sqrt(weighted state error / N)``, without the control penalty: with unit
     weights on the position it is the position RMSE.
+
+    ``gram_state_weights`` (one entry per state) and ``gram_control_weight``
+    choose the metric of the curvature matrix the sensitivities report,
+    ``G = Σ_k S_kᵀ W_G S_k + λ_G Σ_k D_kᵀ D_k`` (``S_k = ∂x_k/∂θ``,
+    ``D_k = ∂u_k/∂θ``), apart from the loss: ``None`` (the default) takes the
+    loss's own weights, which makes ``G = JᵀJ`` the exact Gauss-Newton matrix of
+    the loss. The loss ``L`` and its gradient ``g`` always use the loss weights;
+    a different metric changes only the curvature a second-order step uses
+    (weighting the velocities too, say, to regularise an ill-conditioned ``G``).
     """
 
     state_weights: Sequence[float] | Tensor
     control_weight: float = 0.0
+    gram_state_weights: Sequence[float] | Tensor | None = None
+    gram_control_weight: float | None = None
     _weights: Tensor = field(init=False, repr=False)
+    _gram_weights: Tensor | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         weights = torch.as_tensor(self.state_weights, dtype=torch.float64).flatten()
@@ -36,15 +48,53 @@ class TrackingLoss:
         if not (self.control_weight >= 0 and self.control_weight < float("inf")):
             raise ValueError(f"TrackingLoss.control_weight must be finite and >= 0, got {self.control_weight}")
         self._weights = weights
+        self._gram_weights = None
+        if self.gram_state_weights is not None:
+            gram = torch.as_tensor(self.gram_state_weights, dtype=torch.float64).flatten()
+            if not torch.isfinite(gram).all() or (gram < 0).any():
+                raise ValueError(f"TrackingLoss.gram_state_weights must be finite and >= 0, got {gram.tolist()}")
+            if gram.numel() != weights.numel():
+                raise ValueError(
+                    f"TrackingLoss.gram_state_weights has {gram.numel()} entries, state_weights {weights.numel()}"
+                )
+            self._gram_weights = gram
+        if self.gram_control_weight is not None and not (
+            self.gram_control_weight >= 0 and self.gram_control_weight < float("inf")
+        ):
+            raise ValueError(
+                f"TrackingLoss.gram_control_weight must be None or finite and >= 0, got {self.gram_control_weight}"
+            )
+        if self._gram_weights is not None and not (self._gram_weights > 0).any() and not (
+            self.gram_metric_control_weight > 0
+        ):
+            raise ValueError("TrackingLoss: the Gram metric weights nothing (all gram weights are zero)")
+
+    @property
+    def separate_gram(self) -> bool:
+        """Whether the Gram metric differs from the loss's weights (either gram weight given)."""
+        return self.gram_state_weights is not None or self.gram_control_weight is not None
+
+    @property
+    def gram_metric_control_weight(self) -> float:
+        """λ_G: ``gram_control_weight``, or the loss's ``control_weight`` when that is ``None``."""
+        return float(self.control_weight if self.gram_control_weight is None else self.gram_control_weight)
 
     def weighted_indices(self, state_dim: int) -> tuple[Tensor, Tensor]:
         """Indices of the weighted states and the square roots of their weights."""
-        if self._weights.numel() != state_dim:
-            raise ValueError(
-                f"TrackingLoss has {self._weights.numel()} state weights, the system has {state_dim} states"
-            )
-        index = torch.nonzero(self._weights > 0).flatten()
-        return index, self._weights[index].sqrt()
+        return self._indices(self._weights, state_dim, "state weights")
+
+    def gram_indices(self, state_dim: int) -> tuple[Tensor, Tensor]:
+        """:meth:`weighted_indices` for the Gram metric (the loss's own when ``gram_state_weights`` is None)."""
+        if self._gram_weights is None:
+            return self.weighted_indices(state_dim)
+        return self._indices(self._gram_weights, state_dim, "gram state weights")
+
+    @staticmethod
+    def _indices(weights: Tensor, state_dim: int, what: str) -> tuple[Tensor, Tensor]:
+        if weights.numel() != state_dim:
+            raise ValueError(f"TrackingLoss has {weights.numel()} {what}, the system has {state_dim} states")
+        index = torch.nonzero(weights > 0).flatten()
+        return index, weights[index].sqrt()
 
     def state_errors(self, states: Tensor, desired: Tensor) -> Tensor:
         """Weighted errors ``√w_i (x_i − x_d,i)`` on the weighted states, ``(..., q)``."""
@@ -52,7 +102,7 @@ class TrackingLoss:
         root = root.to(states)
         return root * (states[..., index.to(states.device)] - desired[..., index.to(states.device)])
 
-    def __call__(self, trajectory: "ClosedLoopTrajectory") -> Tensor:
+    def __call__(self, trajectory: ClosedLoopTrajectory) -> Tensor:
         """``(B,)``: the loss of every trial of a closed-loop run (its seen states and controls).
 
         ``inf`` for a trial that blew up (see :attr:`ClosedLoopTrajectory.diverged`),

@@ -223,6 +223,10 @@ def propagate_sensitivities(
 ) -> Sensitivities:
     """Loss, RMSE, ``g`` and ``G`` of the tracking loss along the seen ``states (B, N, n)``.
 
+    ``L`` and ``g`` use the loss's weights; ``G`` uses its Gram metric
+    (:attr:`TrackingLoss.gram_state_weights`, ``gram_control_weight``; by
+    default the loss's weights, the exact Gauss-Newton matrix).
+
     The controls are recomputed from the controller at the seen states with its
     current gains (shared ``(p,)`` or per trial ``(B, p)``). ``reference`` holds
     ``(N, ...)`` or ``(B, N, ...)`` entries at ``times (N,)``. ``chunk_size`` is
@@ -258,6 +262,11 @@ def propagate_sensitivities(
     index = index.to(states.device)
     root_w = root_w.to(states)
     root_lambda = float(loss.control_weight) ** 0.5
+    separate_gram = loss.separate_gram
+    gram_index, gram_root_w = loss.gram_indices(state_dim)
+    gram_index = gram_index.to(states.device)
+    gram_root_w = gram_root_w.to(states)
+    gram_root_lambda = loss.gram_metric_control_weight ** 0.5 if separate_gram else 0.0
     desired = reference["state"]
     errors = loss.state_errors(states, desired)  # (B, N, q), as TrackingLoss(trajectory) computes them
     state_loss = (errors * errors).sum(dim=(1, 2))
@@ -297,16 +306,22 @@ def propagate_sensitivities(
         J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end
         r_x = errors[:, start + 1 : end + 1]
         grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
+        if separate_gram:  # G in its own metric; L and g keep the loss's weights
+            J_x = gram_root_w[:, None] * chunk[:, 1:, gram_index, :]
         J_x = J_x.reshape(batch, -1, p)
         gram += J_x.transpose(1, 2) @ J_x
-        if root_lambda > 0 or keep_sensitivities:
+        if root_lambda > 0 or gram_root_lambda > 0 or keep_sensitivities:
             D = dh_dx @ chunk[:, :-1] + dh_dtheta  # (B, T, m, p)
             if root_lambda > 0:
                 r_u = root_lambda * u
                 J_u = root_lambda * D
                 control_loss += (r_u * r_u).sum(dim=(1, 2))
                 grad += 2.0 * torch.einsum("btm,btmp->bp", r_u, J_u)
-                J_u = J_u.reshape(batch, -1, p)
+                if not separate_gram:
+                    J_u = J_u.reshape(batch, -1, p)
+                    gram += J_u.transpose(1, 2) @ J_u
+            if separate_gram and gram_root_lambda > 0:
+                J_u = (gram_root_lambda * D).reshape(batch, -1, p)
                 gram += J_u.transpose(1, 2) @ J_u
             if keep_sensitivities:
                 kept_states.append(chunk[:, 1:])

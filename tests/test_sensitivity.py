@@ -117,7 +117,7 @@ def test_rejects_malformed_inputs_with_clear_messages():
 
 def test_compiled_local_jacobians_match_eager_with_padded_blocks():
     # 60 samples in blocks of 16: three full blocks and a padded one of 12 rows.
-    model, controller, times, reference, x0, loss = dubins_problem(duration=0.6)
+    model, controller, times, reference, _, loss = dubins_problem(duration=0.6)
     controller.batch_gains(2)
     controller.set_gains_vector(torch.tensor([[5.0, 5.0, 5.0, 5.0], [8.0, 2.0, 4.0, 6.0]]))
     run = rollout(ODEPlant(model), controller, reference, torch.zeros(2, 5), times)
@@ -174,3 +174,66 @@ def test_small_matrix_products_are_rewritten_as_pointwise_sums_and_large_ones_ke
     assert len(bmms) == 1 and bmms[0].meta["val"].shape == (2, 20, 20)
     for got, want in zip(graph(a, b, big), products(a, b, big)):
         torch.testing.assert_close(got, want, rtol=1e-14, atol=1e-14)
+
+
+def test_gram_in_its_own_metric_is_the_weighted_sum_of_the_kept_sensitivities():
+    # G = Σ_k S_kᵀ W_G S_k + λ_G Σ_k D_kᵀ D_k, while L and g keep the loss's weights.
+    from difftune_torch.loss import TrackingLoss
+
+    model, controller, times, reference, x0, loss = dubins_problem(control_weight=1e-3, duration=2.0)
+    run = rollout(DiscretePlant(model), controller, reference, x0, times)
+    w_gram = torch.tensor([1.0, 2.0, 0.5, 0.3, 0.1], dtype=torch.float64)
+    metric = TrackingLoss([1.0, 1.0, 0.0, 0.0, 0.0], 1e-3, gram_state_weights=w_gram.tolist(), gram_control_weight=0.2)
+    base = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, keep_sensitivities=True,
+                                  chunk_size=50)
+    other = propagate_sensitivities(model, controller, run.states, run.reference, times, metric, chunk_size=50)
+    S, D = base.state_sensitivities[0], base.control_sensitivities[0]
+    want = torch.einsum("kip,i,kiq->pq", S, w_gram, S) + 0.2 * torch.einsum("kip,kiq->pq", D, D)
+    torch.testing.assert_close(other.gram[0], want, rtol=1e-11, atol=0)
+    assert torch.equal(other.loss, base.loss) and torch.equal(other.grad, base.grad)
+    assert not torch.allclose(other.gram, base.gram)
+
+
+def test_gram_metric_equal_to_the_loss_weights_gives_the_default_gram_bit_for_bit():
+    from difftune_torch.loss import TrackingLoss
+
+    model, controller, times, reference, x0, loss = dubins_problem(control_weight=1e-3, duration=2.0)
+    run = rollout(ODEPlant(model), controller, reference, x0, times)
+    same = TrackingLoss([1.0, 1.0, 0.0, 0.0, 0.0], 1e-3, gram_state_weights=[1.0, 1.0, 0.0, 0.0, 0.0],
+                        gram_control_weight=1e-3)
+    assert not loss.separate_gram and same.separate_gram
+    default = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
+    explicit = propagate_sensitivities(model, controller, run.states, run.reference, times, same)
+    for name in ("loss", "grad", "gram"):
+        assert torch.equal(getattr(default, name), getattr(explicit, name)), name
+
+
+def test_gram_metric_weights_are_checked():
+    from difftune_torch.loss import TrackingLoss
+
+    with pytest.raises(ValueError, match="gram_state_weights has 2 entries"):
+        TrackingLoss([1.0, 1.0, 0.0], gram_state_weights=[1.0, 1.0])
+    with pytest.raises(ValueError, match="gram_state_weights must be finite"):
+        TrackingLoss([1.0, 1.0, 0.0], gram_state_weights=[1.0, -1.0, 0.0])
+    with pytest.raises(ValueError, match="gram_control_weight"):
+        TrackingLoss([1.0], gram_control_weight=-1.0)
+    with pytest.raises(ValueError, match="weights nothing"):
+        TrackingLoss([1.0], gram_state_weights=[0.0])
+
+
+def test_the_gram_metric_comes_from_the_experiment_config():
+    from difftune_torch.experiment import build_experiment
+
+    from .test_config import make_cfg
+
+    default = build_experiment(make_cfg("experiment.duration=0.5"))
+    assert default.loss.gram_state_weights is None and default.loss.gram_control_weight is None
+    assert not default.loss.separate_gram
+    cfg = make_cfg("experiment.duration=0.5", "experiment.loss.gram_state_weights=[1,1,0.1,0.1,0.1]",
+                   "experiment.loss.gram_control_weight=0.01")
+    loss = build_experiment(cfg).loss
+    assert loss.gram_state_weights == [1.0, 1.0, 0.1, 0.1, 0.1] and loss.gram_control_weight == 0.01
+    index, root = loss.gram_indices(5)
+    assert index.tolist() == [0, 1, 2, 3, 4] and root[2].item() == pytest.approx(0.1**0.5)
+    with pytest.raises(ValueError, match="experiment.loss.*gram_state_weights has 2 entries"):
+        build_experiment(make_cfg("experiment.duration=0.5", "experiment.loss.gram_state_weights=[1,1]"))
