@@ -10,7 +10,11 @@ Tags (``step`` = iteration, 0 = the initial gains):
 - ``reduction/predicted`` (the local quadratic model's ``L − L̃(θ+ε)``),
   ``reduction/actual`` (``L(θ) − L(θ+ε)``), ``reduction/ratio``;
 - ``steps/accepted`` (1 or 0; the fraction with per-trial steps), ``steps/accepted_total``,
-  ``steps/rejected_total``.
+  ``steps/rejected_total``;
+- ``diagnostics/spectral_radius_max``, ``diagnostics/unstable_fraction`` (the model-trust
+  diagnostic), ``diagnostics/gain_ratio``, ``diagnostics/gradient_cosine``,
+  ``diagnostics/model_reducible`` (the stopping measures); the text ``run/status`` names the
+  status and the test that ended the run.
 
 Reductions and losses are those the optimizer minimises (summed over trials
 that share the gains).
@@ -26,7 +30,9 @@ import torch
 
 from .tuner import Tuner
 
-_OPTIMIZER_KEYS = ("lr", "momentum", "step_length", "damping", "step_norm")
+_OPTIMIZER_KEYS = ("lr", "momentum", "step_length", "damping", "step_norm", "backtracks")
+#: The model-trust diagnostic and the stopping measures of every step record (see Tuner.run).
+_DIAGNOSTIC_KEYS = ("spectral_radius_max", "unstable_fraction", "gain_ratio", "gradient_cosine", "model_reducible")
 
 
 def _scalar(value: Any) -> float | None:
@@ -105,11 +111,17 @@ class Recorder:
         gains = it.gains if it.gains.ndim == 1 else it.gains.double().mean(0)
         for name, value in zip(tuner.controller.gain_names(), gains.tolist()):
             self._add(f"gains/{name}", value, iteration)
+        if tuner.status not in ("running", "not_started"):  # which test ended the run
+            self.writer.add_text("run/status", f"{tuner.status} ({tuner.stop_test}): {tuner.message}", iteration)
         if iteration == 0 or not tuner.step_info:
+            for key in _DIAGNOSTIC_KEYS:
+                self._add(f"diagnostics/{key}", _scalar(tuner.initial_info.get(key)), iteration)
             return
         record = tuner.step_info[-1]
         for key in _OPTIMIZER_KEYS:
             self._add(f"optimizer/{key}", _scalar(record.get(key)), iteration)
+        for key in _DIAGNOSTIC_KEYS:
+            self._add(f"diagnostics/{key}", _scalar(record.get(key)), iteration)
         predicted = _scalar(record.get("predicted_reduction"))
         actual = _scalar(record.get("actual_reduction"))
         self._add("reduction/predicted", predicted, iteration)

@@ -33,6 +33,11 @@ from .trajectories.base import ReferenceSamples
 #: Budget, in tensor elements, for the per-chunk Jacobians and sensitivities.
 _CHUNK_ELEMENTS = 4_000_000
 
+#: A spectral radius counts as above 1 when it exceeds ``1 + RADIUS_TOLERANCE``: marginal
+#: eigenvalues (a free integrator, the rotation matrix's neutral directions) sit at 1 up to
+#: round-off, and a double one splits by about the square root of the machine epsilon.
+RADIUS_TOLERANCE = 1e-6
+
 
 @dataclass
 class Sensitivities:
@@ -52,6 +57,15 @@ class Sensitivities:
     diverged: Tensor
     state_sensitivities: Tensor | None = None
     control_sensitivities: Tensor | None = None
+    #: ``(B,)``: the largest spectral radius of the closed-loop step Jacobians
+    #: ``A_k = ∇x f + ∇u f ∇x h`` along the trial (NaN for a diverged trial; ``None`` when not computed).
+    spectral_radius_max: Tensor | None = None
+    #: ``(B,)``: the fraction of the trial's steps whose ``A_k`` has spectral radius above 1
+    #: (by more than :data:`RADIUS_TOLERANCE`, which marginal eigenvalues reach by round-off).
+    unstable_fraction: Tensor | None = None
+    #: ``(B,)``: ``Σ_k log ρ(A_k)`` over those steps: the log of the growth that the locally
+    #: unstable steps alone give the sensitivities (0 when there are none).
+    unstable_growth: Tensor | None = None
 
     def quadratic_model(self, per_trial: bool) -> QuadraticModel:
         """The local model for the optimizer: per trial (batched) or summed over trials."""
@@ -169,6 +183,14 @@ def _small_matmuls_as_sums(graph: torch.fx.GraphModule, max_inner: int = 8) -> t
     return graph
 
 
+def _spectral_radii(matrices: Tensor) -> Tensor:
+    """``max |eig(A)|`` of every ``A`` in ``matrices (..., n, n)``; ``inf`` where ``A`` is not finite."""
+    finite = torch.isfinite(matrices).flatten(-2).all(-1)
+    safe = torch.where(finite[..., None, None], matrices, torch.zeros_like(matrices))
+    radius = torch.linalg.eigvals(safe).abs().amax(-1).to(matrices.dtype)
+    return torch.where(finite, radius, torch.full_like(radius, float("inf")))
+
+
 def _recursion(S: Tensor, closed_loop: Tensor, forcing: Tensor, compile: bool, padded_length: int) -> Tensor:
     """``S_start .. S_end`` ``(B, T+1, n, p)`` of ``S_{k+1} = A_k S_k + F_k`` over one chunk.
 
@@ -220,6 +242,7 @@ def propagate_sensitivities(
     keep_sensitivities: bool = False,
     chunk_size: int | None = None,
     jacobians: LocalJacobians | None = None,
+    spectral_radius: bool = True,
 ) -> Sensitivities:
     """Loss, RMSE, ``g`` and ``G`` of the tracking loss along the seen ``states (B, N, n)``.
 
@@ -233,6 +256,15 @@ def propagate_sensitivities(
     the number of time steps whose Jacobians are held at once (default: as many
     as fit a fixed memory budget). ``jacobians`` reuses a :class:`LocalJacobians`
     (a compiled one, say) for ``system`` and ``controller``.
+
+    ``spectral_radius=True`` also reports the model-trust diagnostic
+    (:attr:`Sensitivities.spectral_radius_max`, :attr:`~Sensitivities.unstable_fraction`):
+    the spectral radius ``max |eig(A_k)|`` of every closed-loop step Jacobian
+    ``A_k`` the recursion multiplies by. Where it exceeds 1 the model's loop is
+    locally unstable and ``S_k`` grows like its powers; if the seen states stay
+    bounded there, the model and the loop disagree and ``g`` and ``G`` are not to
+    be trusted (:func:`~difftune_torch.diagnostics.check_model_trust`). Its cost
+    is one eigenvalue computation of an ``n × n`` matrix per sample.
     """
     if states.ndim != 3:
         raise ValueError(f"states must be (B, N, n), got shape {tuple(states.shape)}")
@@ -285,6 +317,9 @@ def propagate_sensitivities(
     grad = states.new_zeros(batch, p)
     gram = states.new_zeros(batch, p, p)
     control_loss = states.new_zeros(batch)
+    radius_max = states.new_zeros(batch)
+    radius_above = states.new_zeros(batch)
+    radius_growth = states.new_zeros(batch)
     kept_states = [states.new_zeros(batch, 1, state_dim, p)] if keep_sensitivities else None
     kept_controls = [] if keep_sensitivities else None
 
@@ -300,6 +335,12 @@ def propagate_sensitivities(
         )
         closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
         forcing = df_du @ dh_dtheta  # (B, T, n, p)
+        if spectral_radius:
+            radius = _spectral_radii(closed_loop)  # (B, T)
+            radius_max = torch.maximum(radius_max, radius.amax(dim=1))
+            above = radius > 1.0 + RADIUS_TOLERANCE
+            radius_above += above.sum(dim=1).to(radius_above)
+            radius_growth += torch.where(above, radius.log(), torch.zeros_like(radius)).sum(dim=1)
         chunk = _recursion(S, closed_loop, forcing, jacobians.compile, min(chunk_size, steps))  # (B, T+1, n, p)
         S = chunk[:, -1]
 
@@ -335,7 +376,15 @@ def propagate_sensitivities(
         gram = torch.where(unusable[:, None, None], torch.zeros_like(gram), gram)
     rmse = torch.sqrt(state_loss / num_samples)
     rmse = torch.where(unusable, torch.full_like(rmse, float("inf")), rmse)
+    if spectral_radius:
+        nan = torch.full_like(radius_max, float("nan"))
+        radius_max = torch.where(diverged, nan, radius_max)
+        fraction = torch.where(diverged, nan, radius_above / steps)
+        radius_growth = torch.where(diverged, nan, radius_growth)
     return Sensitivities(
+        spectral_radius_max=radius_max if spectral_radius else None,
+        unstable_fraction=fraction if spectral_radius else None,
+        unstable_growth=radius_growth if spectral_radius else None,
         loss=total,
         state_loss=torch.where(unusable, torch.full_like(state_loss, float("inf")), state_loss),
         rmse=rmse,

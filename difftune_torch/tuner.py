@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import math
 import random
 import time
+import warnings
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -13,6 +16,7 @@ from torch import Tensor
 
 from .checks import check_model
 from .controllers.base import Controller
+from .diagnostics import ModelTrust, ModelTrustWarning, check_model_trust
 from .loss import TrackingLoss
 from .optim.quadratic_model import QuadraticModel
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
@@ -54,13 +58,32 @@ class Iterate:
     rmse: Tensor
 
     @classmethod
-    def of(cls, evaluation: Evaluation) -> "Iterate":
+    def of(cls, evaluation: Evaluation) -> Iterate:
         sens = evaluation.sensitivities
         return cls(evaluation.gains, sens.loss.detach().clone(), sens.rmse.detach().clone())
 
 
 #: The fields of :class:`Sensitivities` a checkpoint keeps (the per-step sensitivities are dropped).
 _SENSITIVITY_FIELDS = ("loss", "state_loss", "rmse", "grad", "gram", "diverged")
+#: Optional fields a checkpoint keeps when present (older checkpoints lack them).
+_OPTIONAL_SENSITIVITY_FIELDS = ("spectral_radius_max", "unstable_fraction", "unstable_growth")
+
+#: Default relative-step tolerance of :meth:`Tuner.run` (MINPACK's recommended √ε of float64).
+XTOL = 1.49e-8
+#: Default projected-gradient tolerance of :meth:`Tuner.run` (on MINPACK's cosine measure).
+GTOL = 1e-8
+#: Default number of consecutive collapsed or mispredicted steps that make a run "stalled".
+STALL_ITERATIONS = 5
+#: Default number of halvings of a step after which the closed loop diverges.
+MAX_BACKTRACKS = 10
+#: A step shorter than this (relative to θ) counts as collapsed even with ``xtol=0``.
+_COLLAPSE_FLOOR = 1e-12
+#: An actual reduction below this fraction of the predicted one counts as a misprediction.
+_MISMATCH_RATIO = 0.1
+#: Placeholder of a stall's cause until :meth:`Tuner._explain_stalls` has probed it.
+_UNEXPLAINED = "<cause being probed>"
+#: The tests a converged status names.
+CONVERGENCE_TESTS = ("ftol", "xtol", "gtol")
 
 
 @dataclass
@@ -80,6 +103,15 @@ class TuningResult:
     message: str
     wall_time_s: float
     step_info: list[dict] = field(default_factory=list)
+    #: The test that ended the run: "ftol", "xtol", "gtol" (converged), a stall cause
+    #: ("no_progress", "step_collapse", "model_mismatch", "stability_limit", ...), else ``None``.
+    stop_test: str | None = None
+    #: Per problem (each trial with per-trial gains, else one): its status, test and message.
+    trial_status: list[str] = field(default_factory=list)
+    trial_stop_test: list[str | None] = field(default_factory=list)
+    trial_message: list[str] = field(default_factory=list)
+    #: Trials frozen at their last good gains because every shortened step diverged.
+    frozen_trials: int = 0
 
     @property
     def iterations(self) -> int:
@@ -176,9 +208,21 @@ class Tuner:
         #: The evaluation of the last accepted iterate (what the next step uses).
         self._current: Evaluation | None = None
         self.step_info: list[dict] = []
+        #: The model-trust diagnostic of the initial evaluation (the step records carry the later ones).
+        self.initial_info: dict = {}
         self.status = "not_started"
         self.message = ""
+        #: The test that ended the run (see :meth:`run`), ``None`` while it runs or when none fired.
+        self.stop_test: str | None = None
         self._elapsed = 0.0
+        # Per problem (each trial with per-trial gains, else one): status, test, message, frozen flag,
+        # and the counts of consecutive collapsed and mispredicted steps.
+        self._trial_status: list[str] = []
+        self._trial_test: list[str | None] = []
+        self._trial_message: list[str] = []
+        self._frozen: list[bool] = []
+        self._collapsed: list[int] = []
+        self._mispredicted: list[int] = []
 
     # -- evaluation --------------------------------------------------------------------
 
@@ -222,7 +266,10 @@ class Tuner:
 
         At a trial point the optimizer asks for the loss alone
         (``loss_only=True``): the rollout, without the sensitivities, which
-        are computed only if the trial is accepted.
+        are computed only if the trial is accepted. With per-trial gains, the
+        trials that have stopped (converged, stalled or frozen) are handed a
+        flat model (their last loss, zero gradient and curvature), so the
+        optimizer leaves them where they are.
         """
         if loss_only:
             evaluation = self.evaluate(sensitivities=False)
@@ -230,8 +277,22 @@ class Tuner:
                 loss = evaluation.sensitivities.loss
             else:
                 loss = self.loss(evaluation.trajectory)
-            return loss if self.per_trial else loss.sum()
-        return self.evaluate().sensitivities.quadratic_model(self.per_trial)
+            if not self.per_trial:
+                return loss.sum()
+            settled = self._settled_mask(loss)
+            return torch.where(settled, self.history[-1].loss.to(loss), loss) if settled.any() else loss
+        model = self.evaluate().sensitivities.quadratic_model(self.per_trial)
+        if self.per_trial:
+            settled = self._settled_mask(model.loss)
+            if settled.any():
+                model = _flatten_settled(model, settled, self.history[-1].loss)
+        return model
+
+    def _settled_mask(self, like: Tensor) -> Tensor:
+        """``(B,)``: the trials that no longer move (per-trial gains only)."""
+        if not self._trial_status:
+            return torch.zeros(like.shape[0], dtype=torch.bool, device=like.device)
+        return torch.tensor([s != "running" for s in self._trial_status], device=like.device)
 
     # -- the loop ------------------------------------------------------------------------
 
@@ -249,9 +310,11 @@ class Tuner:
             record = info() if callable(info) else None
             if record is None:
                 return {}
-            return record if isinstance(record, dict) else _as_dict(record)
+            return dict(record) if isinstance(record, dict) else _as_dict(record)
         sens = evaluation.sensitivities
         grad = sens.grad if self.per_trial else sens.grad.sum(0)
+        if self.per_trial:
+            grad = torch.where(self._settled_mask(grad)[:, None], torch.zeros_like(grad), grad)
         for name, value in self.controller.unflatten_gains(grad).items():
             param = getattr(self.controller, name)
             param.grad = value.to(param).clone()
@@ -271,27 +334,164 @@ class Tuner:
         value = -((model.grad * step).sum(-1) + (step.unsqueeze(-2) @ model.gram @ step.unsqueeze(-1)).squeeze(-1).squeeze(-1))
         return value if self.per_trial else float(value)
 
+    def _unusable(self, evaluation: Evaluation) -> Tensor:
+        """``(P,)``: the problems whose closed loop blew up at ``evaluation`` (one problem with shared gains)."""
+        if evaluation.trajectory is not None:
+            bad = ~torch.isfinite(self.loss(evaluation.trajectory))
+        else:
+            bad = evaluation.sensitivities.diverged
+        return bad if self.per_trial else bad.any().reshape(1)
+
+    def _hold(self, theta: Tensor, rows: Tensor) -> None:
+        """Put the gains of the trials in ``rows (B,)`` back to ``theta``'s."""
+        if rows.any():
+            gains = self.controller.gains_vector()
+            self.controller.set_gains_vector(torch.where(rows[:, None], theta, gains))
+
+    def _stable_evaluation(self, previous: Evaluation, max_backtracks: int) -> tuple[Evaluation, Tensor, int]:
+        """Evaluate the new gains, halving the step of every problem whose closed loop diverges.
+
+        Returns the evaluation, the ``(P,)`` mask of problems that still diverge
+        after ``max_backtracks`` halvings (or whose step is already zero) and the
+        number of halvings made.
+        """
+        prev = previous.gains
+        evaluation = self.evaluate(sensitivities=False)
+        active = self._active_mask(prev.device)
+        bad = self._unusable(evaluation) & active
+        backtracks = 0
+        while bad.any() and backtracks < max_backtracks:
+            theta = self.controller.gains_vector()
+            step = theta - prev
+            moving = bad & (step != 0).reshape(bad.shape[0], -1).any(-1)
+            if not moving.any():
+                break
+            half = prev + 0.5 * step
+            if self.per_trial:
+                half = torch.where(moving[:, None], half, theta)
+            self.controller.set_gains_vector(half)
+            evaluation = self.evaluate(sensitivities=False)
+            backtracks += 1
+            bad = self._unusable(evaluation) & active
+        return evaluation, bad, backtracks
+
+    def _broken_model(self, evaluation: Evaluation) -> Tensor:
+        """``(P,)``: active problems whose rollout is finite but whose sensitivities are not."""
+        sens_bad = evaluation.sensitivities.diverged
+        if evaluation.trajectory is not None:
+            sens_bad = sens_bad & torch.isfinite(self.loss(evaluation.trajectory))
+        bad = sens_bad if self.per_trial else sens_bad.any().reshape(1)
+        return bad & self._active_mask(bad.device)
+
+    def _active_mask(self, device) -> Tensor:
+        return torch.tensor([s == "running" for s in self._trial_status], dtype=torch.bool, device=device)
+
+    def _reopen(self, num_problems: int) -> None:
+        """(Re)start the per-problem stopping state; a problem frozen by divergence stays frozen."""
+        if len(self._trial_status) != num_problems:
+            self._trial_status = ["running"] * num_problems
+            self._trial_test = [None] * num_problems
+            self._trial_message = [""] * num_problems
+            self._frozen = [False] * num_problems
+        for b in range(num_problems):
+            if not self._frozen[b]:
+                self._trial_status[b], self._trial_test[b], self._trial_message[b] = "running", None, ""
+        self._collapsed = [0] * num_problems
+        self._mispredicted = [0] * num_problems
+
+    def _settle(self, b: int, status: str, test: str | None, message: str) -> None:
+        self._trial_status[b], self._trial_test[b], self._trial_message[b] = status, test, message
+
     def run(
         self,
         iterations: int,
         rtol: float = 0.0,
-        callback: Callable[["Tuner", int], None] | None = None,
+        callback: Callable[[Tuner, int], None] | None = None,
+        *,
+        xtol: float = XTOL,
+        gtol: float = GTOL,
+        time_limit: float | None = None,
+        stall_iterations: int = STALL_ITERATIONS,
+        max_backtracks: int = MAX_BACKTRACKS,
     ) -> TuningResult:
-        """Tune until ``iterations`` updates in all (counting earlier runs), or until converged.
+        """Tune until ``iterations`` updates in all (counting earlier runs), or until every problem stops.
 
-        Converged means the relative loss reduction of every trial,
-        ``(L_prev − L) / L_prev``, lies in ``[0, rtol)``. A step after which the
-        loop blows up is undone and ends the run with status ``"diverged"``.
+        A problem is one trial with per-trial gains (each tunes its own), else
+        all trials together (their losses add up). After every update, with
+        ``L`` the loss, ``g``, ``G`` the local model at the new gains θ and
+        ``ε_GN = −½ G⁺ g`` its Gauss-Newton step (components on a bound that
+        the gradient pushes outward left out: the *projected* model), a problem
+        is
+
+        - **converged** when a named test fires (MINPACK's tests, on this model):
+
+          - ``"gtol"``: the projected gradient is orthogonal to the residuals,
+            ``max_j |g_j| / (2 √(G_jj L)) ≤ gtol`` (the cosine between ``r`` and
+            the columns of ``J``; a zero loss passes it);
+          - ``"ftol"``: the loss fell by a relative ``(L_prev − L)/L_prev`` in
+            ``[0, rtol)`` and the model agrees that little is left:
+            ``¼ gᵀG⁺g / L < rtol`` (the fraction of the loss its minimum removes);
+          - ``"xtol"``: the step taken and ``ε_GN`` are both at most
+            ``xtol · (‖θ‖ + xtol)``;
+
+        - **stalled** when it stops without such a test, with the cause and the
+          likely fix in its message:
+
+          - ``"no_progress"``: the loss fell by less than ``rtol`` while the
+            model says more can go (the steps are too short, or the model's
+            predictions failed: its gradients are wrong here), or the optimizer
+            stopped moving (its own status) although no test confirms convergence;
+          - ``"step_collapse"``: ``stall_iterations`` consecutive steps shorter
+            than ``max(xtol, 1e-12) · ‖θ‖`` while ``ε_GN`` is not;
+          - ``"model_mismatch"`` (least-squares optimizers): ``stall_iterations``
+            consecutive steps whose actual reduction is below a tenth of the
+            predicted one;
+          - ``"stability_limit"``: every shortened step diverges (below);
+          - or the optimizer's own stall (its ``StepInfo.status == "stalled"``).
+
+        Stability-aware steps: a step after which the closed loop blows up is
+        halved toward the previous gains up to ``max_backtracks`` times. If even
+        the shortest step diverges, a trial with gains of its own is frozen at
+        its last good gains (status ``"stalled"``, test ``"stability_limit"``;
+        counted in :attr:`TuningResult.frozen_trials`) and the others go on;
+        with shared gains the step is undone and the run stops, ``"stalled"``
+        (``"diverged"`` when ``max_backtracks=0``, which ends a run at the first
+        step into instability, as DiffTune does). Gains at which the loop
+        diverges before the first step raise a ``ValueError``.
+
+        The run's status is ``"converged"`` when every problem converged,
+        ``"stalled"`` when every problem stopped and one stalled,
+        ``"max_iterations"`` when the budget ran out first, ``"time_limit"``
+        when this call has spent ``time_limit`` seconds (checked before each
+        update). Calling ``run`` again continues the run, from its last
+        iterate and up to ``iterations`` in total, whatever its status (the
+        tests start afresh; frozen trials stay frozen).
+
+        Every iteration also records the model-trust diagnostic
+        (:func:`~difftune_torch.diagnostics.check_model_trust`): the largest
+        spectral radius of the model's closed-loop step Jacobians and the
+        fraction of samples above 1; a :class:`~difftune_torch.diagnostics.ModelTrustWarning`
+        is issued (once per call) where the model is locally unstable along
+        bounded states.
+
         ``callback(tuner, iteration)`` runs after every iteration, including the
         initial evaluation (iteration 0), once that iteration's status is settled,
         so a checkpoint taken there (:meth:`state_dict`) resumes exactly. A run
         restored with :meth:`load_state_dict` continues from its last iterate.
         """
-        if iterations < 0:
-            raise ValueError(f"iterations must be >= 0, got {iterations}")
-        if not rtol >= 0:
-            raise ValueError(f"rtol must be >= 0, got {rtol}")
-        started = time.perf_counter()
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+            raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
+        for name, value in (("rtol", rtol), ("xtol", xtol), ("gtol", gtol)):
+            if not (value >= 0 and value < math.inf):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if time_limit is not None and not time_limit >= 0:
+            raise ValueError(f"time_limit must be None or >= 0 seconds, got {time_limit}")
+        if isinstance(stall_iterations, bool) or not isinstance(stall_iterations, int) or stall_iterations < 1:
+            raise ValueError(f"stall_iterations must be an integer >= 1, got {stall_iterations!r}")
+        if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int) or max_backtracks < 0:
+            raise ValueError(f"max_backtracks must be an integer >= 0, got {max_backtracks!r}")
+        started = call_started = time.perf_counter()
+        warned = False
         if not self.history:
             if self.check:  # torch.func, shape and bound checks before the first long rollout
                 check_model(self.model, self.controller, self.reference, self.x0, self.times[1] - self.times[0])
@@ -305,56 +505,305 @@ class Tuner:
             self.history.append(Iterate.of(first))
             self._current = first
             self.status = "running"
+            self._reopen(first.sensitivities.loss.shape[0] if self.per_trial else 1)
+            warned = self._record_trust(self.initial_info, first, warned)
             if callback is not None:
                 callback(self, 0)
-        while len(self.history) - 1 < iterations and self.status == "running":
+        elif self.iteration < iterations or self.status == "running":
+            num_problems = self.history[-1].loss.shape[0] if self.per_trial else 1
+            if self.status != "running" or len(self._trial_status) != num_problems:
+                self._reopen(num_problems)
+            self.status, self.message, self.stop_test = "running", "", None
+        while self.status == "running":
+            if self.iteration >= iterations:
+                break
+            if time_limit is not None and time.perf_counter() - call_started >= time_limit:
+                self.status, self.stop_test = "time_limit", None
+                self.message = (
+                    f"stopped at iteration {self.iteration} after {time.perf_counter() - call_started:.3g} s "
+                    f"(time_limit {time_limit:g} s)"
+                )
+                break
             previous = self._current if self._current is not None else self.evaluate()
             record = self._apply_step(previous)
             self.controller.project_()
-            if record.get("predicted_reduction") is None:
-                record["predicted_reduction"] = self._predicted_reduction(
-                    previous, self.controller.gains_vector() - previous.gains
-                )
-            current = self.evaluate()
+            if self.per_trial:
+                self._hold(previous.gains, ~self._active_mask(previous.gains.device))
             iteration = len(self.history)
             record["iteration"] = iteration
-            self.step_info.append(record)
-            if current.sensitivities.diverged.any():
-                bad = torch.nonzero(current.sensitivities.diverged).flatten().tolist()
+            evaluation, failed, backtracks = self._stable_evaluation(previous, max_backtracks)
+            record["backtracks"] = backtracks
+            if failed.any() and not self.per_trial:
                 rejected = self.controller.gains_dict()
                 self.controller.set_gains_vector(previous.gains)
                 self._cache = previous
                 record["undone"] = True
-                self.status = "diverged"
-                self.message = (
-                    f"iteration {iteration}: the closed loop blew up for trials {bad} with gains {rejected}; "
+                if record.get("predicted_reduction") is None:
+                    record["predicted_reduction"] = 0.0
+                self.step_info.append(record)
+                tried = "" if max_backtracks == 0 else f", and so did the step halved {backtracks} times"
+                cause = (
+                    f"iteration {iteration}: the closed loop blew up with gains {rejected}{tried}; "
                     f"the step was undone and tuning stopped"
                 )
+                if max_backtracks == 0:
+                    self._settle(0, "diverged", "stability_limit", cause)
+                else:
+                    self._settle(0, "stalled", "stability_limit",
+                                 f"{cause}: the loop is at a stability limit along the optimizer's direction")
+                self._finish_run(iterations)
                 break
-            before, after = previous.sensitivities.loss, current.sensitivities.loss
-            if not self.per_trial:
-                before, after = before.sum(), after.sum()
+            newly_frozen = []
+            while failed.any():  # per-trial gains: freeze every trial that diverges at its shortest step
+                rows = failed.clone()
+                self._hold(previous.gains, rows)
+                for b in torch.nonzero(rows).flatten().tolist():
+                    self._frozen[b] = True
+                    newly_frozen.append(b)
+                    self._settle(b, "stalled", "stability_limit", (
+                        f"frozen at iteration {iteration - 1}'s gains: every step shortened {backtracks} times from "
+                        f"there made the closed loop diverge (the loop is at a stability limit)"))
+                evaluation = self.evaluate(sensitivities=False)
+                failed = self._unusable(evaluation) & self._active_mask(failed.device)
+            if newly_frozen:
+                record["frozen"] = newly_frozen
+            current = self.evaluate()
+            broken = self._broken_model(current)
+            if broken.any():  # the rollout is finite but the sensitivities overflowed: the model is unstable
+                message = (f"iteration {iteration}: the loop stayed bounded but the sensitivities overflowed "
+                           f"(not finite): the model is unstable where the loop is not, so its gradients are "
+                           f"unusable; the step was undone (try experiment.model_step=plant or a semi-implicit "
+                           f"model step)")
+                if not self.per_trial:
+                    self.controller.set_gains_vector(previous.gains)
+                    self._cache = previous
+                    record["undone"] = True
+                    record["predicted_reduction"] = record.get("predicted_reduction") or 0.0
+                    self.step_info.append(record)
+                    self._settle(0, "stalled", "model_unstable", message)
+                    self._finish_run(iterations)
+                    break
+                self._hold(previous.gains, broken)
+                for b in torch.nonzero(broken).flatten().tolist():
+                    self._frozen[b] = True
+                    self._settle(b, "stalled", "model_unstable", message)
+                record.setdefault("frozen", []).extend(torch.nonzero(broken).flatten().tolist())
+                newly_frozen = newly_frozen + torch.nonzero(broken).flatten().tolist()
+                current = self.evaluate()
+            step = current.gains - previous.gains
+            if backtracks or newly_frozen or record.get("predicted_reduction") is None:
+                record["predicted_reduction"] = self._predicted_reduction(previous, step)
+                if backtracks or newly_frozen:
+                    record["actual_reduction"] = None  # the optimizer's trial was not the step taken
+            iterate = Iterate.of(current)
+            if self.per_trial:  # a trial that blew up (frozen, re-simulated) keeps its last good values
+                last = self.history[-1]
+                bad = ~torch.isfinite(iterate.loss)
+                iterate = Iterate(iterate.gains, torch.where(bad, last.loss, iterate.loss),
+                                  torch.where(bad, last.rmse, iterate.rmse))
+            before = self.history[-1].loss if self.per_trial else self.history[-1].loss.sum().reshape(1)
+            after = iterate.loss if self.per_trial else iterate.loss.sum().reshape(1)
             if record.get("actual_reduction") is None:
                 record["actual_reduction"] = (before - after).clone() if self.per_trial else float(before - after)
-            self.history.append(Iterate.of(current))
+            self.history.append(iterate)
             self._current = current
-            reduction = (before - after) / before.clamp_min(torch.finfo(before.dtype).tiny)
-            if bool(((reduction >= 0) & (reduction < rtol)).all()):
-                self.status = "converged"
-                self.message = f"relative loss reduction below {rtol:g} at iteration {iteration}"
-            elif len(self.history) - 1 >= iterations:
-                self.status = "max_iterations"
-                self.message = f"reached {iterations} iterations"
+            trust = check_model_trust(current.sensitivities)
+            warned = self._record_trust(record, current, warned, trust)
+            self.step_info.append(record)
+            self._stopping_tests(record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
+                                 backtracks, trust)
+            if "running" not in self._trial_status or len(self.history) - 1 >= iterations:
+                self._finish_run(iterations)
             if callback is not None:
                 # After the status is settled, so that a checkpoint taken here resumes exactly.
                 self._elapsed += time.perf_counter() - started
                 started = time.perf_counter()
                 callback(self, iteration)
         if self.status == "running":
-            self.status = "max_iterations"
-            self.message = f"reached {iterations} iterations"
+            self._finish_run(iterations)
         self._elapsed += time.perf_counter() - started
         return self.result()
+
+    def _record_trust(self, record: dict, evaluation: Evaluation, warned: bool,
+                      trust: ModelTrust | None = None) -> bool:
+        """Put the model-trust diagnostic of ``evaluation`` into ``record``; warn once per call."""
+        if trust is None:
+            trust = check_model_trust(evaluation.sensitivities)
+        if trust is None:
+            return warned
+        radius, fraction = trust.spectral_radius_max, trust.unstable_fraction
+        record["spectral_radius_max"] = radius.clone() if self.per_trial else float(radius.max())
+        record["unstable_fraction"] = fraction.clone() if self.per_trial else float(fraction.max())
+        record["model_trusted"] = trust.trusted
+        if not trust.trusted and not warned:
+            warnings.warn(f"iteration {len(self.history) - 1}: {trust.message}", ModelTrustWarning, stacklevel=3)
+            return True
+        return warned
+
+    def _stopping_tests(self, record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
+                        backtracks, trust) -> None:
+        """Settle every active problem whose stopping test fires (see :meth:`run`)."""
+        model = current.sensitivities.quadratic_model(self.per_trial)
+        theta = current.gains.reshape(len(self._trial_status), -1)
+        step = (current.gains - previous.gains).reshape(theta.shape)
+        measures = _model_measures(model, theta, *self.controller.bounds())
+        step_rel = step.norm(dim=-1) / (theta.norm(dim=-1) + xtol).clamp_min(torch.finfo(theta.dtype).tiny)
+        scale = (theta.norm(dim=-1) + xtol).clamp_min(torch.finfo(theta.dtype).tiny)
+        gn_rel = measures["gn_step"] / scale
+        rel_actual = (before - after) / before.clamp_min(torch.finfo(before.dtype).tiny)
+        predicted = _per_problem(record.get("predicted_reduction"), before)
+        actual = _per_problem(record.get("actual_reduction"), before)
+        ratio = torch.where(predicted > 0, actual / predicted, torch.full_like(predicted, math.nan))
+        record["gain_ratio"] = ratio.clone() if self.per_trial else float(ratio[0])
+        record["gradient_cosine"] = measures["cosine"].clone() if self.per_trial else float(measures["cosine"][0])
+        record["model_reducible"] = measures["reducible"].clone() if self.per_trial else float(measures["reducible"][0])
+        statuses = _per_problem_strings(record.get("status"), len(self._trial_status))
+        tests = _per_problem_strings(record.get("stop_test"), len(self._trial_status))
+        messages = _per_problem_strings(record.get("message"), len(self._trial_status))
+        least_squares = isinstance(self.optimizer, LeastSquaresOptimizer)
+        floor = max(xtol, _COLLAPSE_FLOOR)
+        iteration = record["iteration"]
+        unexplained: list[int] = []
+        for b, status in enumerate(self._trial_status):
+            if status != "running":
+                continue
+            cause = self._cause(b, float(ratio[b]), trust, backtracks > 0)
+            where = f"iteration {iteration}: "
+            reducible = float(measures["reducible"][b])
+            if statuses[b] == "stalled":
+                test = tests[b] or "no_progress"
+                self._settle(b, "stalled", test, f"{where}the optimizer stalled ({test}): {messages[b] or ''}"
+                             + (f"; {cause}" if cause else ""))
+            elif float(measures["cosine"][b]) <= gtol:
+                self._settle(b, "converged", "gtol", (
+                    f"{where}the projected gradient is orthogonal to the residuals "
+                    f"(cosine {float(measures['cosine'][b]):.3g} <= gtol {gtol:g})"))
+            elif rtol > 0 and 0 <= float(rel_actual[b]) < rtol:
+                if reducible < rtol:
+                    self._settle(b, "converged", "ftol", (
+                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}, and the "
+                        f"local model can remove only {reducible:.3g} of the loss"))
+                else:
+                    self._settle(b, "stalled", "no_progress", (
+                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g} while the "
+                        f"local model predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"))
+                    if not cause:
+                        unexplained.append(b)
+            elif float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol:
+                self._settle(b, "converged", "xtol", (
+                    f"{where}the step ({float(step_rel[b]):.3g} of |theta|) and the model's Gauss-Newton step "
+                    f"({float(gn_rel[b]):.3g}) are below xtol {xtol:g}"))
+            elif statuses[b] == "converged":
+                self._settle(b, "stalled", "no_progress", (
+                    f"{where}the optimizer stopped ({messages[b] or tests[b]}), but no convergence test confirms "
+                    f"it: gradient cosine {float(measures['cosine'][b]):.3g} > gtol {gtol:g}, the local model "
+                    f"predicts it can remove {reducible:.3g} of the loss" + (f"; {cause}" if cause else "")))
+            else:
+                collapsed = float(step_rel[b]) <= floor and not float(rel_actual[b]) > floor  # no step, no progress
+                self._collapsed[b] = self._collapsed[b] + 1 if collapsed else 0
+                mispredicted = least_squares and not float(ratio[b]) >= _MISMATCH_RATIO
+                self._mispredicted[b] = self._mispredicted[b] + 1 if mispredicted else 0
+                if self._collapsed[b] >= stall_iterations:
+                    self._settle(b, "stalled", "step_collapse", (
+                        f"{where}the last {self._collapsed[b]} steps were shorter than {floor:g} of |theta| while "
+                        f"the model's Gauss-Newton step is {float(gn_rel[b]):.3g} of it: "
+                        + (cause or _UNEXPLAINED)))
+                    if not cause:
+                        unexplained.append(b)
+                elif self._mispredicted[b] >= stall_iterations:
+                    self._settle(b, "stalled", "model_mismatch", (
+                        f"{where}for {self._mispredicted[b]} steps the loss fell by less than "
+                        f"{_MISMATCH_RATIO:g} of the model's prediction (last ratio {float(ratio[b]):.3g}): "
+                        + (cause or "the model's gradients are wrong here: try experiment.model_step=plant")))
+
+        if unexplained:
+            self._explain_stalls(current, unexplained, measures, theta)
+
+    def _explain_stalls(self, current: Evaluation, problems: list[int], measures: dict, theta: Tensor) -> None:
+        """Probe the loop a short way along the model's step for stalled ``problems`` with no cause seen yet.
+
+        One rollout at ``θ + t ε_GN`` with ``‖t ε_GN‖ = 10⁻³ ‖θ‖`` (projected onto the bounds): if the loop
+        diverges there or its loss rises, the gains sit at a stability limit (or a cliff of the loss) that the
+        local quadratic model does not see; otherwise the optimizer's steps were too short.
+        """
+        direction = measures["step"]
+        length = direction.norm(dim=-1, keepdim=True)
+        scale = 1e-3 * theta.norm(dim=-1, keepdim=True) / length.clamp_min(torch.finfo(theta.dtype).tiny)
+        rows = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
+        rows[problems] = True
+        rows &= (length.squeeze(-1) > 0)
+        if not rows.any():
+            return
+        lower, upper = (b.to(theta) for b in self.controller.bounds())
+        probe = torch.where(rows[:, None], torch.minimum(torch.maximum(theta + scale * direction, lower), upper), theta)
+        gains = current.gains
+        try:
+            self.controller.set_gains_vector(probe.reshape(gains.shape))
+            trajectory = self.simulate()
+            self.num_rollouts += 1
+            loss = self.loss(trajectory)
+        finally:
+            self.controller.set_gains_vector(gains)
+            self._cache = current
+        if not self.per_trial:
+            loss = loss.sum().reshape(1)
+        base = self.history[-1].loss if self.per_trial else self.history[-1].loss.sum().reshape(1)
+        for b in problems:
+            if not bool(rows[b]):
+                continue
+            if not bool(torch.isfinite(loss[b])):
+                found = "a step of 1e-3 |theta| along the model's step makes the loop diverge"
+            elif float(loss[b]) > float(base[b]):
+                found = "a step of 1e-3 |theta| along the model's step raises the loss"
+            else:
+                found = ""
+            if found:
+                why = (f"{found}: the gains sit at a stability limit of the loop (or a cliff of the loss) that the "
+                       f"local model does not see")
+            else:
+                why = ("a step of 1e-3 |theta| along the model's step lowers the loss: the optimizer's steps are "
+                       "too short (a larger learning rate, or a second-order method)")
+            self._trial_message[b] = self._trial_message[b].replace(_UNEXPLAINED, why)
+
+    def _cause(self, b: int, ratio: float, trust: ModelTrust | None, backtracked: bool) -> str:
+        """The likely cause of a stall of problem ``b`` and its fix, in a few words ('' when none is seen)."""
+        if trust is not None and bool(trust.untrusted[b] if self.per_trial else trust.untrusted.any()):
+            return trust.message
+        if ratio < 0.25:  # the loss did not move as predicted (NaN: no prediction to judge by)
+            return (
+                f"the loss does not follow the local model (actual/predicted reduction {ratio:.3g}): the model's "
+                "gradients are wrong here (try experiment.model_step=plant)"
+            )
+        if backtracked:
+            return "the loop is at a stability limit: longer steps make it diverge"
+        return ""
+
+    def _finish_run(self, iterations: int) -> None:
+        """Set the run's status, test and message from the problems'."""
+        statuses = self._trial_status
+        frozen = sum(self._frozen)
+        single = len(statuses) == 1
+        if all(s != "running" for s in statuses):
+            if any(s == "diverged" for s in statuses):
+                self.status = "diverged"
+            elif all(s == "converged" for s in statuses):
+                self.status = "converged"
+            else:
+                self.status = "stalled"
+            stopped = [t for s, t in zip(statuses, self._trial_test) if s == self.status]
+            self.stop_test = Counter(stopped).most_common(1)[0][0] if stopped else None
+            if single:
+                self.message = self._trial_message[0]
+            else:
+                first = next(m for s, m in zip(statuses, self._trial_message) if s == self.status)
+                self.message = f"every trial stopped ({_census(statuses, self._trial_test)}); e.g. {first}"
+        else:
+            self.status, self.stop_test = "max_iterations", None
+            self.message = f"reached {iterations} iterations"
+            if not single and any(s != "running" for s in statuses):
+                self.message += f"; trials that had stopped: {_census(statuses, self._trial_test, skip='running')}"
+        if frozen and not single:
+            self.message += f"; {frozen} trial(s) frozen at their last good gains"
 
     @property
     def iteration(self) -> int:
@@ -382,6 +831,8 @@ class Tuner:
             current = {
                 "gains": self._current.gains.clone(),
                 **{name: getattr(sens, name).detach().clone() for name in _SENSITIVITY_FIELDS},
+                **{name: getattr(sens, name).detach().clone() for name in _OPTIONAL_SENSITIVITY_FIELDS
+                   if getattr(sens, name) is not None},
             }
         return {
             "gains": self.controller.gains_vector(),
@@ -393,8 +844,18 @@ class Tuner:
             },
             "current": current,
             "step_info": list(self.step_info),
+            "initial_info": dict(self.initial_info),
             "status": self.status,
             "message": self.message,
+            "stop_test": self.stop_test,
+            "problems": {
+                "status": list(self._trial_status),
+                "test": list(self._trial_test),
+                "message": list(self._trial_message),
+                "frozen": list(self._frozen),
+                "collapsed": list(self._collapsed),
+                "mispredicted": list(self._mispredicted),
+            },
             "elapsed": self._elapsed,
             "rng": _rng_state(),
         }
@@ -412,12 +873,32 @@ class Tuner:
         self._cache = None
         current = state.get("current")
         if current is not None:
-            sens = Sensitivities(**{name: current[name].to(device) for name in _SENSITIVITY_FIELDS})
+            sens = Sensitivities(**{name: current[name].to(device) for name in _SENSITIVITY_FIELDS},
+                                 **{name: current[name].to(device) for name in _OPTIONAL_SENSITIVITY_FIELDS
+                                    if name in current})
             self._current = Evaluation(gains=current["gains"].to(device), trajectory=None, sensitivities=sens)
             self._cache = self._current
         self.step_info = list(state["step_info"])
+        self.initial_info = dict(state.get("initial_info", {}))
         self.status = state["status"]
         self.message = state["message"]
+        self.stop_test = state.get("stop_test")
+        problems = state.get("problems")
+        if problems is None:  # a checkpoint from before the per-problem stopping tests: start them afresh
+            self._trial_status, self._trial_test, self._trial_message, self._frozen = [], [], [], []
+            self._collapsed, self._mispredicted = [], []
+            if self.history:
+                count = self.history[-1].loss.shape[0] if self.per_trial else 1
+                self._reopen(count)
+                if self.status != "running":
+                    self._trial_status = [self.status] * count
+        else:
+            self._trial_status = list(problems["status"])
+            self._trial_test = list(problems["test"])
+            self._trial_message = list(problems["message"])
+            self._frozen = list(problems["frozen"])
+            self._collapsed = list(problems["collapsed"])
+            self._mispredicted = list(problems["mispredicted"])
         self._elapsed = float(state["elapsed"])
         _set_rng_state(state["rng"])
 
@@ -431,6 +912,11 @@ class Tuner:
             message=self.message,
             wall_time_s=self._elapsed,
             step_info=list(self.step_info),
+            stop_test=self.stop_test,
+            trial_status=list(self._trial_status),
+            trial_stop_test=list(self._trial_test),
+            trial_message=list(self._trial_message),
+            frozen_trials=sum(self._frozen),
         )
 
 
@@ -455,3 +941,80 @@ def _set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
     if "numpy" in state:
         np.random.set_state(state["numpy"])
+
+
+def _flatten_settled(model: QuadraticModel, settled: Tensor, last_loss: Tensor) -> QuadraticModel:
+    """``model`` with the problems in ``settled (B,)`` replaced by a flat model at their last loss."""
+    keep = ~settled
+    loss = torch.where(settled, last_loss.to(model.loss), model.loss)
+    grad = model.grad * keep[:, None].to(model.grad)
+    gram = model.gram * keep[:, None, None].to(model.gram)
+    extra = {}
+    if getattr(model, "factor", None) is not None:
+        extra["factor"] = model.factor * keep[:, None, None].to(model.factor)
+        if model.qtr is not None:
+            extra["qtr"] = model.qtr * keep[:, None].to(model.qtr)
+    return QuadraticModel(loss, grad, gram, **extra)
+
+
+def _model_measures(model: QuadraticModel, theta: Tensor, lower: Tensor, upper: Tensor) -> dict[str, Tensor]:
+    """The stopping measures of the projected local model, per problem ``(P,)``.
+
+    Components on a bound that the gradient pushes outward are left out.
+    ``cosine``: MINPACK's ``max_j |g_j| / (2 √(G_jj L))``; ``reducible``:
+    ``¼ gᵀG⁺g / L``, the fraction of the loss the model's minimum removes (in
+    ``[0, 1]`` for an exact Gauss-Newton model, ``‖P_J r‖² / ‖r‖²``);
+    ``gn_step``: ``‖½ G⁺ g‖``. ``G⁺`` cuts eigenvalues below ``p ε λ_max``.
+    """
+    loss = model.loss.reshape(-1)
+    grad = model.grad.reshape(loss.shape[0], -1)
+    gram = model.gram.reshape(loss.shape[0], grad.shape[-1], grad.shape[-1])
+    lower, upper = lower.to(grad), upper.to(grad)
+    pinned = ((theta <= lower) & (grad > 0)) | ((theta >= upper) & (grad < 0))
+    free = (~pinned).to(grad)
+    g = grad * free
+    G = gram * free[:, :, None] * free[:, None, :]
+    diag = torch.diagonal(G, dim1=-2, dim2=-1).clamp_min(0)
+    tiny = torch.finfo(grad.dtype).tiny
+    denominator = 2.0 * torch.sqrt(diag * loss[:, None])
+    cos = torch.where(denominator > 0, g.abs() / denominator.clamp_min(tiny),
+                      torch.where(g == 0, torch.zeros_like(g), torch.full_like(g, math.inf)))
+    cosine = torch.where(loss > 0, cos.amax(-1), torch.zeros_like(loss))
+    eigenvalues, vectors = torch.linalg.eigh(G)
+    cut = eigenvalues.amax(-1, keepdim=True).clamp_min(0) * grad.shape[-1] * torch.finfo(grad.dtype).eps
+    inverse = torch.where(eigenvalues > cut, 1.0 / eigenvalues.clamp_min(tiny), torch.zeros_like(eigenvalues))
+    projected = (vectors.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)
+    reducible = 0.25 * (projected * projected * inverse).sum(-1)
+    reducible = torch.where(loss > 0, reducible / loss.clamp_min(tiny), torch.zeros_like(loss))
+    step = -0.5 * (vectors @ (inverse * projected).unsqueeze(-1)).squeeze(-1) * free
+    return {"cosine": cosine, "reducible": reducible, "gn_step": step.norm(dim=-1), "step": step}
+
+
+def _per_problem(value, like: Tensor) -> Tensor:
+    """A record entry (``None``, a float or a ``(P,)`` tensor) as a ``(P,)`` tensor like ``like`` (NaN for None)."""
+    if value is None:
+        return torch.full_like(like, math.nan)
+    if isinstance(value, Tensor):
+        return value.detach().to(like).reshape(like.shape)
+    return torch.full_like(like, float(value))
+
+
+def _per_problem_strings(value, count: int) -> list:
+    """A record's status-like entry (``None``, a string or a tuple of ``count`` strings) as a list."""
+    if value is None or isinstance(value, str):
+        return [value] * count
+    values = list(value)
+    return values if len(values) == count else [None] * count
+
+
+def _census(statuses: list[str], tests: list, skip: str | None = None) -> str:
+    """``"3 converged (ftol 2, gtol 1), 1 stalled (stability_limit 1)"``."""
+    parts = []
+    for status in ("converged", "stalled", "diverged", "running"):
+        if status == skip:
+            continue
+        which = [t for s, t in zip(statuses, tests) if s == status]
+        if which:
+            detail = ", ".join(f"{t} {n}" for t, n in Counter(which).most_common() if t is not None)
+            parts.append(f"{len(which)} {status}" + (f" ({detail})" if detail else ""))
+    return ", ".join(parts)

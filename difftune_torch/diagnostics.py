@@ -1,0 +1,92 @@
+"""Model trust: is the model whose Jacobians drive the sensitivities locally stable where the loop ran?
+
+The sensitivities obey ``S_{k+1} = A_k S_k + F_k`` with the closed-loop step
+Jacobians ``A_k = ∇x f + ∇u f ∇x h`` of the *model*, evaluated at the states that
+were seen. Where the spectral radius ``ρ(A_k)`` exceeds 1 the model's loop is
+locally unstable and ``S_k`` grows like the powers of ``A_k``. If the seen states
+stay bounded there (the real loop, or the plant, is stable), the model and the
+loop disagree: the sensitivities grow without bound, and the gradient ``g`` and
+the curvature ``G`` built from them describe the model, not the loop. Typical
+causes are a discrete model step that is less stable than the plant's (forward
+Euler under an RK4 plant: use ``experiment.model_step=plant`` or a semi-implicit
+step) and gains at the sampled-data stability limit.
+
+:func:`check_model_trust` reads the diagnostic the sensitivities already carry
+(:attr:`~difftune_torch.sensitivity.Sensitivities.spectral_radius_max`,
+:attr:`~difftune_torch.sensitivity.Sensitivities.unstable_fraction`,
+:attr:`~difftune_torch.sensitivity.Sensitivities.unstable_growth`) and returns
+the trials to distrust; :class:`~difftune_torch.Tuner` records it every
+iteration and warns with :class:`ModelTrustWarning`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .sensitivity import Sensitivities
+
+#: Default growth ``exp(Σ log ρ(A_k))`` (over the locally unstable steps) beyond which the
+#: sensitivities are distrusted: three orders of magnitude from instability alone.
+GROWTH_LIMIT = 1e3
+
+
+class ModelTrustWarning(UserWarning):
+    """The model is locally unstable where the seen states stay bounded: the gradients are not to be trusted."""
+
+
+@dataclass
+class ModelTrust:
+    """The model-trust verdict of one evaluation, per trial ``(B,)``.
+
+    ``untrusted`` marks the trials whose model is locally unstable (growth beyond
+    the limit) along states that stayed bounded; ``message`` says so in one
+    sentence naming the fix (empty when every trial is trusted).
+    """
+
+    spectral_radius_max: Tensor
+    unstable_fraction: Tensor
+    growth: Tensor
+    untrusted: Tensor
+    message: str
+
+    @property
+    def trusted(self) -> bool:
+        return not bool(self.untrusted.any())
+
+
+def check_model_trust(sensitivities: Sensitivities, growth_limit: float = GROWTH_LIMIT) -> ModelTrust | None:
+    """The :class:`ModelTrust` of ``sensitivities``; ``None`` when they carry no spectral radii.
+
+    A trial is untrusted when it did not diverge (its seen states are bounded)
+    and its locally unstable steps alone let the sensitivities grow by more than
+    ``growth_limit``: ``Σ_{k: ρ(A_k) > 1} log ρ(A_k) > log(growth_limit)``.
+    """
+    if not growth_limit > 1:
+        raise ValueError(f"check_model_trust: growth_limit must be > 1, got {growth_limit}")
+    radius = sensitivities.spectral_radius_max
+    if radius is None:
+        return None
+    fraction = sensitivities.unstable_fraction
+    growth = sensitivities.unstable_growth
+    if growth is None:  # restored from an older checkpoint: judge by the radius alone
+        growth = torch.where(radius > 1, torch.full_like(radius, math.inf), torch.zeros_like(radius))
+    bounded = ~sensitivities.diverged
+    untrusted = bounded & torch.isfinite(radius) & (growth > math.log(growth_limit))
+    message = ""
+    if untrusted.any():
+        bad = torch.nonzero(untrusted).flatten().tolist()
+        worst = int(bad[int(torch.argmax(radius[untrusted]))])
+        trials = "" if radius.numel() == 1 else f" (trials {bad})"
+        message = (
+            f"the model is locally unstable where the seen states stay bounded{trials}: the spectral radius of "
+            f"its closed-loop step Jacobian reaches {float(radius[worst]):.4g} on "
+            f"{100 * float(fraction[worst]):.3g}% of the samples, so the sensitivities grow without bound "
+            f"(by e^{float(growth[worst]):.3g}) and the gradients are not to be trusted; the model's discrete step "
+            f"is less stable than the loop (try experiment.model_step=plant or a semi-implicit model step), or "
+            f"the gains sit at the loop's stability limit"
+        )
+    return ModelTrust(radius, fraction, growth, untrusted, message)
