@@ -32,6 +32,11 @@ from .sensitivity import Sensitivities
 #: Default growth ``exp(Σ log ρ(A_k))`` (over the locally unstable steps) beyond which the
 #: sensitivities are distrusted: three orders of magnitude from instability alone.
 GROWTH_LIMIT = 1e3
+#: Default growth beyond which *sustained* local instability (on at least
+#: :data:`SUSTAINED_FRACTION` of the steps) makes the sensitivities distrusted.
+SUSTAINED_GROWTH_LIMIT = 2.0
+#: The fraction of unstable steps that counts as sustained instability.
+SUSTAINED_FRACTION = 0.5
 
 
 class ModelTrustWarning(UserWarning):
@@ -58,15 +63,27 @@ class ModelTrust:
         return not bool(self.untrusted.any())
 
 
-def check_model_trust(sensitivities: Sensitivities, growth_limit: float = GROWTH_LIMIT) -> ModelTrust | None:
+def check_model_trust(
+    sensitivities: Sensitivities,
+    growth_limit: float = GROWTH_LIMIT,
+    sustained_growth_limit: float = SUSTAINED_GROWTH_LIMIT,
+    sustained_fraction: float = SUSTAINED_FRACTION,
+) -> ModelTrust | None:
     """The :class:`ModelTrust` of ``sensitivities``; ``None`` when they carry no spectral radii.
 
     A trial is untrusted when it did not diverge (its seen states are bounded)
-    and its locally unstable steps alone let the sensitivities grow by more than
-    ``growth_limit``: ``Σ_{k: ρ(A_k) > 1} log ρ(A_k) > log(growth_limit)``.
+    and its locally unstable steps alone let the sensitivities grow, with
+    ``γ = Σ_{k: ρ(A_k) > 1} log ρ(A_k)``, by more than ``growth_limit``
+    (``γ > log growth_limit``), or by more than ``sustained_growth_limit`` when
+    the instability is sustained (at least ``sustained_fraction`` of the steps
+    unstable): the model's loop is then unstable along a run that was not.
     """
-    if not growth_limit > 1:
-        raise ValueError(f"check_model_trust: growth_limit must be > 1, got {growth_limit}")
+    if not growth_limit > 1 or not sustained_growth_limit > 1:
+        raise ValueError(
+            f"check_model_trust: growth limits must be > 1, got {growth_limit} and {sustained_growth_limit}"
+        )
+    if not 0 < sustained_fraction <= 1:
+        raise ValueError(f"check_model_trust: sustained_fraction must be in (0, 1], got {sustained_fraction}")
     radius = sensitivities.spectral_radius_max
     if radius is None:
         return None
@@ -75,7 +92,8 @@ def check_model_trust(sensitivities: Sensitivities, growth_limit: float = GROWTH
     if growth is None:  # restored from an older checkpoint: judge by the radius alone
         growth = torch.where(radius > 1, torch.full_like(radius, math.inf), torch.zeros_like(radius))
     bounded = ~sensitivities.diverged
-    untrusted = bounded & torch.isfinite(radius) & (growth > math.log(growth_limit))
+    sustained = (fraction >= sustained_fraction) & (growth > math.log(sustained_growth_limit))
+    untrusted = bounded & torch.isfinite(radius) & ((growth > math.log(growth_limit)) | sustained)
     message = ""
     if untrusted.any():
         bad = torch.nonzero(untrusted).flatten().tolist()

@@ -561,8 +561,9 @@ class Tuner:
                     self._frozen[b] = True
                     newly_frozen.append(b)
                     self._settle(b, "stalled", "stability_limit", (
-                        f"frozen at iteration {iteration - 1}'s gains: every step shortened {backtracks} times from "
-                        f"there made the closed loop diverge (the loop is at a stability limit)"))
+                        f"frozen at iteration {iteration - 1}'s gains: the step from there"
+                        + (f" and each of its {backtracks} halvings" if backtracks else "")
+                        + " made the closed loop diverge (the loop is at a stability limit)"))
                 evaluation = self.evaluate(sensitivities=False)
                 failed = self._unusable(evaluation) & self._active_mask(failed.device)
             if newly_frozen:
@@ -670,10 +671,15 @@ class Tuner:
             cause = self._cause(b, float(ratio[b]), trust, backtracks > 0)
             where = f"iteration {iteration}: "
             reducible = float(measures["reducible"][b])
+            untrusted = trust is not None and bool(trust.untrusted[b] if self.per_trial else trust.untrusted.any())
             if statuses[b] == "stalled":
                 test = tests[b] or "no_progress"
                 self._settle(b, "stalled", test, f"{where}the optimizer stalled ({test}): {messages[b] or ''}"
                              + (f"; {cause}" if cause else ""))
+            elif untrusted and (float(measures["cosine"][b]) <= gtol or (rtol > 0 and float(rel_actual[b]) < rtol)
+                                or (float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol)):
+                self._settle(b, "stalled", "model_untrusted", (
+                    f"{where}a convergence test fired, but on a model that cannot be trusted here: {trust.message}"))
             elif float(measures["cosine"][b]) <= gtol:
                 self._settle(b, "converged", "gtol", (
                     f"{where}the projected gradient is orthogonal to the residuals "

@@ -1,7 +1,10 @@
+import math
+
 import pytest
 import torch
 
-from difftune_torch.rollout import ODEPlant
+from difftune_torch.rollout import DiscretePlant, ODEPlant
+from difftune_torch.systems.base import IntegratedSystem
 from difftune_torch.tuner import Tuner
 
 from .dubins_setup import dubins_problem
@@ -13,6 +16,7 @@ def _tuner(optimizer_factory, plant_factory=ODEPlant, **problem):
     return Tuner(model, controller, reference, times, x0, loss, optimizer, plant=plant_factory(model)), controller
 
 
+@pytest.mark.slow
 def test_gd_reproduces_the_paper_on_the_dubins_car():
     # SPEC.md: GD with lr 2 for 100 updates ends near 0.022 m (paper: 0.021).
     tuner, controller = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=2.0))
@@ -40,14 +44,50 @@ def test_projection_keeps_gains_at_their_lower_bound():
     assert (result.final_gains == 0.1).any()
 
 
-def test_a_step_into_instability_is_undone_and_reported():
+def test_a_step_into_instability_ends_the_run_as_diverged_without_backtracking():
     tuner, controller = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e6), duration=3.0)
-    result = tuner.run(10)
-    assert result.status == "diverged"
+    result = tuner.run(10, max_backtracks=0)
+    assert result.status == "diverged" and result.stop_test == "stability_limit"
     assert "blew up" in result.message
     assert result.iterations == 0
     assert torch.equal(controller.gains_vector(), result.final_gains)
     assert torch.isfinite(controller.gains_vector()).all()
+
+
+def test_a_step_into_instability_is_halved_until_the_loop_is_stable():
+    # lr 1e3: the first full step blows the loop up, its half does not; the run goes on.
+    tuner, _ = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e3), plant_factory=DiscretePlant, duration=2.0)
+    result = tuner.run(3)
+    assert result.status == "max_iterations" and result.iterations == 3
+    assert result.step_info[0]["backtracks"] == 1
+    assert torch.isfinite(result.loss_history).all() and result.final_rmse < result.initial_rmse
+    # the step taken is half the optimizer's: its predicted reduction is recomputed, the actual one measured
+    assert result.step_info[0]["actual_reduction"] == pytest.approx(
+        float(result.loss_history[0].sum() - result.loss_history[1].sum()))
+
+
+def test_when_even_tiny_steps_diverge_the_run_stalls_at_a_stability_limit():
+    tuner, controller = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e6), plant_factory=DiscretePlant,
+                               duration=2.0)
+    result = tuner.run(3)
+    assert result.status == "stalled" and result.stop_test == "stability_limit"
+    assert "halved 10 times" in result.message and "stability limit" in result.message
+    assert result.iterations == 0 and torch.equal(controller.gains_vector(), result.final_gains)
+
+
+def test_a_trial_that_diverges_is_frozen_and_the_others_go_on():
+    model, controller, times, reference, x0, loss = dubins_problem(duration=2.0)
+    controller.batch_gains(2)
+    controller.set_gains_vector(torch.tensor([[5.0, 5.0, 5.0, 5.0], [5.0, 5.0, 5.0, 199.0]]))
+    tuner = Tuner(model, controller, reference, times, x0.expand(2, -1).clone(), loss,
+                  torch.optim.SGD(controller.parameters(), lr=300.0), plant=DiscretePlant(model))
+    result = tuner.run(3, max_backtracks=0)  # trial 1 at k_omega = 199 is pushed past the limit 2/dt
+    assert result.status == "max_iterations" and result.frozen_trials == 1
+    assert result.trial_status == ["running", "stalled"] and result.trial_stop_test[1] == "stability_limit"
+    assert torch.equal(result.gains_history[-1, 1], result.gains_history[0, 1])  # frozen at its last good gains
+    assert torch.isfinite(result.loss_history).all()
+    assert result.rmse_history[-1, 0] < result.rmse_history[0, 0]  # trial 0 kept tuning
+    assert "1 trial(s) frozen" in result.message
 
 
 def test_unstable_initial_gains_raise_a_clear_error():
@@ -57,10 +97,11 @@ def test_unstable_initial_gains_raise_a_clear_error():
         tuner.run(5)
 
 
-def test_relative_reduction_stops_the_run():
+def test_a_relative_reduction_below_rtol_with_more_to_gain_is_a_stall_not_convergence():
     tuner, _ = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e-4), duration=2.0)
     result = tuner.run(50, rtol=1e-2)
-    assert result.status == "converged" and result.iterations < 50
+    assert result.status == "stalled" and result.stop_test == "no_progress" and result.iterations < 50
+    assert "the optimizer's steps are too short" in result.message  # the probe along the model's step found more
 
 
 def test_shared_gains_over_several_trials_add_their_losses():
@@ -82,16 +123,18 @@ def test_optimizer_with_foreign_parameters_is_rejected():
         Tuner(model, controller, reference, times, x0, loss, torch.optim.SGD([stray], lr=1.0))
 
 
+@pytest.mark.slow
 def test_line_search_reaches_the_papers_level_and_adaptive_lm_gets_there_sooner():
-    # SPEC.md / paper Table 1: LS ends at 8.5e-5 m on the Dubins car; issue 3 asks for
-    # ≤ 1e-4 m, and for the robust second-order method to get there in fewer iterations.
+    # SPEC.md / paper Table 1: LS ends at 8.5e-5 m on the Dubins car (≤ 1e-4 m here), and the
+    # robust second-order method gets there in fewer iterations. Neither ends "converged": the
+    # model's gradients (forward Euler under the RK4 plant) are wrong at the end.
     from difftune_torch.optim import AdaptiveLevenbergMarquardt, LineSearch
 
     first_below = {}
     for name, factory in [("ls", LineSearch), ("alm", AdaptiveLevenbergMarquardt)]:
         tuner, controller = _tuner(lambda c: factory(c.gain_param_groups()))
         result = tuner.run(100, rtol=1e-4)
-        assert result.status == "converged", result.message
+        assert result.status in ("stalled", "converged"), result.message
         assert result.final_rmse.item() <= 1e-4
         assert (result.loss_history[1:] <= result.loss_history[:-1]).all()  # both never accept a rise
         assert (result.gains_history >= 0.1).all()
@@ -99,6 +142,20 @@ def test_line_search_reaches_the_papers_level_and_adaptive_lm_gets_there_sooner(
         first_below[name] = int(below[0])
         assert tuner.step_info and "decision" in tuner.step_info[-1]
     assert first_below["alm"] < first_below["ls"], first_below
+
+
+def test_golden_line_search_on_the_dubins_car_with_the_papers_mixed_model_step():
+    # The paper's setup (Euler-model sensitivities on the RK4 plant, rtol 1e-4): the same 45
+    # iterations and RMSE as before the honest status, which now calls the stop a stall: the
+    # last step was rejected although the model predicted a reduction.
+    from difftune_torch.optim import LineSearch
+
+    tuner, _ = _tuner(lambda c: LineSearch(c.gain_param_groups(), safeguard=True))
+    result = tuner.run(100, rtol=1e-4)
+    assert result.iterations == 45
+    assert result.final_rmse.item() == pytest.approx(7.8056e-5, rel=1e-4)
+    assert result.status == "stalled" and result.stop_test == "no_progress"
+    assert "gradients are wrong here" in result.message and "model_step=plant" in result.message
 
 
 def test_line_search_trials_cost_a_rollout_and_no_sensitivities():
@@ -114,3 +171,182 @@ def test_line_search_trials_cost_a_rollout_and_no_sensitivities():
     assert trials > result.iterations  # some steps backtracked
     assert tuner.num_propagations == result.iterations + 1  # the accepted points only
     assert tuner.num_rollouts == 1 + trials  # every trial once: the accepted one is not simulated again
+
+
+# -- the stopping tests: every status path, reached for real -----------------------------------------------
+
+
+def _exact(optimizer_factory, duration=2.0, control_weight=1e-2):
+    """The Dubins car on its own discrete model: exact sensitivities, an interior optimum (control penalty)."""
+    return _tuner(optimizer_factory, plant_factory=DiscretePlant, duration=duration, control_weight=control_weight)
+
+
+def test_gauss_newton_converges_by_the_gradient_test():
+    from difftune_torch.optim import GaussNewton
+
+    tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    result = tuner.run(30)
+    assert result.status == "converged" and result.stop_test == "gtol", result.message
+    assert result.step_info[-1]["gradient_cosine"] <= 1e-8 < result.step_info[-2]["gradient_cosine"]
+    assert result.trial_status == ["converged"]
+
+
+def test_gauss_newton_converges_by_the_relative_reduction_test():
+    from difftune_torch.optim import GaussNewton
+
+    tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    result = tuner.run(30, rtol=1e-6)
+    assert result.status == "converged" and result.stop_test == "ftol", result.message
+    record = result.step_info[-1]
+    assert record["model_reducible"] < 1e-6
+    loss = result.total_loss_history
+    assert 0 <= float((loss[-2] - loss[-1]) / loss[-2]) < 1e-6
+
+
+def test_gauss_newton_converges_by_the_step_test():
+    from difftune_torch.optim import GaussNewton
+
+    tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    result = tuner.run(30, gtol=0.0, xtol=1e-6)
+    assert result.status == "converged" and result.stop_test == "xtol", result.message
+    step = (result.gains_history[-1] - result.gains_history[-2]).norm() / result.gains_history[-1].norm()
+    assert step <= 1e-6
+
+
+def test_steps_that_collapse_stall_the_run():
+    tuner, _ = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e-20), plant_factory=DiscretePlant,
+                      duration=1.0)
+    result = tuner.run(20, stall_iterations=3)
+    assert result.status == "stalled" and result.stop_test == "step_collapse" and result.iterations == 3
+    assert "the optimizer's steps are too short" in result.message
+
+
+def test_an_optimizer_that_stops_without_a_confirmed_test_is_reported_stalled():
+    # BFGS stops for good once the curvature turns negative; its step info then says "converged"
+    # while the gradient is far from zero.
+    from difftune_torch.optim import BFGS
+
+    tuner, _ = _tuner(lambda c: BFGS(c.gain_param_groups()), duration=2.0)
+    result = tuner.run(30)
+    assert result.status == "stalled" and result.stop_test == "no_progress", result.message
+    assert "no convergence test confirms it" in result.message
+    assert result.iterations < 30
+
+
+def test_an_optimizer_that_says_it_stalled_is_believed():
+    from difftune_torch.optim import GaussNewton
+
+    class Tired(GaussNewton):
+        def last_step_info(self):
+            info = super().last_step_info()
+            if info.n_steps >= 2:
+                info.status, info.stop_test, info.message = "stalled", "curvature", "the curvature turned negative"
+            return info
+
+    tuner, _ = _exact(lambda c: Tired(c.gain_param_groups()))
+    result = tuner.run(30)
+    assert result.status == "stalled" and result.stop_test == "curvature" and result.iterations == 2
+    assert "the curvature turned negative" in result.message
+
+
+def test_mispredicted_reductions_stall_the_run_with_the_likely_cause():
+    # The pendulum under a semi-implicit Euler model while the plant is RK4: near the optimum the
+    # model's steps raise the loss it predicts them to lower.
+    from difftune_torch.optim import GaussNewton
+
+    from .pendulum_setup import pendulum_problem
+
+    model, controller, times, reference, x0, loss = pendulum_problem(semi_implicit=True)
+    tuner = Tuner(model, controller, reference, times, x0, loss, GaussNewton(controller.gain_param_groups()),
+                  plant=ODEPlant(model))
+    result = tuner.run(30, rtol=1e-4)
+    assert result.status == "stalled" and result.stop_test == "model_mismatch", result.message
+    assert "model_step=plant" in result.message
+    ratios = [r["gain_ratio"] for r in result.step_info[-5:]]
+    assert all(not r >= 0.1 for r in ratios), ratios
+
+
+def test_the_time_limit_stops_a_run_and_run_continues_it():
+    tuner, _ = _exact(lambda c: torch.optim.SGD(c.parameters(), lr=1.0), duration=1.0)
+    result = tuner.run(5, time_limit=0.0)
+    assert result.status == "time_limit" and result.iterations == 0 and "time_limit" in result.message
+    result = tuner.run(2)
+    assert result.status == "max_iterations" and result.iterations == 2
+
+
+def test_run_is_reentrant_and_continues_to_the_total_count():
+    from difftune_torch.optim import LineSearch
+
+    first, _ = _tuner(lambda c: LineSearch(c.gain_param_groups(), safeguard=True), duration=2.0)
+    assert first.run(2).iterations == 2
+    again = first.run(4)
+    assert again.iterations == 4 and again.status == "max_iterations"
+    straight, _ = _tuner(lambda c: LineSearch(c.gain_param_groups(), safeguard=True), duration=2.0)
+    want = straight.run(4)
+    assert torch.equal(again.loss_history, want.loss_history)
+    assert torch.equal(again.gains_history, want.gains_history)
+    assert first.run(3).iterations == 4  # a smaller budget does nothing
+
+
+def test_a_converged_run_continues_when_asked_for_more():
+    from difftune_torch.optim import GaussNewton
+
+    tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    done = tuner.run(30, rtol=1e-6)
+    assert done.status == "converged"
+    more = tuner.run(done.iterations + 1, rtol=0.0)
+    assert more.iterations == done.iterations + 1
+
+
+def test_run_rejects_bad_options():
+    tuner, _ = _exact(lambda c: torch.optim.SGD(c.parameters(), lr=1.0), duration=0.2)
+    for kwargs, match in [({"iterations": -1}, "iterations"), ({"iterations": 1, "xtol": -1.0}, "xtol"),
+                          ({"iterations": 1, "gtol": math.inf}, "gtol"), ({"iterations": 1, "time_limit": -1}, "time"),
+                          ({"iterations": 1, "stall_iterations": 0}, "stall_iterations"),
+                          ({"iterations": 1, "max_backtracks": 1.5}, "max_backtracks")]:
+        with pytest.raises(ValueError, match=match):
+            tuner.run(**kwargs)
+
+
+def test_the_status_survives_a_checkpoint():
+    from difftune_torch.optim import GaussNewton
+
+    tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    tuner.run(3)
+    state = tuner.state_dict()
+    straight = tuner.run(30)
+    other, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    other.load_state_dict(state)
+    resumed = other.run(30)
+    assert (resumed.status, resumed.stop_test, resumed.iterations) == (straight.status, straight.stop_test,
+                                                                       straight.iterations)
+    assert torch.equal(resumed.gains_history, straight.gains_history)
+
+
+def test_results_json_names_the_test_and_counts_frozen_trials(tmp_path):
+    import json
+
+    from difftune_torch.experiment import run_experiment
+
+    from .test_config import make_cfg
+
+    cfg = make_cfg("experiment.duration=1.0", "iterations=2", "optimizer=gn", "logging.figures=false",
+                   "logging.progress=false", "experiment.model_step=plant")
+    summary = run_experiment(cfg, tmp_path)
+    written = json.loads((tmp_path / "results.json").read_text())
+    assert written["status"] == summary["status"] and "stop_test" in written and written["frozen_trials"] == 0
+    assert written["message"]
+
+
+@pytest.mark.slow
+def test_exact_gradients_converge_at_the_sampled_data_optimum_of_the_dubins_car():
+    # With the plant's own RK4 step differentiated (model_step=plant), GN converges by the
+    # relative-reduction test at about 5e-9 m, near the sampled-data limit k_v = k_omega = 2/dt.
+    from difftune_torch.optim import GaussNewton
+
+    model, controller, times, reference, x0, loss = dubins_problem()
+    tuner = Tuner(IntegratedSystem(model), controller, reference, times, x0, loss,
+                  GaussNewton(controller.gain_param_groups()), plant=ODEPlant(model))
+    result = tuner.run(30, rtol=1e-4)
+    assert result.status == "converged" and result.stop_test == "ftol", result.message
+    assert result.final_rmse.item() < 1e-8
