@@ -15,6 +15,7 @@ from benchmarks import methods, problems
 from difftune_torch.checks import check_sensitivities
 from difftune_torch.experiment import run_experiment
 from difftune_torch.logged_data import Recording, read_recordings, tune_from_recordings, write_recordings
+from difftune_torch.optim import LevenbergMarquardt
 from difftune_torch.rollout import ODEPlant, rollout
 from tests.dubins_setup import dubins_problem
 from tests.simulated_device import SIMULATED, DeviceMismatch, OnSimulatedDevice, SimulatedDevice
@@ -78,7 +79,8 @@ def test_logged_data_and_the_gradient_check_run_on_the_gains_device(tmp_path, su
     model, controller, times, reference, x0, loss = dubins_problem(duration=0.5)
     theta0 = controller.gains_vector()
     logs = [Recording.from_trajectory(rollout(ODEPlant(model), controller, reference, x0, times), theta0)]
-    on_cpu = tune_from_recordings(logs, model, controller, loss, "lm", damping=0.01)
+    on_cpu = tune_from_recordings(logs, model, controller, loss,
+                                  LevenbergMarquardt(controller.gain_param_groups(), damping=0.01))
     controller.set_gains_vector(theta0)
     path = tmp_path / f"log{suffix}"
     with SimulatedDevice():
@@ -89,7 +91,7 @@ def test_logged_data_and_the_gradient_check_run_on_the_gains_device(tmp_path, su
         write_recordings(path, [Recording.from_trajectory(trajectory, controller.gains_vector())],
                          controller.gain_names())
         from_log = tune_from_recordings(read_recordings(path, 5, 2, controller.gain_names()), model, controller,
-                                        loss, "lm", damping=0.01)
+                                        loss, LevenbergMarquardt(controller.gain_param_groups(), damping=0.01))
         assert from_log.gains.device == SIMULATED
         gains = from_log.gains.cpu()
         controller.set_gains_vector(theta0.to(SIMULATED))
