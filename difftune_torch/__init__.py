@@ -6,11 +6,13 @@ The public surface; the subpackages hold the rest (``optim``, ``estimation``,
     rollout(plant, controller, reference, x0, times) -> ClosedLoopTrajectory
     propagate_sensitivities(model, controller, states, reference, times, loss) -> Sensitivities
     Tuner(model, controller, reference, times, x0, loss, optimizer).run(iterations) -> TuningResult
+    build_tuner(compose("experiment=quad_circle", "optimizer=lm")) -> (Experiment, Tuner)
 
 ``IntegratedSystem(system, "rk4")`` as the Tuner's model next to ``ODEPlant(system, "rk4")``
 makes the sensitivities the exact derivatives of the simulated loss.
 """
 
+from .builder import Experiment, build_tuner, compose
 from .checks import check_model, check_sensitivities
 from .controllers import Controller
 from .loss import TrackingLoss
@@ -24,6 +26,7 @@ __all__ = [
     "ClosedLoopTrajectory",
     "Controller",
     "DiscretePlant",
+    "Experiment",
     "IntegratedSystem",
     "LocalJacobians",
     "ODEPlant",
@@ -34,8 +37,10 @@ __all__ = [
     "TrackingLoss",
     "Tuner",
     "TuningResult",
+    "build_tuner",
     "check_model",
     "check_sensitivities",
+    "compose",
     "propagate_sensitivities",
     "rollout",
     "sample_times",

@@ -9,16 +9,9 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from .builder import config_dir
 from .config import register_configs
-from .experiment import run_experiment
-
-def config_dir() -> str:
-    """``configs/`` of a source checkout (editable install), else the copy inside the wheel."""
-    checkout = Path(__file__).resolve().parent.parent / "configs"
-    if (checkout / "config.yaml").is_file():
-        return str(checkout)
-    return str(Path(__file__).resolve().parent / "configs")
-
+from .runner import run_experiment
 
 _CONFIG_DIR = config_dir()
 

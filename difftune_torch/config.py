@@ -32,7 +32,8 @@ PLANT_KINDS = ("ode", "discrete")
 #: Where the model's discrete step comes from: its own ``step``, or the plant's integrator
 #: applied to its ``rhs`` (:class:`~difftune_torch.systems.IntegratedSystem`).
 MODEL_STEPS = ("system", "plant")
-DTYPES = ("float32", "float64")
+#: The ``dtype`` names the runner accepts and the torch dtypes they build in.
+DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 try:  # the integrators torchdiffeq knows
     from torchdiffeq._impl.odeint import SOLVERS as _SOLVERS
@@ -239,7 +240,7 @@ def validate(cfg: DictConfig) -> None:
         _fail("threads", f"must be >= 1, got {cfg.threads}")
     _validate_device(cfg.device)
     if cfg.dtype not in DTYPES:
-        _fail("dtype", f"must be one of {DTYPES}, got {cfg.dtype!r}")
+        _fail("dtype", f"must be one of {tuple(DTYPES)}, got {cfg.dtype!r}")
     if cfg.chunk_size is not None and cfg.chunk_size < 1:
         _fail("chunk_size", f"must be >= 1, got {cfg.chunk_size}")
     exp = cfg.experiment

@@ -7,6 +7,7 @@
   two tracked states, and each tracked state against time);
 - :func:`loss_reduction_figure`: the paper's layout, one panel per case with
   every method's loss curve (used by ``scripts/reproduce_paper.py``).
+- :func:`write_figures`: a run's loss curve and tracking plot, as the runner writes them.
 """
 
 from __future__ import annotations
@@ -175,3 +176,36 @@ def paper_case_figure(
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path)
+
+
+def write_figures(cfg, experiment, result, initial_gains, output_dir: Path) -> list[Path]:
+    """A run's ``loss.png`` and ``tracking.png`` in ``output_dir``.
+
+    The tracking plot is the noise-free loop (the plant, full state feedback)
+    at the initial and the tuned gains; with several trials, trial 0. The
+    controller's gains are restored afterwards.
+    """
+    from .rollout import rollout
+
+    title = f"{experiment.name} / {cfg.optimizer.name}"
+    controller = experiment.controller
+    per_trial = controller.num_trials is not None
+    loss = result.loss_history if per_trial else result.total_loss_history
+    paths = [loss_curve(loss.detach().cpu().numpy(), Path(output_dir) / "loss.png", title=title)]
+    final = controller.gains_vector()
+    runs = {}
+    try:
+        for label, gains in (("initial gains", initial_gains), ("tuned gains", result.final_gains)):
+            controller.set_gains_vector(gains.to(final))
+            trajectory = rollout(experiment.plant, controller, experiment.reference, experiment.x0, experiment.times)
+            runs[label] = trajectory.states[0].detach().cpu().numpy()
+    finally:
+        controller.set_gains_vector(final)
+    reference = trajectory.reference["state"][0].detach().cpu().numpy()
+    index, _ = experiment.loss.weighted_indices(experiment.model.state_dim)
+    names = list(experiment.model.state_names) or [f"x{i}" for i in range(experiment.model.state_dim)]
+    paths.append(
+        tracking_plot(experiment.times.cpu().numpy(), reference, runs, index.tolist()[:3], names,
+                      Path(output_dir) / "tracking.png", title=title)
+    )
+    return paths

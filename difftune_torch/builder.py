@@ -1,0 +1,242 @@
+"""One way to build a tuning problem: compose the packaged configs, then build the parts.
+
+:func:`compose` gives the same configuration as the command line
+(``python -m difftune_torch experiment=quad_circle optimizer=lm``), validated;
+:func:`build_tuner` turns it into the :class:`Experiment` (model, plant,
+controller, reference, loss) and the :class:`~difftune_torch.tuner.Tuner` that
+tunes it. The runner, the scripts and the benchmarks all build through these::
+
+    experiment, tuner = build_tuner(compose("experiment=quad_circle_noisy", "optimizer=lm", "trials=100"))
+    result = tuner.run(20)
+
+Every error names the configuration key (or the override) that caused it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig, OmegaConf
+
+from .config import DTYPES, register_configs, validate
+from .controllers.base import Controller
+from .loss import TrackingLoss
+from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant
+from .systems.base import IntegratedSystem, System
+from .trajectories.base import ReferenceSamples, sample_times
+from .tuner import Tuner
+
+__all__ = ["Experiment", "build_experiment", "build_optimizer", "build_tuner", "compose", "config_dir"]
+
+
+@dataclass
+class Experiment:
+    """Everything a tuning run needs, built from ``cfg.experiment``."""
+
+    name: str
+    model: System
+    plant: Plant
+    controller: Controller
+    reference: ReferenceSamples
+    times: torch.Tensor
+    x0: torch.Tensor
+    loss: TrackingLoss
+    #: Produces the seen states when they are not the plant's own (an estimator in the loop).
+    simulate: Callable[[Controller], ClosedLoopTrajectory] | None = None
+
+
+def config_dir() -> str:
+    """``configs/`` of a source checkout (editable install), else the copy inside the wheel."""
+    checkout = Path(__file__).resolve().parent.parent / "configs"
+    if (checkout / "config.yaml").is_file():
+        return str(checkout)
+    return str(Path(__file__).resolve().parent / "configs")
+
+
+def compose(*overrides: str) -> DictConfig:
+    """The run configuration of ``python -m difftune_torch <overrides>``, validated.
+
+    Hydra's compose API on the packaged configs (``version_base="1.3"``); the
+    ``hydra`` node is not included. A wrong override or value raises
+    ``ValueError("config error at '<key>': ...")``. Works inside a running Hydra
+    application too (its global state is restored afterwards).
+    """
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException, MissingConfigException, OverrideParseException
+
+    for override in overrides:
+        if not isinstance(override, str):
+            raise TypeError(f"compose: overrides are strings like 'optimizer=lm', got {override!r}")
+    register_configs()
+    saved = GlobalHydra.instance().hydra
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
+            cfg = hydra_compose("config", overrides=list(overrides))
+    except OverrideParseException as error:
+        detail = " ".join(str(error).strip().splitlines()[:2])
+        raise ValueError(f"config error: cannot parse an override: {detail}") from error
+    except MissingConfigException as error:
+        options = [line.strip() for line in str(error).splitlines() if line.startswith("\t") and "=" not in line]
+        available = f" (available: {', '.join(options)})" if options else ""
+        raise ValueError(f"config error at '{_missing_group(error, overrides)}': {_first_line(error)}{available}") from error
+    except HydraException as error:
+        key = getattr(error.__cause__, "full_key", None) or _override_key(error, overrides)
+        cause = error.__cause__ if error.__cause__ is not None else error
+        raise ValueError(f"config error at '{key}': {_first_line(error)} ({_first_line(cause)})") from error
+    finally:  # initialize_config_dir replaces the singleton on exit: look it up again
+        GlobalHydra.instance().clear()
+        if saved is not None:
+            GlobalHydra.instance().initialize(saved)
+    validate(cfg)
+    return cfg
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0] if text else type(error).__name__
+
+
+def _missing_group(error: BaseException, overrides: tuple[str, ...]) -> str:
+    """The config group of a ``Could not find 'group/option'`` error."""
+    for override in overrides:
+        key, _, value = override.lstrip("+~").partition("=")
+        if f"'{key.replace('.', '/')}/{value}'" in str(error):
+            return key
+    return "defaults"
+
+
+def _override_key(error: BaseException, overrides: tuple[str, ...]) -> str:
+    for override in overrides:
+        key = override.lstrip("+~").partition("=")[0]
+        if f"'{key}'" in str(error) or f" {override}" in str(error):
+            return key
+    return "overrides"
+
+
+def _build(node: DictConfig, key: str, **kwargs: Any):
+    try:
+        return instantiate(node, **kwargs)
+    except Exception as error:  # instantiate wraps the cause; keep the key in the message
+        raise ValueError(f"config error at '{key}': could not build {node.get('_target_')!r}: {error}") from error
+
+
+def _plant_compile(cfg: DictConfig) -> dict[str, bool]:
+    method = cfg.experiment.plant.method
+    if cfg.compile and method not in ODEPlant.COMPILABLE_METHODS:
+        raise ValueError(
+            f"config error at 'compile': compile=true needs plant method one of {ODEPlant.COMPILABLE_METHODS}, "
+            f"got experiment.plant.method={method!r}"
+        )
+    return {"compile": bool(cfg.compile)}
+
+
+def _build_plant(cfg: DictConfig, model: System, device: torch.device, dtype: torch.dtype) -> Plant:
+    exp = cfg.experiment
+    plant_system = model
+    if exp.plant.system is not None:
+        plant_system = _build(exp.plant.system, "experiment.plant.system").to(device=device, dtype=dtype)
+        if not isinstance(plant_system, System) or plant_system.state_dim != model.state_dim:
+            raise ValueError(
+                "config error at 'experiment.plant.system': must be a System with the model's "
+                f"{model.state_dim} states"
+            )
+    if exp.plant.kind == "ode":
+        plant: Plant = ODEPlant(
+            plant_system,
+            method=exp.plant.method,
+            substeps=exp.plant.substeps,
+            rtol=exp.plant.rtol,
+            atol=exp.plant.atol,
+            **_plant_compile(cfg),
+        )
+    else:
+        plant = DiscretePlant(plant_system, compile=cfg.compile)
+    if exp.plant.wrapper is not None:
+        wrap = _build(exp.plant.wrapper, "experiment.plant.wrapper")
+        try:
+            plant = wrap(plant)
+        except Exception as error:
+            raise ValueError(f"config error at 'experiment.plant.wrapper': wrapping the plant failed: {error}") from error
+        if not isinstance(plant, Plant):
+            raise ValueError("config error at 'experiment.plant.wrapper': must build a Plant around the plant")
+    return plant
+
+
+def build_experiment(cfg: DictConfig) -> Experiment:
+    """The tuning problem of ``cfg.experiment`` on ``cfg.device`` in ``cfg.dtype``, batched to ``cfg.trials``."""
+    exp = cfg.experiment
+    dtype = DTYPES[cfg.dtype]
+    device = torch.device(cfg.device)
+    model = _build(exp.system, "experiment.system").to(device=device, dtype=dtype)
+    controller = _build(exp.controller, "experiment.controller").to(device=device, dtype=dtype)
+    if not isinstance(model, System):
+        raise ValueError(f"config error at 'experiment.system': {type(model).__name__} is not a difftune_torch System")
+    if not isinstance(controller, Controller):
+        raise ValueError(
+            f"config error at 'experiment.controller': {type(controller).__name__} is not a difftune_torch Controller"
+        )
+    reference = _build(exp.reference, "experiment.reference")
+    times = sample_times(exp.duration, exp.dt, dtype=dtype, device=device)
+    samples = reference(times)
+    x0 = torch.tensor(list(exp.x0), dtype=dtype, device=device)
+    if x0.shape != (model.state_dim,):
+        raise ValueError(
+            f"config error at 'experiment.x0': {x0.numel()} entries, {type(model).__name__} has {model.state_dim} states"
+        )
+    plant = _build_plant(cfg, model, device, dtype)
+    if exp.model_step == "plant":  # the sensitivities' model: the model's rhs, integrated as the plant does
+        model = IntegratedSystem(model, exp.plant.method, exp.plant.substeps)
+    loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight))
+    loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
+    if cfg.trials > 1:
+        controller.batch_gains(cfg.trials)
+        x0 = x0.expand(cfg.trials, -1).clone()
+    experiment = Experiment(exp.name, model, plant, controller, samples, times, x0, loss)
+    if exp.estimator is not None:
+        factory = _build(exp.estimator, "experiment.estimator")
+        experiment.simulate = factory(experiment)
+    return experiment
+
+
+def build_optimizer(cfg: DictConfig, controller: Controller) -> torch.optim.Optimizer:
+    """``cfg.optimizer`` over the controller's gain parameter groups (``name`` is for logs only)."""
+    options = OmegaConf.to_container(cfg.optimizer, resolve=True)
+    name = options.pop("name")
+    try:
+        return instantiate(options, params=controller.gain_param_groups(), _convert_="all")
+    except Exception as error:
+        raise ValueError(f"config error at 'optimizer' ({name}): {error}") from error
+
+
+def build_tuner(cfg: DictConfig) -> tuple[Experiment, Tuner]:
+    """The problem of ``cfg`` (validated first) and the :class:`Tuner` that tunes it with ``cfg.optimizer``.
+
+    The Tuner simulates the loop through the experiment's ``simulate`` when an
+    estimator is in the loop, else through its plant. Seeding and threads are
+    the caller's (:func:`~difftune_torch.job.job_state` does both as the runner does).
+    """
+    validate(cfg)
+    experiment = build_experiment(cfg)
+    optimizer = build_optimizer(cfg, experiment.controller)
+    tuner = Tuner(
+        experiment.model,
+        experiment.controller,
+        experiment.reference,
+        experiment.times,
+        experiment.x0,
+        experiment.loss,
+        optimizer,
+        plant=None if experiment.simulate is not None else experiment.plant,
+        simulate=experiment.simulate,
+        chunk_size=cfg.chunk_size,
+        compile=cfg.compile,
+    )
+    return experiment, tuner

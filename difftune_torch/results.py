@@ -1,0 +1,94 @@
+"""The ``results.json`` payload of a run: what was tuned, how it ended, and the histories."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig
+
+from .controllers.base import Controller
+from .tuner import TuningResult
+
+__all__ = ["results_summary", "write_results"]
+
+
+def results_summary(cfg: DictConfig, experiment, result: TuningResult) -> dict[str, Any]:
+    """The results.json payload of ``result``, a run of ``experiment`` configured by ``cfg``.
+
+    Losses and RMSEs are means over the trials; with per-trial gains and several
+    trials, their spread (``*_std``) and the gains' mean and std are added.
+    """
+    controller = experiment.controller
+    per_trial = controller.num_trials is not None
+    loss = result.loss_history if per_trial else result.total_loss_history.unsqueeze(-1)
+    rmse = result.rmse_history
+    out: dict[str, Any] = {
+        "experiment": experiment.name,
+        "optimizer": cfg.optimizer.name,
+        "iterations": result.iterations,
+        "status": result.status,
+        "message": result.message,
+        "gain_names": result.gain_names,
+        "initial_rmse": _mean(rmse[0]),
+        "final_rmse": _mean(rmse[-1]),
+        "rmse_history": [_mean(r) for r in rmse],
+        "loss_history": [_mean(v) for v in loss],
+        "initial_gains": _named(controller, result.initial_gains),
+        "gains": _named(controller, result.final_gains),
+        "wall_time_s": result.wall_time_s,
+        "trials": cfg.trials,
+        "seed": cfg.seed,
+        "steps": _step_counts(result.step_info),
+    }
+    if per_trial and loss.shape[-1] > 1:
+        out["loss_history_mean"] = [_mean(v) for v in loss]
+        out["loss_history_std"] = [float(v.std()) for v in loss]
+        final = result.final_gains
+        out["gains_mean"] = _named(controller, final.mean(0))
+        out["gains_std"] = _named(controller, final.std(0))
+        out["final_rmse_std"] = float(rmse[-1].std())
+    return out
+
+
+def write_results(summary: dict[str, Any], path: Path) -> Path:
+    """``summary`` as indented JSON; non-finite floats are written as strings (``"nan"``, ``"inf"``)."""
+    path = Path(path)
+    path.write_text(json.dumps(_jsonable(summary), indent=2))
+    return path
+
+
+def _step_counts(step_info: list[dict]) -> dict[str, int]:
+    """How many steps were accepted, rejected, or found converged (per trial, summed)."""
+    counts = {"accepted": 0, "rejected": 0, "converged": 0}
+    for record in step_info:
+        decision = record.get("decision", "accepted")
+        for d in (decision,) if isinstance(decision, str) else decision:
+            counts[d] = counts.get(d, 0) + 1
+    return counts
+
+
+def _mean(value: torch.Tensor) -> float:
+    return float(value.double().mean())
+
+
+def _named(controller: Controller, theta: torch.Tensor) -> dict[str, Any]:
+    """``{gain name: value}``; vector gains become lists, per-trial gains lists per trial."""
+    out = {}
+    for name, value in controller.unflatten_gains(theta).items():
+        value = value.detach().cpu()
+        out[name] = value.item() if value.ndim == 0 else value.tolist()
+    return out
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    return value

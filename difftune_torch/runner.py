@@ -1,0 +1,139 @@
+"""The run loop of one configured job: build, tune, checkpoint, log, and write the outputs."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from .builder import Experiment, build_tuner
+from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from .config import validate
+from .figures import write_figures
+from .job import default_threads, job_state
+from .recording import Recorder
+from .results import results_summary, write_results
+from .tuner import Tuner
+
+__all__ = ["run_experiment"]
+
+logger = logging.getLogger(__name__)
+
+
+def run_experiment(
+    cfg: DictConfig,
+    output_dir: Path | None = None,
+    callback: Callable[[Tuner, int], None] | None = None,
+) -> dict[str, Any]:
+    """Validate, build, tune, and write the run's outputs into ``output_dir``.
+
+    Writes ``results.json``, TensorBoard events, ``loss.png`` and
+    ``tracking.png``, and ``checkpoint.pt`` after every iteration (each as
+    ``cfg.logging`` allows). With ``cfg.resume`` a checkpoint in ``output_dir``
+    is continued; the result is the same as that of an uninterrupted run.
+    ``callback(tuner, iteration)`` runs after each iteration's checkpoint.
+    With ``output_dir=None`` nothing is written. Returns the results.json payload.
+    """
+    validate(cfg)
+    with job_state(int(cfg.seed), default_threads(cfg.trials) if cfg.threads is None else int(cfg.threads)):
+        return _run(cfg, None if output_dir is None else Path(output_dir), callback)
+
+
+def _progress_bar(cfg: DictConfig, name: str, total: int, initial: int) -> tqdm:
+    enabled = bool(cfg.logging.progress) and sys.stderr.isatty()
+    return tqdm(total=total, initial=initial, desc=name, unit="it", disable=not enabled, leave=False,
+                dynamic_ncols=True)
+
+
+def _resume(cfg: DictConfig, tuner: Tuner, checkpoint: Path | None, extras: dict[str, Any]) -> int | None:
+    """Load ``checkpoint`` into ``tuner`` when ``cfg.resume``; the iteration resumed at, or None."""
+    if not cfg.resume:
+        return None
+    if checkpoint is None:
+        raise ValueError("config error at 'resume': resuming needs the run directory that holds checkpoint.pt")
+    if not checkpoint.exists():
+        logger.info("resume=true but no %s yet: starting afresh", checkpoint)
+        return None
+    tuner.load_state_dict(load_checkpoint(checkpoint, cfg, extras))
+    if tuner.status == "max_iterations" and int(cfg.iterations) > tuner.iteration:
+        tuner.status = "running"  # a larger budget extends a finished run
+    logger.info("resumed %s at iteration %d (status %s)", checkpoint, tuner.iteration, tuner.status)
+    return tuner.iteration
+
+
+def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
+    log = cfg.logging
+    experiment, tuner = build_tuner(cfg)
+    initial_gains = experiment.controller.gains_vector()
+    iterations = int(cfg.iterations)
+    extras, true_rmse = _stateful_parts(experiment)
+    checkpoint = None
+    if output_dir is not None:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        checkpoint = output_dir / CHECKPOINT_NAME
+    resumed_at = _resume(cfg, tuner, checkpoint, extras)
+    save = checkpoint is not None and bool(log.checkpoint)
+    recorder = Recorder(output_dir, enabled=bool(log.tensorboard) and output_dir is not None,
+                        purge_step=None if resumed_at is None else resumed_at + 1, flush_secs=int(log.flush_secs))
+    bar = _progress_bar(cfg, f"{experiment.name}/{cfg.optimizer.name}", iterations, tuner.iteration)
+    try:
+        recorder.restore_totals(tuner)
+
+        def after_iteration(t: Tuner, iteration: int) -> None:
+            if true_rmse is not None:
+                true_rmse(t, iteration)
+            recorder.log_iteration(t, iteration)
+            if save:
+                recorder.flush()
+                save_checkpoint(checkpoint, t, cfg, extras)
+            if iteration > 0:
+                bar.update(1)
+            bar.set_postfix(rmse=f"{float(t.history[-1].rmse.double().mean()):.4g}", refresh=False)
+            if callback is not None:
+                callback(t, iteration)
+
+        result = tuner.run(iterations, rtol=float(cfg.rtol), callback=after_iteration)
+        if save:
+            save_checkpoint(checkpoint, tuner, cfg, extras)
+    finally:
+        bar.close()
+        recorder.close()
+    summary = results_summary(cfg, experiment, result)
+    if true_rmse is not None:
+        summary.update(true_rmse.summary())
+    if output_dir is not None:
+        write_results(summary, output_dir / "results.json")
+        if log.figures:
+            write_figures(cfg, experiment, result, initial_gains, output_dir)
+    return summary
+
+
+def _stateful_parts(experiment: Experiment) -> tuple[dict[str, Any], Any]:
+    """What besides the tuner a checkpoint must hold, and the true-RMSE recorder of an estimator loop.
+
+    A ``simulate`` with ``state_dict()``/``load_state_dict()`` is saved whole;
+    otherwise its ``noise`` stream, when it has one (the EKF hook's
+    :class:`~difftune_torch.estimation.NoiseStream`, which does not use torch's
+    global RNG). With an estimator in the loop the true (not seen) RMSE is
+    recorded per iteration and added to results.json.
+    """
+    simulate = experiment.simulate
+    extras: dict[str, Any] = {}
+    if simulate is None:
+        return extras, None
+    if callable(getattr(simulate, "state_dict", None)) and callable(getattr(simulate, "load_state_dict", None)):
+        extras["simulate"] = simulate
+    elif callable(getattr(getattr(simulate, "noise", None), "state_dict", None)):
+        extras["noise"] = simulate.noise
+    true_rmse = None
+    if hasattr(simulate, "noise"):
+        from .estimation import TrueRMSERecorder
+
+        true_rmse = TrueRMSERecorder(experiment.loss)
+        extras["true_rmse"] = true_rmse
+    return extras, true_rmse
