@@ -25,13 +25,12 @@ import warnings
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
-from difftune_torch.config import register_configs, validate
-from difftune_torch.experiment import build_experiment, build_optimizer, default_threads
+from difftune_torch import compose
+from difftune_torch.builder import build_experiment, build_optimizer
+from difftune_torch.config import validate
+from difftune_torch.job import default_threads
 from difftune_torch.logged_data import (
     check_log_optimizer,
     check_output_path,
@@ -40,7 +39,6 @@ from difftune_torch.logged_data import (
     write_gains,
 )
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 #: command-line option -> the optimizer key it sets
 OPTIONS = {"lr": "lr", "momentum": "momentum", "damping": "damping"}
 
@@ -57,14 +55,8 @@ def _number(text: str) -> float:
 
 
 def _configure(args: argparse.Namespace) -> DictConfig:
-    overrides = [f"experiment={args.experiment}", f"optimizer={args.optimizer}", "trials=1", *args.overrides]
-    register_configs()
-    try:
-        with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-            cfg = compose("config", overrides=overrides)
-    except (HydraException, OmegaConfBaseException) as error:
-        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
-        raise UsageError(f"config error: {first}") from None
+    """The preset, the optimizer and the overrides, composed and validated (errors name the key)."""
+    cfg = compose(f"experiment={args.experiment}", f"optimizer={args.optimizer}", "trials=1", *args.overrides)
     for option, key in OPTIONS.items():
         value = getattr(args, option)
         if value is None:
@@ -72,10 +64,6 @@ def _configure(args: argparse.Namespace) -> DictConfig:
         if key not in cfg.optimizer:
             raise UsageError(f"--{option}: optimizer {args.optimizer!r} has no option '{key}'")
         OmegaConf.update(cfg, f"optimizer.{key}", value)
-    try:
-        OmegaConf.to_container(cfg, resolve=True)  # a missing or unresolvable value, named now
-    except OmegaConfBaseException as error:
-        raise UsageError(f"config error at '{getattr(error, 'full_key', '?')}': {str(error).splitlines()[0]}") from None
     validate(cfg)
     return cfg
 
