@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import check_model
+from .checks import check_model, check_tuner_inputs
 from .controllers.base import Controller
 from .loss import TrackingLoss
 from .optim.quadratic_model import QuadraticModel
@@ -146,6 +146,7 @@ class Tuner:
     ) -> None:
         if plant is not None and simulate is not None:
             raise ValueError("Tuner: pass either plant or simulate, not both")
+        reference, times, x0 = check_tuner_inputs(model, controller, reference, times, x0)  # or a named error
         own = {id(p) for p in controller.gain_parameters()}
         for group in optimizer.param_groups:
             for param in group["params"]:

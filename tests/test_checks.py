@@ -269,3 +269,89 @@ def test_quadrotor_hand_derived_jacobians_pass_the_model_check():
     quad = Quadrotor()
     times = sample_times(0.05, 0.0025)
     check_model(quad, GeometricController.for_system(quad), Circle3D()(times), Quadrotor.hover_state(), 0.0025)
+
+
+# -- gains without effect, the user's line for x[0], the Tuner's inputs ----------------------------------
+
+
+class IdleGainPD(PendulumPD):
+    def forward(self, x, ref):  # k_d is declared but a constant 1.0 is used in its place
+        error = ref["state"] - x
+        return (self.k_p * error[..., 0] + 1.0 * error[..., 1]).unsqueeze(-1)
+
+
+def test_a_gain_with_no_effect_warns_and_fails_when_strict():
+    with pytest.warns(ModelCheckWarning, match=r"IdleGainPD.forward: gains \['k_d'\] have no effect"):
+        report = _check(controller=IdleGainPD())
+    assert len(report.warnings) == 1 and "'k_p'" not in report.warnings[0]
+    with pytest.raises(ModelCheckError, match=r"gains \['k_d'\] have no effect") as info:
+        _check(controller=IdleGainPD(), strict=True)
+    assert info.value.function == "IdleGainPD.forward" and str(info.value).count("IdleGainPD.forward") == 1
+
+
+def test_first_index_error_points_at_the_users_line():
+    error = _raises("FirstIndexPendulum.step", "x[..., i]", system=FirstIndexPendulum())
+    assert error.location is not None and "systems/base.py" not in error.location, error.location
+    assert "test_checks.py" in error.location and "in rhs:" in error.location and "x[0]" in error.location
+
+
+class FirstRefPD(PendulumPD):
+    def forward(self, x, ref):  # ref["state"][0] instead of ref["state"][..., 0]: broadcasts wrongly on a batch
+        error = ref["state"][0] - x[..., 0]
+        return (self.k_p * error + self.k_d * (ref["state"][..., 1] - x[..., 1])).unsqueeze(-1)
+
+
+def test_first_index_of_a_reference_entry_points_at_the_users_line():
+    error = _raises("FirstRefPD.forward", "x[..., i]", controller=FirstRefPD())
+    assert error.location is not None and "ref[\"state\"][0]" in error.location, error.location
+
+
+def test_check_model_is_split_into_short_functions():
+    """One function per check: none of checks.py is longer than 120 lines."""
+    import ast
+    import inspect
+
+    from difftune_torch import checks
+
+    tree = ast.parse(inspect.getsource(checks))
+    lengths = {node.name: node.end_lineno - node.lineno + 1 for node in ast.walk(tree)
+               if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    assert max(lengths.values()) <= 120, sorted(lengths.items(), key=lambda item: -item[1])[:3]
+    assert lengths["check_model"] <= 80
+
+
+def _tuner(reference, times, x0, controller=None):
+    from difftune_torch import Tuner
+    from difftune_torch.optim import LevenbergMarquardt
+
+    controller = controller or PendulumPD()
+    optimizer = LevenbergMarquardt(controller.gain_param_groups(), damping=0.1)
+    return Tuner(Pendulum(), controller, reference, times, x0, TrackingLoss([1.0, 0.0]), optimizer)
+
+
+def test_tuner_samples_a_reference_object_and_converts_a_list_of_times():
+    times = sample_times(0.5, 0.01)
+    tuner = _tuner(Swing(), times.tolist(), [0.3, 0.0])
+    assert isinstance(tuner.times, torch.Tensor) and tuner.times.dtype == torch.float64
+    torch.testing.assert_close(tuner.times, times)
+    assert tuner.x0.dtype == torch.float64 and tuner.x0.tolist() == [0.3, 0.0]
+    torch.testing.assert_close(tuner.reference["state"], Swing()(times)["state"])
+    result = tuner.run(1)
+    assert result.iterations == 1 and torch.isfinite(result.loss_history).all()
+
+
+def test_tuner_refuses_mixed_dtypes_and_bad_times():
+    times = sample_times(0.5, 0.01)
+    reference = Swing()(times)
+    with pytest.raises(ValueError, match=r"x0 is torch.float32, the controller's gains are torch.float64"):
+        _tuner(reference, times, torch.tensor([0.3, 0.0], dtype=torch.float32))
+    with pytest.raises(ValueError, match=r"times is torch.float32"):
+        _tuner(reference, times.float(), torch.tensor([0.3, 0.0]))
+    with pytest.raises(ValueError, match=r"reference\['state'\] is torch.float32"):
+        _tuner({"state": reference["state"].float()}, times, torch.tensor([0.3, 0.0]))
+    with pytest.raises(ValueError, match="strictly increasing"):
+        _tuner(reference, times.flip(0), torch.tensor([0.3, 0.0]))
+    with pytest.raises(ValueError, match=r"reference must be a Reference or its samples.*MyReference\(\)\(times\)"):
+        _tuner([1.0, 2.0], times, torch.tensor([0.3, 0.0]))
+    with pytest.raises(ValueError, match=r"times must be a tensor or a sequence of numbers"):
+        _tuner(reference, "0.0, 0.1", torch.tensor([0.3, 0.0]))
