@@ -117,18 +117,21 @@ class LineSearchConfig(OptimizerConfig):
     safeguard: bool = False
     max_backtracks: int = 10
     warm_start: bool = True
+    projection: str = "pinned"
 
 
 @dataclass
 class GaussNewtonConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.GaussNewton"
     rcond: Optional[float] = None
+    projection: str = "pinned"
 
 
 @dataclass
 class LevenbergMarquardtConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.LevenbergMarquardt"
     damping: float = MISSING
+    projection: str = "pinned"
 
 
 @dataclass
@@ -145,6 +148,7 @@ class BFGSConfig(OptimizerConfig):
     safeguard: bool = False
     max_backtracks: int = 10
     warm_start: bool = True
+    projection: str = "pinned"
 
 
 @dataclass
@@ -191,6 +195,8 @@ class RunConfig:
     trials: int = 1
     seed: int = 0
     rtol: float = 0.0
+    #: also stop when the loss rises (relative reduction below rtol, the paper's literal rule)
+    stop_on_rise: bool = False
     threads: int | None = None
     device: str = "cpu"
     dtype: str = "float64"

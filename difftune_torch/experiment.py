@@ -316,7 +316,8 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
             if callback is not None:
                 callback(t, iteration)
 
-        result = tuner.run(iterations, rtol=float(cfg.rtol), callback=after_iteration)
+        result = tuner.run(iterations, rtol=float(cfg.rtol), callback=after_iteration,
+                            stop_on_rise=bool(cfg.stop_on_rise))
         if save:
             save_checkpoint(checkpoint, tuner, cfg, extras)
     finally:

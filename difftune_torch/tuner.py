@@ -276,11 +276,15 @@ class Tuner:
         iterations: int,
         rtol: float = 0.0,
         callback: Callable[["Tuner", int], None] | None = None,
+        stop_on_rise: bool = False,
     ) -> TuningResult:
         """Tune until ``iterations`` updates in all (counting earlier runs), or until converged.
 
         Converged means the relative loss reduction of every trial,
-        ``(L_prev − L) / L_prev``, lies in ``[0, rtol)``. A step after which the
+        ``(L_prev − L) / L_prev``, lies in ``[0, rtol)``. With ``stop_on_rise``
+        (and ``rtol > 0``) the run also stops when every trial's reduction is
+        below ``rtol`` because the loss rose, status ``"stalled"``: the literal
+        rule of the DiffTune+ paper, "relative loss reduction below rtol". A step after which the
         loop blows up is undone and ends the run with status ``"diverged"``.
         ``callback(tuner, iteration)`` runs after every iteration, including the
         initial evaluation (iteration 0), once that iteration's status is settled,
@@ -342,6 +346,12 @@ class Tuner:
             if bool(((reduction >= 0) & (reduction < rtol)).all()):
                 self.status = "converged"
                 self.message = f"relative loss reduction below {rtol:g} at iteration {iteration}"
+            elif stop_on_rise and rtol > 0 and bool((reduction < rtol).all()):
+                self.status = "stalled"
+                self.message = (
+                    f"relative loss reduction {float(reduction.min()):.3g} below {rtol:g} at iteration {iteration}: "
+                    f"the loss rose, and stop_on_rise stops there"
+                )
             elif len(self.history) - 1 >= iterations:
                 self.status = "max_iterations"
                 self.message = f"reached {iterations} iterations"

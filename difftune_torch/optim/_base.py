@@ -21,6 +21,8 @@ from .quadratic_model import QuadraticModel
 ACCEPTED, REJECTED, CONVERGED = 0, 1, 2
 _DECISIONS = ("accepted", "rejected", "converged")
 _BOUND_KEYS = ("lower", "upper")
+#: how a step meets the bounds (the ``projection`` option of every leaf)
+PROJECTIONS = ("pinned", "clip")
 
 Closure = Callable[[], Union[Tensor, QuadraticModel]]
 
@@ -115,6 +117,10 @@ class LeastSquaresOptimizer(Optimizer):
     ``θ ← clamp(θ + ε, lower, upper)``; if projecting bends the step so much
     that the model predicts a *rise*, the largest feasible fraction of ``ε``
     is taken instead (the predicted reduction is then ≥ 0 by convexity).
+    With the option ``projection="clip"`` neither happens: the step comes from
+    the whole model (full ``g`` and ``G``) and is clipped,
+    ``θ ← clamp(θ + ε, lower, upper)``, the plain projection ``P_Θ`` of the
+    DiffTune+ paper (its steps then may make no progress on a bound).
 
     Subclass: override :meth:`compute_step` (and, for methods with an
     acceptance test, set ``evaluates_trials`` and override :meth:`judge`).
@@ -137,6 +143,9 @@ class LeastSquaresOptimizer(Optimizer):
         defaults = dict(defaults)
         defaults.setdefault("lower", -math.inf)
         defaults.setdefault("upper", math.inf)
+        defaults.setdefault("projection", "pinned")
+        if defaults["projection"] not in PROJECTIONS:
+            raise ValueError(f"'projection' must be one of {PROJECTIONS}, got {defaults['projection']!r}")
         for key in _BOUND_KEYS:
             defaults[key] = _check_bound(defaults[key], key)
         self._method_options = tuple(k for k in defaults if k not in _BOUND_KEYS)
@@ -347,8 +356,13 @@ class LeastSquaresOptimizer(Optimizer):
         for _ in range(n_trials):
             if not pending.any():
                 break
-            raw = self._bound_aware_step(model, st, theta0, lower, upper, pinned)
-            s = self._project(theta0, raw, lower, upper, model)
+            if self.defaults["projection"] == "clip":  # the paper's P_Θ: full model, plain clipping
+                raw = self.compute_step(model, st)
+                raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
+                s = torch.minimum(torch.maximum(theta0 + raw, lower), upper) - theta0
+            else:
+                raw = self._bound_aware_step(model, st, theta0, lower, upper, pinned)
+                s = self._project(theta0, raw, lower, upper, model)
             pred = _reduction(model, s)
             predicted = torch.where(pending, pred, predicted)
             if "step_length" in st:

@@ -83,19 +83,23 @@ class LineSearch(LeastSquaresOptimizer):
         warm_start: start from twice the last accepted fraction of α*
             (default ``True``; no effect without ``safeguard``).
         lower, upper: default bounds for groups that set none (∓inf).
+        projection: ``"pinned"`` (default: bound-aware, see
+            :class:`LeastSquaresOptimizer`) or ``"clip"`` (the paper's plain
+            clipping of the step from the whole model).
     """
 
     #: the interpolated shrink factor is kept in ``[MIN_SHRINK, MAX_SHRINK]`` (N&W §3.5)
     MIN_SHRINK, MAX_SHRINK = 0.1, 0.5
 
     def __init__(self, params: Iterable, *, safeguard: bool = True, max_backtracks: int = 10,
-                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf):
+                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf,
+                 projection: str = "pinned"):
         for name, flag in (("safeguard", safeguard), ("warm_start", warm_start)):
             if not isinstance(flag, bool):
                 raise ValueError(f"'{name}' must be a bool, got {flag!r}")
         _positive_int(max_backtracks, "max_backtracks")
         super().__init__(params, dict(safeguard=safeguard, max_backtracks=max_backtracks, warm_start=warm_start,
-                                      lower=lower, upper=upper))
+                                      lower=lower, upper=upper, projection=projection))
 
     @property
     def evaluates_trials(self) -> bool:  # type: ignore[override]
@@ -164,13 +168,16 @@ class GaussNewton(LeastSquaresOptimizer):
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         rcond: relative eigenvalue cut-off (default ``None`` → ``p·eps(dtype)``).
+        projection: ``"pinned"`` (default: bound-aware, see
+            :class:`LeastSquaresOptimizer`) or ``"clip"`` (the paper's plain
+            clipping of the step from the whole model).
     """
 
     def __init__(self, params: Iterable, *, rcond: Optional[float] = None,
-                 lower: Any = -math.inf, upper: Any = math.inf):
+                 lower: Any = -math.inf, upper: Any = math.inf, projection: str = "pinned"):
         if rcond is not None:
             rcond = _positive_float(rcond, "rcond", allow_zero=True)
-        super().__init__(params, dict(rcond=rcond, lower=lower, upper=upper))
+        super().__init__(params, dict(rcond=rcond, lower=lower, upper=upper, projection=projection))
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
         rcond = self.defaults["rcond"]
@@ -192,12 +199,15 @@ class LevenbergMarquardt(LeastSquaresOptimizer):
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         damping: μ > 0 (default 0.01).
+        projection: ``"pinned"`` (default: bound-aware, see
+            :class:`LeastSquaresOptimizer`) or ``"clip"`` (the paper's plain
+            clipping of the step from the whole model).
     """
 
     def __init__(self, params: Iterable, *, damping: float = 0.01,
-                 lower: Any = -math.inf, upper: Any = math.inf):
+                 lower: Any = -math.inf, upper: Any = math.inf, projection: str = "pinned"):
         damping = _positive_float(damping, "damping")
-        super().__init__(params, dict(damping=damping, lower=lower, upper=upper))
+        super().__init__(params, dict(damping=damping, lower=lower, upper=upper, projection=projection))
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
         mu = torch.full_like(model.loss, self.defaults["damping"])
@@ -306,12 +316,16 @@ class BFGS(LineSearch):
         safeguard: evaluate the trial point and shrink α while the loss rises,
             as :class:`LineSearch` does (default ``False``).
         max_backtracks: reductions of α (default 10).
+        projection: ``"pinned"`` (default: bound-aware, see
+            :class:`LeastSquaresOptimizer`) or ``"clip"`` (the paper's plain
+            clipping of the step from the whole model).
     """
 
     def __init__(self, params: Iterable, *, safeguard: bool = False, max_backtracks: int = 10,
-                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf):
+                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf,
+                 projection: str = "pinned"):
         super().__init__(params, safeguard=safeguard, max_backtracks=max_backtracks, warm_start=warm_start,
-                         lower=lower, upper=upper)
+                         lower=lower, upper=upper, projection=projection)
 
     def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
         """Return the mask of problems to update and the ``y`` to use; terminate on ``sᵀy ≤ 0``."""
