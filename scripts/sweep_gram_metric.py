@@ -122,7 +122,7 @@ def summary_table(out: Path) -> str:
         hist = r["rmse_history"]
         g = r["gains"]
 
-        def fmt(key):
+        def fmt(key, g=g):
             value = g.get(key)
             return "(" + ", ".join(f"{v:.3g}" for v in value) + ")" if isinstance(value, list) else f"{value:.3g}"
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
@@ -12,7 +14,6 @@ from difftune_torch.rollout import ODEPlant
 from difftune_torch.tuner import Tuner
 
 from .dubins_setup import dubins_problem
-from pathlib import Path
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 PAPER = {"ls_paper": "LineSearch", "gn_paper": "GaussNewton", "lm_paper": "LevenbergMarquardt", "bfgs_paper": "BFGS"}
