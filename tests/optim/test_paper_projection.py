@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import DT
 
 from difftune_torch.optim import BFGS, GN, LM, LS, QuadraticModel
+from tests.optim.helpers import DT
 
 # A model whose gradient pushes the first component out through its lower bound 0.
 G = torch.tensor([[2.0, 0.6, 0.1], [0.6, 1.5, 0.3], [0.1, 0.3, 1.0]], dtype=DT)
