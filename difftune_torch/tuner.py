@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import check_model
+from .checks import check_model, check_tuner_inputs
 from .controllers.base import Controller
 from .diagnostics import ModelTrust, ModelTrustWarning, check_model_trust
 from .loss import TrackingLoss
@@ -178,6 +178,7 @@ class Tuner:
     ) -> None:
         if plant is not None and simulate is not None:
             raise ValueError("Tuner: pass either plant or simulate, not both")
+        reference, times, x0 = check_tuner_inputs(model, controller, reference, times, x0)  # or a named error
         own = {id(p) for p in controller.gain_parameters()}
         for group in optimizer.param_groups:
             for param in group["params"]:
@@ -413,6 +414,7 @@ class Tuner:
         time_limit: float | None = None,
         stall_iterations: int = STALL_ITERATIONS,
         max_backtracks: int = MAX_BACKTRACKS,
+        stop_on_rise: bool = False,
     ) -> TuningResult:
         """Tune until ``iterations`` updates in all (counting earlier runs), or until every problem stops.
 
@@ -447,6 +449,9 @@ class Tuner:
             consecutive steps whose actual reduction is below a tenth of the
             predicted one;
           - ``"stability_limit"``: every shortened step diverges (below);
+          - ``"loss_rise"``: with ``stop_on_rise`` (and ``rtol > 0``), the loss
+            rose: the literal rule of the DiffTune+ paper, "relative loss
+            reduction below rtol", a rise included;
           - or the optimizer's own stall (its ``StepInfo.status == "stalled"``).
 
         Stability-aware steps: a step after which the closed loop blows up is
@@ -612,7 +617,7 @@ class Tuner:
             warned = self._record_trust(record, current, warned, trust)
             self.step_info.append(record)
             self._stopping_tests(record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
-                                 backtracks, trust)
+                                 backtracks, trust, stop_on_rise)
             if "running" not in self._trial_status or len(self.history) - 1 >= iterations:
                 self._finish_run(iterations)
             if callback is not None:
@@ -642,7 +647,7 @@ class Tuner:
         return warned
 
     def _stopping_tests(self, record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
-                        backtracks, trust) -> None:
+                        backtracks, trust, stop_on_rise=False) -> None:
         """Settle every active problem whose stopping test fires (see :meth:`run`)."""
         model = current.sensitivities.quadratic_model(self.per_trial)
         theta = current.gains.reshape(len(self._trial_status), -1)
@@ -695,6 +700,10 @@ class Tuner:
                         f"local model predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"))
                     if not cause:
                         unexplained.append(b)
+            elif stop_on_rise and rtol > 0 and float(rel_actual[b]) < 0:
+                self._settle(b, "stalled", "loss_rise", (
+                    f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}: the loss rose, "
+                    f"and stop_on_rise stops there" + (f" ({cause})" if cause else "")))
             elif float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol:
                 self._settle(b, "converged", "xtol", (
                     f"{where}the step ({float(step_rel[b]):.3g} of |theta|) and the model's Gauss-Newton step "
