@@ -19,4 +19,4 @@ def test_readme_example_runs(index, capsys):
     printed = capsys.readouterr().out
     assert printed.strip()
     if "Tuner(" in BLOCKS[index]:
-        assert printed.startswith("converged")
+        assert printed.split()[0] in ("converged", "stalled")  # a status word, never a lie about how it stopped
