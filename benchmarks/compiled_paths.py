@@ -1,6 +1,8 @@
 """The choices inside ``compile=True``, measured on the quadrotor (N = 4001), float64, 1 thread.
 
-    python benchmarks/compiled_paths.py [--batches 1 100] [--blocks 128 512 2048] [--repeats 5]
+    python -m benchmarks.compiled_paths [--batches 1 100] [--blocks 128 512 2048] [--repeats 5] [--duration 10]
+
+Run from the repository root. ``--duration 0.25 --batches 1 --blocks 128 --repeats 1`` is a quick smoke run.
 
 1. The closed loop: eager (torchdiffeq, one odeint call), the compiled step called from a
    Python loop (the path taken where torch has no ``scan``), and the whole loop as one
@@ -15,19 +17,15 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from difftune_torch import _scan_loops
+from difftune_torch.rollout import rollout
+from difftune_torch.sensitivity import LocalJacobians
 
-from benchmarks import methods, problems  # noqa: E402
-from difftune_torch.rollout import rollout  # noqa: E402
-from difftune_torch.sensitivity import LocalJacobians  # noqa: E402
-
-from difftune_torch import _scan_loops  # noqa: E402
+from . import problems
 
 
 def median_time(fn, repeats: int) -> tuple[float, float]:
@@ -44,12 +42,16 @@ def median_time(fn, repeats: int) -> tuple[float, float]:
 
 
 def closed_loops(problem, batch: int, repeats: int) -> None:
-    controller, times, reference, x0 = methods._setup(problem, batch, "cpu")
-    eager = rollout(problem.plant(), controller, reference, x0, times).states
+    experiment = problem.build(batch, "cpu")
+    controller, times, reference, x0 = experiment.controller, experiment.times, experiment.reference, experiment.x0
+    eager = rollout(experiment.plant, controller, reference, x0, times).states
     steps = problem.num_samples - 1
     scan = _scan_loops.scan
-    paths = [("eager", problem.plant(), scan), ("compiled step, Python loop", problem.plant(compile=True), None),
-             ("compiled scan (default)", problem.plant(compile=True), scan)]
+    def compiled():  # a plant of its own per path: each caches its compiled program
+        return problem.build(batch, "cpu", True, "compile=true").plant
+
+    paths = [("eager", experiment.plant, scan), ("compiled step, Python loop", compiled(), None),
+             ("compiled scan (default)", compiled(), scan)]
     baseline = None
     for label, plant, scan_operator in paths:
 
@@ -68,20 +70,21 @@ def closed_loops(problem, batch: int, repeats: int) -> None:
 
 
 def jacobian_blocks(problem, blocks: list[int], repeats: int) -> None:
-    controller, times, reference, x0 = methods._setup(problem, 1, "cpu")
-    run = rollout(problem.plant(), controller, reference, x0, times)
+    experiment = problem.build(1, "cpu")
+    controller, times = experiment.controller, experiment.times
+    run = rollout(experiment.plant, controller, experiment.reference, experiment.x0, times)
     for copies in (1, 10):
         x = run.states[0, :-1].repeat(copies, 1)
         ref = {key: value[0, :-1].repeat(copies, *([1] * (value.ndim - 2))) for key, value in run.reference.items()}
         theta = controller.gains_vector().expand(x.shape[0], -1)
         dt = times.diff().repeat(copies)
         rows = x.shape[0]
-        eager = LocalJacobians(problem.system, controller)
+        eager = LocalJacobians(experiment.model, controller)
         _, eager_s = median_time(lambda: eager(x, ref, theta, dt), repeats)
         want = eager(x, ref, theta, dt)
         print(f"{rows} rows  eager (vmap)            {eager_s / rows * 1e6:6.2f} µs/row")
         for block in blocks:
-            compiled = LocalJacobians(problem.system, controller, compile=True, block_rows=block)
+            compiled = LocalJacobians(experiment.model, controller, compile=True, block_rows=block)
             warmup, median = median_time(lambda: compiled(x, ref, theta, dt), repeats)
             diff = max((a - b).abs().max().item() for a, b in zip(compiled(x, ref, theta, dt), want))
             print(f"{rows} rows  compiled, block_rows={block:<5} {median / rows * 1e6:6.2f} µs/row  "
@@ -93,11 +96,12 @@ def main() -> None:
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 100])
     parser.add_argument("--blocks", type=int, nargs="+", default=[128, 512, 2048])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--duration", type=float, default=None, help="seconds of the circle (default: the preset's)")
     args = parser.parse_args()
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
-    print(f"torch {torch.__version__}, 1 thread, float64")
-    problem = problems.quadrotor()
+    problem = problems.quadrotor(args.duration)
+    print(f"torch {torch.__version__}, 1 thread, float64 (quadrotor, N = {problem.num_samples})")
     for batch in args.batches:
         closed_loops(problem, batch, args.repeats)
     jacobian_blocks(problem, args.blocks, args.repeats)

@@ -9,31 +9,20 @@ from __future__ import annotations
 import time
 
 import torch
-from torch.func import functional_call, jacfwd, jacrev, vmap
+from torch.func import jacfwd, jacrev, vmap
 from torchdiffeq import odeint_adjoint
 
-from difftune_torch.rollout import DiscretePlant, expand_reference, per_sample_reference, rollout
+from difftune_torch.rollout import expand_reference, per_sample_reference, rollout
 from difftune_torch.sensitivity import LocalJacobians, propagate_sensitivities
-from difftune_torch.systems import IntegratedSystem
-from difftune_torch.tuner import Tuner
 
-try:
-    from difftune_torch.optim import LineSearch as _StepOptimizer
-
-    STEP_NAME = "LineSearch"
-except ImportError:  # pragma: no cover
-    _StepOptimizer = None
-    STEP_NAME = "SGD"
+#: The step optimizer of the tuning rows (``optimizer=ls``, the runner's default).
+STEP_NAME = "LineSearch"
 
 
 def _setup(problem, batch, device, per_trial=True):
-    controller = problem.make_controller().to(device)
-    if per_trial and batch > 1:
-        controller.batch_gains(batch)
-    times = problem.times.to(device)
-    reference = problem.reference_fn(times)
-    x0 = problem.batch_x0(batch, device)
-    return controller, times, reference, x0
+    """The preset's parts on ``device``: (experiment, controller, times, reference samples, x0)."""
+    experiment = problem.build(batch, device, per_trial)
+    return experiment, experiment.controller, experiment.times, experiment.reference, experiment.x0
 
 
 def _per_step(reference, batch):
@@ -41,14 +30,14 @@ def _per_step(reference, batch):
     return ref, per_sample_reference(ref)
 
 
-def _loss_weights(problem, like):
+def _loss_weights(experiment, like):
     """The loss's weighted state indices and their root weights, on ``like``'s device and dtype."""
-    index, root_w = problem.loss.weighted_indices(problem.system.state_dim)
+    index, root_w = experiment.loss.weighted_indices(experiment.model.state_dim)
     return index.to(like.device), root_w.to(like)
 
 
-def _weighted_loss(problem, states, reference):
-    e = problem.loss.state_errors(states, reference["state"])
+def _weighted_loss(experiment, states, reference):
+    e = experiment.loss.state_errors(states, reference["state"])
     return (e * e).sum()
 
 
@@ -56,11 +45,11 @@ def _weighted_loss(problem, states, reference):
 
 
 def make_rollout(problem, batch, device, plant="ode", compile=False):
-    controller, times, reference, x0 = _setup(problem, batch, device)
-    system = problem.system.to(device)
-    p = problem.plant(compile=compile) if plant == "ode" else problem.discrete_plant()
-    p.system = system
-    return lambda: rollout(p, controller, reference, x0, times)
+    """``rollout()`` with the preset's plant (``plant="discrete"``: the model's own step), optionally compiled."""
+    overrides = [f"compile={str(compile).lower()}"] + (["plant=discrete"] if plant == "discrete" else [])
+    experiment = problem.build(batch, device, True, *overrides)
+    return lambda: rollout(experiment.plant, experiment.controller, experiment.reference, experiment.x0,
+                           experiment.times)
 
 
 # (2) our tuning iteration ----------------------------------------------------------------
@@ -73,10 +62,7 @@ def make_tuning_iteration(problem, batch, device, compile=False):
     ``iteration.tuner`` is the tuner (its ``num_rollouts`` and ``num_propagations`` count the work done).
     ``compile=True``: the runner's ``compile=true`` (compiled closed loop and compiled Jacobians).
     """
-    controller, times, reference, x0 = _setup(problem, batch, device)
-    optimizer = _make_optimizer(controller)
-    tuner = Tuner(problem.system.to(device), controller, reference, times, x0, problem.loss, optimizer,
-                  plant=problem.plant(compile=compile), compile=compile)
+    _, tuner = problem.tuner(batch, device, f"compile={str(compile).lower()}")
     tuner.run(0)
 
     def iteration():
@@ -89,18 +75,13 @@ def make_tuning_iteration(problem, batch, device, compile=False):
     return iteration
 
 
-def _make_optimizer(controller):
-    if _StepOptimizer is not None:
-        return _StepOptimizer(controller.gain_param_groups())
-    return torch.optim.SGD(controller.gain_param_groups(), lr=1e-3)
-
-
 def make_sensitivities_only(problem, batch, device, compile=False):
-    controller, times, reference, x0 = _setup(problem, batch, device)
-    run = rollout(problem.plant(), controller, reference, x0, times)
-    jacobians = LocalJacobians(problem.system, controller, compile=compile)
-    return lambda: propagate_sensitivities(problem.system, controller, run.states, run.reference, times, problem.loss,
-                                           jacobians=jacobians)
+    """``propagate_sensitivities`` (g and G) along one fixed rollout."""
+    experiment, controller, times, reference, x0 = _setup(problem, batch, device)
+    run = rollout(experiment.plant, controller, reference, x0, times)
+    jacobians = LocalJacobians(experiment.model, controller, compile=compile)
+    return lambda: propagate_sensitivities(experiment.model, controller, run.states, run.reference, times,
+                                           experiment.loss, jacobians=jacobians)
 
 
 def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant="ode", model_step="system"):
@@ -109,13 +90,8 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant=
     status ``"time_limit"``, once the tuning has run ``max_seconds``; counts the rollouts, the propagations
     and the accepted steps. ``plant``: ``"ode"`` (the preset's) or ``"discrete"`` (the model's own step);
     ``model_step="plant"`` gives the sensitivities the ODE plant's integrator (``IntegratedSystem``)."""
-    controller, times, reference, x0 = _setup(problem, 1, device)
-    simulator = problem.plant(compile=compile) if plant == "ode" else DiscretePlant(problem.system, compile=compile)
-    model = problem.system.to(device)
-    if model_step == "plant":
-        model = IntegratedSystem(model, problem.plant_kwargs["method"], problem.plant_kwargs["substeps"])
-    tuner = Tuner(model, controller, reference, times, x0, problem.loss,
-                  _make_optimizer(controller), plant=simulator, compile=compile)
+    overrides = [f"compile={str(compile).lower()}", f"experiment.model_step={model_step}"]
+    _, tuner = problem.tuner(1, device, *overrides, *(["plant=discrete"] if plant == "discrete" else []))
     start = time.perf_counter()
     tuner.evaluate()
     first = time.perf_counter() - start
@@ -128,7 +104,8 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant=
     result = tuner.run(iterations, callback=stop_at_limit)
     tuning = time.perf_counter() - start
     accepted = sum(1 for info in result.step_info if info.get("accepted"))
-    return {"compile": compile, "plant": plant, "model_step": model_step, "accepted_steps": accepted, "iterations": result.iterations, "requested_iterations": iterations,
+    return {"compile": compile, "plant": plant, "model_step": model_step, "accepted_steps": accepted,
+            "iterations": result.iterations, "requested_iterations": iterations,
             "status": result.status, "rollouts": tuner.num_rollouts, "propagations": tuner.num_propagations,
             "first_evaluation_s": first, "tuning_s": tuning, "total_s": first + tuning,
             "final_rmse": float(result.final_rmse.mean()), "initial_rmse": float(result.initial_rmse.mean())}
@@ -139,10 +116,10 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant=
 
 def make_per_step_jacobians(problem, batch, device):
     """The MATLAB reference's structure: at every step, simulate, call jacobian() on h and f, update S, g, G."""
-    controller, times, reference, x0 = _setup(problem, batch, device)
-    system, plant = problem.system.to(device), problem.plant()
+    experiment, controller, times, reference, x0 = _setup(problem, batch, device)
+    system, plant = experiment.model, experiment.plant
     ref, per_step = _per_step(reference, batch)
-    index, root_w = _loss_weights(problem, x0)
+    index, root_w = _loss_weights(experiment, x0)
     theta = controller.gains_vector()
     theta = theta.expand(batch, -1) if theta.ndim == 1 else theta
     p = theta.shape[-1]
@@ -168,7 +145,7 @@ def make_per_step_jacobians(problem, batch, device):
                 S = (df_dx + df_du @ dh_dx) @ S + df_du @ dh_dth
                 x = plant.advance(x, u, times[k], times[k + 1])
                 J = root_w[:, None] * S[:, index]
-                err = problem.loss.state_errors(x, ref["state"][:, k + 1])
+                err = experiment.loss.state_errors(x, ref["state"][:, k + 1])
                 grad += 2 * (err[:, :, None] * J).sum(1)
                 gram += J.transpose(1, 2) @ J
         return grad, gram
@@ -181,15 +158,15 @@ def make_per_step_jacobians(problem, batch, device):
 
 def make_backprop(problem, batch, device):
     """Autograd through the plant and controller: the gradient only (no Gram matrix for GN/LM)."""
-    controller, times, reference, x0 = _setup(problem, batch, device)
-    plant = problem.plant()
+    experiment, controller, times, reference, x0 = _setup(problem, batch, device)
+    plant = experiment.plant
     ref = expand_reference(reference, batch)
 
     def run():
         controller.zero_grad(set_to_none=True)
         with torch.enable_grad():
             states, _ = plant.run_closed_loop(controller, ref, x0.clone(), times)
-            loss = _weighted_loss(problem, states, ref)
+            loss = _weighted_loss(experiment, states, ref)
             loss.backward()
         return [g.grad for g in controller.gain_parameters()]
 
@@ -201,14 +178,15 @@ def make_backprop(problem, batch, device):
 
 def make_jacfwd(problem, batch, device):
     """Forward-mode Jacobian of all states w.r.t. the shared gains θ (p tangents through the whole loop)."""
-    controller, times, reference, x0 = _setup(problem, batch, device, per_trial=False)
-    problem.system.to(device)
-    plant = problem.plant()
+    experiment, controller, times, reference, x0 = _setup(problem, batch, device, per_trial=False)
+    plant = experiment.plant
     ref = expand_reference(reference, batch)
-    index, root_w = _loss_weights(problem, x0)
+    index, root_w = _loss_weights(experiment, x0)
 
     def states_of(theta):
-        law = lambda x, r: controller.control_with_gains(x, r, theta)  # noqa: E731
+        def law(x, r):
+            return controller.control_with_gains(x, r, theta)
+
         states, _ = plant.run_closed_loop(law, ref, x0.clone(), times)
         return states
 
@@ -217,7 +195,7 @@ def make_jacfwd(problem, batch, device):
         with torch.no_grad():
             J = jacfwd(states_of)(theta)  # (B, N, n, p)
             states = states_of(theta)
-        e = problem.loss.state_errors(states, ref["state"])
+        e = experiment.loss.state_errors(states, ref["state"])
         J = (root_w[:, None] * J[..., index, :]).reshape(batch, -1, theta.shape[0])
         return 2 * torch.einsum("bq,bqp->p", e.reshape(batch, -1), J), (J.transpose(1, 2) @ J).sum(0)
 
@@ -240,9 +218,9 @@ class _ContinuousClosedLoop(torch.nn.Module):
 
 
 def make_adjoint(problem, batch, device):
-    controller, times, reference, x0 = _setup(problem, batch, device)
+    experiment, controller, times, reference, x0 = _setup(problem, batch, device)
     ref = expand_reference(reference, batch)
-    func = _ContinuousClosedLoop(problem.system, controller, problem.reference_fn, batch)
+    func = _ContinuousClosedLoop(experiment.model, controller, problem.reference_fn(), batch)
     params = tuple(controller.gain_parameters())
 
     def run():
@@ -250,17 +228,15 @@ def make_adjoint(problem, batch, device):
         with torch.enable_grad():
             solution = odeint_adjoint(func, x0.clone(), times, method="rk4", adjoint_params=params,
                                       options={"grid_constructor": lambda f, y0, t: t})
-            loss = _weighted_loss(problem, solution.transpose(0, 1), ref)
+            loss = _weighted_loss(experiment, solution.transpose(0, 1), ref)
             loss.backward()
         return [g.grad for g in params]
 
     return run
 
 
-# (2') the Jacobian work of our propagation, per thread count --------------------------
-
-
-METHODS = {
+#: Each method's setup, by the key the benchmark's rows name.
+METHOD_SETUPS = {
     "rollout": make_rollout,
     "tuning_iteration": make_tuning_iteration,
     "per_step_jacobians": make_per_step_jacobians,

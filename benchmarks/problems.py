@@ -1,89 +1,101 @@
-"""The two benchmark problems, as the presets set them up: the Dubins car and the quadrotor."""
+"""The benchmark problems: the presets, built through :func:`difftune_torch.compose` and the package's builders.
+
+A :class:`Problem` is a preset plus overrides (a horizon, a plant); every method
+builds its parts from it with :meth:`Problem.build` or :meth:`Problem.tuner`, so
+the benchmark times exactly what ``python -m difftune_torch experiment=<preset>``
+runs. The one thing the benchmark adds is a per-trial start: the trials of a
+batch start at the preset's ``x0`` moved by seeded noise of :data:`X0_SPREAD`
+(trial 0 at ``x0`` itself), so that they are different problems.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+import functools
+from dataclasses import dataclass, replace
 
 import torch
+from hydra.utils import instantiate
+from omegaconf import DictConfig
 
-from difftune_torch.controllers import DubinsTrackingController
-from difftune_torch.controllers.geometric import GeometricController
-from difftune_torch.loss import TrackingLoss
-from difftune_torch.rollout import DiscretePlant, ODEPlant
-from difftune_torch.systems import DubinsCar
-from difftune_torch.systems.quadrotor import Quadrotor
-from difftune_torch.trajectories import PlanarCircle, sample_times
-from difftune_torch.trajectories.quadrotor import Circle3D
+from difftune_torch import Experiment, Tuner, build_tuner, compose
+from difftune_torch.builder import build_experiment
+from difftune_torch.trajectories.base import Reference
+
+#: The preset each benchmark problem is.
+PRESETS = {"dubins": "dubins_circle", "quadrotor": "quad_circle"}
+#: Standard deviation per state of each trial's start around the preset's x0 (position and, for the car, heading).
+X0_SPREAD = {"dubins": (0.05, 0.05, 0.05, 0.0, 0.0), "quadrotor": (0.02,) * 3 + (0.0,) * 15}
 
 
-@dataclass
+@dataclass(frozen=True)
 class Problem:
+    """A preset with overrides; ``build``/``tuner`` give fresh parts on a device, batched."""
+
     name: str
-    system: torch.nn.Module
-    make_controller: object  # () -> Controller with the initial gains
-    reference_fn: object  # Reference: times -> samples
-    times: torch.Tensor
-    x0: torch.Tensor  # (n,)
-    x0_spread: torch.Tensor  # (n,) scale of the per-trial perturbation of x0
-    loss: TrackingLoss
-    plant_kwargs: dict  # the preset's ODEPlant settings
+    overrides: tuple[str, ...]
+
+    def config(self, *overrides: str) -> DictConfig:
+        """The composed run configuration of the preset with this problem's and these ``overrides``."""
+        return copy.deepcopy(_composed((f"experiment={PRESETS[self.name]}", "logging=minimal", *self.overrides,
+                                        *overrides)))
 
     @property
     def num_samples(self) -> int:
-        return self.times.shape[0]
+        exp = self.config().experiment
+        return round(exp.duration / exp.dt) + 1
 
-    def plant(self, compile: bool = False) -> ODEPlant:
-        return ODEPlant(self.system, compile=compile, **self.plant_kwargs)
-
-    def discrete_plant(self) -> DiscretePlant:
-        return DiscretePlant(self.system)
-
-    def truncated(self, num_samples: int) -> "Problem":
+    def truncated(self, num_samples: int) -> Problem:
+        """The same problem over its first ``num_samples`` samples."""
         if num_samples >= self.num_samples:
             return self
-        return Problem(**{**self.__dict__, "times": self.times[:num_samples].clone()})
+        dt = self.config().experiment.dt
+        return replace(self, overrides=(*self.overrides, f"experiment.duration={(num_samples - 1) * dt!r}"))
 
-    def batch_x0(self, batch: int, device) -> torch.Tensor:
+    def reference_fn(self) -> Reference:
+        """The preset's reference as a function of time (the peers that sample it at any t need it)."""
+        return instantiate(self.config().experiment.reference)
+
+    def build(self, batch: int, device, per_trial: bool = True, *overrides: str) -> Experiment:
+        """The problem on ``device`` with ``batch`` trials (per-trial gains unless ``per_trial=False``)."""
+        cfg = self.config(f"device={device}", f"trials={batch if per_trial else 1}", *overrides)
+        experiment = build_experiment(cfg)
+        experiment.x0 = self.batch_x0(experiment.x0.reshape(-1, experiment.x0.shape[-1])[0], batch)
+        return experiment
+
+    def tuner(self, batch: int, device, *overrides: str) -> tuple[Experiment, Tuner]:
+        """The runner's problem and Tuner (``optimizer=ls`` unless overridden), with the per-trial starts."""
+        experiment, tuner = build_tuner(self.config(f"device={device}", f"trials={batch}", "optimizer=ls", *overrides))
+        experiment.x0 = tuner.x0 = self.batch_x0(experiment.x0.reshape(-1, experiment.x0.shape[-1])[0], batch)
+        return experiment, tuner
+
+    def batch_x0(self, x0: torch.Tensor, batch: int) -> torch.Tensor:
+        """``(batch, n)``: ``x0`` plus seeded noise scaled by :data:`X0_SPREAD` (none for trial 0)."""
         gen = torch.Generator().manual_seed(0)
-        noise = torch.randn(batch, self.x0.shape[0], generator=gen, dtype=self.x0.dtype)
+        noise = torch.randn(batch, x0.shape[-1], generator=gen, dtype=x0.dtype)
         noise[0] = 0.0
-        x0 = self.x0 + noise * self.x0_spread
-        return x0.to(device)
+        return (x0.cpu() + noise * torch.tensor(X0_SPREAD[self.name], dtype=x0.dtype)).to(x0.device)
 
 
-def dubins(duration: float = 6.28) -> Problem:
-    """configs/experiment/dubins_circle.yaml: N = 629, ODE plant rk4, one step per sample."""
-    times = sample_times(duration, 0.01)
-    return Problem(
-        name="dubins",
-        system=DubinsCar(),
-        make_controller=lambda: DubinsTrackingController(),
-        reference_fn=PlanarCircle(),
-        times=times,
-        x0=torch.zeros(5),
-        x0_spread=torch.tensor([0.05, 0.05, 0.05, 0.0, 0.0]),
-        loss=TrackingLoss([1.0, 1.0, 0.0, 0.0, 0.0], 0.0),
-        plant_kwargs={"method": "rk4", "substeps": 1},
-    )
+@functools.lru_cache(maxsize=256)
+def _composed(overrides: tuple[str, ...]) -> DictConfig:
+    """:func:`compose`, once per distinct override list (composing takes a good part of a second)."""
+    return compose(*overrides)
 
 
-def quadrotor(duration: float = 10.0) -> Problem:
-    """The paper's quadrotor on the 3D circle: dt = 0.0025, N = 4001, ODE plant rk4, one step per sample."""
-    system = Quadrotor()
-    times = sample_times(duration, 0.0025)
-    spread = torch.zeros(18)
-    spread[:3] = 0.02
-    return Problem(
-        name="quadrotor",
-        system=system,
-        make_controller=lambda: GeometricController.for_system(system),
-        reference_fn=Circle3D(),
-        times=times,
-        x0=Quadrotor.hover_state(),
-        x0_spread=spread,
-        loss=TrackingLoss([1.0] * 3 + [0.0] * 15, 0.0),
-        plant_kwargs={"method": "rk4", "substeps": 1},
-    )
+def problem(name: str, duration: float | None = None) -> Problem:
+    """The benchmark problem ``name`` (a key of :data:`PRESETS`), over ``duration`` seconds or the preset's."""
+    return Problem(name, () if duration is None else (f"experiment.duration={duration!r}",))
+
+
+def dubins(duration: float | None = None) -> Problem:
+    """The Dubins car on the unit circle (``experiment=dubins_circle``: N = 629, ODE plant rk4)."""
+    return problem("dubins", duration)
+
+
+def quadrotor(duration: float | None = None) -> Problem:
+    """The quadrotor on the 3D circle (``experiment=quad_circle``: dt = 0.0025, N = 4001, ODE plant rk4)."""
+    return problem("quadrotor", duration)
 
 
 PROBLEMS = {"dubins": dubins, "quadrotor": quadrotor}

@@ -1,8 +1,12 @@
 """Side-by-side benchmark of a DiffTune tuning iteration against its floor and its peers.
 
-    python benchmarks/run.py            # the full run (about 20 min on 2 CPU cores), writes benchmarks/RESULTS.md
-    python benchmarks/run.py --quick    # a short smoke version (short horizons, batch 1 and 10)
-    python benchmarks/run.py --device cuda --batches 1 100 1000
+    python -m benchmarks.run            # the full run (about 20 min on 2 CPU cores), writes benchmarks/RESULTS.md
+    python -m benchmarks.run --quick    # a short smoke version (short horizons, batch 1 and 10)
+    python -m benchmarks.run --device cuda --batches 1 100 1000
+    python -m benchmarks.run --check    # seconds: the peers give our g and G, every method runs on --device
+
+Run from the repository root (``benchmarks`` is a package). The problems are the
+presets, built through ``difftune_torch.compose`` (``benchmarks/problems.py``).
 
 Every figure is the median wall time of ``--repeats`` runs after one warm-up
 run, all measured in this one process, so the ratios compare like with like.
@@ -23,11 +27,10 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from difftune_torch.rollout import rollout
+from difftune_torch.sensitivity import propagate_sensitivities
 
-from benchmarks import methods, problems  # noqa: E402
-from difftune_torch.rollout import rollout  # noqa: E402
-from difftune_torch.sensitivity import propagate_sensitivities  # noqa: E402
+from . import methods, problems
 
 HERE = Path(__file__).resolve().parent
 
@@ -80,7 +83,7 @@ def bench_problem(problem, batch, args, log):
             scale = (problem.num_samples - 1) / (measured.num_samples - 1)
         try:
             setup_start = time.perf_counter()
-            fn = methods.METHODS[key](measured, batch, args.device, **kwargs)
+            fn = methods.METHOD_SETUPS[key](measured, batch, args.device, **kwargs)
             setup = time.perf_counter() - setup_start
             record = measure(fn, args.repeats, args.device, args.slow_after)
             record.update(setup_s=setup, scaled_from_samples=measured.num_samples if scale != 1.0 else None)
@@ -105,7 +108,7 @@ def thread_study(problem, args, log):
         for label, key in (("rollout", "rollout"), ("sensitivities (vmap jacrev/jacfwd)", "sensitivities_only")):
             for threads in (1, 2):
                 torch.set_num_threads(threads)
-                fn = methods.METHODS[key](short, batch, args.device)
+                fn = methods.METHOD_SETUPS[key](short, batch, args.device)
                 rows[f"{problem.name} B={batch} {label} threads={threads}"] = measure(
                     fn, args.repeats, args.device, args.slow_after
                 )
@@ -122,20 +125,18 @@ def compiled_equality(problem, batch, args):
     return float((fast.states - slow.states).abs().max())
 
 
-def device_equality(make_problem, batch: int, device) -> dict:
+def device_equality(problem, batch: int, device) -> dict:
     """The preset's rollout and sensitivities on ``device`` against the CPU's, float64, same start and gains.
 
-    ``make_problem()`` builds a fresh problem for each device (moving a problem's system moves it in place).
-    Returns the device the second run's states were on, the largest |Δ state| and the largest differences of L, g and G, each relative to the largest
-    CPU magnitude of that quantity.
+    Returns the device the second run's states were on, the largest |Δ state| and the largest differences
+    of L, g and G, each relative to the largest CPU magnitude of that quantity.
     """
     outputs = []
     for where in ("cpu", device):
-        problem = make_problem()
-        controller, times, reference, x0 = methods._setup(problem, batch, where)
-        system = problem.system.to(where)
-        run = rollout(problem.plant(), controller, reference, x0, times)
-        sens = propagate_sensitivities(system, controller, run.states, run.reference, times, problem.loss)
+        experiment = problem.build(batch, where)
+        run = rollout(experiment.plant, experiment.controller, experiment.reference, experiment.x0, experiment.times)
+        sens = propagate_sensitivities(experiment.model, experiment.controller, run.states, run.reference,
+                                       experiment.times, experiment.loss)
         ran_on = str(run.states.device)
         outputs.append([t.detach().cpu() for t in (run.states, sens.loss, sens.grad, sens.gram)])
     (states, loss, grad, gram), (states_d, loss_d, grad_d, gram_d) = outputs
@@ -143,30 +144,26 @@ def device_equality(make_problem, batch: int, device) -> dict:
     def relative(on_device, on_cpu):
         return float((on_device - on_cpu).abs().max() / on_cpu.abs().max().clamp_min(torch.finfo(on_cpu.dtype).tiny))
 
-    return {"device": ran_on, "max_abs_state": float((states_d - states).abs().max()), "rel_loss": relative(loss_d, loss),
-            "rel_grad": relative(grad_d, grad), "rel_gram": relative(gram_d, gram)}
+    return {"device": ran_on, "max_abs_state": float((states_d - states).abs().max()),
+            "rel_loss": relative(loss_d, loss), "rel_grad": relative(grad_d, grad), "rel_gram": relative(gram_d, gram)}
 
 
 def memory_probe(args):
     """Peak RSS of 100-trial quadrotor tuning (subprocess, so the figure is its own)."""
-    cmd = [sys.executable, __file__, "--_memory-probe", str(args.memory_iterations), "--device", args.device,
+    cmd = [sys.executable, "-m", "benchmarks.run", "--_memory-probe", str(args.memory_iterations), "--device", args.device,
            "--threads", str(args.threads)]
     if args.quick:
         cmd.append("--quick")
-    result = subprocess.run(cmd, capture_output=True, text=True)
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent)
     if result.returncode:
         return {"error": result.stderr[-2000:]}
     return json.loads(result.stdout.strip().splitlines()[-1])
 
 
 def _run_memory_probe(iterations, args):
-    from difftune_torch.tuner import Tuner
-
     problem = problems.quadrotor(0.5 if args.quick else 10.0)
     batch = 10 if args.quick else 100
-    controller, times, reference, x0 = methods._setup(problem, batch, args.device)
-    tuner = Tuner(problem.system.to(args.device), controller, reference, times, x0, problem.loss,
-                  methods._make_optimizer(controller), plant=problem.plant())
+    _, tuner = problem.tuner(batch, args.device)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss = []
     tuner.run(iterations, callback=lambda t, i: rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
@@ -178,17 +175,21 @@ def _run_memory_probe(iterations, args):
     }))
 
 
-def main(argv=None):
+def _arguments(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="short horizons, batches 1 and 10, 2 repeats")
+    parser.add_argument("--check", action="store_true",
+                        help="no timing: check that the peers give our g and G and that every method runs on --device")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (the app's default is 1)")
     parser.add_argument("--batches", type=int, nargs="+", default=None)
     parser.add_argument("--systems", nargs="+", default=list(problems.PROBLEMS))
     parser.add_argument("--repeats", type=int, default=None)
-    parser.add_argument("--slow-after", type=float, default=20.0, help="a method whose warm-up run takes longer is timed once")
+    parser.add_argument("--slow-after", type=float, default=20.0,
+                        help="a method whose warm-up run takes longer is timed once")
     parser.add_argument("--peer-samples", type=int, default=None,
-                        help="time the peers (3)-(6) on this many samples and scale linearly to N (default: 1001; 0 = full)")
+                        help="time the peers (3)-(6) on this many samples and scale linearly to N "
+                             "(default: 1001; 0 = full)")
     parser.add_argument("--no-compile", dest="compile", action="store_false",
                         help="skip the compiled rows (1c), (2c), (2sc) and the compiled LS run")
     parser.add_argument("--ls-iterations", type=int, default=None,
@@ -201,68 +202,148 @@ def main(argv=None):
     parser.add_argument("--markdown", default=None, help="table file (default benchmarks/RESULTS.md)")
     parser.add_argument("--_memory-probe", dest="memory_probe", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    torch.set_default_dtype(torch.float64)
-    torch.set_num_threads(args.threads)
-    if args.memory_probe is not None:
-        return _run_memory_probe(args.memory_probe, args)
     args.batches = args.batches or ([1, 10] if args.quick else [1, 100])
     args.repeats = args.repeats or (2 if args.quick else 3)
     if args.peer_samples is None:
         args.peer_samples = 101 if args.quick else 1001
+    return args
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _bench_systems(args, durations: dict[str, float], report: dict) -> None:
+    """Every method per system and batch; the device's and the compiled loop's agreement with the eager CPU's."""
+    for name in args.systems:
+        problem = problems.PROBLEMS[name](durations.get(name))
+        report["results"][name] = {"samples": problem.num_samples, "batches": {}}
+        for batch in args.batches:
+            _log(f"{name}, N = {problem.num_samples}, batch {batch}")
+            report["results"][name]["batches"][str(batch)] = bench_problem(problem, batch, args, _log)
+        if torch.device(args.device).type != "cpu":
+            _log(f"{name}: {args.device} against the CPU")
+            report["results"][name]["device_equality"] = {
+                str(b): device_equality(problem, b, args.device) for b in args.batches
+            }
+        if args.compile:
+            report["results"][name]["compiled_max_abs_diff"] = {
+                str(b): compiled_equality(problem, b, args) for b in args.batches
+            }
+
+
+def _ls_runs(args, quad, report: dict) -> None:
+    """Timed quadrotor LS runs: the preset's RK4 plant (eager and/or compiled); compiled, also the discrete
+    model the Jacobians come from (there the gradient is exact) and the RK4 plant with the Jacobians of its
+    own integrator step (exact too)."""
+    ls_iterations = args.ls_iterations if args.ls_iterations is not None else (5 if args.quick else 100)
+    if not ls_iterations or "quadrotor" not in args.systems:
+        return
+    report["ls_run"] = []
+    modes = ([False] if args.ls_eager or not args.compile else []) + ([True] if args.compile else [])
+    runs = [(compile, "ode", "system") for compile in modes]
+    if args.compile:
+        runs += [(True, "discrete", "system"), (True, "ode", "plant")]
+    for compile, plant, model_step in runs:
+        _log(f"quadrotor LS run, {ls_iterations} iterations, compile={compile}, plant={plant}, "
+             f"model_step={model_step}")
+        report["ls_run"].append(methods.ls_tuning_run(quad, ls_iterations, args.device, compile,
+                                                      args.ls_max_seconds, plant=plant, model_step=model_step))
+        _log(f"  {report['ls_run'][-1]}")
+
+
+def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a.reshape(b.shape) - b).abs().max() / b.abs().max())
+
+
+def _output_tensors(result) -> list[torch.Tensor]:
+    """The tensors a method's run returns: gradients, states, sensitivities, or a tuner's gains and last loss."""
+    if isinstance(result, (tuple, list)):
+        return list(result)
+    if hasattr(result, "history"):  # a Tuner
+        return [result.controller.gains_vector(), result.history[-1].loss]
+    return [getattr(result, name) for name in ("states", "grad", "gram") if hasattr(result, name)]
+
+
+def self_check(args) -> list[str]:
+    """The benchmark's own correctness, in seconds; the failures (none: all is well).
+
+    (3) differentiates the model's step at every sample, as our sensitivities do, so its g and G equal
+    ours; (5) differentiates the simulated RK4 loop itself, so its g and G equal ours with the plant's
+    integrator as the model (``experiment.model_step=plant``). Both within 1e-12 relative, on 41
+    samples. Then every method runs on ``--device`` over 21 samples with 2 trials and must leave its
+    outputs there; off the CPU, the device's L, g and G must match the CPU's within the report's tolerance.
+    """
+    from .report import DEVICE_TOLERANCE, _device_rows
+
+    failures = []
+    for name in args.systems:
+        problem = problems.PROBLEMS[name]().truncated(41)
+        for key, model_step in (("per_step_jacobians", "system"), ("jacfwd", "plant")):
+            experiment = problem.build(1, "cpu", True, f"experiment.model_step={model_step}")
+            run = rollout(experiment.plant, experiment.controller, experiment.reference, experiment.x0,
+                          experiment.times)
+            ours = propagate_sensitivities(experiment.model, experiment.controller, run.states, run.reference,
+                                           experiment.times, experiment.loss)
+            grad, gram = methods.METHOD_SETUPS[key](problem, 1, "cpu")()
+            errors = _relative(grad, ours.grad), _relative(gram, ours.gram)
+            _log(f"{name} {key}: relative difference from ours (model_step={model_step}): g {errors[0]:.1e}, "
+                 f"G {errors[1]:.1e}")
+            if max(errors) > 1e-12:
+                failures.append(f"{name} {key}: g and G differ from ours by {errors[0]:.1e}, {errors[1]:.1e}")
+        short = problems.PROBLEMS[name]().truncated(21)
+        device = torch.device(args.device)
+        for key, setup in methods.METHOD_SETUPS.items():
+            result = setup(short, 2, device)()
+            where = sorted({str(leaf.device) for leaf in _output_tensors(result)})
+            _log(f"{name} {key} on {device}: outputs on {where}")
+            if where != [str(device)]:
+                failures.append(f"{name} {key}: outputs on {where}, not on {device}")
+        if device.type != "cpu":
+            equality = device_equality(short, 2, device)
+            _log(f"{name} {device} against the CPU: {equality}")
+            rows = _device_rows({"environment": {"device": str(device)},
+                                 "results": {name: {"device_equality": {"2": equality}}}})
+            _log(f"the report's row: {rows[0]}")
+            if equality["device"] != str(device) or max(v for k, v in equality.items() if k != "device") > DEVICE_TOLERANCE:
+                failures.append(f"{name}: {device} differs from the CPU: {equality}")
+    return failures
+
+
+def main(argv=None):
+    args = _arguments(argv)
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(args.threads)
+    if args.memory_probe is not None:
+        return _run_memory_probe(args.memory_probe, args)
+    if args.check:
+        failures = self_check(args)
+        for failure in failures:
+            _log(f"FAILED: {failure}")
+        _log("check passed" if not failures else f"check failed ({len(failures)})")
+        raise SystemExit(1 if failures else 0)
     durations = {"dubins": 1.0, "quadrotor": 0.25} if args.quick else {}
     out_json = Path(args.out) if args.out else HERE / ("results_quick.json" if args.quick else "results.json")
     out_md = Path(args.markdown) if args.markdown else HERE / ("RESULTS_quick.md" if args.quick else "RESULTS.md")
-
-    log = lambda msg: print(msg, file=sys.stderr, flush=True)  # noqa: E731
     report = {
         "environment": environment(args),
         "settings": {k: v for k, v in vars(args).items() if k != "memory_probe"},
         "results": {},
     }
     started = time.perf_counter()
-    for name in args.systems:
-        factory = problems.PROBLEMS[name]
-        problem = factory(durations[name]) if name in durations else factory()
-        report["results"][name] = {"samples": problem.num_samples, "batches": {}}
-        for batch in args.batches:
-            log(f"{name}, N = {problem.num_samples}, batch {batch}")
-            report["results"][name]["batches"][str(batch)] = bench_problem(problem, batch, args, log)
-        if torch.device(args.device).type != "cpu":
-            log(f"{name}: {args.device} against the CPU")
-            fresh = lambda: factory(durations[name]) if name in durations else factory()  # noqa: E731
-            report["results"][name]["device_equality"] = {
-                str(b): device_equality(fresh, b, args.device) for b in args.batches
-            }
-        if args.compile:
-            report["results"][name]["compiled_max_abs_diff"] = {
-                str(b): compiled_equality(problem, b, args) for b in args.batches
-            }
-    quad = problems.quadrotor(durations.get("quadrotor", 10.0))
-    ls_iterations = args.ls_iterations if args.ls_iterations is not None else (5 if args.quick else 100)
-    if ls_iterations and "quadrotor" in args.systems:
-        report["ls_run"] = []
-        modes = ([False] if args.ls_eager or not args.compile else []) + ([True] if args.compile else [])
-        # the preset's RK4 plant; the discrete model the Jacobians come from (there the gradient is exact);
-        # the RK4 plant with the Jacobians of its own integrator step (exact too)
-        runs = [(compile, "ode", "system") for compile in modes]
-        if args.compile:
-            runs += [(True, "discrete", "system"), (True, "ode", "plant")]
-        for compile, plant, model_step in runs:
-            log(f"quadrotor LS run, {ls_iterations} iterations, compile={compile}, plant={plant}, "
-                f"model_step={model_step}")
-            report["ls_run"].append(methods.ls_tuning_run(quad, ls_iterations, args.device, compile,
-                                                          args.ls_max_seconds, plant=plant, model_step=model_step))
-            log(f"  {report['ls_run'][-1]}")
-    log("thread study")
-    report["threads"] = thread_study(quad, args, log)
-    log("memory probe")
+    _bench_systems(args, durations, report)
+    quad = problems.quadrotor(durations.get("quadrotor"))
+    _ls_runs(args, quad, report)
+    _log("thread study")
+    report["threads"] = thread_study(quad, args, _log)
+    _log("memory probe")
     report["memory"] = memory_probe(args)
     report["total_wall_s"] = time.perf_counter() - started
     out_json.write_text(json.dumps(report, indent=1))
-    from benchmarks.report import render
+    from .report import render
 
     out_md.write_text(render(report))
-    log(f"wrote {out_json} and {out_md}")
+    _log(f"wrote {out_json} and {out_md}")
 
 
 def environment(args):

@@ -1,6 +1,6 @@
 """Hand-derived ``Quadrotor.step_jacobians`` against ``torch.func.jacfwd`` of ``step``, per sample.
 
-    python benchmarks/step_jacobians.py [--rows 400 40000] [--repeats 5]
+    python -m benchmarks.step_jacobians [--rows 400 40000] [--repeats 5]    # from the repository root
 
 Both vmapped over random states (R on SO(3)), float64, 1 thread; medians after a warm-up.
 Prints the time per sample, the ratio and the largest difference.
@@ -10,17 +10,13 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 import time
-from pathlib import Path
 
 import torch
 from torch.func import jacfwd, vmap
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from difftune_torch.lie import exp_so3  # noqa: E402
-from difftune_torch.systems.quadrotor import Quadrotor  # noqa: E402
+from difftune_torch.lie import exp_so3
+from difftune_torch.systems.quadrotor import Quadrotor
 
 
 def median_time(fn, repeats: int) -> float:

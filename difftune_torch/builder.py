@@ -14,7 +14,8 @@ Every error names the configuration key (or the override) that caused it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -170,8 +171,28 @@ def _build_plant(cfg: DictConfig, model: System, device: torch.device, dtype: to
     return plant
 
 
+@contextmanager
+def _default_dtype(dtype: torch.dtype) -> Iterator[None]:
+    """Build in ``dtype``: parameters made from config numbers (5.6) are exact in it, not rounded to float32 first."""
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(saved)
+
+
 def build_experiment(cfg: DictConfig) -> Experiment:
-    """The tuning problem of ``cfg.experiment`` on ``cfg.device`` in ``cfg.dtype``, batched to ``cfg.trials``."""
+    """The tuning problem of ``cfg.experiment`` on ``cfg.device`` in ``cfg.dtype``, batched to ``cfg.trials``.
+
+    Every part is constructed with ``cfg.dtype`` as torch's default dtype (restored afterwards), so a
+    gain or a model parameter of the config is the nearest ``cfg.dtype`` number to it.
+    """
+    with _default_dtype(DTYPES[cfg.dtype]):
+        return _build_experiment(cfg)
+
+
+def _build_experiment(cfg: DictConfig) -> Experiment:
     exp = cfg.experiment
     dtype = DTYPES[cfg.dtype]
     device = torch.device(cfg.device)

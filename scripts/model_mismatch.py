@@ -2,12 +2,16 @@
 
 Plant: the quadrotor with mass x``--mass-factor`` (default 1.2, +20 %) and inertia
 x``--inertia-factor`` (default 1.3). The controller's feed-forward and the
-sensitivities use the nominal model (mass 4.34, J = diag(0.0820, 0.0845, 0.1377)).
+sensitivities use the preset's nominal model (mass 4.34, J = diag(0.0820, 0.0845, 0.1377)).
 The measured states are the plant's (full state, noise-free: --noisy puts the
-paper's sensors and the EKF, built on the nominal model, in the loop). Reports
-the plant's true position RMSE before and after tuning.
+paper's sensors and the EKF, built on the nominal model, in the loop: the ``_noisy``
+preset). Reports the plant's true position RMSE before and after tuning.
 
-    python scripts/model_mismatch.py --method lm --iterations 3
+    python -m scripts.model_mismatch --method lm --iterations 3      # from the repository root
+    python -m scripts.model_mismatch --iterations 1 --duration 0.5 --no-compile   # a quick run
+
+The problem is the preset's, built by ``difftune_torch.compose``/``build_tuner`` with
+``experiment.plant.system`` set to the heavier quadrotor.
 """
 
 from __future__ import annotations
@@ -17,29 +21,29 @@ import json
 import time
 from pathlib import Path
 
-import torch
+from difftune_torch import build_tuner, compose
+from difftune_torch.estimation import TrueRMSERecorder
+from difftune_torch.job import job_state
 
-from difftune_torch.controllers.geometric import GeometricController
-from difftune_torch.estimation import (
-    EstimatedClosedLoop, ExtendedKalmanFilter, NoiseStream, QuadrotorManifold, QuadrotorSensor, TrueRMSERecorder,
-)
-from difftune_torch.loss import TrackingLoss
-from difftune_torch.rollout import ODEPlant
-from difftune_torch.systems.quadrotor import Quadrotor
-from difftune_torch.trajectories.base import sample_times
-from difftune_torch.trajectories.quadrotor import Circle3D, Figure8
-from difftune_torch.tuner import Tuner
 
-import sys
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from noisy_monte_carlo import PROCESS_STD, make_optimizer  # noqa: E402
+def mismatch_overrides(args: argparse.Namespace) -> list[str]:
+    """The runner's overrides for this study (the plant's quadrotor from the preset's, scaled)."""
+    preset = {"circle": "quad_circle", "figure8": "quad_figure8"}[args.trajectory]
+    nominal = compose(f"experiment={preset}").experiment.system
+    inertia = ",".join(repr(float(j) * args.inertia_factor) for j in nominal.inertia)
+    plant_system = (f"{{_target_:{nominal._target_},mass:{nominal.mass * args.mass_factor!r},"
+                    f"inertia:[{inertia}],gravity:{nominal.gravity!r}}}")
+    return [f"experiment={preset}_noisy" if args.noisy else f"experiment={preset}", f"optimizer={args.method}",
+            f"iterations={args.iterations}", f"experiment.duration={args.duration!r}",
+            f"experiment.plant.system={plant_system}", f"compile={str(args.compile).lower()}",
+            *([f"experiment.estimator.jacobian_every={args.jacobian_every}"] if args.noisy else []),
+            "logging=minimal"]
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--trajectory", choices=["circle", "figure8"], default="circle")
-    parser.add_argument("--method", default="lm")
+    parser.add_argument("--method", default="lm", help="an optimizer preset (configs/optimizer/)")
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--mass-factor", type=float, default=1.2)
     parser.add_argument("--inertia-factor", type=float, default=1.3)
@@ -49,27 +53,13 @@ def main() -> None:
     parser.add_argument("--jacobian-every", type=int, default=1, help="EKF Jacobian refresh (with --noisy)")
     parser.add_argument("--no-compile", dest="compile", action="store_false", help="eager loops and Jacobians")
     args = parser.parse_args()
-    torch.set_default_dtype(torch.float64)
-    torch.set_num_threads(1)
-    model = Quadrotor()
-    plant_system = Quadrotor(mass=model.mass * args.mass_factor,
-                             inertia=(model.inertia * args.inertia_factor).tolist())
-    controller = GeometricController.for_system(model)
-    times = sample_times(args.duration, 0.0025)
-    reference = (Circle3D if args.trajectory == "circle" else Figure8)()(times)
-    loss = TrackingLoss([1.0] * 3 + [0.0] * 15)
-    x0 = Quadrotor.hover_state()
-    plant = ODEPlant(plant_system, compile=args.compile and not args.noisy)
-    simulate = None
-    if args.noisy:
-        ekf = ExtendedKalmanFilter(model, QuadrotorSensor(mass=model.mass), PROCESS_STD, 1e-3, QuadrotorManifold())
-        simulate = EstimatedClosedLoop(plant, ekf, reference, times, x0, NoiseStream(0, 1),
-                                       jacobian_every=args.jacobian_every, compile=args.compile)
-    tuner = Tuner(model, controller, reference, times, x0, loss, make_optimizer(args.method, controller),
-                  plant=None if args.noisy else plant, simulate=simulate, compile=args.compile)
-    recorder = TrueRMSERecorder(loss)
-    started = time.perf_counter()
-    result = tuner.run(args.iterations, callback=recorder)
+    cfg = compose(*mismatch_overrides(args))
+    with job_state(int(cfg.seed), 1):
+        experiment, tuner = build_tuner(cfg)
+        recorder = TrueRMSERecorder(experiment.loss)
+        started = time.perf_counter()
+        result = tuner.run(args.iterations, callback=recorder)
+    plant_system, model = experiment.plant.system, experiment.model
     out = {
         "command": vars(args) | {"out": str(args.out)},
         "plant": {"mass": plant_system.mass, "inertia": plant_system.inertia.tolist()},

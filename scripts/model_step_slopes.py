@@ -1,9 +1,11 @@
 """Why LS stalls on the quadrotor preset: the slope of the simulated loss against the sensitivities'.
 
-    python scripts/model_step_slopes.py [--iterations 16] [--h 1e-5]
+    python -m scripts.model_step_slopes [--iterations 16] [--h 1e-5]    # from the repository root
+    python -m scripts.model_step_slopes --iterations 1 --duration 0.5 --no-compile   # a quick run
 
 Tunes the quadrotor circle with the safeguarded LS (RK4 plant, Jacobians from the
-discrete model ``Quadrotor.step``, as the presets do; compiled) for ``--iterations``
+discrete model ``Quadrotor.step``, as the presets do; compiled: ``experiment=quad_circle
+optimizer=ls compile=true`` through ``difftune_torch.compose``/``build_tuner``) for ``--iterations``
 steps, then, along ``d = −g/‖g‖`` at the gains reached, prints the slope of the loss
 
 * by central differences of the RK4 plant's loss and of the discrete plant's loss;
@@ -16,40 +18,41 @@ float64, 1 thread. Takes about a minute on 2 CPU cores (mostly the compilation).
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from benchmarks import methods, problems  # noqa: E402
-from difftune_torch.optim import LineSearch  # noqa: E402
-from difftune_torch.rollout import DiscretePlant, ODEPlant, rollout  # noqa: E402
-from difftune_torch.sensitivity import propagate_sensitivities  # noqa: E402
-from difftune_torch.systems import IntegratedSystem  # noqa: E402
-from difftune_torch.tuner import Tuner  # noqa: E402
+from difftune_torch import build_tuner, compose
+from difftune_torch.job import job_state
+from difftune_torch.rollout import DiscretePlant, rollout
+from difftune_torch.sensitivity import propagate_sensitivities
+from difftune_torch.systems import IntegratedSystem
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--iterations", type=int, default=16)
     parser.add_argument("--h", type=float, default=1e-5, help="central-difference step along d")
+    parser.add_argument("--duration", type=float, default=10.0, help="seconds of the circle (the preset's: 10)")
+    parser.add_argument("--no-compile", dest="compile", action="store_false", help="eager loops and Jacobians")
     args = parser.parse_args()
-    torch.set_default_dtype(torch.float64)
-    torch.set_num_threads(1)
-    problem = problems.quadrotor()
-    system, loss = problem.system, problem.loss
-    controller, times, reference, x0 = methods._setup(problem, 1, "cpu")
-    tuner = Tuner(system, controller, reference, times, x0, loss, LineSearch(controller.gain_param_groups()),
-                  plant=ODEPlant(system, "rk4", compile=True), compile=True)
-    result = tuner.run(args.iterations)
+    cfg = compose("experiment=quad_circle", "optimizer=ls", f"experiment.duration={args.duration!r}",
+                  f"compile={str(args.compile).lower()}", "logging=minimal")
+    with job_state(int(cfg.seed), 1):
+        experiment, tuner = build_tuner(cfg)
+        result = tuner.run(args.iterations)
+        slopes(args, experiment, result)
+
+
+def slopes(args: argparse.Namespace, experiment, result) -> None:
+    """Print the tuned point, then the slopes along the normalised descent direction there."""
+    system, controller, loss = experiment.model, experiment.controller, experiment.loss
+    reference, x0, times = experiment.reference, experiment.x0, experiment.times
     accepted = sum(1 for info in result.step_info if info.get("accepted"))
     theta = controller.gains_vector().clone()
     print(f"after {result.iterations} LS iterations ({accepted} accepted): RMSE {result.final_rmse.item():.4f}")
     print("gains:", {name: [round(v, 4) for v in value] for name, value in controller.gains_dict().items()})
 
-    rk4 = ODEPlant(system, "rk4")
+    rk4 = experiment.plant  # the preset's RK4 plant
     run = rollout(rk4, controller, reference, x0, times)
     own = propagate_sensitivities(system, controller, run.states, run.reference, times, loss)
     direction = -own.grad[0] / own.grad[0].norm()

@@ -1,34 +1,43 @@
-"""The benchmark's peers compute the same g and G as ours, so that their times compare like with like."""
+"""The benchmark checks itself (``python -m benchmarks.run --check``), here on a simulated second device.
+
+The check asserts that the peers compute our g and G (so that their times compare like
+with like: (3) equals ours with the model's step, (5) ours with the plant's integrator),
+that every method keeps its outputs on ``--device``, and that the device's rollout, L, g
+and G equal the CPU's (on the simulated device, whose arithmetic is the CPU's: exactly).
+It runs as a subprocess, as a user runs it; tests import nothing from ``benchmarks``.
+"""
 
 from __future__ import annotations
 
-import pytest
-import torch
+import os
+import subprocess
+import sys
+from pathlib import Path
 
-from benchmarks import methods, problems
-from difftune_torch.rollout import rollout
-from difftune_torch.sensitivity import propagate_sensitivities
-from difftune_torch.systems import IntegratedSystem
+ROOT = Path(__file__).resolve().parent.parent
 
-
-def _ours(problem, model):
-    controller, times, reference, x0 = methods._setup(problem, 1, "cpu")
-    run = rollout(problem.plant(), controller, reference, x0, times)
-    return propagate_sensitivities(model, controller, run.states, run.reference, times, problem.loss)
-
-
-def _relative(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float((a.reshape(b.shape) - b).abs().max() / b.abs().max())
+ON_SIMULATED_DEVICE = """
+import runpy, sys
+from tests.simulated_device import SIMULATED, SimulatedDevice
+sys.argv = ["benchmarks.run", "--check", "--device", SIMULATED.type]
+with SimulatedDevice():
+    runpy.run_module("benchmarks.run", run_name="__main__")
+"""
 
 
-@pytest.mark.parametrize("name", ["dubins", "quadrotor"])
-def test_peers_give_our_gradient_and_gram_matrix(name):
-    problem = problems.PROBLEMS[name]().truncated(41)
-    # (3) differentiates the model's step at every sample, as the sensitivities do
-    ours = _ours(problem, problem.system)
-    grad, gram = methods.METHODS["per_step_jacobians"](problem, 1, "cpu")()
-    assert _relative(grad, ours.grad) < 1e-12 and _relative(gram, ours.gram) < 1e-12
-    # (5) differentiates the simulated RK4 loop itself: ours with the plant's step as the model
-    exact = _ours(problem, IntegratedSystem(problem.system, "rk4", 1))
-    grad, gram = methods.METHODS["jacfwd"](problem, 1, "cpu")()
-    assert _relative(grad, exact.grad) < 1e-12 and _relative(gram, exact.gram) < 1e-12
+def test_the_benchmarks_self_check_passes_on_another_device():
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-c", ON_SIMULATED_DEVICE], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=600)
+    log = done.stderr
+    assert done.returncode == 0, log[-4000:]
+    assert log.rstrip().endswith("check passed")
+    for system in ("dubins", "quadrotor"):
+        assert f"{system} per_step_jacobians: relative difference from ours" in log
+        assert f"{system} jacfwd: relative difference from ours (model_step=plant)" in log
+        for method in ("rollout", "tuning_iteration", "per_step_jacobians", "backprop", "jacfwd", "adjoint",
+                       "sensitivities_only"):
+            assert f"{system} {method} on meta: outputs on ['meta']" in log
+        assert f"{system} meta against the CPU: {{'device': 'meta', 'max_abs_state': 0.0, 'rel_loss': 0.0, " \
+               "'rel_grad': 0.0, 'rel_gram': 0.0}" in log
+    assert log.count("**met**") == 2

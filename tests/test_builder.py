@@ -101,3 +101,16 @@ def test_compose_inside_a_running_hydra_app_restores_its_state():
         assert compose("trials=2").trials == 2
         assert GlobalHydra.instance().hydra is outer
     assert not GlobalHydra.instance().is_initialized()
+
+
+def test_the_parts_are_built_in_the_configs_dtype():
+    """Under a float32 default, dtype=float64 still gives the config's numbers exactly (not float32-rounded)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)
+    try:
+        experiment, _ = build_tuner(compose("experiment=quad_circle", "experiment.duration=0.1"))
+        assert torch.get_default_dtype() == torch.float32  # restored
+    finally:
+        torch.set_default_dtype(previous)
+    assert experiment.controller.gains_dict()["k_v"].tolist() == [5.6, 5.6, 5.6]
+    assert experiment.model.inertia.dtype == torch.float64 and experiment.model.inertia.tolist() == [0.082, 0.0845, 0.1377]

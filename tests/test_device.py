@@ -3,7 +3,8 @@
 ``tests/simulated_device.py`` makes tensors report another device while computing on the CPU,
 and raises where a CPU tensor meets them, as a CUDA run would. A run there must also give the
 CPU's results exactly, since the arithmetic is the same. (The numbers of a real GPU, and the
-compiled paths, are for ``python benchmarks/run.py --device cuda`` on a machine that has one.)
+compiled paths, are for ``python -m benchmarks.run --device cuda`` on a machine that has one; the
+benchmark's own methods are checked on the simulated device by ``tests/test_benchmark_methods.py``.)
 """
 
 from __future__ import annotations
@@ -11,14 +12,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from benchmarks import methods, problems
+from difftune_torch import compose
 from difftune_torch.checks import check_sensitivities
 from difftune_torch.experiment import run_experiment
 from difftune_torch.logged_data import Recording, read_recordings, tune_from_recordings, write_recordings
 from difftune_torch.rollout import ODEPlant, rollout
 from tests.dubins_setup import dubins_problem
 from tests.simulated_device import SIMULATED, DeviceMismatch, OnSimulatedDevice, SimulatedDevice
-from tests.test_config import make_cfg
 
 
 def test_the_simulated_device_refuses_what_cuda_refuses():
@@ -52,23 +52,11 @@ def test_the_simulated_device_refuses_what_cuda_refuses():
 def test_the_runner_gives_the_cpu_results_on_another_device(overrides):
     """The whole runner (model check, rollout, EKF, sensitivities, optimizer step) with device=<simulated>."""
     common = [*overrides, "iterations=2", "logging.progress=false"]
-    on_cpu = run_experiment(make_cfg(*common), None)
+    on_cpu = run_experiment(compose(*common), None)
     with SimulatedDevice():
-        on_device = run_experiment(make_cfg(*common, f"device={SIMULATED.type}"), None)
+        on_device = run_experiment(compose(*common, f"device={SIMULATED.type}"), None)
     assert on_device["gains"] == on_cpu["gains"]
     assert on_device["final_rmse"] == on_cpu["final_rmse"] and on_device["loss_history"] == on_cpu["loss_history"]
-
-
-@pytest.mark.parametrize("method", sorted(methods.METHODS))
-@pytest.mark.parametrize("problem", ["dubins", "quadrotor"])
-def test_every_benchmark_method_runs_with_device(problem, method):
-    """`benchmarks/run.py --device cuda` builds each method with the device; none may leave a tensor behind."""
-    with SimulatedDevice():
-        result = methods.METHODS[method](problems.PROBLEMS[problem]().truncated(21), 2, SIMULATED)()
-    leaves = result if isinstance(result, (tuple, list)) else getattr(result, "states", None)
-    if leaves is not None:
-        for leaf in leaves if isinstance(leaves, (tuple, list)) else [leaves]:
-            assert leaf.device == SIMULATED
 
 
 @pytest.mark.parametrize("suffix", [".csv", ".npz"])
@@ -98,21 +86,6 @@ def test_logged_data_and_the_gradient_check_run_on_the_gains_device(tmp_path, su
     assert report.passed
 
 
-def test_the_benchmark_compares_the_device_with_the_cpu():
-    """`benchmarks/run.py --device cuda` reports the device's states, L, g and G against the CPU's."""
-    from benchmarks import report, run
-
-    with SimulatedDevice():
-        equality = run.device_equality(lambda: problems.quadrotor().truncated(21), 2, SIMULATED)
-    assert equality == {"device": str(SIMULATED), "max_abs_state": 0.0, "rel_loss": 0.0, "rel_grad": 0.0,
-                        "rel_gram": 0.0}
-    results = {"environment": {"device": "cuda"}, "results": {"quadrotor": {"device_equality": {"2": equality}}}}
-    assert "**met**" in report._device_rows(results)[0]
-    results["results"]["quadrotor"]["device_equality"]["2"] = dict(equality, rel_grad=2e-9)
-    assert "**MISSED**" in report._device_rows(results)[0]
-    assert "not measured" in report._device_rows({"environment": {"device": "cpu"}, "results": {"dubins": {}}})[0]
-
-
 @pytest.mark.parametrize("overrides", [["experiment=dubins_circle", "optimizer=lm"],
                                        ["experiment=dubins_circle_noisy", "optimizer=gd", "trials=2"]],
                          ids=["lm", "ekf-2-trials"])
@@ -120,10 +93,10 @@ def test_outputs_and_resume_work_on_another_device(tmp_path, overrides):
     """Checkpoint, TensorBoard events and figures are written from the device, and a run resumed there (its
     checkpoint read onto the CPU, as ``map_location="cpu"`` does) ends where an uninterrupted CPU run ends."""
     common = [*overrides, "experiment.duration=0.3", "logging.progress=false"]
-    uninterrupted = run_experiment(make_cfg(*common, "iterations=3"), None)
+    uninterrupted = run_experiment(compose(*common, "iterations=3"), None)
     with SimulatedDevice():
-        run_experiment(make_cfg(*common, "iterations=2", f"device={SIMULATED.type}"), tmp_path)
-        resumed = run_experiment(make_cfg(*common, "iterations=3", "resume=true", f"device={SIMULATED.type}"), tmp_path)
+        run_experiment(compose(*common, "iterations=2", f"device={SIMULATED.type}"), tmp_path)
+        resumed = run_experiment(compose(*common, "iterations=3", "resume=true", f"device={SIMULATED.type}"), tmp_path)
     assert {"checkpoint.pt", "results.json", "loss.png", "tracking.png"} <= {p.name for p in tmp_path.iterdir()}
     assert list(tmp_path.glob("events.out.tfevents.*"))
     assert resumed["gains"] == uninterrupted["gains"] and resumed["iterations"] == 3
