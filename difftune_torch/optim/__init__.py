@@ -6,7 +6,8 @@ accepts a closure returning either a 1-D residual tensor or a
 :class:`QuadraticModel`.  See ``docs/optimizers.md``.
 """
 
-from ._base import LeastSquaresOptimizer, NonFiniteLossError, StepInfo
+from ._base import ACCEPTED, CONVERGED, DECISIONS, REJECTED, STOP_TESTS, LeastSquaresOptimizer, NonFiniteLossError, StepInfo
+from ._linalg import cgls, solve_damped, solve_least_squares
 from ._methods import (
     BFGS,
     AdaptiveLevenbergMarquardt,
@@ -32,6 +33,14 @@ LM = LevenbergMarquardt
 ALM = AdaptiveLevenbergMarquardt
 
 __all__ = [
+    "ACCEPTED",
+    "REJECTED",
+    "CONVERGED",
+    "DECISIONS",
+    "STOP_TESTS",
+    "solve_least_squares",
+    "solve_damped",
+    "cgls",
     "QuadraticModel",
     "LeastSquaresOptimizer",
     "StepInfo",

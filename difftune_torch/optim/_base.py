@@ -7,22 +7,28 @@ from __future__ import annotations
 
 import inspect
 import math
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any, Callable, Iterable, Optional, Union
+from typing import Any
 
 import torch
 from torch import Tensor
 from torch.optim import Optimizer
 
 from . import _linalg as la
-from ._jacobian import jacobian
+from ._jacobian import JacobianOperator, jacobian
 from .quadratic_model import QuadraticModel
 
+#: decision codes of a step (``StepInfo.decision`` spells them out)
 ACCEPTED, REJECTED, CONVERGED = 0, 1, 2
-_DECISIONS = ("accepted", "rejected", "converged")
+DECISIONS = ("accepted", "rejected", "converged")
+#: stop tests, indexed by the stop code kept in the state (0: not stopped)
+STOP_TESTS = (None, "ftol", "xtol", "gtol", "step_collapse", "curvature", "no_progress", "zero_step")
+_CONVERGED_CODES = (1, 2, 3)
 _BOUND_KEYS = ("lower", "upper")
+_GLOBAL_EXEMPT = ("lower", "upper", "lr")
 
-Closure = Callable[[], Union[Tensor, QuadraticModel]]
+Closure = Callable[[], "Tensor | QuadraticModel | tuple[Tensor, ...]"]
 
 
 class NonFiniteLossError(ValueError):
@@ -42,13 +48,19 @@ class StepInfo:
     """What the last :meth:`LeastSquaresOptimizer.step` did, for logging.
 
     Unbatched: Python scalars (``float``/``bool``/``str``/``int``).  Batched over
-    ``B`` problems: tensors of shape ``(B,)`` (``decision`` is a tuple of ``B``
-    strings).  ``step_length`` is the line-search length α (LS, BFGS) and
-    ``damping`` the damping μ used for the step (LM variants); both are ``None``
-    for methods that have no such quantity.  ``actual_reduction`` is ``None``
-    when the method did not evaluate the loss at the new point (the paper
-    variants GN, LM, BFGS and LS with ``safeguard=False``); in the batched
-    case the entries of problems that were not evaluated are NaN.
+    ``B`` problems: tensors of shape ``(B,)`` (``decision``, ``status``,
+    ``stop_test`` and ``message`` are tuples of ``B`` entries).  ``step_length``
+    is the line-search length α (LS, BFGS) and ``damping`` the damping μ used
+    for the step (LM variants); both are ``None`` for methods that have no such
+    quantity.  ``actual_reduction`` is ``None`` when the method did not evaluate
+    the loss at the new point (the paper variants GN, LM, BFGS and LS with
+    ``safeguard=False``); in the batched case the entries of problems that were
+    not evaluated are NaN.
+
+    ``status`` is ``"running"``, ``"converged"`` (``stop_test`` names the test
+    that fired: ``"ftol"``, ``"xtol"`` or ``"gtol"``) or ``"stalled"``
+    (``stop_test`` names the cause: ``"step_collapse"``, ``"curvature"``,
+    ``"no_progress"`` or ``"zero_step"``); ``message`` says it in one sentence.
     """
 
     loss: Any  #: loss at the start point
@@ -82,42 +94,115 @@ def _check_bound(value: Any, name: str) -> Any:
     return value
 
 
+def _check_tolerance(value: Any, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"'{name}' must be a number, got {value!r}") from None
+    if not (math.isfinite(v) and 0.0 <= v < 1.0):
+        raise ValueError(f"'{name}' must be in [0, 1) (0 switches the test off), got {value!r}")
+    return v
+
+
+def _check_lr(value: Any) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"'lr' (the factor the step of a group is scaled by) must be a number, got {value!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"'lr' (the factor the step of a group is scaled by) must be positive and finite, got {value!r}")
+    return v
+
+
+@dataclass
+class _Evaluation:
+    """A closure evaluation in batched form; ``residuals`` only for residual closures."""
+
+    model: QuadraticModel
+    batched: bool
+
+
 class LeastSquaresOptimizer(Optimizer):
-    """Base class of the optimizers that minimise a least-squares loss ``L(θ) = ‖r(θ)‖²``.
+    r"""Base class of the optimizers that minimise a least-squares loss ``L(θ) = ‖r(θ)‖²``.
 
-    All parameters of all ``param_groups`` are flattened, in order, into one
-    vector θ (one per problem when the closure returns a batched
-    :class:`QuadraticModel`).  :meth:`step` evaluates the closure at the
-    current θ, builds the local model ``L̃(θ+ε) = L + gᵀε + εᵀGε``, asks the
-    leaf's :meth:`compute_step` for a step, projects it onto the bounds and,
-    for methods that test their steps, evaluates the closure at the trial
-    point(s) and lets :meth:`judge` accept or reject.
+    All parameters of all ``param_groups`` that require a gradient are
+    flattened, in order, into one vector θ (one per problem when the closure
+    returns a batched :class:`QuadraticModel`); parameters with
+    ``requires_grad=False`` are skipped, as :class:`torch.optim.LBFGS` does.
+    :meth:`step` evaluates the closure at the current θ, builds the local model
+    ``L̃(θ+ε) = L + gᵀε + εᵀGε``, asks the leaf's :meth:`compute_step` for a
+    step, scales each group's part of it by the group's ``lr`` (default 1, so
+    that learning-rate schedulers work), projects it onto the bounds and, for
+    methods that test their steps, evaluates the closure at the trial point(s)
+    and lets :meth:`judge` accept or reject.
 
-    The closure may return
+    **The closure** may return
 
-    * a 1-D residual tensor ``r`` that is differentiable with respect to the
-      parameters: the optimizer computes ``J = ∂r/∂θ`` itself (vectorised
-      autograd) and ``g = 2Jᵀr``, ``G = JᵀJ`` (unbatched only); or
-    * a :class:`QuadraticModel` (no autograd graph needed).  ``loss = +inf``
-      marks a point that could not be evaluated.
+    * a residual tensor ``r`` (1-D), or a tuple of residual blocks (each
+      flattened, then concatenated), differentiable with respect to the
+      parameters.  The optimizer builds the square-root model itself: ``J =
+      ∂r/∂θ`` by vectorised autograd, ``g = 2Jᵀr`` and ``factor = J``,
+      ``qtr = r``; ``G = JᵀJ`` is never formed unless a hook reads
+      ``model.gram``.  When ``J`` would have more than :attr:`jacobian_limit`
+      entries it is not formed either: the model then carries a matrix-free
+      operator (products ``Jv`` and ``Jᵀu`` by autograd on the residual's graph)
+      and the solvers use conjugate gradients (CGLS).  Unbatched only.
+    * a :class:`QuadraticModel` (no autograd graph needed), with ``gram`` and/or
+      the square-root ``factor``/``qtr``.  ``loss = +inf`` marks a point that
+      could not be evaluated.
 
-    At a trial point only the loss is read. A closure with a keyword argument
+    At a trial point only the loss is read.  A closure with a keyword argument
     ``loss_only`` is called there as ``closure(loss_only=True)`` and may return
     just the loss, a tensor of shape ``()`` or ``(B,)`` (or what it returns
-    otherwise): it can then skip the work that only ``g`` and ``G`` need, the
-    sensitivities in DiffTune.
+    otherwise).  The optimizer writes the parameters through ``.data`` and only
+    when their values change, so a closure may memoise: a residual it computed
+    at a trial point may be returned, graph and all, at the next step's first
+    evaluation.
+
+    **Residual options** (residual closures only): ``weights`` (a tensor of
+    per-residual weights ``w ≥ 0``, or a tuple of them, one per block; the loss
+    becomes ``Σ wᵢ rᵢ²``) and ``robust`` (``"huber"``, ``"soft_l1"``,
+    ``"cauchy"``, ``"linear"`` or a :class:`~difftune_torch.optim.robust.RobustLoss`):
+    the loss becomes ``Σ s² ρ((r̂ᵢ/s)²)`` of the weighted residuals ``r̂ = √w r``,
+    and the model its iteratively reweighted one (``r̃ = √ρ' r̂``, ``J̃ = √ρ' Ĵ``,
+    exact gradient ``2J̃ᵀr̃``, Gram ``J̃ᵀJ̃``).
+
+    **Stopping tests** (MINPACK / scipy ``least_squares`` style; 0 switches a test off):
+
+    * ``gtol``: at the start of a step, ``maxⱼ |(Pg)ⱼ| / (2 ‖r‖ ‖Jⱼ‖) ≤ gtol``, the
+      largest cosine between the residual and a column of ``J`` (``‖Jⱼ‖² =
+      Gⱼⱼ``, ``‖r‖² = L``), with ``P`` removing the pinned components; a zero
+      loss or a zero projected gradient also passes.  Matrix-free, where the
+      column norms are not known, only an exactly zero projected gradient passes.
+    * ``ftol``: after a step that lowered the loss, ``actual ≤ ftol·L`` and
+      ``predicted ≤ ftol·L`` (relative reductions).  For methods that do not
+      evaluate their trial points the actual reduction is known at the next
+      step's evaluation, which then takes no step.
+    * ``xtol``: after a step that moved θ, ``‖s‖ ≤ xtol · (xtol + ‖θ‖)``.
+
+    A test that fires sets ``StepInfo.status = "converged"``.  The optimizer
+    reports ``"stalled"`` when it cannot go on: every trial of a step was
+    rejected and the last one was shorter than ``max(xtol, eps)·(max(xtol, eps)
+    + ‖θ‖)`` (``"step_collapse"``), :attr:`stall_after` steps in a row had every
+    trial rejected (``"no_progress"``), the update rule returned a zero step
+    although the gradient is not zero (``"zero_step"``), or a leaf says so
+    (:meth:`mark_stalled`, e.g. BFGS on ``sᵀy ≤ 0``: ``"curvature"``).  Once a
+    problem has converged or stalled, further :meth:`step` calls do not move
+    its θ; when every problem has stopped a step costs one loss-only evaluation
+    (and no Jacobian).  :meth:`resume` clears the stop.
 
     Bounds: every group may set ``lower`` and ``upper`` (default ∓inf), a
     number or a tensor broadcastable to each parameter of the group.  After
     every step θ lies in the box.  Components sitting on a bound whose
     gradient pushes outward (``θᵢ ≤ lowerᵢ`` and ``gᵢ > 0``, or ``θᵢ ≥ upperᵢ``
-    and ``gᵢ < 0``) are *pinned*: they are removed from the model (their row
-    and column of ``G`` and their entry of ``g`` are zeroed) before the step
-    is computed, and their step entry is zeroed after, so the step length is
-    spent on the free components.  The step is then projected,
-    ``θ ← clamp(θ + ε, lower, upper)``; if projecting bends the step so much
-    that the model predicts a *rise*, the largest feasible fraction of ``ε``
-    is taken instead (the predicted reduction is then ≥ 0 by convexity).
+    and ``gᵢ < 0``) are *pinned*: they are removed from the model (their entry
+    of ``g``, row and column of ``G`` and column of the factor are zeroed)
+    before the step is computed, and their step entry is zeroed after.  If the
+    step of a trial pushes further components outward, those are pinned too
+    for the next trial of the step (and the step is projected); the step is
+    then projected, ``θ ← clamp(θ + ε, lower, upper)``; if projecting bends
+    the step so much that the model predicts a *rise*, the largest feasible
+    fraction of ``ε`` is taken instead.
 
     Subclass: override :meth:`compute_step` (and, for methods with an
     acceptance test, set ``evaluates_trials`` and override :meth:`judge`).
@@ -126,29 +211,47 @@ class LeastSquaresOptimizer(Optimizer):
     the hooks receive (it is ``self.state`` of the first parameter, so
     ``state_dict()``/``load_state_dict()`` round-trip it).  Keys
     ``"step_length"`` and ``"damping"`` in it, if present, are reported by
-    :meth:`last_step_info`.
+    :meth:`last_step_info`; ``state["step"]`` holds the step of the current
+    trial when :meth:`judge` runs.  The model the hooks get offers
+    :meth:`QuadraticModel.curvature`, :meth:`QuadraticModel.gram_diagonal` and
+    the solvers :func:`difftune_torch.optim.solve_least_squares` and
+    :func:`difftune_torch.optim.solve_damped`.
     """
 
     #: whether the step is tested by evaluating the closure at the trial point
     evaluates_trials: bool = False
     #: trial evaluations per step at most (methods with an acceptance test)
     max_trials: int = 1
+    #: residual closures: entries of J above which the solves are matrix-free (CGLS on jvp/vjp)
+    jacobian_limit: int = 2**24
+    #: consecutive steps with every trial rejected after which the optimizer reports "stalled"
+    stall_after: int = 3
 
-    def __init__(self, params: Iterable, defaults: dict[str, Any]):
+    def __init__(self, params: Iterable, defaults: dict[str, Any], *, ftol: float = 1e-8, xtol: float = 1e-8,
+                 gtol: float = 1e-8, robust: Any = None, weights: Any = None):
         if type(self).compute_step is LeastSquaresOptimizer.compute_step:
             raise TypeError(f"{type(self).__name__} must override compute_step(model, state) with its update rule")
         defaults = dict(defaults)
         defaults.setdefault("lower", -math.inf)
         defaults.setdefault("upper", math.inf)
+        defaults.setdefault("lr", 1.0)
         for key in _BOUND_KEYS:
             defaults[key] = _check_bound(defaults[key], key)
-        self._method_options = tuple(k for k in defaults if k not in _BOUND_KEYS)
+        defaults["lr"] = _check_lr(defaults["lr"])
+        defaults["ftol"] = _check_tolerance(ftol, "ftol")
+        defaults["xtol"] = _check_tolerance(xtol, "xtol")
+        defaults["gtol"] = _check_tolerance(gtol, "gtol")
+        self._method_options = tuple(k for k in defaults if k not in _GLOBAL_EXEMPT)
+        self._written: Tensor | None = None
+        self._residual_closure = False  # whether the last start-point evaluation returned residuals
+        self.robust = _check_robust(robust)
+        self.weights = _check_weights(weights)
         super().__init__(params, defaults)
 
     # ------------------------------------------------------------------ groups
     def add_param_group(self, param_group: dict[str, Any]) -> None:
         if not isinstance(param_group, dict):
-            raise ValueError("a param group must be a dict")
+            raise TypeError("a param group must be a dict")
         for key in self._method_options:
             if key in param_group and param_group[key] != self.defaults[key]:
                 raise ValueError(
@@ -159,14 +262,17 @@ class LeastSquaresOptimizer(Optimizer):
         for key in _BOUND_KEYS:
             if key in group:
                 group[key] = _check_bound(group[key], key)
+        if "lr" in group:
+            group["lr"] = _check_lr(group["lr"])
         super().add_param_group(group)
         group = self.param_groups[-1]
         for p in group["params"]:
             if not p.is_floating_point():
-                raise ValueError("parameters must be floating point")
+                raise ValueError(f"parameters must be floating point, got one of dtype {p.dtype}")
             lo, up = self._broadcast_bound(group["lower"], p), self._broadcast_bound(group["upper"], p)
             if (lo > up).any():
                 raise ValueError("'lower' must not exceed 'upper'")
+        self._check_params()
 
     @staticmethod
     def _broadcast_bound(bound: Any, p: Tensor) -> Tensor:
@@ -178,8 +284,29 @@ class LeastSquaresOptimizer(Optimizer):
                 f"bound of shape {tuple(b.shape)} does not broadcast to a parameter of shape {tuple(p.shape)}"
             ) from None
 
+    def _check_params(self) -> None:
+        params = self._params()
+        kinds = {(p.dtype, p.device) for p in params}
+        if len(kinds) > 1:
+            found = ", ".join(sorted(f"{d} on {dev}" for d, dev in kinds))
+            raise ValueError(
+                f"{type(self).__name__}: all parameters form one vector θ and must share one dtype and device, "
+                f"got {found}; convert them first (e.g. module.double() or module.to(device))"
+            )
+
     def _params(self) -> list[Tensor]:
-        return [p for g in self.param_groups for p in g["params"]]
+        """The parameters that make up θ: those of every group that require a gradient."""
+        return [p for g in self.param_groups for p in g["params"] if p.requires_grad]
+
+    def _active_params(self) -> list[Tensor]:
+        params = self._params()
+        if not params:
+            raise ValueError(
+                f"{type(self).__name__}: no parameter requires a gradient (all are frozen with "
+                "requires_grad=False): there is nothing to optimise"
+            )
+        self._check_params()
+        return params
 
     def _n_params(self, batched: bool, batch: int) -> int:
         if batched:
@@ -202,35 +329,106 @@ class LeastSquaresOptimizer(Optimizer):
     def _gather(self, batched: bool, batch: int) -> Tensor:
         return self._flatten([p.detach() for p in self._params()], batched, batch).clone()
 
-    def _bounds(self, batched: bool, batch: int) -> tuple[Tensor, Tensor]:
-        lows, ups = [], []
+    def _per_group(self, key: str, batched: bool, batch: int) -> tuple[Tensor, ...]:
+        out = []
         for g in self.param_groups:
             for p in g["params"]:
-                lows.append(self._broadcast_bound(g["lower"], p))
-                ups.append(self._broadcast_bound(g["upper"], p))
-        return self._flatten(lows, batched, batch), self._flatten(ups, batched, batch)
+                if p.requires_grad:
+                    out.append(self._broadcast_bound(g[key], p))
+        return self._flatten(out, batched, batch)
+
+    def _bounds(self, batched: bool, batch: int) -> tuple[Tensor, Tensor]:
+        return self._per_group("lower", batched, batch), self._per_group("upper", batched, batch)
 
     @torch.no_grad()
     def _scatter(self, theta: Tensor, batched: bool, batch: int) -> None:
+        """Write θ into the parameters through ``.data`` (no version bump: a graph the closure cached at
+        these values stays usable), skipping the write when the values are already there."""
+        if self._written is not None and self._written.shape == theta.shape and torch.equal(self._written, theta):
+            return
         i = 0
         for p in self._params():
             n = p.numel() // batch if batched else p.numel()
-            chunk = theta[:, i : i + n]
-            p.copy_(chunk.reshape(p.shape))
+            p.data.copy_(theta[:, i : i + n].reshape(p.shape))
             i += n
+        self._written = theta.clone()
 
     # -------------------------------------------------------------- evaluation
-    def _evaluate(self, closure: Closure, with_model: bool):
-        """Call the closure; return a batched-form model (loss (B,), grad (B,p), gram (B,p,p)) and
-        whether it was batched, or, with ``with_model=False``, only the loss (B,)."""
-        loss_only = not with_model and _takes_loss_only(closure)
+    def _call(self, closure: Closure, loss_only: bool) -> Any:
         with torch.enable_grad():
-            out = closure(loss_only=True) if loss_only else closure()
+            return closure(loss_only=True) if loss_only else closure()
+
+    def _residuals(self, out: Any) -> Tensor | None:
+        """The weighted residual vector from a closure's return value, or ``None`` if it is no residual."""
+        if isinstance(out, (tuple, list)) and out and all(isinstance(b, Tensor) for b in out):
+            blocks = [b.reshape(-1) for b in out]
+        elif isinstance(out, Tensor):
+            if out.ndim == 0:
+                raise ValueError(
+                    f"{type(self).__name__}: the closure returned a scalar (shape ()); a least-squares "
+                    "optimizer needs the residual vector r whose squared norm is the loss, L = ‖r‖²: "
+                    "return r (e.g. `return model(x) - y`) instead of `((model(x) - y) ** 2).sum()`, "
+                    "a tuple of residual blocks, or a QuadraticModel"
+                )
+            if out.ndim != 1:
+                raise ValueError(
+                    f"{type(self).__name__}: the closure must return a 1-D residual tensor, a tuple of residual "
+                    f"blocks or a QuadraticModel, got a tensor of shape {tuple(out.shape)} (flatten it, or "
+                    "return it inside a tuple as one block)"
+                )
+            blocks = [out]
+        else:
+            return None
+        if self.weights is not None:
+            ws = self.weights if isinstance(self.weights, tuple) else (self.weights,)
+            if len(ws) != len(blocks):
+                raise ValueError(
+                    f"{type(self).__name__}: 'weights' has {len(ws)} block(s), the closure returned {len(blocks)}"
+                )
+            out_blocks = []
+            for i, (w, b) in enumerate(zip(ws, blocks)):
+                w = w.to(dtype=b.dtype, device=b.device).reshape(-1)
+                if w.numel() not in (1, b.numel()):
+                    raise ValueError(
+                        f"{type(self).__name__}: weights of block {i} have {w.numel()} entries, the block has "
+                        f"{b.numel()} residuals"
+                    )
+                out_blocks.append(torch.sqrt(w) * b)
+            blocks = out_blocks
+        return blocks[0] if len(blocks) == 1 else torch.cat(blocks)
+
+    def _robust_loss(self, r: Tensor) -> Tensor:
+        if self.robust is None:
+            return (r * r).sum()
+        return self.robust.loss(r)
+
+    def _evaluate_loss(self, closure: Closure) -> Tensor:
+        """The loss ``(B,)`` at the current parameters (inf where NaN); builds no model."""
+        loss_only = _takes_loss_only(closure)
+        out = self._call(closure, loss_only)
+        ref = self._params()[0]
+        if isinstance(out, QuadraticModel):
+            loss = out.loss
+        elif isinstance(out, Tensor) and (out.ndim == 0 or (loss_only and not self._residual_closure)):
+            loss = out
+        else:
+            r = self._residuals(out)
+            if r is None:
+                raise TypeError(
+                    f"the closure must return a residual tensor or a QuadraticModel, got {type(out).__name__}"
+                )
+            loss = self._robust_loss(r.detach())
+        loss = loss.detach().to(ref.dtype).reshape(-1)
+        return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
+
+    def _evaluate(self, closure: Closure) -> _Evaluation:
+        """Call the closure at the current point; return the model in batched form
+        (loss (B,), grad (B,p), gram (B,p,p) and/or factor (B,k,p), qtr (B,k))."""
+        out = self._call(closure, False)
         params = self._params()
         ref = params[0]
-        if loss_only and isinstance(out, Tensor):
-            loss = out.detach().to(ref.dtype).reshape(-1)
-            return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
+        kw = _kw(ref)
+        self._residual_closure = False
         if isinstance(out, QuadraticModel):
             batched = out.batched
             batch = out.loss.shape[0] if batched else 1
@@ -239,10 +437,7 @@ class LeastSquaresOptimizer(Optimizer):
             p = self._n_params(batched, batch)
             if out.grad.shape[-1] != p:
                 raise ValueError(f"QuadraticModel has {out.grad.shape[-1]} parameters, the optimizer has {p}")
-            kw = dict(dtype=ref.dtype, device=ref.device)
             loss = out.loss.detach().to(**kw).reshape(batch)
-            if not with_model:
-                return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
             grad = out.grad.detach().to(**kw).reshape(batch, p)
             gram = None if out._gram is None else out._gram.detach().to(**kw).reshape(batch, p, p)
             factor = qtr = None
@@ -250,25 +445,47 @@ class LeastSquaresOptimizer(Optimizer):
                 factor = out.factor.detach().to(**kw).reshape(batch, -1, p)
                 if out.qtr is not None:
                     qtr = out.qtr.detach().to(**kw).reshape(batch, -1)
-            return QuadraticModel(loss, grad, gram, factor, qtr), batched
-        if isinstance(out, Tensor):
-            if out.ndim != 1:
-                raise ValueError(
-                    "the closure must return a 1-D residual tensor or a QuadraticModel, "
-                    f"got a tensor of shape {tuple(out.shape)}"
-                )
-            r = out
-            loss = (r.detach() * r.detach()).sum().reshape(1).to(ref.dtype)
-            if not with_model:
-                return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
-            p = self._n_params(False, 1)
-            if not torch.isfinite(loss).all():
-                return QuadraticModel(loss, torch.zeros(1, p, **_kw(ref)), torch.zeros(1, p, p, **_kw(ref))), False
-            with torch.enable_grad():
-                jac = jacobian(r, params).detach()
-            model = QuadraticModel.from_residuals(r.detach().unsqueeze(0), jac.unsqueeze(0).to(ref.dtype))
-            return QuadraticModel(model.loss, model.grad, model.gram), False
-        raise TypeError(f"the closure must return a residual tensor or a QuadraticModel, got {type(out).__name__}")
+                    _check_qtr(factor, qtr, grad, type(self).__name__)
+            return _Evaluation(QuadraticModel(loss, grad, gram, factor, qtr), batched)
+        self._residual_closure = True
+        r = self._residuals(out)
+        if r is None:
+            raise TypeError(
+                f"the closure must return a residual tensor, a tuple of residual blocks or a QuadraticModel, "
+                f"got {type(out).__name__}"
+            )
+        p = self._n_params(False, 1)
+        loss = self._robust_loss(r.detach()).reshape(1).to(ref.dtype)
+        if not torch.isfinite(loss).all():
+            return _Evaluation(QuadraticModel(loss, torch.zeros(1, p, **kw), torch.zeros(1, p, p, **kw)), False)
+        if not r.requires_grad:
+            raise ValueError(
+                f"{type(self).__name__}: the residual returned by the closure has no autograd graph (it does not "
+                "require grad): the closure ran under torch.no_grad() or detached r (.detach(), .item(), numpy), "
+                "or r does not depend on the parameters. Compute r from the parameters with autograd enabled, "
+                "or return a QuadraticModel"
+            )
+        scale = None
+        rw = r
+        if self.robust is not None:
+            scale = torch.sqrt(self.robust.rho_prime(self.robust.z(r.detach())))
+        m = r.numel()
+        if m * p > self.jacobian_limit:
+            op = JacobianOperator(rw, params, row_scale=scale)
+            rt = r.detach() if scale is None else scale * r.detach()
+            grad = 2.0 * op.rmv(rt.unsqueeze(0).to(ref.dtype))
+            model = QuadraticModel(loss, grad, factor=op, qtr=rt.unsqueeze(0).to(ref.dtype))
+            return _Evaluation(model, False)
+        with torch.enable_grad():
+            jac = jacobian(rw, params).detach().to(ref.dtype)
+        rt = r.detach().to(ref.dtype)
+        if scale is not None:
+            scale = scale.to(ref.dtype)
+            jac = scale[:, None] * jac
+            rt = scale * rt
+        grad = 2.0 * (rt @ jac)
+        return _Evaluation(QuadraticModel(loss, grad.unsqueeze(0), factor=jac.unsqueeze(0), qtr=rt.unsqueeze(0)),
+                           False)
 
     # ---------------------------------------------------------------- state
     def _state(self, batch: int, p: int, ref: Tensor) -> dict:
@@ -280,12 +497,16 @@ class LeastSquaresOptimizer(Optimizer):
             st["n_steps"] = 0
             st["n_accepted"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
             st["n_rejected"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
+        if "stop_code" not in st:
+            st["stop_code"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
+            st["n_failed"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
         return st
 
     #: state keys holding integer / boolean tensors (``load_state_dict`` casts
     #: every state tensor to the parameter dtype; these are cast back)
-    _integer_state = ("n_accepted", "n_rejected", "last_decision", "n_updates")
-    _boolean_state = ("terminated",)
+    _integer_state = ("n_accepted", "n_rejected", "last_decision", "n_updates", "stop_code", "n_failed",
+                      "last_stop_code")
+    _boolean_state = ("terminated", "check_previous")
 
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
@@ -297,6 +518,25 @@ class LeastSquaresOptimizer(Optimizer):
                 if isinstance(st.get(key), Tensor):
                     st[key] = st[key] != 0
 
+    def mark_stalled(self, state: dict, mask: Tensor, cause: str) -> None:
+        """Stop the problems in ``mask`` ``(B,)`` with status "stalled" and stop test ``cause``
+        (one of the stall causes of :data:`STOP_TESTS`); for leaves whose update rule breaks down."""
+        code = STOP_TESTS.index(cause)
+        if code in _CONVERGED_CODES or code == 0:
+            raise ValueError(f"'{cause}' is not a stall cause; use one of {STOP_TESTS[4:]}")
+        state["stop_code"] = torch.where(mask & (state["stop_code"] == 0), torch.full_like(state["stop_code"], code),
+                                         state["stop_code"])
+
+    def resume(self) -> None:
+        """Clear every problem's converged/stalled flag, so that :meth:`step` moves θ again."""
+        for st in self.state.values():
+            if "stop_code" in st:
+                st["stop_code"] = torch.zeros_like(st["stop_code"])
+                st["n_failed"] = torch.zeros_like(st["n_failed"])
+                st.pop("check_previous", None)
+            if "terminated" in st:
+                st["terminated"] = torch.zeros_like(st["terminated"])
+
     # ------------------------------------------------------------------ hooks
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         """Called once per step with the unmasked model at the current θ ``(B, p)``,
@@ -306,7 +546,7 @@ class LeastSquaresOptimizer(Optimizer):
         """Return the step ε ``(B, p)`` for the (batched, pinned-masked) model.
 
         Every leaf overrides this (checked in ``__init__``); it is the one method a new
-        update rule has to write."""
+        update rule has to write.  It runs once per trial."""
         return torch.zeros_like(model.grad)
 
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
@@ -314,7 +554,8 @@ class LeastSquaresOptimizer(Optimizer):
 
         ``predicted``/``actual`` are the predicted and actual reductions ``(B,)``
         (``actual = -inf`` where the trial loss is inf or NaN); only entries in
-        ``pending`` matter.  Update the state (damping, step length) of the
+        ``pending`` matter.  ``state["step"]`` is the projected step ``(B, p)`` of
+        this trial.  Update the state (damping, step length, radius) of the
         rejected problems here so the next :meth:`compute_step` differs.
         Default: accept any finite, non-increasing step.
         """
@@ -324,38 +565,71 @@ class LeastSquaresOptimizer(Optimizer):
         """Called at the end of every step with the decision codes ``(B,)``.  Default: nothing."""
 
     # ------------------------------------------------------------------ step
-    def step(self, closure: Optional[Closure] = None) -> Tensor:  # type: ignore[override]
+    def step(self, closure: Closure | None = None) -> Tensor:  # type: ignore[override]
         """Perform one step; returns the loss at the start point (shape ``()`` or ``(B,)``)."""
         if closure is None:
             raise ValueError(f"{type(self).__name__}.step needs a closure")
-        model, batched = self._evaluate(closure, with_model=True)
+        ref = self._active_params()[0]
+        self._written = None
+        st0 = self.state.get(ref, {})
+        if "stop_code" in st0 and bool((st0["stop_code"] != 0).all()):
+            return self._stopped_step(closure, st0)
+        ev = self._evaluate(closure)
+        model, batched = ev.model, ev.batched
         batch = model.loss.shape[0]
-        ref = self._params()[0]
         self._check_current(model, batched)
         theta0 = self._gather(batched, batch)
+        self._written = theta0.clone()
         lower, upper = self._bounds(batched, batch)
+        lr = self._per_group("lr", batched, batch)
         p = theta0.shape[1]
         st = self._state(batch, p, ref)
+        o = self.defaults
+        g = model.grad
+        dev = g.device
+        code = st["stop_code"]
+        was_stopped = code != 0
+        if "check_previous" in st:  # steps taken unevaluated: their actual reduction is known now
+            prev = st.pop("check_previous") & ~was_stopped
+            prev_loss, prev_pred = st.pop("previous_loss").to(g.dtype), st.pop("previous_predicted").to(g.dtype)
+            act = prev_loss - model.loss
+            hit = prev & _ftol_hit(act, prev_pred, prev_loss, o["ftol"])
+            code = torch.where(hit, torch.full_like(code, 1), code)
+            st["stop_value"] = torch.where(hit, act / prev_loss.clamp_min(torch.finfo(g.dtype).tiny),
+                                           st.get("stop_value", torch.zeros_like(g[:, 0])).to(g.dtype))
 
         self.prepare(model, theta0, st)
-        g = model.grad
+        code = torch.where((code == 0) & (st["stop_code"] != 0), st["stop_code"], code)
         pinned = ((theta0 <= lower) & (g > 0)) | ((theta0 >= upper) & (g < 0))
+        gproj = g.masked_fill(pinned, 0.0)
+        cosine = _gradient_cosine(model, gproj)
+        if "stop_value" not in st:
+            st["stop_value"] = torch.zeros(batch, dtype=g.dtype, device=dev)
+        gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
+        code = torch.where(gtol_hit, torch.full_like(code, 3), code)
+        st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
+        stopped_before = code != 0
+        st["stop_code"] = code
 
-        nan = torch.full((batch,), math.nan, dtype=g.dtype, device=g.device)
-        converged = (g.masked_fill(pinned, 0.0) == 0).all(-1) | st.get("terminated", torch.zeros(batch, dtype=torch.bool, device=g.device))
-        pending = ~converged
+        nan = torch.full((batch,), math.nan, dtype=g.dtype, device=dev)
+        pending = ~stopped_before
         theta = theta0.clone()
-        accepted = torch.zeros(batch, dtype=torch.bool, device=g.device)
+        accepted = torch.zeros(batch, dtype=torch.bool, device=dev)
+        zero_step = torch.zeros_like(accepted)
         predicted = torch.zeros_like(nan)
         actual = nan.clone()
         length = nan.clone()
         damping = st["damping"].to(g.dtype).clone() if "damping" in st else nan.clone()
+        last_step = torch.zeros_like(theta0)
         n_evals = 1
         n_trials = self.max_trials if self.evaluates_trials else 1
+        masked_models: dict[bytes, QuadraticModel] = {}
         for _ in range(n_trials):
             if not pending.any():
                 break
-            raw = self._bound_aware_step(model, st, theta0, lower, upper, pinned)
+            if isinstance(model.factor, JacobianOperator):
+                self._scatter(theta0, batched, batch)  # the operator reads the residual's graph at θ0
+            raw, pinned = self._trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr)
             s = self._project(theta0, raw, lower, upper, model)
             pred = _reduction(model, s)
             predicted = torch.where(pending, pred, predicted)
@@ -363,7 +637,9 @@ class LeastSquaresOptimizer(Optimizer):
                 length = torch.where(pending, st["step_length"].to(g.dtype), length)
             if "damping" in st:
                 damping = torch.where(pending, st["damping"].to(g.dtype), damping)
+            zero_step |= pending & (raw == 0).all(-1)
             zero = (s == 0).all(-1)
+            last_step = torch.where(pending[:, None], s, last_step)
             pending = pending & ~zero  # a vanishing step cannot improve: rejected
             # clamp again: (clamp(θ + ε) − θ) + θ may leave the box by an ulp
             cand = torch.where(pending[:, None], torch.minimum(torch.maximum(theta0 + s, lower), upper), theta)
@@ -373,7 +649,7 @@ class LeastSquaresOptimizer(Optimizer):
             if not pending.any():
                 break
             self._scatter(cand, batched, batch)
-            trial = self._evaluate(closure, with_model=False)
+            trial = self._evaluate_loss(closure)
             if trial.shape != model.loss.shape:
                 self._scatter(theta0, batched, batch)
                 raise ValueError(
@@ -383,24 +659,80 @@ class LeastSquaresOptimizer(Optimizer):
             n_evals += 1
             act = torch.where(torch.isfinite(trial), model.loss - trial, torch.full_like(trial, -math.inf))
             actual = torch.where(pending, act, actual)
+            st["step"] = s
             ok = self.judge(st, pred, act, pending.clone()) & pending
             theta = torch.where(ok[:, None], cand, theta)
             accepted |= ok
             pending = pending & ~ok
+        st.pop("step", None)
         self._scatter(theta, batched, batch)
 
-        decision = torch.full((batch,), REJECTED, dtype=torch.long, device=g.device)
+        # ---- stopping tests after the step
+        step_norm = (theta - theta0).norm(dim=-1)
+        theta_norm = theta0.norm(dim=-1)
+        active = ~stopped_before
+        xtol = o["xtol"]
+        if self.evaluates_trials:
+            ftol_hit = active & accepted & _ftol_hit(actual, predicted, model.loss, o["ftol"])
+            code = torch.where(ftol_hit & (code == 0), torch.full_like(code, 1), code)
+            st["stop_value"] = torch.where(ftol_hit, actual / model.loss.clamp_min(torch.finfo(g.dtype).tiny),
+                                           st["stop_value"])
+        else:
+            st["check_previous"] = active & accepted
+            st["previous_loss"] = model.loss.clone()
+            st["previous_predicted"] = predicted.clone()
+        xtol_hit = active & accepted & (code == 0) & (step_norm <= xtol * (xtol + theta_norm))
+        code = torch.where(xtol_hit, torch.full_like(code, 2), code)
+        st["stop_value"] = torch.where(xtol_hit, step_norm / theta_norm.clamp_min(torch.finfo(g.dtype).tiny),
+                                       st["stop_value"])
+        failed = active & ~accepted
+        st["n_failed"] = torch.where(failed, st["n_failed"] + 1, torch.zeros_like(st["n_failed"]))
+        floor = max(xtol, torch.finfo(g.dtype).eps)
+        collapsed = failed & (code == 0) & ~zero_step & (last_step.norm(dim=-1) <= floor * (floor + theta_norm))
+        code = torch.where(collapsed, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
+        zero_hit = failed & (code == 0) & zero_step
+        code = torch.where(zero_hit, torch.full_like(code, STOP_TESTS.index("zero_step")), code)
+        stuck = failed & (code == 0) & (st["n_failed"] >= self.stall_after)
+        code = torch.where(stuck, torch.full_like(code, STOP_TESTS.index("no_progress")), code)
+        st["stop_code"] = code
+        if "check_previous" in st:
+            st["check_previous"] = st["check_previous"] & (code == 0)
+
+        decision = torch.full((batch,), REJECTED, dtype=torch.long, device=dev)
         decision[accepted] = ACCEPTED
-        decision[converged] = CONVERGED
-        predicted = torch.where(converged, torch.zeros_like(predicted), predicted)
+        converged_before = stopped_before & _is_converged(code)
+        decision[converged_before] = CONVERGED
+        predicted = torch.where(stopped_before, torch.zeros_like(predicted), predicted)
         self.finish(st, decision)
+        self._record(st, model.loss, step_norm, length, damping, predicted, actual, decision, n_evals, batched)
+        return model.loss.clone() if batched else model.loss[0].clone()
+
+    def _stopped_step(self, closure: Closure, st: dict) -> Tensor:
+        """Every problem has stopped: one loss-only evaluation, no step."""
+        loss = self._evaluate_loss(closure)
+        batch = st["batch"]
+        if loss.shape[0] != batch:
+            raise ValueError(f"the optimizer state is for B={batch} problems, the closure returned B={loss.shape[0]}")
+        code = st["stop_code"]
+        decision = torch.where(_is_converged(code), torch.full_like(code, CONVERGED), torch.full_like(code, REJECTED))
+        zeros = torch.zeros_like(loss)
+        nan = torch.full_like(loss, math.nan)
+        length = nan if "step_length" in st else None
+        damping = st["damping"].to(loss.dtype) if "damping" in st else None
+        self.finish(st, decision)
+        self._record(st, loss, zeros, length, damping, zeros, nan, decision, 1, st.get("last_batched", True))
+        return loss.clone() if st.get("last_batched", True) else loss[0].clone()
+
+    def _record(self, st: dict, loss: Tensor, step_norm: Tensor, length: Tensor | None, damping: Tensor | None,
+                predicted: Tensor, actual: Tensor, decision: Tensor, n_evals: int, batched: bool) -> None:
         st["n_steps"] += 1
         st["n_accepted"] += (decision == ACCEPTED).long()
         st["n_rejected"] += (decision == REJECTED).long()
-        st["last_loss"] = model.loss.clone()
-        st["last_step_norm"] = (theta - theta0).norm(dim=-1)
-        st["last_step_length"] = length
-        st["last_damping"] = damping
+        st["last_loss"] = loss.clone()
+        st["last_step_norm"] = step_norm
+        nan = torch.full_like(loss, math.nan)
+        st["last_step_length"] = nan if length is None else length
+        st["last_damping"] = nan if damping is None else damping
         st["last_predicted"] = predicted
         st["last_actual"] = actual
         st["last_decision"] = decision
@@ -408,37 +740,44 @@ class LeastSquaresOptimizer(Optimizer):
         st["last_has_length"] = "step_length" in st
         st["last_has_damping"] = "damping" in st
         st["last_batched"] = batched
-        return model.loss.clone() if batched else model.loss[0].clone()
+        st["last_stop_code"] = st["stop_code"].clone()
 
-    def _bound_aware_step(
-        self, model: QuadraticModel, st: dict, theta0: Tensor, lower: Tensor, upper: Tensor, pinned: Tensor
-    ) -> Tensor:
-        """The leaf's step with every component that sits on a bound and would be pushed
-        outward pinned (removed from the model), re-solving until none is.
+    def _trial_step(
+        self, model: QuadraticModel, cache: dict, st: dict, theta0: Tensor, lower: Tensor, upper: Tensor,
+        pinned: Tensor, lr: Tensor,
+    ) -> tuple[Tensor, Tensor]:
+        """The leaf's step for one trial with every component that sits on a bound and would be
+        pushed outward pinned (removed from the model), scaled by the groups' ``lr``.
 
-        A second-order step can push a component outward even where the gradient
-        points inward; clamping it would then bend the step, and the fraction of it
-        that stays feasible is zero, so without this the method stalls on the bound.
+        A second-order step can push a component outward even where the gradient points inward;
+        clamping it would then bend the step, and the fraction of it that stays feasible is zero, so
+        without this the method stalls on the bound.  Such a step is discarded: the state is rolled
+        back to what it was before the call (a shallow copy of the state dict, so hooks must replace
+        their state tensors rather than modify them in place), the component pinned and the step
+        solved again; the pins found carry over to the later trials of this step, so the state sees
+        one :meth:`compute_step` per trial.  Returns the step and the pinned mask.
         """
+        snapshot = dict(st)
         for _ in range(theta0.shape[-1] + 1):
+            key = pinned.cpu().numpy().tobytes()
             free = (~pinned).to(model.grad.dtype)
-            masked = _masked(model, free)
-            raw = self.compute_step(masked, st) * free
+            if key not in cache:
+                cache[key] = _masked(model, free)
+            raw = self.compute_step(cache[key], st) * free * lr
             raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
             outward = ((theta0 <= lower) & (raw < 0)) | ((theta0 >= upper) & (raw > 0))
             if not outward.any():
                 break
             pinned = pinned | outward
-        return raw
+            st.clear()
+            st.update(snapshot)
+        return raw, pinned
 
     def _check_current(self, model: QuadraticModel, batched: bool) -> None:
-        ok = (
-            torch.isfinite(model.loss)
-            & torch.isfinite(model.grad).all(-1)
-        )
+        ok = torch.isfinite(model.loss) & torch.isfinite(model.grad).all(-1)
         if model._gram is not None:
             ok = ok & torch.isfinite(model._gram).flatten(1).all(-1)
-        if model.factor is not None:
+        if isinstance(model.factor, Tensor):
             ok = ok & torch.isfinite(model.factor).flatten(1).all(-1)
         if model.qtr is not None:
             ok = ok & torch.isfinite(model.qtr).all(-1)
@@ -458,7 +797,8 @@ class LeastSquaresOptimizer(Optimizer):
         bent = _reduction(model, s) < 0
         if bent.any():
             # largest t in [0, 1] keeping theta + t*step in the box
-            room = torch.where(step > 0, upper - theta, torch.where(step < 0, lower - theta, torch.full_like(step, math.inf)))
+            room = torch.where(step > 0, upper - theta,
+                               torch.where(step < 0, lower - theta, torch.full_like(step, math.inf)))
             ratio = torch.where(step != 0, room / step, torch.full_like(step, math.inf)).clamp_min(0.0)
             t = ratio.amin(-1).clamp(max=1.0)
             t = torch.where(torch.isfinite(t), t, torch.ones_like(t))
@@ -467,9 +807,10 @@ class LeastSquaresOptimizer(Optimizer):
         return s
 
     # --------------------------------------------------------------- logging
-    def last_step_info(self) -> Optional[StepInfo]:
+    def last_step_info(self) -> StepInfo | None:
         """The :class:`StepInfo` of the last :meth:`step`, or ``None`` before the first."""
-        st = self.state[self._params()[0]] if self._params() else {}
+        params = self._params()
+        st = self.state[params[0]] if params else {}
         if "last_decision" not in st:
             return None
         batched = st["last_batched"]
@@ -477,7 +818,7 @@ class LeastSquaresOptimizer(Optimizer):
         actual = st["last_actual"]
         evaluated = bool((~torch.isnan(actual)).any())
 
-        def out(t: Optional[Tensor]):
+        def out(t: Tensor | None):
             if t is None:
                 return None
             if batched:
@@ -493,29 +834,122 @@ class LeastSquaresOptimizer(Optimizer):
             predicted_reduction=out(st["last_predicted"]),
             actual_reduction=out(actual) if evaluated else None,
             accepted=out(dec == ACCEPTED),
-            decision=tuple(_DECISIONS[int(d)] for d in dec) if batched else _DECISIONS[int(dec[0])],
+            decision=tuple(DECISIONS[int(d)] for d in dec) if batched else DECISIONS[int(dec[0])],
             n_evals=int(st["last_evals"]),
             n_steps=int(st["n_steps"]),
             n_accepted=out(st["n_accepted"]),
             n_rejected=out(st["n_rejected"]),
-            **_status_fields(dec, batched),
+            **self._status_fields(st, batched),
+        )
+
+    def _status_fields(self, st: dict, batched: bool) -> dict:
+        codes = st.get("last_stop_code", torch.zeros_like(st["last_decision"])).tolist()
+        values = st.get("stop_value", torch.zeros(len(codes))).tolist()
+        decisions = st["last_decision"].tolist()
+        status, tests, messages = [], [], []
+        for c, v, d in zip(codes, values, decisions):
+            test = STOP_TESTS[c]
+            status.append("running" if c == 0 else "converged" if c in _CONVERGED_CODES else "stalled")
+            tests.append(test)
+            messages.append(self._message(test, v, d, int(st["n_failed"][0]) if "n_failed" in st else 0))
+        if batched:
+            return {"status": tuple(status), "stop_test": tuple(tests), "message": tuple(messages)}
+        return {"status": status[0], "stop_test": tests[0], "message": messages[0]}
+
+    def _message(self, test: str | None, value: float, decision: int, n_failed: int) -> str:
+        o = self.defaults
+        name = type(self).__name__
+        if test is None:
+            if decision == ACCEPTED:
+                return f"{name}: step accepted"
+            return f"{name}: step rejected, every trial failed to lower the loss; θ kept"
+        if test == "ftol":
+            return (f"converged (ftol): the last step lowered the loss by {value:.2e} of itself and the model "
+                    f"predicted no more than ftol={o['ftol']:g} either")
+        if test == "xtol":
+            return f"converged (xtol): the last step changed θ by {value:.2e} of ‖θ‖, within xtol={o['xtol']:g}"
+        if test == "gtol":
+            return (f"converged (gtol): the projected gradient is orthogonal to the residual to within "
+                    f"gtol={o['gtol']:g} (largest cosine {value:.2e}, or a zero loss/gradient)")
+        if test == "step_collapse":
+            return ("stalled (step_collapse): the trial steps shrank to nothing without lowering the loss; the "
+                    "gradient or Jacobian is probably inaccurate (check it against central finite differences) "
+                    "or the loss is too noisy at this scale")
+        if test == "curvature":
+            return ("stalled (curvature): sᵀy ≤ 0 along the last step, the BFGS update is undefined (the loss is "
+                    "not convex there); DampedBFGS goes on in such cases")
+        if test == "no_progress":
+            return (f"stalled (no_progress): {self.stall_after} steps in a row had every trial rejected; the "
+                    "local model does not describe the loss (inaccurate derivatives, noise, or a non-smooth loss)")
+        return ("stalled (zero_step): the update rule gives no step although the gradient is not zero (no "
+                "positive curvature along the direction, or every singular value below the cut-off)")
+
+
+def _is_converged(code: Tensor) -> Tensor:
+    return (code >= 1) & (code <= 3)
+
+
+def _ftol_hit(actual: Tensor, predicted: Tensor, loss: Tensor, ftol: float) -> Tensor:
+    if ftol == 0:
+        return torch.zeros_like(loss, dtype=torch.bool)
+    bound = ftol * loss
+    return torch.isfinite(actual) & (actual >= 0) & (actual <= bound) & (predicted.abs() <= bound)
+
+
+def _gradient_cosine(model: QuadraticModel, gproj: Tensor) -> Tensor:
+    """``maxⱼ |(Pg)ⱼ| / (2 ‖r‖ ‖Jⱼ‖)`` ``(B,)``; 0 where the projected gradient vanishes, inf where the
+    column norms are not known (matrix-free) or zero against a non-zero gradient entry."""
+    zero = (gproj == 0).all(-1)
+    if isinstance(model.factor, JacobianOperator):
+        cos = torch.full_like(model.loss, math.inf)
+    else:
+        cols = model.gram_diagonal().clamp_min(0.0).sqrt()
+        denom = 2.0 * model.loss.clamp_min(0.0).sqrt()[:, None] * cols
+        ratio = torch.where(denom > 0, gproj.abs() / torch.where(denom > 0, denom, torch.ones_like(denom)),
+                            torch.where(gproj == 0, torch.zeros_like(gproj), torch.full_like(gproj, math.inf)))
+        cos = ratio.amax(-1)
+    return torch.where(zero, torch.zeros_like(cos), cos)
+
+
+def _check_qtr(factor: Tensor, qtr: Tensor, grad: Tensor, name: str) -> None:
+    """``grad = 2 Rᵀ qtr`` must hold (to round-off) for a model that carries ``qtr``."""
+    rebuilt = 2.0 * (factor.transpose(-1, -2) @ qtr.unsqueeze(-1)).squeeze(-1)
+    scale = 2.0 * factor.flatten(1).norm(dim=-1) * qtr.norm(dim=-1)
+    tol = torch.finfo(grad.dtype).eps ** 0.5 * scale
+    bad = (rebuilt - grad).norm(dim=-1) > tol
+    if bad.any():
+        raise ValueError(
+            f"{name}: QuadraticModel.qtr does not match its grad (grad ≠ 2 Rᵀ qtr) for problem(s) "
+            f"{[int(i) for i in torch.nonzero(bad).flatten()]}: give qtr only for an exact Gauss-Newton model "
+            "(G = RᵀR of the loss's own residuals), else leave it None"
         )
 
 
-def _status_fields(dec: Tensor, batched: bool) -> dict:
-    status, tests, messages = [], [], []
-    for d in dec.tolist():
-        if d == CONVERGED:
-            status.append("converged")
-            tests.append("gtol")
-            messages.append("converged: the projected gradient is zero")
-        else:
-            status.append("running")
-            tests.append(None)
-            messages.append(f"step {_DECISIONS[d]}")
-    if batched:
-        return dict(status=tuple(status), stop_test=tuple(tests), message=tuple(messages))
-    return dict(status=status[0], stop_test=tests[0], message=messages[0])
+def _check_robust(robust: Any) -> Any:
+    if robust is None:
+        return None
+    from .robust import RobustLoss, TrivialLoss, robust_loss
+
+    if not isinstance(robust, (str, RobustLoss)):
+        raise ValueError(f"'robust' must be a name ('huber', 'soft_l1', 'cauchy', 'linear'), a RobustLoss or None, "
+                         f"got {type(robust).__name__}")
+    loss = robust_loss(robust)
+    return None if type(loss) is TrivialLoss and loss.scale == 1.0 else loss
+
+
+def _check_weights(weights: Any) -> Any:
+    if weights is None:
+        return None
+    blocks = tuple(weights) if isinstance(weights, (tuple, list)) else (weights,)
+    out = []
+    for w in blocks:
+        w = torch.as_tensor(w).detach()
+        if w.is_complex() or not w.is_floating_point() and w.dtype not in (torch.int32, torch.int64):
+            raise ValueError(f"'weights' must be real numbers, got dtype {w.dtype}")
+        if not torch.isfinite(w).all() or (w < 0).any():
+            raise ValueError("'weights' must be finite and non-negative")
+        out.append(w.to(torch.get_default_dtype()) if not w.is_floating_point() else w)
+    return tuple(out) if isinstance(weights, (tuple, list)) else out[0]
 
 
 def _takes_loss_only(closure: Closure) -> bool:
@@ -527,7 +961,7 @@ def _takes_loss_only(closure: Closure) -> bool:
 
 
 def _kw(ref: Tensor) -> dict:
-    return dict(dtype=ref.dtype, device=ref.device)
+    return {"dtype": ref.dtype, "device": ref.device}
 
 
 def _reduction(model: QuadraticModel, s: Tensor) -> Tensor:
@@ -539,5 +973,9 @@ def _masked(model: QuadraticModel, free: Tensor) -> QuadraticModel:
     """The model with the components where ``free == 0`` removed (their entries of g, rows and
     columns of G and columns of the factor zeroed)."""
     gram = None if model._gram is None else model._gram * free[:, :, None] * free[:, None, :]
-    factor = None if model.factor is None else model.factor * free[:, None, :]
+    factor = None
+    if isinstance(model.factor, JacobianOperator):
+        factor = model.factor.masked(free)
+    elif model.factor is not None:
+        factor = model.factor * free[:, None, :]
     return QuadraticModel(model.loss, model.grad * free, gram, factor, model.qtr)

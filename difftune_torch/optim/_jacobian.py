@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -71,3 +71,66 @@ def jacobian(r: Tensor, params: Sequence[Tensor]) -> Tensor:
         return _cols(r, params)
     except RuntimeError:  # not twice differentiable: fall back to rows
         return _rows(r, params)
+
+
+class JacobianOperator:
+    """``J̃ = diag(c) ∂r/∂θ`` as a matrix-free operator on the residual's autograd graph (unbatched, B = 1).
+
+    ``mv(v)`` computes ``J̃ v`` ``(1, M)`` from ``v (1, p)`` by the double-vjp trick (the vjp of the
+    linear map ``u ↦ Jᵀu``), ``rmv(u)`` computes ``J̃ᵀ u`` ``(1, p)`` by one vjp.  ``masked(free)``
+    removes the columns where ``free == 0``.  The graph must stay valid while the operator is used:
+    the parameters must hold the values the residual was computed at.
+    """
+
+    def __init__(self, r: Tensor, params: Sequence[Tensor], row_scale: Tensor | None = None,
+                 free: Tensor | None = None, _dual: Tensor | None = None, _dummy: Tensor | None = None):
+        self.r = r
+        self.params = list(params)
+        self.row_scale = None if row_scale is None else row_scale.detach().to(r.dtype)
+        self.free = free
+        self.dtype = r.dtype
+        p = sum(q.numel() for q in self.params)
+        self.shape = (1, r.numel(), p)
+        self.ndim = 3
+        self._dual = _dual
+        self._dummy = _dummy
+
+    def masked(self, free: Tensor) -> JacobianOperator:
+        mask = free if self.free is None else self.free * free
+        self._ensure_dual()
+        return JacobianOperator(self.r, self.params, self.row_scale, mask, self._dual, self._dummy)
+
+    def _ensure_dual(self) -> None:
+        if self._dual is None:
+            with torch.enable_grad():
+                self._dummy = torch.zeros_like(self.r, requires_grad=True)
+                grads = torch.autograd.grad(self.r, self.params, grad_outputs=self._dummy, create_graph=True,
+                                            allow_unused=True)
+                self._dual = _flat(grads, self.params, 1).reshape(-1)
+
+    def rmv(self, u: Tensor) -> Tensor:
+        """``J̃ᵀ u`` for ``u (1, M)`` -> ``(1, p)``."""
+        w = u.reshape(-1).to(self.dtype)
+        if self.row_scale is not None:
+            w = w * self.row_scale
+        with torch.enable_grad():
+            grads = torch.autograd.grad(self.r, self.params, grad_outputs=w.reshape(self.r.shape),
+                                        retain_graph=True, allow_unused=True)
+        out = _flat(grads, self.params, 1).detach()
+        return out if self.free is None else out * self.free
+
+    def mv(self, v: Tensor) -> Tensor:
+        """``J̃ v`` for ``v (1, p)`` -> ``(1, M)``."""
+        self._ensure_dual()
+        v = v.reshape(1, -1).to(self.dtype)
+        if self.free is not None:
+            v = v * self.free
+        if not self._dual.requires_grad:
+            return torch.zeros(1, self.shape[1], dtype=self.dtype, device=self.r.device)
+        with torch.enable_grad():
+            (jv,) = torch.autograd.grad(self._dual, self._dummy, grad_outputs=v.reshape(-1), retain_graph=True,
+                                        allow_unused=True)
+        if jv is None:
+            return torch.zeros(1, self.shape[1], dtype=self.dtype, device=self.r.device)
+        jv = jv.detach().reshape(1, -1)
+        return jv if self.row_scale is None else jv * self.row_scale

@@ -64,3 +64,128 @@ def damped_solve(gram: Tensor, damping: Tensor, rhs: Tensor) -> Tensor:
         out = out.clone()
         out[bad] = bmv(evecs, coeff)
     return out
+
+
+# ----------------------------------------------------------------- square-root solves
+def default_rcond_svd(k: int, p: int, dtype: torch.dtype) -> float:
+    """Relative singular-value cut-off ``max(k, p)·eps`` (LAPACK's and numpy's ``lstsq`` default)."""
+    return max(k, p, 1) * torch.finfo(dtype).eps
+
+
+def svd_of(model) -> tuple[Tensor, Tensor, Tensor]:
+    """Thin SVD ``U S Vᵀ`` of ``model.factor`` ``(B, k, p)``, computed once per model object."""
+    cached = getattr(model, "_svd", None)
+    if cached is None:
+        cached = torch.linalg.svd(model.factor, full_matrices=False)
+        model._svd = cached
+    return cached
+
+
+def _is_operator(factor) -> bool:
+    return factor is not None and not isinstance(factor, Tensor)
+
+
+def cgls(op, b: Tensor, damping: Tensor | float = 0.0, max_iterations: int | None = None,
+         rtol: float | None = None) -> Tensor:
+    """``argmin ‖A x − b‖² + μ ‖x‖²`` by conjugate gradients on the normal equations (CGLS), with the
+    products ``A v`` and ``Aᵀ u`` of a matrix-free operator (``op.mv``, ``op.rmv``); ``x₀ = 0``, so for
+    ``μ = 0`` it tends to the minimum-norm solution.  Stops when ``‖Aᵀ(b − Ax) − μx‖ ≤ rtol‖Aᵀb‖``
+    (default ``rtol = √eps``) or after ``max_iterations`` (default ``min(M, p, 500)``) iterations."""
+    _, m, p = op.shape
+    if max_iterations is None:
+        max_iterations = min(m, p, 500)
+    if rtol is None:
+        rtol = torch.finfo(b.dtype).eps ** 0.5
+    mu = torch.as_tensor(damping, dtype=b.dtype, device=b.device).reshape(-1)
+    x = torch.zeros(1, p, dtype=b.dtype, device=b.device)
+    res = b.clone()
+    s = op.rmv(res)
+    d = s.clone()
+    gamma = bdot(s, s)
+    stop = (rtol ** 2) * gamma
+    for _ in range(max_iterations):
+        if not bool((gamma > stop).any()):
+            break
+        q = op.mv(d)
+        delta = bdot(q, q) + mu * bdot(d, d)
+        if not bool((delta > 0).all()):
+            break
+        alpha = gamma / delta
+        x = x + alpha[:, None] * d
+        res = res - alpha[:, None] * q
+        s = op.rmv(res) - mu[:, None] * x
+        new_gamma = bdot(s, s)
+        d = s + (new_gamma / gamma)[:, None] * d
+        gamma = new_gamma
+    return x
+
+
+def solve_least_squares(model, rcond: float | None = None) -> Tensor:
+    """The minimum-norm minimiser ``ε = −½ G⁺ g`` ``(B, p)`` of the model ``L + gᵀε + εᵀGε``.
+
+    With a factor ``R`` (``G = RᵀR``) it is solved on ``R`` by its SVD, singular values at or below
+    ``rcond · σ_max`` dropped (default ``max(k, p)·eps``), as ``−V Σ⁺ Uᵀ qtr`` when the model carries
+    ``qtr`` and ``−½ V Σ⁺² Vᵀ g`` otherwise; matrix-free by CGLS on ``min ‖Rε + qtr‖``; with ``gram``
+    only by the eigen-decomposition of ``G``, eigenvalues at or below ``rcond · λ_max`` dropped
+    (default ``p·eps``).
+    """
+    factor = model.factor
+    if _is_operator(factor):
+        return cgls(factor, -model.qtr)
+    if factor is None:
+        p = model.grad.shape[-1]
+        return -0.5 * pinv_solve(model.gram, model.grad, default_rcond(p, model.grad.dtype) if rcond is None
+                                 else rcond)
+    k, p = factor.shape[-2:]
+    if rcond is None:
+        rcond = default_rcond_svd(k, p, factor.dtype)
+    u, sv, vh = svd_of(model)
+    keep = (sv > rcond * sv.amax(-1, keepdim=True)) & (sv > 0)
+    safe = torch.where(keep, sv, torch.ones_like(sv))
+    if model.qtr is not None:
+        coeff = torch.where(keep, (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1) / safe,
+                            torch.zeros_like(sv))
+        return -bmv(vh.transpose(-1, -2), coeff)
+    coeff = torch.where(keep, bmv(vh, model.grad) / (safe * safe), torch.zeros_like(sv))
+    return -0.5 * bmv(vh.transpose(-1, -2), coeff)
+
+
+def solve_damped(model, damping: Tensor) -> Tensor:
+    """The Levenberg-Marquardt step ``ε = −½ (G + μI)⁻¹ g`` ``(B, p)`` for ``damping μ (B,) > 0``.
+
+    With a factor ``R``: from its SVD, ``−V diag(σ/(σ²+μ)) Uᵀ qtr`` with ``qtr``, else
+    ``−½ [V diag(1/(σ²+μ)) Vᵀ g + (g − V Vᵀ g)/μ]``; matrix-free by CGLS on
+    ``min ‖Rε + qtr‖² + μ‖ε‖²``; with ``gram`` only by a Cholesky factorisation of ``G + μI``.
+    """
+    factor = model.factor
+    if _is_operator(factor):
+        return cgls(factor, -model.qtr, damping)
+    if factor is None:
+        return -0.5 * damped_solve(model.gram, damping, model.grad)
+    u, sv, vh = svd_of(model)
+    mu = damping[:, None]
+    if model.qtr is not None:
+        coeff = sv / (sv * sv + mu) * (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1)
+        return -bmv(vh.transpose(-1, -2), coeff)
+    half = 0.5 * model.grad
+    proj = bmv(vh, half)
+    inside = bmv(vh.transpose(-1, -2), proj / (sv * sv + mu))
+    outside = (half - bmv(vh.transpose(-1, -2), proj)) / mu
+    return -(inside + outside)
+
+
+def largest_singular_value_squared(op, iterations: int = 20) -> Tensor:
+    """``σ_max(A)²`` ``(1,)`` of a matrix-free operator by power iteration on ``AᵀA`` (a lower estimate
+    that converges from below)."""
+    _, _, p = op.shape
+    gen = torch.Generator(device="cpu").manual_seed(0)
+    v = torch.randn(1, p, generator=gen, dtype=op.dtype).to(op.r.device)
+    v = v / v.norm()
+    value = torch.zeros(1, dtype=op.dtype, device=op.r.device)
+    for _ in range(iterations):
+        w = op.rmv(op.mv(v))
+        value = w.norm(dim=-1)
+        if not bool((value > 0).all()):
+            break
+        v = w / value[:, None]
+    return value

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable, Optional
+from collections.abc import Iterable
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -89,13 +90,13 @@ class LineSearch(LeastSquaresOptimizer):
     MIN_SHRINK, MAX_SHRINK = 0.1, 0.5
 
     def __init__(self, params: Iterable, *, safeguard: bool = True, max_backtracks: int = 10,
-                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf):
+                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         for name, flag in (("safeguard", safeguard), ("warm_start", warm_start)):
             if not isinstance(flag, bool):
                 raise ValueError(f"'{name}' must be a bool, got {flag!r}")
         _positive_int(max_backtracks, "max_backtracks")
-        super().__init__(params, dict(safeguard=safeguard, max_backtracks=max_backtracks, warm_start=warm_start,
-                                      lower=lower, upper=upper))
+        super().__init__(params, {"safeguard": safeguard, "max_backtracks": max_backtracks,
+                                  "warm_start": warm_start, "lower": lower, "upper": upper}, **options)
 
     @property
     def evaluates_trials(self) -> bool:  # type: ignore[override]
@@ -166,17 +167,14 @@ class GaussNewton(LeastSquaresOptimizer):
         rcond: relative eigenvalue cut-off (default ``None`` → ``p·eps(dtype)``).
     """
 
-    def __init__(self, params: Iterable, *, rcond: Optional[float] = None,
-                 lower: Any = -math.inf, upper: Any = math.inf):
+    def __init__(self, params: Iterable, *, rcond: float | None = None,
+                 lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         if rcond is not None:
             rcond = _positive_float(rcond, "rcond", allow_zero=True)
-        super().__init__(params, dict(rcond=rcond, lower=lower, upper=upper))
+        super().__init__(params, {"rcond": rcond, "lower": lower, "upper": upper}, **options)
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
-        rcond = self.defaults["rcond"]
-        if rcond is None:
-            rcond = la.default_rcond(model.grad.shape[-1], model.grad.dtype)
-        return -0.5 * la.pinv_solve(model.gram, model.grad, rcond)
+        return la.solve_least_squares(model, self.defaults["rcond"])
 
 
 class LevenbergMarquardt(LeastSquaresOptimizer):
@@ -195,14 +193,14 @@ class LevenbergMarquardt(LeastSquaresOptimizer):
     """
 
     def __init__(self, params: Iterable, *, damping: float = 0.01,
-                 lower: Any = -math.inf, upper: Any = math.inf):
+                 lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         damping = _positive_float(damping, "damping")
-        super().__init__(params, dict(damping=damping, lower=lower, upper=upper))
+        super().__init__(params, {"damping": damping, "lower": lower, "upper": upper}, **options)
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
         mu = torch.full_like(model.loss, self.defaults["damping"])
         state["damping"] = mu
-        return -0.5 * la.damped_solve(model.gram, mu, model.grad)
+        return la.solve_damped(model, mu)
 
 
 class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
@@ -236,14 +234,15 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
     evaluates_trials = True
 
     def __init__(self, params: Iterable, *, tau: float = 1e-3, eta: float = 1e-3, max_trials: int = 10,
-                 lower: Any = -math.inf, upper: Any = math.inf):
+                 lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         tau = _positive_float(tau, "tau")
         eta = _positive_float(eta, "eta", allow_zero=True)
         if eta >= 1:
             raise ValueError(f"'eta' must be in [0, 1), got {eta!r}")
         if _positive_int(max_trials, "max_trials") < 1:
             raise ValueError("'max_trials' must be at least 1")
-        super().__init__(params, dict(tau=tau, eta=eta, max_trials=max_trials, lower=lower, upper=upper))
+        super().__init__(params, {"tau": tau, "eta": eta, "max_trials": max_trials, "lower": lower, "upper": upper},
+                         **options)
 
     @property
     def max_trials(self) -> int:  # type: ignore[override]
@@ -251,13 +250,16 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         if "damping" not in state:
-            diag = model.gram_diagonal().amax(-1)
+            if model.factor is not None and not isinstance(model.factor, Tensor):  # matrix-free: σ_max² ≥ max Gⱼⱼ
+                diag = la.largest_singular_value_squared(model.factor)
+            else:
+                diag = model.gram_diagonal().amax(-1)
             tiny = torch.finfo(model.loss.dtype).tiny
             state["damping"] = (self.defaults["tau"] * diag).clamp_min(tiny ** 0.5)
             state["nu"] = torch.full_like(model.loss, 2.0)
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
-        return -0.5 * la.damped_solve(model.gram, state["damping"], model.grad)
+        return la.solve_damped(model, state["damping"])
 
     def update_damping(self, mu: Tensor, nu: Tensor, rho: Tensor, accepted: Tensor) -> tuple[Tensor, Tensor]:
         """New ``(μ, ν)`` (all ``(B,)``) from the gain ratio ``ρ`` and the decision (Nielsen's rule)."""
@@ -309,14 +311,15 @@ class BFGS(LineSearch):
     """
 
     def __init__(self, params: Iterable, *, safeguard: bool = False, max_backtracks: int = 10,
-                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf):
+                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         super().__init__(params, safeguard=safeguard, max_backtracks=max_backtracks, warm_start=warm_start,
-                         lower=lower, upper=upper)
+                         lower=lower, upper=upper, **options)
 
     def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
         """Return the mask of problems to update and the ``y`` to use; terminate on ``sᵀy ≤ 0``."""
         bad = update & ~(sy > 0)
         state["terminated"] = state["terminated"] | bad
+        self.mark_stalled(state, bad, "curvature")
         return update & ~bad, y
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
@@ -391,9 +394,9 @@ class DampedBFGS(BFGS):
     """
 
     def __init__(self, params: Iterable, *, max_backtracks: int = 10, warm_start: bool = True,
-                 lower: Any = -math.inf, upper: Any = math.inf):
+                 lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         LineSearch.__init__(self, params, safeguard=True, max_backtracks=max_backtracks, warm_start=warm_start,
-                            lower=lower, upper=upper)
+                            lower=lower, upper=upper, **options)
 
     def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
         H = state["inv_hessian"]

@@ -61,6 +61,8 @@ class QuadraticModel:
                 f"QuadraticModel.gram must have shape {batch + (p, p)}, got {tuple(gram.shape)}"
             )
         if factor is not None:
+            if not hasattr(factor, "shape") or not hasattr(factor, "ndim"):
+                raise ValueError(f"QuadraticModel.factor must be a tensor, got {type(factor).__name__}")
             if factor.ndim != grad.ndim + 1 or tuple(factor.shape[:-2]) != batch or factor.shape[-1] != p:
                 raise ValueError(
                     f"QuadraticModel.factor must have shape {batch + ('k', p)}, got {tuple(factor.shape)}"
@@ -79,13 +81,17 @@ class QuadraticModel:
     def curvature(self, step: Tensor) -> Tensor:
         """``stepᵀ gram step``, computed as ``‖R step‖²`` when the model carries a factor."""
         if self.factor is not None and self._gram is None:
-            rs = (self.factor @ step.unsqueeze(-1)).squeeze(-1)
+            if isinstance(self.factor, Tensor):
+                rs = (self.factor @ step.unsqueeze(-1)).squeeze(-1)
+            else:  # a matrix-free operator
+                rs = self.factor.mv(step)
             return (rs * rs).sum(-1)
         return (step * (self.gram @ step.unsqueeze(-1)).squeeze(-1)).sum(-1)
 
     def gram_diagonal(self) -> Tensor:
         """``diag(gram)`` ``(..., p)``: the squared column norms of the factor when it is given."""
         if self.factor is not None and self._gram is None:
+            _dense(self, "diag(G)")
             return (self.factor * self.factor).sum(-2)
         return torch.diagonal(self.gram, dim1=-2, dim2=-1)
 
@@ -110,8 +116,18 @@ class QuadraticModel:
         return cls(loss=loss, grad=grad, gram=gram, factor=r, qtr=qtr)
 
 
+def _dense(model: QuadraticModel, what: str) -> None:
+    if not isinstance(model.factor, Tensor):
+        raise ValueError(
+            f"this model is matrix-free (the residual closure's Jacobian has more entries than the optimizer's "
+            f"jacobian_limit), so {what} is not formed; use model.curvature(v) and the solvers "
+            "solve_least_squares / solve_damped, or raise jacobian_limit to work on a dense J"
+        )
+
+
 def _get_gram(self: QuadraticModel) -> Tensor:
     if self._gram is None:
+        _dense(self, "G = JᵀJ")
         f = self.factor
         self._gram = f.transpose(-1, -2) @ f
     return self._gram

@@ -43,10 +43,15 @@ def exp_residuals(ab: torch.Tensor, c: torch.Tensor, t: torch.Tensor, y: torch.T
     return ab[..., :1] * torch.exp(-ab[..., 1:2] * t) + c - y
 
 
-def exp_model(ab: torch.Tensor, c: torch.Tensor, t, y) -> QuadraticModel:
-    """Batched QuadraticModel of the exponential fit, θ = (a, b, c) per problem (ab (B,2), c (B,1))."""
+def exp_model(ab: torch.Tensor, c: torch.Tensor, t, y, square_root: bool = False) -> QuadraticModel:
+    """Batched QuadraticModel of the exponential fit, θ = (a, b, c) per problem (ab (B,2), c (B,1)).
+
+    ``square_root=True``: the model carries ``factor = J`` and ``qtr = r`` (what a residual closure gives)."""
     a, b = ab[:, :1], ab[:, 1:2]
     e = torch.exp(-b * t)
     r = a * e + c - y
     jac = torch.stack([e, -a * t * e, torch.ones_like(e)], dim=-1)  # (B, M, 3)
-    return QuadraticModel.from_residuals(r, jac)
+    model = QuadraticModel.from_residuals(r, jac)
+    if square_root:
+        model = QuadraticModel(model.loss, model.grad, model.gram, factor=jac, qtr=r)
+    return model

@@ -114,14 +114,14 @@ def test_fixed_levenberg_marquardt_formula():
     assert opt.last_step_info().damping == 0.3
 
 
-def _solve(problem, cls, steps):
+def _solve(problem, cls, steps, **tolerances):
+    """Run until the optimizer stops (converged or stalled) or ``steps`` steps; tight tolerances by
+    default so that the published minimisers are reached to 6 digits."""
     x = torch.nn.Parameter(torch.tensor(problem.x0, dtype=DT))
-    opt = cls([x])
+    opt = cls([x], **({"ftol": 1e-15, "xtol": 1e-15, "gtol": 1e-15} | tolerances))
     for _ in range(steps):
         opt.step(lambda: problem.residuals(x))
-        info = opt.last_step_info()
-        if info.decision == "converged" or (info.decision == "rejected" and info.step_norm == 0 and info.n_steps > 5
-                                            and opt.last_step_info().predicted_reduction < 1e-30):
+        if opt.last_step_info().status != "running":
             break
     return x.detach(), float((problem.residuals(x.detach()) ** 2).sum()), opt
 
@@ -153,17 +153,20 @@ def test_classic_problems_converge_to_published_solution(name, cls):
         assert f == pytest.approx(problem.f_star, rel=1e-5)  # MGH publish 6 digits
 
 
-def test_paper_bfgs_terminates_on_negative_curvature():
+def test_paper_bfgs_stalls_on_negative_curvature_and_says_so():
     problem = PROBLEMS[0]  # Rosenbrock: sᵀy turns negative within a few steps
-    x, f, opt = _solve(problem, BFGS, 20)
+    _, f, opt = _solve(problem, BFGS, 20)
     info = opt.last_step_info()
-    assert info.decision == "converged" and info.n_steps <= 6 and f > 1.0
+    # not "converged": the loss is far from the minimum (f* = 0)
+    assert info.status == "stalled" and info.stop_test == "curvature" and "sᵀy" in info.message
+    assert info.decision == "rejected" and not info.accepted and info.n_steps <= 6 and f > 1.0
     param = opt.param_groups[0]["params"][0]
     assert bool(opt.state[param]["terminated"].all())
     before = param.detach().clone()
-    opt.step(lambda: problem.residuals(param))  # stays terminated: no more steps
+    calls = []
+    opt.step(lambda: calls.append(1) or problem.residuals(param))  # stays stopped: no more steps
     torch.testing.assert_close(param.detach(), before)
-    assert opt.last_step_info().decision == "converged"
+    assert opt.last_step_info().status == "stalled" and len(calls) == 1
 
 
 def test_bfgs_first_step_is_the_line_search_step_and_h_stays_spd():
@@ -263,22 +266,22 @@ def test_jacobian_rows_and_columns_paths(m, p):
 class Steepest(__import__("difftune_torch.optim", fromlist=["LeastSquaresOptimizer"]).LeastSquaresOptimizer):
     """The docs' minimal leaf: only compute_step."""
 
-    def __init__(self, params, lr=1e-3):
-        super().__init__(params, dict(lr=lr))
+    def __init__(self, params, rate=1e-3):
+        super().__init__(params, {"rate": rate})
 
     def compute_step(self, model, state):
-        return -self.defaults["lr"] * model.grad
+        return -self.defaults["rate"] * model.grad
 
 
 def test_minimal_leaf_gets_bounds_state_and_logging_from_the_base():
     x = torch.nn.Parameter(torch.tensor([3.0, -3.0], dtype=DT))
-    opt = Steepest([{"params": [x], "lower": torch.tensor([-10.0, 0.0], dtype=DT)}], lr=0.1)
+    opt = Steepest([{"params": [x], "lower": torch.tensor([-10.0, 0.0], dtype=DT)}], rate=0.1)
     for _ in range(60):
         opt.step(lambda: x - 1.0)
     torch.testing.assert_close(x.detach(), torch.tensor([1.0, 1.0], dtype=DT), atol=1e-4, rtol=0)
     info = opt.last_step_info()
     assert info.n_steps == 60 and info.step_length is None and info.actual_reduction is None
-    assert Steepest([torch.nn.Parameter(torch.zeros(1))], lr=0.5).defaults["lr"] == 0.5
+    assert Steepest([torch.nn.Parameter(torch.zeros(1))], rate=0.5).defaults["rate"] == 0.5
 
 
 @pytest.mark.parametrize("cls", [GN, ALM])
