@@ -174,8 +174,9 @@ class LeastSquaresOptimizer(Optimizer):
       Gⱼⱼ``, ``‖r‖² = L``), with ``P`` removing the pinned components; a zero
       loss or a zero projected gradient also passes.  Matrix-free, where the
       column norms are not known, only an exactly zero projected gradient passes.
-    * ``ftol``: after a step that lowered the loss, ``actual ≤ ftol·L`` and
-      ``predicted ≤ ftol·L`` (relative reductions).  For methods that do not
+    * ``ftol``: after a step that did not raise the loss, ``actual ≤ ftol·L``,
+      ``predicted ≤ ftol·L`` (relative reductions) and ``actual ≥ predicted/4``
+      (the model agreed).  For methods that do not
       evaluate their trial points the actual reduction is known at the next
       step's evaluation, which then takes no step.
     * ``xtol``: after a step that moved θ, ``‖s‖ ≤ xtol · (xtol + ‖θ‖)``.
@@ -893,7 +894,10 @@ def _ftol_hit(actual: Tensor, predicted: Tensor, loss: Tensor, ftol: float) -> T
     if ftol == 0:
         return torch.zeros_like(loss, dtype=torch.bool)
     bound = ftol * loss
-    return torch.isfinite(actual) & (actual >= 0) & (actual <= bound) & (predicted.abs() <= bound)
+    # the model must have been right too (gain ratio above ¼, as scipy's least_squares asks): a reduction
+    # lost in round-off where the model predicted one is no convergence
+    agrees = actual >= 0.25 * predicted
+    return torch.isfinite(actual) & (actual >= 0) & agrees & (actual <= bound) & (predicted.abs() <= bound)
 
 
 def _gradient_cosine(model: QuadraticModel, gproj: Tensor) -> Tensor:

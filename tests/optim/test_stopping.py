@@ -1,0 +1,173 @@
+"""Stopping tests: every status path reached for real, and what a stopped optimizer does next."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from difftune_torch.optim import ALM, BFGS, GN, LS, DampedBFGS, LevenbergMarquardt, QuadraticModel
+from tests.optim.helpers import DT, OPTIMIZERS, exp_fit_data, exp_residuals
+
+
+def _linear(m=8, p=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(m, p, generator=g, dtype=DT), torch.randn(m, generator=g, dtype=DT)
+
+
+def _fit(cls, steps=60, **kw):
+    t, y = exp_fit_data()
+    ab = torch.nn.Parameter(torch.tensor([1.0, 0.5], dtype=DT))
+    c = torch.nn.Parameter(torch.zeros(1, dtype=DT))
+    opt = cls([ab, c], **kw)
+    for _ in range(steps):
+        opt.step(lambda: exp_residuals(ab, c, t, y))
+        if opt.last_step_info().status != "running":
+            break
+    return opt, ab, c
+
+
+def test_gtol_fires_at_the_least_squares_solution():
+    A, b = _linear()
+    x = torch.nn.Parameter(torch.zeros(3, dtype=DT))
+    opt = GN([x])
+    opt.step(lambda: A @ x - b)  # exact in one step
+    assert opt.last_step_info().status == "running"
+    opt.step(lambda: A @ x - b)
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test, info.decision) == ("converged", "gtol", "converged")
+    assert "gtol" in info.message and info.step_norm == 0.0
+
+
+@pytest.mark.parametrize("cls", [ALM, DampedBFGS])
+def test_ftol_fires_on_a_curve_fit_with_residual_at_the_optimum(cls):
+    opt, *_ = _fit(cls, 200, xtol=0.0, gtol=0.0)
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test) == ("converged", "ftol")
+    assert info.accepted and 0 <= info.actual_reduction <= 1e-8 * info.loss
+
+
+def test_ftol_of_a_method_without_trial_evaluations_is_judged_at_the_next_step():
+    opt, ab, _ = _fit(GN, 60, xtol=0.0, gtol=0.0)
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test, info.decision) == ("converged", "ftol", "converged")
+    assert info.step_norm == 0.0 and info.n_evals == 1
+
+
+def test_xtol_fires_when_the_steps_become_negligible():
+    opt, *_ = _fit(ALM, 200, ftol=0.0, gtol=0.0, xtol=1e-6)
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test) == ("converged", "xtol")
+    assert "xtol" in info.message
+
+
+def test_defaults_stop_a_curve_fit_near_its_optimum():
+    opt, ab, c = _fit(ALM, 200)
+    tight, ab2, c2 = _fit(ALM, 200, ftol=1e-15, xtol=1e-15, gtol=1e-15)
+    assert opt.last_step_info().status == "converged"
+    assert opt.last_step_info().n_steps < tight.last_step_info().n_steps
+    torch.testing.assert_close(ab.detach(), ab2.detach(), rtol=1e-4, atol=0)
+
+
+def test_zero_step_stalls_when_the_model_has_no_curvature():
+    x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
+    opt = LS([x])
+    opt.step(lambda: QuadraticModel(torch.tensor(1.0, dtype=DT), torch.ones(2, dtype=DT), torch.zeros(2, 2, dtype=DT)))
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test, info.decision) == ("stalled", "zero_step", "rejected")
+    assert "curvature" in info.message
+
+
+def _lying_model(x):
+    """The model promises a descent along −g, the true loss rises in every direction by √|x| (far above
+    round-off even for the shortest trial)."""
+    return QuadraticModel(1.0 + x.detach().abs().sum().sqrt(), torch.ones(2, dtype=DT), torch.eye(2, dtype=DT))
+
+
+def test_step_collapse_when_every_backtrack_fails():
+    x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
+    opt = LS([x], max_backtracks=30)
+    opt.step(lambda: _lying_model(x))
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test) == ("stalled", "step_collapse")
+    assert "finite differences" in info.message and x.tolist() == [0.0, 0.0]
+
+
+def test_no_progress_after_stall_after_rejected_steps():
+    x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
+    opt = LS([x], max_backtracks=0)  # one trial per step, never shorter than the last: no collapse
+    statuses = []
+    for _ in range(5):
+        opt.step(lambda: _lying_model(x))
+        statuses.append(opt.last_step_info().status)
+    assert statuses[: opt.stall_after - 1] == ["running"] * (opt.stall_after - 1)
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test) == ("stalled", "no_progress")
+    assert f"{opt.stall_after} steps in a row" in info.message
+
+
+@pytest.mark.parametrize("name", list(OPTIMIZERS))
+def test_a_stopped_optimizer_does_not_move_and_costs_one_loss_only_evaluation(name):
+    A, b = _linear(seed=3)
+    x = torch.nn.Parameter(torch.zeros(3, dtype=DT))
+    opt = OPTIMIZERS[name]([x], ftol=1e-6, xtol=1e-6)
+    for _ in range(300):
+        opt.step(lambda: A @ x - b)
+        if opt.last_step_info().status != "running":
+            break
+    status = opt.last_step_info().status
+    assert status in ("converged", "stalled")
+    before = x.detach().clone()
+    calls = []
+
+    def closure(loss_only=False):
+        calls.append(loss_only)
+        return A @ x - b
+
+    loss = opt.step(closure)
+    assert calls == [True] and torch.equal(x.detach(), before)
+    assert float(loss) == pytest.approx(float(((A @ before - b) ** 2).sum()))
+    assert opt.last_step_info().status == status and opt.last_step_info().n_evals == 1
+    opt.resume()
+    opt.step(closure)
+    assert len(calls) >= 2 and calls[1] is False  # a full evaluation again
+
+
+def test_stop_state_round_trips_through_state_dict():
+    opt, ab, c = _fit(ALM, 200)
+    clone = ALM([torch.nn.Parameter(ab.detach().clone()), torch.nn.Parameter(c.detach().clone())])
+    clone.load_state_dict(opt.state_dict())
+    st = clone.state[clone.param_groups[0]["params"][0]]
+    assert st["stop_code"].dtype == torch.long and int(st["stop_code"][0]) != 0
+
+
+def test_batched_problems_stop_one_by_one():
+    # problem 0 is at its solution (zero gradient), problem 1 is not
+    x = torch.nn.Parameter(torch.zeros(2, 2, dtype=DT))
+    opt = LevenbergMarquardt([x], damping=1.0)
+    g = torch.tensor([[0.0, 0.0], [1.0, -1.0]], dtype=DT)
+    opt.step(lambda: QuadraticModel(torch.tensor([1.0, 2.0], dtype=DT), g, torch.eye(2, dtype=DT).expand(2, 2, 2)))
+    info = opt.last_step_info()
+    assert info.status == ("converged", "running") and info.stop_test == ("gtol", None)
+    assert x[0].tolist() == [0.0, 0.0] and x[1].abs().sum() > 0
+
+
+def test_paper_bfgs_on_a_convex_problem_converges_rather_than_stalls():
+    A, b = _linear(seed=4)
+    x = torch.nn.Parameter(torch.zeros(3, dtype=DT))
+    opt = BFGS([x])
+    for _ in range(100):
+        opt.step(lambda: A @ x - b)
+        if opt.last_step_info().status != "running":
+            break
+    info = opt.last_step_info()
+    assert info.status == "converged", info.message
+    torch.testing.assert_close(x.detach(), torch.linalg.lstsq(A, b).solution, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("bad", [-1e-3, 1.0, math.nan, "tight"])
+@pytest.mark.parametrize("key", ["ftol", "xtol", "gtol"])
+def test_tolerances_are_validated(key, bad):
+    with pytest.raises(ValueError, match=key):
+        ALM([torch.nn.Parameter(torch.zeros(1, dtype=DT))], **{key: bad})
