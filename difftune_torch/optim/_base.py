@@ -27,6 +27,8 @@ STOP_TESTS = (None, "ftol", "xtol", "gtol", "step_collapse", "curvature", "no_pr
 _CONVERGED_CODES = (1, 2, 3)
 _BOUND_KEYS = ("lower", "upper")
 _GLOBAL_EXEMPT = ("lower", "upper", "lr")
+#: how a step meets the bounds (the ``projection`` option of every leaf)
+PROJECTIONS = ("pinned", "clip")
 
 Closure = Callable[[], "Tensor | QuadraticModel | tuple[Tensor, ...]"]
 
@@ -185,8 +187,9 @@ class LeastSquaresOptimizer(Optimizer):
     reports ``"stalled"`` when it cannot go on: every trial of a step was
     rejected and the last one was shorter than ``max(xtol, eps)·(max(xtol, eps)
     + ‖θ‖)`` (``"step_collapse"``), :attr:`stall_after` steps in a row had every
-    trial rejected (``"no_progress"``), the update rule returned a zero step
-    although the gradient is not zero (``"zero_step"``), or a leaf says so
+    trial rejected (``"no_progress"``), the step is zero (from the update rule,
+    or after the projection onto the bounds) although the projected gradient
+    is not zero (``"zero_step"``), or a leaf says so
     (:meth:`mark_stalled`, e.g. BFGS on ``sᵀy ≤ 0``: ``"curvature"``).  Once a
     problem has converged or stalled, further :meth:`step` calls do not move
     its θ; when every problem has stopped a step costs one loss-only evaluation
@@ -204,6 +207,10 @@ class LeastSquaresOptimizer(Optimizer):
     then projected, ``θ ← clamp(θ + ε, lower, upper)``; if projecting bends
     the step so much that the model predicts a *rise*, the largest feasible
     fraction of ``ε`` is taken instead.
+    With the option ``projection="clip"`` neither happens: the step comes from
+    the whole model (full ``g`` and ``G``) and is clipped,
+    ``θ ← clamp(θ + ε, lower, upper)``, the plain projection ``P_Θ`` of the
+    DiffTune+ paper (its steps then may make no progress on a bound).
 
     Subclass: override :meth:`compute_step` (and, for methods with an
     acceptance test, set ``evaluates_trials`` and override :meth:`judge`).
@@ -229,13 +236,16 @@ class LeastSquaresOptimizer(Optimizer):
     stall_after: int = 3
 
     def __init__(self, params: Iterable, defaults: dict[str, Any], *, ftol: float = 1e-8, xtol: float = 1e-8,
-                 gtol: float = 1e-8, robust: Any = None, weights: Any = None):
+                 gtol: float = 1e-8, robust: Any = None, weights: Any = None, projection: str = "pinned"):
         if type(self).compute_step is LeastSquaresOptimizer.compute_step:
             raise TypeError(f"{type(self).__name__} must override compute_step(model, state) with its update rule")
         defaults = dict(defaults)
         defaults.setdefault("lower", -math.inf)
         defaults.setdefault("upper", math.inf)
         defaults.setdefault("lr", 1.0)
+        defaults.setdefault("projection", projection)
+        if defaults["projection"] not in PROJECTIONS:
+            raise ValueError(f"'projection' must be one of {PROJECTIONS}, got {defaults['projection']!r}")
         for key in _BOUND_KEYS:
             defaults[key] = _check_bound(defaults[key], key)
         defaults["lr"] = _check_lr(defaults["lr"])
@@ -630,16 +640,21 @@ class LeastSquaresOptimizer(Optimizer):
                 break
             if isinstance(model.factor, JacobianOperator):
                 self._scatter(theta0, batched, batch)  # the operator reads the residual's graph at θ0
-            raw, pinned = self._trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr)
-            s = self._project(theta0, raw, lower, upper, model)
+            if o["projection"] == "clip":  # the paper's P_Θ: full model, plain clipping
+                raw = self.compute_step(model, st) * lr
+                raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
+                s = torch.minimum(torch.maximum(theta0 + raw, lower), upper) - theta0
+            else:
+                raw, pinned = self._trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr)
+                s = self._project(theta0, raw, lower, upper, model)
             pred = _reduction(model, s)
             predicted = torch.where(pending, pred, predicted)
             if "step_length" in st:
                 length = torch.where(pending, st["step_length"].to(g.dtype), length)
             if "damping" in st:
                 damping = torch.where(pending, st["damping"].to(g.dtype), damping)
-            zero_step |= pending & (raw == 0).all(-1)
             zero = (s == 0).all(-1)
+            zero_step |= pending & zero
             last_step = torch.where(pending[:, None], s, last_step)
             pending = pending & ~zero  # a vanishing step cannot improve: rejected
             # clamp again: (clamp(θ + ε) − θ) + θ may leave the box by an ulp
@@ -882,8 +897,9 @@ class LeastSquaresOptimizer(Optimizer):
         if test == "no_progress":
             return (f"stalled (no_progress): {self.stall_after} steps in a row had every trial rejected; the "
                     "local model does not describe the loss (inaccurate derivatives, noise, or a non-smooth loss)")
-        return ("stalled (zero_step): the update rule gives no step although the gradient is not zero (no "
-                "positive curvature along the direction, or every singular value below the cut-off)")
+        return ("stalled (zero_step): the update rule gives no step, or the bounds cut it to nothing, although "
+                "the projected gradient is not zero (no positive curvature along the direction, every singular "
+                "value below the cut-off, or a step pointing out of the box)")
 
 
 def _is_converged(code: Tensor) -> Tensor:
