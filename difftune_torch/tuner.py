@@ -454,6 +454,12 @@ class Tuner:
             reduction below rtol", a rise included;
           - or the optimizer's own stall (its ``StepInfo.status == "stalled"``).
 
+          An optimizer that reports its own convergence (``StepInfo.status ==
+          "converged"``) is believed when the tuner's measures confirm its test at
+          its tolerance (``gtol`` on the cosine, ``ftol`` on ``¼ gᵀG⁺g / L``,
+          ``xtol`` on the step and on ``ε_GN``); otherwise the problem is
+          ``"stalled"`` (``"no_progress"``), the message saying which measure disagrees.
+
         Stability-aware steps: a step after which the closed loop blows up is
         halved toward the previous gains up to ``max_backtracks`` times. If even
         the shortest step diverges, a trial with gains of its own is frozen at
@@ -708,6 +714,8 @@ class Tuner:
                 self._settle(b, "converged", "xtol", (
                     f"{where}the step ({float(step_rel[b]):.3g} of |theta|) and the model's Gauss-Newton step "
                     f"({float(gn_rel[b]):.3g}) are below xtol {xtol:g}"))
+            elif statuses[b] == "converged" and self._confirms(tests[b], measures, b, step_rel, gn_rel):
+                self._settle(b, "converged", tests[b], f"{where}{messages[b]}")
             elif statuses[b] == "converged":
                 self._settle(b, "stalled", "no_progress", (
                     f"{where}the optimizer stopped ({messages[b] or tests[b]}), but no convergence test confirms "
@@ -733,6 +741,20 @@ class Tuner:
 
         if unexplained:
             self._explain_stalls(current, unexplained, measures, theta)
+
+    def _confirms(self, test: str | None, measures: dict, b: int, step_rel: Tensor, gn_rel: Tensor) -> bool:
+        """Whether the tuner's own measures confirm the optimizer's convergence test ``test``, at the
+        optimizer's tolerance: ``gtol`` on the gradient cosine, ``ftol`` on the fraction of the loss the
+        local model can still remove, ``xtol`` on both the step taken and the model's Gauss-Newton step
+        (a line search that collapsed to a tiny step is not converged)."""
+        tolerance = self.optimizer.defaults.get(test) if test in CONVERGENCE_TESTS else None
+        if tolerance is None:
+            return False
+        if test == "gtol":
+            return float(measures["cosine"][b]) <= tolerance
+        if test == "ftol":
+            return float(measures["reducible"][b]) <= tolerance
+        return float(step_rel[b]) <= tolerance and float(gn_rel[b]) <= tolerance
 
     def _explain_stalls(self, current: Evaluation, problems: list[int], measures: dict, theta: Tensor) -> None:
         """Probe the loop a short way along the model's step for stalled ``problems`` with no cause seen yet.

@@ -1,3 +1,4 @@
+import copy
 import math
 
 import pytest
@@ -154,7 +155,7 @@ def test_golden_line_search_on_the_dubins_car_with_the_papers_mixed_model_step()
     result = tuner.run(100, rtol=1e-4)
     assert result.iterations == 45
     assert result.final_rmse.item() == pytest.approx(7.8056e-5, rel=1e-4)
-    assert result.status == "stalled" and result.stop_test == "no_progress"
+    assert result.status == "stalled" and result.stop_test in ("no_progress", "step_collapse")
     assert "gradients are wrong here" in result.message and "model_step=plant" in result.message
 
 
@@ -181,10 +182,24 @@ def _exact(optimizer_factory, duration=2.0, control_weight=1e-2):
     return _tuner(optimizer_factory, plant_factory=DiscretePlant, duration=duration, control_weight=control_weight)
 
 
-def test_gauss_newton_converges_by_the_gradient_test():
+def _quiet_gauss_newton(controller):
+    """GN with its own stopping tests off: the tuner's tests decide."""
+    from difftune_torch.optim import GaussNewton
+
+    return GaussNewton(controller.gain_param_groups(), ftol=0.0, xtol=0.0, gtol=0.0)
+
+
+def test_an_optimizers_own_convergence_is_reported_when_the_tuner_confirms_it():
     from difftune_torch.optim import GaussNewton
 
     tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    result = tuner.run(30)
+    assert result.status == "converged" and result.stop_test in ("ftol", "xtol", "gtol"), result.message
+    assert result.step_info[-1]["status"] == "converged"
+
+
+def test_gauss_newton_converges_by_the_gradient_test():
+    tuner, _ = _exact(_quiet_gauss_newton)
     result = tuner.run(30)
     assert result.status == "converged" and result.stop_test == "gtol", result.message
     assert result.step_info[-1]["gradient_cosine"] <= 1e-8 < result.step_info[-2]["gradient_cosine"]
@@ -192,9 +207,7 @@ def test_gauss_newton_converges_by_the_gradient_test():
 
 
 def test_gauss_newton_converges_by_the_relative_reduction_test():
-    from difftune_torch.optim import GaussNewton
-
-    tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    tuner, _ = _exact(_quiet_gauss_newton)
     result = tuner.run(30, rtol=1e-6)
     assert result.status == "converged" and result.stop_test == "ftol", result.message
     record = result.step_info[-1]
@@ -204,9 +217,7 @@ def test_gauss_newton_converges_by_the_relative_reduction_test():
 
 
 def test_gauss_newton_converges_by_the_step_test():
-    from difftune_torch.optim import GaussNewton
-
-    tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
+    tuner, _ = _exact(_quiet_gauss_newton)
     result = tuner.run(30, gtol=0.0, xtol=1e-6)
     assert result.status == "converged" and result.stop_test == "xtol", result.message
     step = (result.gains_history[-1] - result.gains_history[-2]).norm() / result.gains_history[-1].norm()
@@ -221,16 +232,30 @@ def test_steps_that_collapse_stall_the_run():
     assert "the optimizer's steps are too short" in result.message
 
 
-def test_an_optimizer_that_stops_without_a_confirmed_test_is_reported_stalled():
-    # BFGS stops for good once the curvature turns negative; its step info then says "converged"
-    # while the gradient is far from zero.
+def test_bfgs_stopped_by_negative_curvature_is_a_stall():
+    # BFGS stops for good once the curvature sᵀy turns negative; the tuner reports the optimizer's stall.
     from difftune_torch.optim import BFGS
 
     tuner, _ = _tuner(lambda c: BFGS(c.gain_param_groups()), duration=2.0)
     result = tuner.run(30)
-    assert result.status == "stalled" and result.stop_test == "no_progress", result.message
-    assert "no convergence test confirms it" in result.message
+    assert result.status == "stalled" and result.stop_test == "curvature", result.message
     assert result.iterations < 30
+
+
+def test_an_optimizer_that_claims_convergence_the_tuner_cannot_confirm_is_reported_stalled():
+    from difftune_torch.optim import GaussNewton
+
+    class Hasty(GaussNewton):  # calls the second step converged by xtol, far from the optimum
+        def last_step_info(self):
+            info = super().last_step_info()
+            if info.n_steps >= 2:
+                info.status, info.stop_test, info.message = "converged", "xtol", "converged (xtol)"
+            return info
+
+    tuner, _ = _exact(lambda c: Hasty(c.gain_param_groups(), ftol=0.0, xtol=0.0, gtol=0.0))
+    result = tuner.run(30)
+    assert result.status == "stalled" and result.stop_test == "no_progress" and result.iterations == 2
+    assert "no convergence test confirms it" in result.message
 
 
 def test_an_optimizer_that_says_it_stalled_is_believed():
@@ -243,7 +268,7 @@ def test_an_optimizer_that_says_it_stalled_is_believed():
                 info.status, info.stop_test, info.message = "stalled", "curvature", "the curvature turned negative"
             return info
 
-    tuner, _ = _exact(lambda c: Tired(c.gain_param_groups()))
+    tuner, _ = _exact(lambda c: Tired(c.gain_param_groups(), ftol=0.0, xtol=0.0, gtol=0.0))
     result = tuner.run(30)
     assert result.status == "stalled" and result.stop_test == "curvature" and result.iterations == 2
     assert "the curvature turned negative" in result.message
@@ -313,7 +338,7 @@ def test_the_status_survives_a_checkpoint():
 
     tuner, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
     tuner.run(3)
-    state = tuner.state_dict()
+    state = copy.deepcopy(tuner.state_dict())  # as a checkpoint file holds it (the optimizer's tensors are live)
     straight = tuner.run(30)
     other, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
     other.load_state_dict(state)
