@@ -86,7 +86,7 @@ class ExperimentConfig:
     iterations: int = 100
     rtol: float = 0.0
     # The paper's hyperparameters for this case, read by the optimizer presets.
-    hparams: dict[str, float] = field(default_factory=dict)
+    hparams: dict[str, Any] = field(default_factory=dict)
     # What the controller sees instead of the true state (sensors + estimator):
     # a _target_ node building a factory ``(Experiment) -> simulate``, or null
     # for full state feedback. ``simulate(controller) -> ClosedLoopTrajectory``.

@@ -61,8 +61,9 @@ def settings_for(case: str) -> dict[str, list[float] | None]:
 def compose_run(case: str, method: str, weights: list[float] | None, overrides: list[str]):
     """The run's config, composed from the packaged configs as ``python -m difftune_torch`` does."""
     items = [f"experiment={case}", f"optimizer={method}", *overrides]
-    if weights is not None:
-        items.append("experiment.loss.gram_state_weights=[" + ",".join(repr(float(w)) for w in weights) + "]")
+    # always explicit: a paper preset would otherwise take the experiment's chosen metric
+    value = "null" if weights is None else "[" + ",".join(repr(float(w)) for w in weights) + "]"
+    items.append(f"experiment.loss.gram_state_weights={value}")
     import difftune_torch
 
     if hasattr(difftune_torch, "compose"):
