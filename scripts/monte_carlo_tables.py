@@ -92,7 +92,11 @@ def main(folder: Path) -> None:
         first = runs[(trajectory, methods[0])]["noisy"]
         print(f"\n### Table {TITLES[trajectory]} (ours: {first['trials']} trials, {first['iterations']} iterations; "
               f"paper: 100 trials, 100 iterations)\n")
-        print("| parameter | axis | " + " | ".join(f"{m.upper()} ours | {m.upper()} paper" for m in methods) + " |")
+        def ours(m):  # a run that stopped early: its gains are those of the iteration it stopped at
+            done = runs[(trajectory, m)]["noisy"]["iterations"]
+            return f"{m.upper()} ours" + ("" if done == first["iterations"] else f" (iteration {done}: stopped)")
+
+        print("| parameter | axis | " + " | ".join(f"{ours(m)} | {m.upper()} paper" for m in methods) + " |")
         print("|---|---|" + "---|---|" * len(methods))
         for g, (name, label, init) in enumerate(GROUPS):
             for a, axis in enumerate(AXES):
@@ -105,9 +109,10 @@ def main(folder: Path) -> None:
                 head = f"{label} (init. {init})" if a == 0 else ""
                 print(f"| {head} | {axis} | " + " | ".join(cells) + " |")
         print(f"\n#### Noisy vs noise-free, {trajectory}\n")
-        print("| method | iterations noise-free / noisy (status) | loss noise-free (first → last) | mean noisy loss (first → last) | largest relative gap "
-              "| true RMSE noisy (m, last) | RMSE noise-free (m, last) | EKF RMSE p / v / Ω / θ | wall s (clean / noisy) |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        print("| method | iterations noise-free / noisy (status) | compared at iteration | loss noise-free (first → there) "
+              "| mean noisy loss (first → there) | largest relative gap | true RMSE noisy (m, there) "
+              "| RMSE noise-free (m, there) | EKF RMSE p / v / Ω / θ | wall s (clean / noisy) |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
         for m in methods:
             clean, noisy = runs[(trajectory, m)].get("noise_free"), runs[(trajectory, m)]["noisy"]
             lc, ln = clean["loss_history_mean"], noisy["loss_history_mean"]
@@ -115,7 +120,7 @@ def main(folder: Path) -> None:
             gap = max(abs(ln[k] - lc[k]) / lc[k] for k in range(n))
             e = noisy["ekf_rmse_final"]
             print(f"| {m.upper()} | {clean['iterations']} / {noisy['iterations']} ({clean['status']} / {noisy['status']}) "
-                  f"| {lc[0]:.2f} → {lc[n - 1]:.2f} | {ln[0]:.2f} → {ln[n - 1]:.2f} "
+                  f"| {n - 1} | {lc[0]:.2f} → {lc[n - 1]:.2f} | {ln[0]:.2f} → {ln[n - 1]:.2f} "
                   f"(std {noisy['loss_history_std'][n - 1]:.2f}) | {100 * gap:.2f} % "
                   f"| {noisy['true_rmse_history_mean'][n - 1]:.4f} ± {noisy['true_rmse_history_std'][n - 1]:.4f} "
                   f"| {clean['rmse_history_mean'][n - 1]:.4f} "

@@ -145,8 +145,11 @@ def run_case(case: str, method: str, args: argparse.Namespace) -> dict:
     folder = (args.results.parent / f"{args.results.name}_noisy" if args.noisy else args.results) / case
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{method}.json"
-    if not records and path.exists():  # a finished run read back: no iteration ran, keep the recorded steps
-        payload["step_records"] = json.loads(path.read_text()).get("step_records", [])
+    if not records and (run_dir / "checkpoint.pt").exists():  # a finished run read back: its steps are kept there
+        import torch
+
+        state = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=False)["tuner"]
+        payload["step_records"] = [{k: _scalar(v) for k, v in record.items()} for record in state["step_info"]]
     path.write_text(json.dumps(payload, indent=1, default=str) + "\n")
     return payload
 
