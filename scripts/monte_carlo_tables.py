@@ -92,7 +92,7 @@ def main(folder: Path) -> None:
         first = runs[(trajectory, methods[0])]["noisy"]
         print(f"\n### Table {TITLES[trajectory]} (ours: {first['trials']} trials, {first['iterations']} iterations; "
               f"paper: 100 trials, 100 iterations)\n")
-        def ours(m):  # a run that stopped early: its gains are those of the iteration it stopped at
+        def ours(m, trajectory=trajectory, first=first):  # a run that stopped early: gains of its last iteration
             done = runs[(trajectory, m)]["noisy"]["iterations"]
             return f"{m.upper()} ours" + ("" if done == first["iterations"] else f" (iteration {done}: stopped)")
 

@@ -26,6 +26,7 @@ RESULTS = REPO / "results" / "paper"
 SWEEP = REPO / "results" / "gram_sweep"
 README = REPO / "README.md"
 DOC = REPO / "docs" / "paper_reproduction.md"
+FIGURE = REPO / "docs" / "paper_reproduction" / "loss_reduction.png"
 
 CASES = ("dubins_circle", "quad_circle", "quad_figure8")
 CASE_TITLES = {"dubins_circle": "Dubins car", "quad_circle": "quadrotor 3D circle", "quad_figure8": "quadrotor 3D figure 8"}
@@ -152,8 +153,8 @@ def gains_block(results: dict, case: str) -> str:
 
 
 def runs_block(results: dict, case: str) -> str:
-    lines = ["| method | final RMSE | best (at it.) | iterations, status | stop | model step, projection, G from "
-             "| max θ/θ₀ | tuning s |", "|---|---|---|---|---|---|---|---|"]
+    lines = [("| method | final RMSE | best (at it.) | iterations, status | stop | model step, projection, G from "
+             "| max θ/θ₀ | tuning s |"), "|---|---|---|---|---|---|---|---|"]
     for method, r in results[case].items():
         hist = r["rmse_history"]
         best = min(range(len(hist)), key=lambda k: hist[k])
@@ -186,8 +187,8 @@ def dubins_gains_block(results: dict) -> str:
 
 def stability_block(results: dict) -> str:
     limits = [2.0 * j / QUAD_DT for j in QUAD_INERTIA]
-    lines = [f"Limits: quadrotor k_Ω < 2J/dt = {', '.join(f'{v:.1f}' for v in limits)} (x, y, z); "
-             f"Dubins car k_v, k_ω < 2/dt = {2.0 / DUBINS_DT:.0f}. Each cell: the tuned gains over their limit.", "",
+    lines = [(f"Limits: quadrotor k_Ω < 2J/dt = {', '.join(f'{v:.1f}' for v in limits)} (x, y, z); "
+             f"Dubins car k_v, k_ω < 2/dt = {2.0 / DUBINS_DT:.0f}. Each cell: the tuned gains over their limit."), "",
              "| method | Dubins k_v, k_ω | 3D circle k_Ω (x, y, z) | 3D figure 8 k_Ω (x, y, z) |", "|---|---|---|---|"]
     for method in METHODS:
         cells = [LABELS[method]]
@@ -208,8 +209,8 @@ def stability_block(results: dict) -> str:
 
 
 def bfgs_block(results: dict) -> str:
-    lines = ["| case | iterations, status | steps accepted / rejected / converged | first step that did not move "
-             "| stop |", "|---|---|---|---|---|"]
+    lines = [("| case | iterations, status | steps accepted / rejected / converged | first step that did not move "
+             "| stop |"), "|---|---|---|---|---|"]
     for case in CASES:
         r = results[case].get("bfgs_paper")
         if r is None:
@@ -268,7 +269,7 @@ def blocks(results: dict) -> dict[Path, dict[str, str]]:
 
 
 def _pattern(name: str) -> re.Pattern:
-    return re.compile(rf"(<!-- paper-tables:{name} begin -->\n)(.*?)(\n<!-- paper-tables:{name} end -->)", re.S)
+    return re.compile(rf"(<!-- paper-tables:{name} begin -->\n)(.*?)(\n<!-- paper-tables:{name} end -->)", re.DOTALL)
 
 
 def committed_block(text: str, name: str) -> str | None:
@@ -293,11 +294,25 @@ def render_all(folder: Path = RESULTS, write: bool = True) -> list[Path]:
     return changed
 
 
+def loss_figure(folder: Path = RESULTS, path: Path = FIGURE) -> Path:
+    """The paper's loss-reduction figure (one panel per case, loss per iteration per method)."""
+    sys.path.insert(0, str(REPO))
+    from difftune_torch.figures import loss_reduction_figure
+
+    results = load_results(folder)
+    curves = {c: {LABELS.get(m, m): r["loss_history"] for m, r in results[c].items()} for c in CASES if results[c]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return loss_reduction_figure(curves, path, titles=CASE_TITLES)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", type=Path, default=RESULTS)
     parser.add_argument("--check", action="store_true", help="compare only; exit 1 if a block differs")
+    parser.add_argument("--figure", action="store_true", help=f"also draw {FIGURE.relative_to(REPO)}")
     args = parser.parse_args(argv)
+    if args.figure and not args.check:
+        print(f"drew {loss_figure(args.results).relative_to(REPO)}")
     changed = render_all(args.results, write=not args.check)
     for path in changed:
         print(f"{'differs' if args.check else 'rendered'}: {path.relative_to(REPO)}")

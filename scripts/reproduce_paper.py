@@ -177,6 +177,7 @@ def main(argv=None) -> int:
 
     for path in render_paper_tables.render_all(args.results, write=True):
         print(f"rendered {path}")
+    print(f"drew {render_paper_tables.loss_figure(args.results)}")
     return 0
 
 
