@@ -80,6 +80,17 @@ def fmt(value: float | None) -> str:
     return f"{value:.3g}" if abs(value) < 1 else f"{value:.4g}"
 
 
+def pfmt(value: float) -> str:
+    """A paper value as the paper prints it (its own digits)."""
+    return f"{value:g}"
+
+
+def _ordered(runs: dict) -> list[tuple[str, dict]]:
+    """The runs of a case in the tables' method order, then any other preset."""
+    return sorted(runs.items(), key=lambda item: (METHODS.index(item[0]) if item[0] in METHODS else len(METHODS),
+                                                  item[0]))
+
+
 def rel(ours: float, paper: float) -> str:
     return f"{100.0 * (ours - paper) / paper:+.0f} %"
 
@@ -108,10 +119,10 @@ def readme_block(results: dict) -> str:
             r = results[case].get(method)
             paper = PAPER_RMSE.get(method, {}).get(case)
             if r is None:
-                cells.append("not run" + (f" ({fmt(paper)})" if paper else ""))
+                cells.append("not run" + (f" ({pfmt(paper)})" if paper else ""))
                 continue
             text = fmt(r["final_rmse"]) + _run_note(r)
-            cells.append(text + (f" ({fmt(paper)}, {rel(r['final_rmse'], paper)})" if paper else ""))
+            cells.append(text + (f" ({pfmt(paper)}, {rel(r['final_rmse'], paper)})" if paper else ""))
         lines.append("| " + " | ".join(cells) + " |")
     initial = [fmt(next((r["initial_rmse"] for r in results[c].values()), None)) for c in CASES]
     lines += ["", "Initial RMSE: " + ", ".join(f"{i} ({CASE_TITLES[c]})" for i, c in zip(initial, CASES)) + "."]
@@ -127,9 +138,9 @@ def table1_block(results: dict) -> str:
             paper = PAPER_RMSE[method][case]
             r = results[case].get(method)
             if r is None:
-                cells += [fmt(paper), "not run", ""]
+                cells += [pfmt(paper), "not run", ""]
             else:
-                cells += [fmt(paper), fmt(r["final_rmse"]) + _run_note(r), rel(r["final_rmse"], paper)]
+                cells += [pfmt(paper), fmt(r["final_rmse"]) + _run_note(r), rel(r["final_rmse"], paper)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -145,9 +156,9 @@ def gains_block(results: dict, case: str) -> str:
         for m in methods:
             p = paper[m][i]
             if m not in ours:
-                cells.append(f"{fmt(p)} / not run")
+                cells.append(f"{pfmt(p)} / not run")
             else:
-                cells.append(f"{fmt(p)} / {fmt(ours[m][i])} ({rel(ours[m][i], p)})")
+                cells.append(f"{pfmt(p)} / {fmt(ours[m][i])} ({rel(ours[m][i], p)})")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -155,7 +166,7 @@ def gains_block(results: dict, case: str) -> str:
 def runs_block(results: dict, case: str) -> str:
     lines = [("| method | final RMSE | best (at it.) | iterations, status | stop | model step, projection, G from "
              "| max θ/θ₀ | tuning s |"), "|---|---|---|---|---|---|---|---|"]
-    for method, r in results[case].items():
+    for method, r in _ordered(results[case]):
         hist = r["rmse_history"]
         best = min(range(len(hist)), key=lambda k: hist[k])
         s = r.get("setup", {})
@@ -179,7 +190,7 @@ def dubins_gains_block(results: dict) -> str:
     first = next(iter(runs.values()))
     lines.append("| initial | " + " | ".join(fmt(v) for v in _flat_gains(first["initial_gains"]))
                  + f" | {fmt(first['initial_rmse'])} |")
-    for method, r in runs.items():
+    for method, r in _ordered(runs):
         lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(fmt(v) for v in _flat_gains(r["gains"]))
                      + f" | {fmt(r['final_rmse'])} |")
     return "\n".join(lines)

@@ -22,6 +22,8 @@ Examples::
     python scripts/reproduce_paper.py --cases dubins_circle             # the Dubins car (minutes)
     python scripts/reproduce_paper.py --cases quad_circle --methods gn_paper ls_paper
     python scripts/reproduce_paper.py --render                          # only re-render the tables
+    python scripts/reproduce_paper.py --cases dubins_circle --methods ls_paper --override stop_on_rise=false \
+        --results results/paper_ablations/no_stop_on_rise --no-render  # an ablation, beside the tables' data
     python scripts/reproduce_paper.py --noisy --trials 100 --iterations 20 --methods ls_paper gn_paper
         # the noisy Monte Carlo through the runner (<case>_noisy presets), into <results>_noisy/
 
@@ -71,6 +73,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--noisy", action="store_true", help="the <case>_noisy presets with --trials trials")
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--render", action="store_true", help="only render the tables from the results files")
+    parser.add_argument("--no-render", action="store_true",
+                        help="write the results files only (an ablation into another --results folder, say)")
     return parser.parse_args(argv)
 
 
@@ -170,7 +174,7 @@ def main(argv=None) -> int:
                     continue
                 print(f"  {r['iterations']} iterations, {r['status']}: RMSE {r['initial_rmse']:.4g} -> "
                       f"{r['final_rmse']:.4g} m ({time.perf_counter() - t0:.0f} s)", flush=True)
-    if args.noisy:
+    if args.noisy or args.no_render:
         return 0
     sys.path.insert(0, str(REPO / "scripts"))
     import render_paper_tables
