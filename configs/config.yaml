@@ -8,6 +8,7 @@ defaults:
   - plant: ode_rk4
   - optimizer: ls
   - logging: default
+  - override hydra/help: difftune
   - _self_
 
 iterations: ${experiment.iterations}
@@ -30,9 +31,9 @@ resume: false
 
 hydra:
   run:
-    dir: outputs/${experiment.name}/${optimizer.name}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${oc.select:experiment.name,unnamed}/${optimizer.name}/${now:%Y-%m-%d_%H-%M-%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
-    subdir: ${hydra.job.num}_${experiment.name}_${optimizer.name}
+    subdir: ${hydra.job.num}_${oc.select:experiment.name,unnamed}_${optimizer.name}
   job:
     chdir: false

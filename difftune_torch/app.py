@@ -23,16 +23,17 @@ def main(cfg: DictConfig) -> None:
     output_dir = Path(HydraConfig.get().runtime.output_dir)
     try:
         summary = run_experiment(cfg, output_dir)
-    except ValueError as error:
+    except (ValueError, OSError) as error:  # a config error naming the key; an output that could not be written
         print(f"difftune: {error}", file=sys.stderr)
         raise SystemExit(2) from error
     except KeyboardInterrupt:
         if cfg.logging.checkpoint and (output_dir / "checkpoint.pt").exists():
             print(f"difftune: interrupted; continue with: resume=true hydra.run.dir={output_dir}", file=sys.stderr)
         raise SystemExit(130)
+    unit = f" {summary['rmse_unit']}" if summary.get("rmse_unit") else ""
     print(
         f"{summary['experiment']} / {summary['optimizer']}: {summary['iterations']} iterations, "
-        f"status {summary['status']}, RMSE {summary['initial_rmse']:.4g} -> {summary['final_rmse']:.4g} m "
+        f"status {summary['status']}, RMSE {summary['initial_rmse']:.4g} -> {summary['final_rmse']:.4g}{unit} "
         f"in {summary['wall_time_s']:.1f} s\n"
         f"{_gains_line(summary)}\n"
         f"results: {output_dir / 'results.json'}"

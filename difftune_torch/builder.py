@@ -14,7 +14,8 @@ Every error names the configuration key (or the override) that caused it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -170,13 +171,25 @@ def _build_plant(cfg: DictConfig, model: System, device: torch.device, dtype: to
     return plant
 
 
+@contextmanager
+def _default_dtype(dtype: torch.dtype) -> Iterator[None]:
+    """torch's default dtype set to ``dtype`` (so ``k_p: 0.3`` becomes a float64 0.3, not a float32 one)."""
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(saved)
+
+
 def build_experiment(cfg: DictConfig) -> Experiment:
     """The tuning problem of ``cfg.experiment`` on ``cfg.device`` in ``cfg.dtype``, batched to ``cfg.trials``."""
     exp = cfg.experiment
     dtype = DTYPES[cfg.dtype]
     device = torch.device(cfg.device)
-    model = _build(exp.system, "experiment.system").to(device=device, dtype=dtype)
-    controller = _build(exp.controller, "experiment.controller").to(device=device, dtype=dtype)
+    with _default_dtype(dtype):  # gains and parameters built from the config's numbers in the run's dtype
+        model = _build(exp.system, "experiment.system").to(device=device, dtype=dtype)
+        controller = _build(exp.controller, "experiment.controller").to(device=device, dtype=dtype)
     if not isinstance(model, System):
         raise ValueError(f"config error at 'experiment.system': {type(model).__name__} is not a difftune_torch System")
     if not isinstance(controller, Controller):
@@ -191,7 +204,8 @@ def build_experiment(cfg: DictConfig) -> Experiment:
         raise ValueError(
             f"config error at 'experiment.x0': {x0.numel()} entries, {type(model).__name__} has {model.state_dim} states"
         )
-    plant = _build_plant(cfg, model, device, dtype)
+    with _default_dtype(dtype):
+        plant = _build_plant(cfg, model, device, dtype)
     if exp.model_step == "plant":  # the sensitivities' model: the model's rhs, integrated as the plant does
         model = IntegratedSystem(model, exp.plant.method, exp.plant.substeps)
     gram_weights = exp.loss.get("gram_state_weights")

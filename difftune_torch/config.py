@@ -19,6 +19,8 @@ Config groups (``configs/``):
 
 from __future__ import annotations
 
+import math
+import os
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
@@ -238,8 +240,88 @@ def _validate_device(name: str) -> None:
         _fail("device", f"{name!r} requested, but there are {torch.cuda.device_count()} cuda devices")
 
 
+def _check_finite(cfg: DictConfig) -> None:
+    """Every float the run computes with is a finite number (``nan``/``inf`` pass the type check)."""
+    exp = cfg.experiment
+    scalars = {"rtol": cfg.rtol, "experiment.dt": exp.dt, "experiment.duration": exp.duration,
+               "experiment.rtol": exp.rtol, "experiment.plant.rtol": exp.plant.rtol,
+               "experiment.plant.atol": exp.plant.atol, "experiment.loss.control_weight": exp.loss.control_weight}
+    if exp.loss.get("gram_control_weight") is not None:
+        scalars["experiment.loss.gram_control_weight"] = exp.loss.gram_control_weight
+    for key, value in scalars.items():
+        if not math.isfinite(float(value)):
+            _fail(key, f"must be a finite number, got {value}")
+    lists = {"experiment.x0": exp.x0, "experiment.loss.state_weights": exp.loss.state_weights}
+    if exp.loss.get("gram_state_weights") is not None:
+        lists["experiment.loss.gram_state_weights"] = exp.loss.gram_state_weights
+    for key, values in lists.items():
+        bad = [i for i, v in enumerate(values) if not math.isfinite(float(v))]
+        if bad:
+            _fail(f"{key}[{bad[0]}]", f"must be a finite number, got {values[bad[0]]}")
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (MemAvailable on Linux, else the physical memory)."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def required_memory(cfg: DictConfig) -> tuple[int, int]:
+    """``(samples, bytes)``: the samples of one run and a lower bound on the memory it holds.
+
+    The bound counts only the arrays every run keeps whole: the sample times ``(N,)``,
+    the reference state ``(N, n)``, and the seen and simulated states ``(B, N, n)``
+    and controls ``(B, N, n)`` (``n`` the length of ``x0``, at least the control count in
+    every preset), in ``cfg.dtype``. The real peak is higher (the other reference
+    entries, the sensitivities' chunks).
+    """
+    exp = cfg.experiment
+    samples = round(float(exp.duration) / float(exp.dt)) + 1
+    n = max(len(exp.x0), 1)
+    itemsize = torch.empty((), dtype=DTYPES.get(cfg.dtype, torch.float64)).element_size()
+    per_sample = 1 + n + 3 * int(cfg.trials) * n
+    return samples, samples * per_sample * itemsize
+
+
+def _check_memory(cfg: DictConfig) -> None:
+    samples, needed = required_memory(cfg)
+    available = _available_memory()
+    if available is not None and needed > available:
+        exp = cfg.experiment
+        _fail("experiment.duration", f"{exp.duration} s at dt={exp.dt} s is {samples} samples: the run would need at "
+              f"least {needed / 2**30:.3g} GiB, and {available / 2**30:.3g} GiB of memory is available")
+
+
+def _check_complete(cfg: DictConfig) -> None:
+    """A config node left at its schema's ``???`` (``experiment=experiment_schema``, a preset of one's own
+    that forgets a key) is named before anything reads it."""
+    for group in ("experiment", "logging"):
+        node = cfg[group]
+        if not isinstance(node, DictConfig):
+            continue
+        missing = sorted(k if k.startswith(f"{group}.") else f"{group}.{k}" for k in OmegaConf.missing_keys(node))
+        if missing:
+            _fail(missing[0], f"has no value ({', '.join(missing)} unset): "
+                  f"'{group}_schema' and other schemas are the types the presets fill in, not presets; choose one "
+                  f"of configs/{group}/, e.g. {group}={_EXAMPLES[group]}")
+
+
+_EXAMPLES = {"experiment": "dubins_circle", "logging": "default"}
+
+
 def validate(cfg: DictConfig) -> None:
     """Reject values that type checks cannot catch, naming the key."""
+    _check_complete(cfg)
+    _check_finite(cfg)
     if cfg.iterations < 0:
         _fail("iterations", f"must be >= 0, got {cfg.iterations}")
     if cfg.trials < 1:
@@ -258,6 +340,7 @@ def validate(cfg: DictConfig) -> None:
         _fail("experiment.dt", f"must be positive, got {exp.dt}")
     if exp.duration <= exp.dt:
         _fail("experiment.duration", f"must exceed dt={exp.dt}, got {exp.duration}")
+    _check_memory(cfg)
     if exp.plant.kind not in PLANT_KINDS:
         _fail("experiment.plant.kind", f"must be one of {PLANT_KINDS}, got {exp.plant.kind!r}")
     if exp.plant.kind == "ode" and ODE_METHODS and exp.plant.method not in ODE_METHODS:

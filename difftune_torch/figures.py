@@ -204,6 +204,9 @@ def write_figures(cfg, experiment, result, initial_gains, output_dir: Path) -> l
     reference = trajectory.reference["state"][0].detach().cpu().numpy()
     index, _ = experiment.loss.weighted_indices(experiment.model.state_dim)
     names = list(experiment.model.state_names) or [f"x{i}" for i in range(experiment.model.state_dim)]
+    units = list(getattr(experiment.model, "state_units", ()) or ())
+    if len(units) == len(names):  # axis labels with units: "x [m]"
+        names = [f"{name} [{unit}]" if unit else name for name, unit in zip(names, units, strict=True)]
     paths.append(
         tracking_plot(experiment.times.cpu().numpy(), reference, runs, index.tolist()[:3], names,
                       Path(output_dir) / "tracking.png", title=title)

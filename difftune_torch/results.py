@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +14,7 @@ from omegaconf import DictConfig
 from .controllers.base import Controller
 from .tuner import TuningResult
 
-__all__ = ["results_summary", "write_results"]
+__all__ = ["results_summary", "rmse_unit", "write_results"]
 
 
 def results_summary(cfg: DictConfig, experiment, result: TuningResult) -> dict[str, Any]:
@@ -39,6 +40,7 @@ def results_summary(cfg: DictConfig, experiment, result: TuningResult) -> dict[s
         "loss_history": [_mean(v) for v in loss],
         "initial_gains": _named(controller, result.initial_gains),
         "gains": _named(controller, result.final_gains),
+        "rmse_unit": rmse_unit(experiment),
         "wall_time_s": result.wall_time_s,
         "trials": cfg.trials,
         "seed": cfg.seed,
@@ -57,8 +59,27 @@ def results_summary(cfg: DictConfig, experiment, result: TuningResult) -> dict[s
 def write_results(summary: dict[str, Any], path: Path) -> Path:
     """``summary`` as indented JSON; non-finite floats are written as strings (``"nan"``, ``"inf"``)."""
     path = Path(path)
-    path.write_text(json.dumps(_jsonable(summary), indent=2))
+    text = json.dumps(_jsonable(summary), indent=2)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # written whole, then renamed: never a partial file
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
+
+
+def rmse_unit(experiment) -> str | None:
+    """The unit of the RMSE: that of the loss-weighted states when they share one
+    (``System.state_units``), else None (no unit printed)."""
+    model = experiment.model
+    units = tuple(getattr(model, "state_units", ()) or ())
+    if len(units) != model.state_dim:
+        return None
+    index, _ = experiment.loss.weighted_indices(model.state_dim)
+    found = {units[i] for i in index.tolist()}
+    return found.pop() if len(found) == 1 and "" not in found else None
 
 
 def _step_counts(step_info: list[dict]) -> dict[str, int]:

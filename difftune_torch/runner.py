@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -17,10 +19,10 @@ from .config import validate
 from .figures import write_figures
 from .job import default_threads, job_state
 from .recording import Recorder
-from .results import results_summary, write_results
+from .results import results_summary, rmse_unit, write_results
 from .tuner import Tuner
 
-__all__ = ["run_experiment"]
+__all__ = ["RunOutputError", "run_experiment"]
 
 logger = logging.getLogger(__name__)
 
@@ -44,10 +46,52 @@ def run_experiment(
         return _run(cfg, None if output_dir is None else Path(output_dir), callback)
 
 
+class RunOutputError(OSError):
+    """A run's output could not be written: the message names the file and says what is complete."""
+
+
+def _shows_bar(cfg: DictConfig) -> bool:
+    """A progress bar only on a terminal; elsewhere (a log file, nohup, CI) one log line per iteration."""
+    return bool(cfg.logging.progress) and sys.stderr.isatty() and sys.stdout.isatty()
+
+
 def _progress_bar(cfg: DictConfig, name: str, total: int, initial: int) -> tqdm:
-    enabled = bool(cfg.logging.progress) and sys.stderr.isatty()
-    return tqdm(total=total, initial=initial, desc=name, unit="it", disable=not enabled, leave=False,
+    return tqdm(total=total, initial=initial, desc=name, unit="it", disable=not _shows_bar(cfg), leave=False,
                 dynamic_ncols=True)
+
+
+def _iteration_line(tuner: Tuner, iteration: int, total: int, unit: str | None) -> str:
+    """``iteration 3/20: loss 0.1234, RMSE 0.0123 m, step 0.0456, elapsed 12.3 s`` (means over trials)."""
+    last = tuner.history[-1]
+    step = "-"
+    if iteration > 0 and len(tuner.history) > 1:
+        step = f"{float((last.gains - tuner.history[-2].gains).double().norm(dim=-1).mean()):.4g}"
+    rmse = f"{float(last.rmse.double().mean()):.4g}" + (f" {unit}" if unit else "")
+    return (f"iteration {iteration}/{total}: loss {float(last.loss.double().mean()):.6g}, RMSE {rmse}, "
+            f"step {step}, elapsed {tuner.elapsed:.1f} s")
+
+
+def _check_writable(output_dir: Path) -> None:
+    """The run directory exists (or is made) and a file can be created in it, before anything is computed."""
+    try:
+        output_dir.mkdir(parents=True, exist_ok=True)
+        probe = output_dir / f".write_test_{os.getpid()}"
+        probe.open("x").close()
+        probe.unlink()
+    except OSError as error:
+        raise RunOutputError(f"cannot write to the run directory {output_dir}: {error.strerror or error}; "
+                             "nothing was computed (choose another with hydra.run.dir=<folder>)") from None
+
+
+@contextmanager
+def _writing(path: Path, state: str) -> Iterator[None]:
+    """Turn a failure to write ``path`` into a :class:`RunOutputError` that says ``state`` (what is complete)."""
+    try:
+        yield
+    except OSError as error:
+        if isinstance(error, RunOutputError):
+            raise
+        raise RunOutputError(f"could not write {path}: {error.strerror or error}; {state}") from error
 
 
 def _resume(cfg: DictConfig, tuner: Tuner, checkpoint: Path | None, extras: dict[str, Any]) -> int | None:
@@ -74,13 +118,14 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
     extras, true_rmse = _stateful_parts(experiment)
     checkpoint = None
     if output_dir is not None:
-        output_dir.mkdir(parents=True, exist_ok=True)
+        _check_writable(output_dir)
         checkpoint = output_dir / CHECKPOINT_NAME
     resumed_at = _resume(cfg, tuner, checkpoint, extras)
     save = checkpoint is not None and bool(log.checkpoint)
     recorder = Recorder(output_dir, enabled=bool(log.tensorboard) and output_dir is not None,
                         purge_step=None if resumed_at is None else resumed_at + 1, flush_secs=int(log.flush_secs))
     bar = _progress_bar(cfg, f"{experiment.name}/{cfg.optimizer.name}", iterations, tuner.iteration)
+    unit = rmse_unit(experiment)
     try:
         recorder.restore_totals(tuner)
 
@@ -90,17 +135,21 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
             recorder.log_iteration(t, iteration)
             if save:
                 recorder.flush()
-                save_checkpoint(checkpoint, t, cfg, extras)
+                with _writing(checkpoint, f"the run stopped at iteration {iteration}; results.json was not written"):
+                    save_checkpoint(checkpoint, t, cfg, extras)
             if iteration > 0:
                 bar.update(1)
             bar.set_postfix(rmse=f"{float(t.history[-1].rmse.double().mean()):.4g}", refresh=False)
+            if not _shows_bar(cfg):
+                logger.info(_iteration_line(t, iteration, iterations, unit))
             if callback is not None:
                 callback(t, iteration)
 
         result = tuner.run(iterations, rtol=float(cfg.rtol), callback=after_iteration,
                            stop_on_rise=bool(cfg.stop_on_rise))
         if save:
-            save_checkpoint(checkpoint, tuner, cfg, extras)
+            with _writing(checkpoint, "the run finished; results.json was not written"):
+                save_checkpoint(checkpoint, tuner, cfg, extras)
     finally:
         bar.close()
         recorder.close()
@@ -108,9 +157,12 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
     if true_rmse is not None:
         summary.update(true_rmse.summary())
     if output_dir is not None:
-        write_results(summary, output_dir / "results.json")
+        results = output_dir / "results.json"
+        with _writing(results, "results.json was not written (it is written whole or not at all)"):
+            write_results(summary, results)
         if log.figures:
-            write_figures(cfg, experiment, result, initial_gains, output_dir)
+            with _writing(output_dir / "loss.png, tracking.png", f"{results} is complete"):
+                write_figures(cfg, experiment, result, initial_gains, output_dir)
     return summary
 
 

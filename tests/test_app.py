@@ -108,3 +108,80 @@ def test_a_sweep_with_the_submitit_local_launcher(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     gd, ls = _sweep(tmp_path, ["hydra/launcher=submitit_local", "hydra.launcher.timeout_min=5"])
     assert gd["final_rmse"] < gd["initial_rmse"]
+
+
+# -- help, a run without a terminal, outputs that cannot be written ----------------------------------------
+
+
+def test_help_explains_the_keys_lists_every_preset_and_optimizer_and_no_schema(tmp_path):
+    done = _run(["--help"], tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    text = done.stdout
+    for section in ("== Main keys ==", "== Presets (experiment=) ==", "== Optimizers (optimizer=) ==", "== Examples =="):
+        assert section in text
+    configs = REPO / "configs"
+    for group in ("experiment", "optimizer"):
+        for preset in sorted(p.stem for p in (configs / group).glob("*.yaml")):
+            assert f"\n  {preset} " in text, f"{group}={preset} is missing from --help"
+    assert "schema" not in text
+
+
+def test_a_run_without_a_terminal_logs_every_iteration_and_the_unit(tmp_path):
+    """stdout and stderr are pipes here: one log line per iteration, the RMSE in the system's unit,
+    and a gain given on the command line kept in the run's dtype."""
+    run_dir = tmp_path / "run"
+    done = _run(["optimizer=lm", "iterations=2", "experiment.duration=1.0", "logging=minimal",
+                 "experiment.controller.k_p=0.3", f"hydra.run.dir={run_dir}"], tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    output = done.stdout + done.stderr
+    for iteration in range(3):
+        assert f"iteration {iteration}/2: loss " in output, output[-2000:]
+    assert ", RMSE " in output and " m, step " in output and ", elapsed " in output
+    assert " m in " in done.stdout.splitlines()[-3]  # the summary: "RMSE a -> b m in t s"
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["initial_gains"]["k_p"] == 0.3 and results["rmse_unit"] == "m"
+
+
+def test_an_unwritable_run_directory_is_refused_before_computing(tmp_path):
+    from difftune_torch import compose
+    from difftune_torch.runner import RunOutputError, run_experiment
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    cfg = compose("experiment.duration=1.0", "iterations=0", "logging=minimal")
+    with pytest.raises(RunOutputError, match=r"cannot write to the run directory .*a_file/run: .*nothing was computed"):
+        run_experiment(cfg, blocker / "run")
+
+
+def test_a_failed_figure_says_results_json_is_complete(tmp_path, monkeypatch):
+    from difftune_torch import compose, runner
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(runner, "write_figures", full_disk)
+    cfg = compose("experiment.duration=1.0", "iterations=0", "logging.tensorboard=false", "logging.checkpoint=false")
+    with pytest.raises(runner.RunOutputError, match=r"could not write .*loss.png, tracking.png: No space left on "
+                                                    r"device; .*results.json is complete"):
+        runner.run_experiment(cfg, tmp_path)
+    assert json.loads((tmp_path / "results.json").read_text())["iterations"] == 0
+    monkeypatch.setattr(runner, "write_results", full_disk)
+    with pytest.raises(runner.RunOutputError, match=r"results.json: No space left on device; results.json was not "
+                                                    r"written"):
+        runner.run_experiment(cfg, tmp_path / "second")
+    assert not (tmp_path / "second" / "results.json").exists()
+
+
+def test_the_tracking_plot_labels_its_axes_with_units(tmp_path, monkeypatch):
+    from difftune_torch import compose, figures, runner
+
+    seen = {}
+
+    def capture(times, reference, runs, indices, names, path, title=""):
+        seen["names"] = [names[i] for i in indices]
+        return path
+
+    monkeypatch.setattr(figures, "tracking_plot", capture)
+    runner.run_experiment(compose("experiment.duration=1.0", "iterations=0", "logging.tensorboard=false",
+                                  "logging.checkpoint=false"), tmp_path)
+    assert seen["names"] == ["x [m]", "y [m]"]

@@ -227,3 +227,65 @@ def test_model_step_plant_gives_the_sensitivities_the_plants_integrator():
     assert (exp.model.method, exp.model.substeps) == ("rk4", 2)
     assert isinstance(exp.plant.system, Quadrotor)  # the plant still integrates the system itself
     assert not isinstance(build_experiment(make_cfg("experiment=quad_circle")).model, IntegratedSystem)
+
+
+# -- values the type check lets through, dtype of the gains, the schemas -----------------------------------
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("experiment.dt=nan", "experiment.dt"),
+        ("experiment.duration=inf", "experiment.duration"),
+        ("rtol=nan", "rtol"),
+        ("experiment.plant.atol=nan", "experiment.plant.atol"),
+        ("experiment.x0=[0,nan,0,0,0]", "experiment.x0[1]"),
+        ("experiment.loss.control_weight=nan", "experiment.loss.control_weight"),
+    ],
+)
+def test_a_non_finite_value_is_refused_naming_the_key(override, key):
+    with pytest.raises(ValueError, match=rf"config error at '{key.replace('[', '[[]')}': must be a finite number"):
+        validate(make_cfg(override))
+
+
+def test_a_huge_duration_is_refused_before_any_allocation_with_the_memory_it_needs():
+    from difftune_torch.config import required_memory
+
+    cfg = make_cfg("experiment.duration=1e9")
+    samples, needed = required_memory(cfg)
+    assert samples == 100_000_000_001 and needed > 1e12  # times, reference and states: more than any machine here
+    with pytest.raises(ValueError, match=r"config error at 'experiment.duration': .* 100000000001 samples: the run "
+                                         r"would need at least [0-9.e+]+ GiB, and [0-9.e+]+ GiB of memory is available"):
+        validate(cfg)
+
+
+def test_rtol_nan_is_refused_before_the_run_starts_and_leaves_nothing(tmp_path):
+    with pytest.raises(ValueError, match="config error at 'rtol'"):
+        run_experiment(make_cfg("rtol=nan"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def test_gains_are_built_in_the_runs_dtype(tmp_path):
+    """k_p=0.3 in a float64 run is the double 0.3, not the float32 0.30000001192092896."""
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)  # torch's own default: float32 gains unless built in the run's dtype
+    try:
+        experiment = build_experiment(make_cfg("experiment.controller.k_p=0.3"))
+        assert torch.get_default_dtype() == torch.float32  # restored
+        results = run_experiment(make_cfg("experiment.controller.k_p=0.3", "iterations=0", "experiment.duration=1.0",
+                                          "logging=minimal"), tmp_path)
+    finally:
+        torch.set_default_dtype(saved)
+    assert experiment.controller.k_p.dtype == torch.float64 and experiment.controller.k_p.item() == 0.3
+    import json
+
+    assert json.loads((tmp_path / "results.json").read_text())["initial_gains"]["k_p"] == 0.3
+    assert results["rmse_unit"] == "m"
+    f32 = build_experiment(make_cfg("experiment.controller.k_p=0.3", "dtype=float32"))
+    assert f32.controller.k_p.dtype == torch.float32
+
+
+def test_choosing_a_schema_as_a_preset_is_a_named_error():
+    with pytest.raises(ValueError, match=r"config error at 'experiment\.\w+': has no value .*'experiment_schema' "
+                                         r"and other schemas are the types the presets fill in, not presets"):
+        validate(make_cfg("experiment=experiment_schema"))

@@ -26,6 +26,9 @@ class System(nn.Module, abc.ABC):
     state_dim: int
     control_dim: int
     state_names: tuple[str, ...] = ()
+    #: The unit of each state (``"m"``, ``"rad/s"``; ``""`` for none), for plot axes and the RMSE's unit
+    #: (printed when the loss-weighted states share one); empty when unknown.
+    state_units: tuple[str, ...] = ()
 
     @abc.abstractmethod
     def rhs(self, x: Tensor, u: Tensor) -> Tensor:
@@ -76,6 +79,7 @@ class IntegratedSystem(System):
         self.state_dim = system.state_dim
         self.control_dim = system.control_dim
         self.state_names = system.state_names
+        self.state_units = system.state_units
 
     def rhs(self, x: Tensor, u: Tensor) -> Tensor:
         return self.system.rhs(x, u)

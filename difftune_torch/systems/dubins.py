@@ -15,6 +15,7 @@ class DubinsCar(System):
     state_dim = 5
     control_dim = 2
     state_names = ("x", "y", "psi", "v", "omega")
+    state_units = ("m", "m", "rad", "m/s", "rad/s")
 
     def __init__(self, mass: float = 1.0, inertia: float = 1.0) -> None:
         super().__init__()

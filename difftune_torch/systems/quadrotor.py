@@ -60,6 +60,7 @@ class Quadrotor(System):
         ("x", "y", "z", "vx", "vy", "vz", "Omega_x", "Omega_y", "Omega_z")
         + tuple(f"R{i}{j}" for i in range(1, 4) for j in range(1, 4))
     )
+    state_units = ("m",) * 3 + ("m/s",) * 3 + ("rad/s",) * 3 + ("",) * 9
 
     def __init__(
         self,
