@@ -173,7 +173,7 @@ def _build_plant(cfg: DictConfig, model: System, device: torch.device, dtype: to
 
 @contextmanager
 def _default_dtype(dtype: torch.dtype) -> Iterator[None]:
-    """torch's default dtype set to ``dtype`` (so ``k_p: 0.3`` becomes a float64 0.3, not a float32 one)."""
+    """Build in ``dtype``: parameters made from config numbers (5.6) are exact in it, not rounded to float32 first."""
     saved = torch.get_default_dtype()
     torch.set_default_dtype(dtype)
     try:
@@ -183,13 +183,21 @@ def _default_dtype(dtype: torch.dtype) -> Iterator[None]:
 
 
 def build_experiment(cfg: DictConfig) -> Experiment:
-    """The tuning problem of ``cfg.experiment`` on ``cfg.device`` in ``cfg.dtype``, batched to ``cfg.trials``."""
+    """The tuning problem of ``cfg.experiment`` on ``cfg.device`` in ``cfg.dtype``, batched to ``cfg.trials``.
+
+    Every part is constructed with ``cfg.dtype`` as torch's default dtype (restored afterwards), so a
+    gain or a model parameter of the config is the nearest ``cfg.dtype`` number to it.
+    """
+    with _default_dtype(DTYPES[cfg.dtype]):
+        return _build_experiment(cfg)
+
+
+def _build_experiment(cfg: DictConfig) -> Experiment:
     exp = cfg.experiment
     dtype = DTYPES[cfg.dtype]
     device = torch.device(cfg.device)
-    with _default_dtype(dtype):  # gains and parameters built from the config's numbers in the run's dtype
-        model = _build(exp.system, "experiment.system").to(device=device, dtype=dtype)
-        controller = _build(exp.controller, "experiment.controller").to(device=device, dtype=dtype)
+    model = _build(exp.system, "experiment.system").to(device=device, dtype=dtype)
+    controller = _build(exp.controller, "experiment.controller").to(device=device, dtype=dtype)
     if not isinstance(model, System):
         raise ValueError(f"config error at 'experiment.system': {type(model).__name__} is not a difftune_torch System")
     if not isinstance(controller, Controller):
@@ -204,8 +212,7 @@ def build_experiment(cfg: DictConfig) -> Experiment:
         raise ValueError(
             f"config error at 'experiment.x0': {x0.numel()} entries, {type(model).__name__} has {model.state_dim} states"
         )
-    with _default_dtype(dtype):
-        plant = _build_plant(cfg, model, device, dtype)
+    plant = _build_plant(cfg, model, device, dtype)
     if exp.model_step == "plant":  # the sensitivities' model: the model's rhs, integrated as the plant does
         model = IntegratedSystem(model, exp.plant.method, exp.plant.substeps)
     gram_weights = exp.loss.get("gram_state_weights")
