@@ -127,7 +127,8 @@ def render(report):
         diff = results[system].get("compiled_max_abs_diff", {}).get(bs[-1])
         if floor and comp and system == "quadrotor":
             lines.append(f"| quadrotor B={bs[-1]}: compiled (1) ≥ 3× faster, within 1e-10 | "
-                         f"{floor / comp:.2f}×, max Δ " + (f"{diff:.1e}" if diff is not None else "not measured in this run") +
+                         f"{floor / comp:.2f}×, max Δ "
+                         + (f"{diff:.1e}" if diff is not None else "not measured in this run") +
                          f" | {_check(floor / comp >= 3 and (diff is None or diff <= 1e-10))} |")
     if "quadrotor" in results:
         q = results["quadrotor"]["batches"].get("1", {})
@@ -151,7 +152,8 @@ def render(report):
                      f"plant={run.get('plant', 'ode')}, model_step={run.get('model_step', 'system')} "
                      f"| {run['total_s']:.0f} s for {run['iterations']} iterations ({run.get('accepted_steps', '?')} "
                      f"steps accepted), {run.get('rollouts', '?')} "
-                     f"rollouts and {run.get('propagations', '?')} propagations ({run['first_evaluation_s']:.0f} s first evaluation"
+                     f"rollouts and {run.get('propagations', '?')} propagations "
+                     f"({run['first_evaluation_s']:.0f} s first evaluation"
                      f"{' incl. compilation' if run['compile'] else ''} + {run['tuning_s']:.0f} s tuning; "
                      f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']})"
                      f"{'; ' + run['note'] if run.get('note') else ''} | {verdict} |")

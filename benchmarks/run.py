@@ -150,8 +150,8 @@ def device_equality(problem, batch: int, device) -> dict:
 
 def memory_probe(args):
     """Peak RSS of 100-trial quadrotor tuning (subprocess, so the figure is its own)."""
-    cmd = [sys.executable, "-m", "benchmarks.run", "--_memory-probe", str(args.memory_iterations), "--device", args.device,
-           "--threads", str(args.threads)]
+    cmd = [sys.executable, "-m", "benchmarks.run", "--_memory-probe", str(args.memory_iterations),
+           "--device", args.device, "--threads", str(args.threads)]
     if args.quick:
         cmd.append("--quick")
     result = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent)
@@ -305,7 +305,8 @@ def self_check(args) -> list[str]:
             rows = _device_rows({"environment": {"device": str(device)},
                                  "results": {name: {"device_equality": {"2": equality}}}})
             _log(f"the report's row: {rows[0]}")
-            if equality["device"] != str(device) or max(v for k, v in equality.items() if k != "device") > DEVICE_TOLERANCE:
+            worst = max(v for k, v in equality.items() if k != "device")
+            if equality["device"] != str(device) or worst > DEVICE_TOLERANCE:
                 failures.append(f"{name}: {device} differs from the CPU: {equality}")
     return failures
 

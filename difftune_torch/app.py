@@ -29,7 +29,7 @@ def main(cfg: DictConfig) -> None:
     except KeyboardInterrupt:
         if cfg.logging.checkpoint and (output_dir / "checkpoint.pt").exists():
             print(f"difftune: interrupted; continue with: resume=true hydra.run.dir={output_dir}", file=sys.stderr)
-        raise SystemExit(130)
+        raise SystemExit(130) from None
     print(
         f"{summary['experiment']} / {summary['optimizer']}: {summary['iterations']} iterations, "
         f"status {summary['status']}, RMSE {summary['initial_rmse']:.4g} -> {summary['final_rmse']:.4g} m "

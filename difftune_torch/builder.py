@@ -87,7 +87,8 @@ def compose(*overrides: str) -> DictConfig:
     except MissingConfigException as error:
         options = [line.strip() for line in str(error).splitlines() if line.startswith("\t") and "=" not in line]
         available = f" (available: {', '.join(options)})" if options else ""
-        raise ValueError(f"config error at '{_missing_group(error, overrides)}': {_first_line(error)}{available}") from error
+        key = _missing_group(error, overrides)
+        raise ValueError(f"config error at '{key}': {_first_line(error)}{available}") from error
     except HydraException as error:
         key = getattr(error.__cause__, "full_key", None) or _override_key(error, overrides)
         cause = error.__cause__ if error.__cause__ is not None else error
@@ -165,7 +166,9 @@ def _build_plant(cfg: DictConfig, model: System, device: torch.device, dtype: to
         try:
             plant = wrap(plant)
         except Exception as error:
-            raise ValueError(f"config error at 'experiment.plant.wrapper': wrapping the plant failed: {error}") from error
+            raise ValueError(
+                f"config error at 'experiment.plant.wrapper': wrapping the plant failed: {error}"
+            ) from error
         if not isinstance(plant, Plant):
             raise ValueError("config error at 'experiment.plant.wrapper': must build a Plant around the plant")
     return plant
@@ -210,7 +213,8 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
     x0 = torch.tensor(list(exp.x0), dtype=dtype, device=device)
     if x0.shape != (model.state_dim,):
         raise ValueError(
-            f"config error at 'experiment.x0': {x0.numel()} entries, {type(model).__name__} has {model.state_dim} states"
+            f"config error at 'experiment.x0': {x0.numel()} entries, "
+            f"{type(model).__name__} has {model.state_dim} states"
         )
     plant = _build_plant(cfg, model, device, dtype)
     if exp.model_step == "plant":  # the sensitivities' model: the model's rhs, integrated as the plant does

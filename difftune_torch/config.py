@@ -20,7 +20,7 @@ Config groups (``configs/``):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 import torch
 from hydra.core.config_store import ConfigStore
@@ -64,8 +64,8 @@ class LossConfig:
     control_weight: float = 0.0
     # The metric of the Gram matrix G apart from the loss (null: the loss's own weights,
     # the exact Gauss-Newton matrix); L and g always use the loss weights.
-    gram_state_weights: Optional[list[float]] = None
-    gram_control_weight: Optional[float] = None
+    gram_state_weights: list[float] | None = None
+    gram_control_weight: float | None = None
 
 
 @dataclass
@@ -128,7 +128,7 @@ class LineSearchConfig(OptimizerConfig):
 @dataclass
 class GaussNewtonConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.GaussNewton"
-    rcond: Optional[float] = None
+    rcond: float | None = None
     projection: str = "pinned"
 
 
@@ -205,7 +205,7 @@ class RunConfig:
     threads: int | None = None
     device: str = "cpu"
     dtype: str = "float64"
-    chunk_size: Optional[int] = None
+    chunk_size: int | None = None
     #: torch.compile the closed loop, the EKF step and the sensitivities (a one-time
     #: compilation of seconds to a minute; pays off for long runs, see docs/runner.md).
     compile: bool = False

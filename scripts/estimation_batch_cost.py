@@ -50,7 +50,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--jacobian-every", type=int, default=1)
-    parser.add_argument("--compile", action="store_true", help="compiled EKF loop and Jacobians (runner's compile=true)")
+    parser.add_argument("--compile", action="store_true",
+                        help="compiled EKF loop and Jacobians (runner's compile=true)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_default_dtype(torch.float64)

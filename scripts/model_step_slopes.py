@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 
-import torch
-
 from difftune_torch import build_tuner, compose
 from difftune_torch.job import job_state
 from difftune_torch.rollout import DiscretePlant, rollout

@@ -113,4 +113,5 @@ def test_the_parts_are_built_in_the_configs_dtype():
     finally:
         torch.set_default_dtype(previous)
     assert experiment.controller.gains_dict()["k_v"] == [5.6, 5.6, 5.6]
-    assert experiment.model.inertia.dtype == torch.float64 and experiment.model.inertia.tolist() == [0.082, 0.0845, 0.1377]
+    assert experiment.model.inertia.dtype == torch.float64
+    assert experiment.model.inertia.tolist() == [0.082, 0.0845, 0.1377]

@@ -206,7 +206,8 @@ def test_the_so3_plant_keeps_the_attitude_orthonormal_at_large_gains():
 
 def test_a_plant_wrapper_that_builds_no_plant_is_rejected():
     with pytest.raises(ValueError, match="config error at 'experiment.plant.wrapper'"):
-        build_experiment(make_cfg("+experiment.plant.wrapper._target_=builtins.dict", "+experiment.plant.wrapper._partial_=true"))
+        build_experiment(make_cfg("+experiment.plant.wrapper._target_=builtins.dict",
+                                  "+experiment.plant.wrapper._partial_=true"))
 
 
 def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
@@ -222,7 +223,8 @@ def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
 def test_model_step_plant_gives_the_sensitivities_the_plants_integrator():
     from difftune_torch.systems import IntegratedSystem, Quadrotor
 
-    exp = build_experiment(make_cfg("experiment=quad_circle", "experiment.model_step=plant", "experiment.plant.substeps=2"))
+    exp = build_experiment(make_cfg("experiment=quad_circle", "experiment.model_step=plant",
+                                    "experiment.plant.substeps=2"))
     assert isinstance(exp.model, IntegratedSystem) and isinstance(exp.model.system, Quadrotor)
     assert (exp.model.method, exp.model.substeps) == ("rk4", 2)
     assert isinstance(exp.plant.system, Quadrotor)  # the plant still integrates the system itself

@@ -5,9 +5,9 @@ See ``docs/noise_and_logged_data.md``.
 
 from .closed_loop import (
     EstimatedClosedLoop,
+    TrueRMSERecorder,
     ekf_in_the_loop,
     estimation_rmse,
-    TrueRMSERecorder,
     true_rmse,
 )
 from .ekf import ExtendedKalmanFilter, Manifold, QuadrotorManifold, VectorSpace

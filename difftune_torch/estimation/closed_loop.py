@@ -96,7 +96,8 @@ class EstimatedClosedLoop:
         reference = expand_reference(self.reference, batch)
         per_step = per_sample_reference(reference)
         x = self.x0.expand(batch, state_dim).clone()
-        x_hat = (self.initial_estimate if self.initial_estimate is not None else self.x0).expand(batch, state_dim).clone()
+        start = self.initial_estimate if self.initial_estimate is not None else self.x0
+        x_hat = start.expand(batch, state_dim).clone()
         P = self.filter.initial_covariance(batch, x)
         eps = self.noise.draw((num_samples, self.sensor.dim), dtype=x.dtype, device=x.device)
         std = self.sensor.std.to(x)

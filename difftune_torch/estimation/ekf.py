@@ -80,7 +80,8 @@ class QuadrotorManifold(Manifold):
 
     def retract(self, x: Tensor, delta: Tensor) -> Tensor:
         p, v, omega, R = split_state(x)
-        return join_state(p + delta[..., 0:3], v + delta[..., 3:6], omega + delta[..., 6:9], R @ exp_so3(delta[..., 9:12]))
+        return join_state(p + delta[..., 0:3], v + delta[..., 3:6], omega + delta[..., 6:9],
+                          R @ exp_so3(delta[..., 9:12]))
 
     def local(self, x0: Tensor, x1: Tensor) -> Tensor:
         p0, v0, w0, R0 = split_state(x0)

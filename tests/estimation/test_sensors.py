@@ -5,7 +5,7 @@ import torch
 
 from difftune_torch.estimation import DubinsSensor, NoiseStream, QuadrotorSensor, StateSensor, wrap_angle
 from difftune_torch.lie import exp_so3
-from difftune_torch.systems.quadrotor import Quadrotor, join_state
+from difftune_torch.systems.quadrotor import join_state
 
 
 def test_quadrotor_sensor_appendix_values_and_measurement():
