@@ -1,12 +1,22 @@
 """Hyperparameter-free least-squares optimizers of DiffTune+ as ``torch.optim.Optimizer`` subclasses.
 
 Every optimizer minimises ``L(θ) = ‖r(θ)‖²`` through the local model
-``L̃(θ+ε) = L + gᵀε + εᵀGε`` (:class:`QuadraticModel`).  ``step(closure)``
-accepts a closure returning either a 1-D residual tensor or a
-:class:`QuadraticModel`.  See ``docs/optimizers.md``.
+``L̃(θ+ε) = L + gᵀε + εᵀGε`` (:class:`QuadraticModel`), solved on the square-root
+factor (``J`` or ``R``) where there is one.  ``step(closure)`` accepts a closure returning a
+1-D residual tensor, a tuple of residual blocks or a :class:`QuadraticModel`.  See
+``docs/optimizers.md``.
 """
 
-from ._base import ACCEPTED, CONVERGED, DECISIONS, REJECTED, STOP_TESTS, LeastSquaresOptimizer, NonFiniteLossError, StepInfo
+from ._base import (
+    ACCEPTED,
+    CONVERGED,
+    DECISIONS,
+    REJECTED,
+    STOP_TESTS,
+    LeastSquaresOptimizer,
+    NonFiniteLossError,
+    StepInfo,
+)
 from ._linalg import cgls, solve_damped, solve_least_squares
 from ._methods import (
     BFGS,
@@ -15,6 +25,7 @@ from ._methods import (
     GaussNewton,
     LevenbergMarquardt,
     LineSearch,
+    dogleg_step,
 )
 from .quadratic_model import QuadraticModel
 from .robust import (
@@ -34,32 +45,33 @@ ALM = AdaptiveLevenbergMarquardt
 
 __all__ = [
     "ACCEPTED",
-    "REJECTED",
+    "ALM",
+    "BFGS",
     "CONVERGED",
     "DECISIONS",
-    "STOP_TESTS",
-    "solve_least_squares",
-    "solve_damped",
-    "cgls",
-    "QuadraticModel",
-    "LeastSquaresOptimizer",
-    "StepInfo",
-    "NonFiniteLossError",
-    "LineSearch",
-    "GaussNewton",
-    "LevenbergMarquardt",
-    "AdaptiveLevenbergMarquardt",
-    "BFGS",
-    "DampedBFGS",
-    "LS",
     "GN",
     "LM",
-    "ALM",
-    "RobustLoss",
-    "TrivialLoss",
-    "HuberLoss",
-    "SoftL1Loss",
+    "LS",
+    "REJECTED",
+    "STOP_TESTS",
+    "AdaptiveLevenbergMarquardt",
     "CauchyLoss",
-    "robust_loss",
+    "DampedBFGS",
+    "GaussNewton",
+    "HuberLoss",
+    "LeastSquaresOptimizer",
+    "LevenbergMarquardt",
+    "LineSearch",
+    "NonFiniteLossError",
+    "QuadraticModel",
+    "RobustLoss",
+    "SoftL1Loss",
+    "StepInfo",
+    "TrivialLoss",
+    "cgls",
+    "dogleg_step",
     "irls_weights",
+    "robust_loss",
+    "solve_damped",
+    "solve_least_squares",
 ]

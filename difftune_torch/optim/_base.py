@@ -951,7 +951,7 @@ def _check_robust(robust: Any) -> Any:
     from .robust import RobustLoss, TrivialLoss, robust_loss
 
     if not isinstance(robust, (str, RobustLoss)):
-        raise ValueError(f"'robust' must be a name ('huber', 'soft_l1', 'cauchy', 'linear'), a RobustLoss or None, "
+        raise ValueError(f"'robust' must be a name ('huber', 'soft_l1', 'cauchy', 'linear'), a RobustLoss or None, "  # noqa: TRY004
                          f"got {type(robust).__name__}")
     loss = robust_loss(robust)
     return None if type(loss) is TrivialLoss and loss.scale == 1.0 else loss

@@ -41,6 +41,49 @@ def _ls_length(model: QuadraticModel, d: Tensor) -> Tensor:
     return torch.where(ok, -slope / (2.0 * torch.where(ok, curv, torch.ones_like(curv))), torch.zeros_like(curv))
 
 
+def _update_scale(model: QuadraticModel, state: dict) -> None:
+    """Moré's scaling: ``D ← max(D, diag(G))`` componentwise (1 where a column is zero), kept in the state."""
+    if model.factor is not None and not isinstance(model.factor, Tensor):
+        raise ValueError("scaling=True needs diag(JᵀJ), which a matrix-free model does not form; raise "
+                         "jacobian_limit or use scaling=False")
+    diag = model.gram_diagonal()
+    diag = torch.where(diag > 0, diag, torch.ones_like(diag))
+    state["scale_diag"] = diag if "scale_diag" not in state else torch.maximum(state["scale_diag"].to(diag), diag)
+
+
+def _scaled_model(model: QuadraticModel, state: dict) -> tuple[QuadraticModel, Tensor | None]:
+    """The model in the variables ``δ = D^{½} ε`` and ``D^{-½}`` (``(B, p)``), or the model and ``None``
+    without scaling; cached on the model object, since ``D`` is fixed during a step."""
+    if "scale_diag" not in state:
+        return model, None
+    cached = getattr(model, "_scaled", None)
+    if cached is None:
+        inv = state["scale_diag"].to(model.grad).rsqrt()
+        gram = None if model._gram is None else model._gram * inv[:, :, None] * inv[:, None, :]
+        factor = None if model.factor is None else model.factor * inv[:, None, :]
+        cached = (QuadraticModel(model.loss, model.grad * inv, gram, factor, model.qtr), inv)
+        model._scaled = cached
+    return cached
+
+
+def dogleg_step(model: QuadraticModel, radius: Tensor) -> Tensor:
+    """Powell's dogleg in the trust region ``‖ε‖ ≤ radius`` ``(B,)``: the Gauss-Newton step if it fits,
+    else the point where the path from the Cauchy point (the model's minimiser along ``−g``) to the
+    Gauss-Newton step leaves the region, else the Cauchy step cut to the radius (Nocedal & Wright, §4.1)."""
+    gn = la.solve_least_squares(model)
+    cauchy = _ls_length(model, -model.grad)[:, None] * -model.grad
+    gn_norm, c_norm = gn.norm(dim=-1), cauchy.norm(dim=-1)
+    d = gn - cauchy
+    a, b, c = la.bdot(d, d), 2.0 * la.bdot(cauchy, d), c_norm ** 2 - radius ** 2
+    disc = (b * b - 4.0 * a * c).clamp_min(0.0)
+    tau = torch.where(a > 0, (-b + disc.sqrt()) / (2.0 * torch.where(a > 0, a, torch.ones_like(a))),
+                      torch.zeros_like(a))
+    between = cauchy + tau.clamp(0.0, 1.0)[:, None] * d
+    cut = cauchy * (radius / torch.where(c_norm > 0, c_norm, torch.ones_like(c_norm)))[:, None]
+    step = torch.where((c_norm >= radius)[:, None], cut, between)
+    return torch.where((gn_norm <= radius)[:, None], gn, step)
+
+
 class LineSearch(LeastSquaresOptimizer):
     r"""Hyperparameter-free line search along the gradient (DiffTune+ LS, paper eq. 15).
 
@@ -83,7 +126,8 @@ class LineSearch(LeastSquaresOptimizer):
         max_backtracks: reductions of α after the first trial (default 10).
         warm_start: start from twice the last accepted fraction of α*
             (default ``True``; no effect without ``safeguard``).
-        lower, upper: default bounds for groups that set none (∓inf).
+        lower, upper: default bounds for groups that set none (∓inf).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+            ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
     #: the interpolated shrink factor is kept in ``[MIN_SHRINK, MAX_SHRINK]`` (N&W §3.5)
@@ -93,7 +137,7 @@ class LineSearch(LeastSquaresOptimizer):
                  warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         for name, flag in (("safeguard", safeguard), ("warm_start", warm_start)):
             if not isinstance(flag, bool):
-                raise ValueError(f"'{name}' must be a bool, got {flag!r}")
+                raise ValueError(f"'{name}' must be a bool, got {flag!r}")  # noqa: TRY004
         _positive_int(max_backtracks, "max_backtracks")
         super().__init__(params, {"safeguard": safeguard, "max_backtracks": max_backtracks,
                                   "warm_start": warm_start, "lower": lower, "upper": upper}, **options)
@@ -156,15 +200,22 @@ class GaussNewton(LeastSquaresOptimizer):
     .. math::
         \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + \varepsilon^*),
 
-    the minimiser of ``L̃``.  ``G⁺`` is the pseudo-inverse from the symmetric
-    eigen-decomposition, eigenvalues below ``rcond · λ_max`` treated as zero
-    (default ``rcond = p · eps``), so a singular or ill-conditioned ``G`` never
-    crashes or yields NaN.  No acceptance test: on badly conditioned problems
-    the gains can blow up, as the paper reports on the quadrotor.
+    the minimum-norm minimiser of ``L̃`` (:func:`solve_least_squares`).  When the
+    model has a factor ``R`` (``G = RᵀR``: ``J`` itself for a residual closure)
+    it is solved on ``R`` by its SVD, ``ε = −V Σ⁺ Uᵀ qtr``, singular values at or
+    below ``rcond · σ_max`` dropped (default ``max(k, p)·eps``), so the condition
+    number is that of ``J``, not its square; with ``gram`` only, ``G⁺`` is the
+    eigen pseudo-inverse, eigenvalues at or below ``rcond · λ_max`` dropped
+    (default ``p·eps``).  A singular or ill-conditioned model never crashes or
+    yields NaN.  No acceptance test: where the model is poor a step can raise
+    the loss.
 
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
-        rcond: relative eigenvalue cut-off (default ``None`` → ``p·eps(dtype)``).
+        rcond: relative cut-off, on singular values of the factor or on eigenvalues
+            of ``gram`` (default ``None``: the defaults above).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+            ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
     def __init__(self, params: Iterable, *, rcond: float | None = None,
@@ -187,20 +238,37 @@ class LevenbergMarquardt(LeastSquaresOptimizer):
     and 20 on the quadrotor); there is no acceptance test.  See
     :class:`AdaptiveLevenbergMarquardt` for the hyperparameter-free version.
 
+    With ``scaling=True`` the damping is Moré's, ``μ D`` instead of ``μ I``, with
+    ``D = diag(G)`` kept as its running componentwise maximum over the steps
+    (J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and
+    theory", 1978): the step is then invariant to a rescaling of the parameters.
+
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         damping: μ > 0 (default 0.01).
+        scaling: damp by ``μ diag(G)`` (Moré) instead of ``μ I`` (default ``False``).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+            ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
-    def __init__(self, params: Iterable, *, damping: float = 0.01,
+    def __init__(self, params: Iterable, *, damping: float = 0.01, scaling: bool = False,
                  lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         damping = _positive_float(damping, "damping")
-        super().__init__(params, {"damping": damping, "lower": lower, "upper": upper}, **options)
+        if not isinstance(scaling, bool):
+            raise ValueError(f"'scaling' must be a bool, got {scaling!r}")  # noqa: TRY004
+        super().__init__(params, {"damping": damping, "scaling": scaling, "lower": lower, "upper": upper},
+                         **options)
+
+    def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        if self.defaults["scaling"]:
+            _update_scale(model, state)
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
         mu = torch.full_like(model.loss, self.defaults["damping"])
         state["damping"] = mu
-        return la.solve_damped(model, mu)
+        scaled, inv = _scaled_model(model, state)
+        step = la.solve_damped(scaled, mu)
+        return step if inv is None else step * inv
 
 
 class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
@@ -224,16 +292,31 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
 
     To change the damping rule, subclass and override :meth:`update_damping`.
 
+    ``scaling=True``: Moré's damping ``μ D`` with ``D = diag(G)`` (running
+    maximum), as in :class:`LevenbergMarquardt`; ``μ₀ = τ · max diag(D^{-½} G D^{-½})``.
+
+    ``dogleg=True``: a trust region instead of the damping.  The step is
+    Powell's dogleg (:func:`dogleg_step`) in ``‖D^{½} ε‖ ≤ Δ`` (``D = I``
+    without scaling); ``ρ < ¼`` shrinks ``Δ`` to ``¼ ‖D^{½} ε‖``, ``ρ > ¾`` on the
+    boundary doubles it (Nocedal & Wright, Algorithm 4.1), the step is accepted
+    when ``ρ > η``; ``Δ₀`` is the length of the first Gauss-Newton step (1 if
+    that is zero).  The radius is kept in ``state["radius"]``.
+
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         tau: ``μ₀ = τ · max diag(G)`` (default 1e-3).
         eta: acceptance threshold on ρ (default 1e-3).
         max_trials: trial evaluations per step (default 10).
+        scaling: Moré's scaling by ``diag(G)`` (default ``False``).
+        dogleg: a dogleg trust-region step instead of the damped one (default ``False``).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+            ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
     evaluates_trials = True
 
     def __init__(self, params: Iterable, *, tau: float = 1e-3, eta: float = 1e-3, max_trials: int = 10,
+                 scaling: bool = False, dogleg: bool = False,
                  lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
         tau = _positive_float(tau, "tau")
         eta = _positive_float(eta, "eta", allow_zero=True)
@@ -241,25 +324,54 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
             raise ValueError(f"'eta' must be in [0, 1), got {eta!r}")
         if _positive_int(max_trials, "max_trials") < 1:
             raise ValueError("'max_trials' must be at least 1")
-        super().__init__(params, {"tau": tau, "eta": eta, "max_trials": max_trials, "lower": lower, "upper": upper},
-                         **options)
+        for name, flag in (("scaling", scaling), ("dogleg", dogleg)):
+            if not isinstance(flag, bool):
+                raise ValueError(f"'{name}' must be a bool, got {flag!r}")  # noqa: TRY004
+        super().__init__(params, {"tau": tau, "eta": eta, "max_trials": max_trials, "scaling": scaling,
+                                  "dogleg": dogleg, "lower": lower, "upper": upper}, **options)
 
     @property
     def max_trials(self) -> int:  # type: ignore[override]
         return self.defaults["max_trials"]
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        if self.defaults["scaling"]:
+            _update_scale(model, state)
+        if self.defaults["dogleg"]:
+            if "radius" not in state:
+                scaled, _ = _scaled_model(model, state)
+                first = la.solve_least_squares(scaled).norm(dim=-1)
+                state["radius"] = torch.where(first > 0, first, torch.ones_like(first))
+            return
         if "damping" not in state:
-            if model.factor is not None and not isinstance(model.factor, Tensor):  # matrix-free: σ_max² ≥ max Gⱼⱼ
-                diag = la.largest_singular_value_squared(model.factor)
+            scaled, _ = _scaled_model(model, state)
+            if scaled.factor is not None and not isinstance(scaled.factor, Tensor):  # matrix-free: σ_max² ≥ max Gⱼⱼ
+                diag = la.largest_singular_value_squared(scaled.factor)
             else:
-                diag = model.gram_diagonal().amax(-1)
+                diag = scaled.gram_diagonal().amax(-1)
             tiny = torch.finfo(model.loss.dtype).tiny
             state["damping"] = (self.defaults["tau"] * diag).clamp_min(tiny ** 0.5)
             state["nu"] = torch.full_like(model.loss, 2.0)
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
-        return la.solve_damped(model, state["damping"])
+        scaled, inv = _scaled_model(model, state)
+        if self.defaults["dogleg"]:
+            step = dogleg_step(scaled, state["radius"])
+        else:
+            step = la.solve_damped(scaled, state["damping"])
+        return step if inv is None else step * inv
+
+    def _judge_dogleg(self, state: dict, rho: Tensor, ok: Tensor, pending: Tensor) -> None:
+        step = state["step"]
+        if "scale_diag" in state:
+            step = step * state["scale_diag"].to(step).sqrt()
+        length = step.norm(dim=-1)
+        radius = state["radius"]
+        shrink = ~(rho >= 0.25)
+        grow = (rho > 0.75) & (length >= 0.99 * radius)
+        new = torch.where(shrink, 0.25 * length, torch.where(grow, 2.0 * radius, radius))
+        tiny = torch.finfo(radius.dtype).tiny ** 0.5
+        state["radius"] = torch.where(pending, new.clamp_min(tiny), radius)
 
     def update_damping(self, mu: Tensor, nu: Tensor, rho: Tensor, accepted: Tensor) -> tuple[Tensor, Tensor]:
         """New ``(μ, ν)`` (all ``(B,)``) from the gain ratio ``ρ`` and the decision (Nielsen's rule)."""
@@ -274,6 +386,9 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         rho = torch.where(good, actual / torch.where(good, predicted, torch.ones_like(predicted)),
                           torch.full_like(predicted, -math.inf))
         ok = pending & good & (rho > self.defaults["eta"]) & (actual >= 0)
+        if self.defaults["dogleg"]:
+            self._judge_dogleg(state, rho, ok, pending)
+            return ok
         mu, nu = self.update_damping(state["damping"], state["nu"], rho, ok)
         huge = torch.finfo(mu.dtype).max ** 0.5
         tiny = torch.finfo(mu.dtype).tiny ** 0.5
@@ -298,8 +413,9 @@ class BFGS(LineSearch):
     is rescaled to ``(sᵀy / yᵀy) I`` (Shanno–Phua; Nocedal & Wright eq. 6.20).
 
     When the curvature ``sᵀy ≤ 0`` the BFGS update is undefined; this variant
-    then *terminates* like the paper's: the problem is marked converged and no
-    further steps are taken (``state["terminated"]``).  See
+    then stops like the paper's: the problem is marked ``state["terminated"]``,
+    its status is "stalled" with stop test "curvature" (not "converged": the
+    loss is not at a minimum there) and no further steps are taken.  See
     :class:`DampedBFGS` for a version that keeps going.  No acceptance test
     (``safeguard=False``) by default, as in the paper.
 
@@ -307,7 +423,8 @@ class BFGS(LineSearch):
         params: parameters or param groups (groups may set ``lower``/``upper``).
         safeguard: evaluate the trial point and shrink α while the loss rises,
             as :class:`LineSearch` does (default ``False``).
-        max_backtracks: reductions of α (default 10).
+        max_backtracks: reductions of α (default 10).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+            ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
     def __init__(self, params: Iterable, *, safeguard: bool = False, max_backtracks: int = 10,
@@ -390,7 +507,8 @@ class DampedBFGS(BFGS):
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         max_backtracks: reductions of α (default 10).
-        warm_start: as in :class:`LineSearch` (default ``True``).
+        warm_start: as in :class:`LineSearch` (default ``True``).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+            ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
     def __init__(self, params: Iterable, *, max_backtracks: int = 10, warm_start: bool = True,

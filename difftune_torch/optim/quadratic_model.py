@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import torch
 from torch import Tensor
@@ -40,9 +39,9 @@ class QuadraticModel:
 
     loss: Tensor
     grad: Tensor
-    gram: Optional[Tensor] = None
-    factor: Optional[Tensor] = None
-    qtr: Optional[Tensor] = None
+    gram: Tensor | None = None
+    factor: Tensor | None = None
+    qtr: Tensor | None = None
 
     def __post_init__(self) -> None:
         loss, grad, gram, factor, qtr = self.loss, self.grad, self._gram, self.factor, self.qtr
@@ -101,7 +100,7 @@ class QuadraticModel:
         return self.loss + linear + self.curvature(step)
 
     @classmethod
-    def from_residuals(cls, residuals: Tensor, jacobian: Tensor, square_root: bool = False) -> "QuadraticModel":
+    def from_residuals(cls, residuals: Tensor, jacobian: Tensor, square_root: bool = False) -> QuadraticModel:
         """Build the model from ``r (..., M)`` and ``J = ∂r/∂θ (..., M, p)``.
 
         With ``square_root=True`` the model also carries ``factor = R`` and
@@ -118,7 +117,7 @@ class QuadraticModel:
 
 def _dense(model: QuadraticModel, what: str) -> None:
     if not isinstance(model.factor, Tensor):
-        raise ValueError(
+        raise ValueError(  # noqa: TRY004 - a matrix-free model, not a wrong argument type
             f"this model is matrix-free (the residual closure's Jacobian has more entries than the optimizer's "
             f"jacobian_limit), so {what} is not formed; use model.curvature(v) and the solvers "
             "solve_least_squares / solve_damped, or raise jacobian_limit to work on a dense J"
@@ -133,7 +132,7 @@ def _get_gram(self: QuadraticModel) -> Tensor:
     return self._gram
 
 
-def _set_gram(self: QuadraticModel, value: Optional[Tensor]) -> None:
+def _set_gram(self: QuadraticModel, value: Tensor | None) -> None:
     self._gram = value
 
 

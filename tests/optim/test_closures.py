@@ -122,12 +122,12 @@ def test_weights_and_blocks_equal_the_hand_weighted_residual():
     for how in ("hand", "weights", "blocks"):
         ab, c = _params()
         if how == "hand":
-            opt, closure = ALM([ab, c]), lambda: torch.sqrt(w) * exp_residuals(ab, c, t, y)
+            opt, closure = ALM([ab, c]), lambda ab=ab, c=c: torch.sqrt(w) * exp_residuals(ab, c, t, y)
         elif how == "weights":
-            opt, closure = ALM([ab, c], weights=w), lambda: exp_residuals(ab, c, t, y)
+            opt, closure = ALM([ab, c], weights=w), lambda ab=ab, c=c: exp_residuals(ab, c, t, y)
         else:
             opt = ALM([ab, c], weights=(w[:8], w[8:]))
-            closure = lambda: (exp_residuals(ab, c, t, y)[:8], exp_residuals(ab, c, t, y)[8:])  # noqa: E731
+            closure = lambda ab=ab, c=c: (exp_residuals(ab, c, t, y)[:8], exp_residuals(ab, c, t, y)[8:])
         losses = [float(opt.step(closure)) for _ in range(6)]
         runs.append((ab.detach().clone(), losses))
     for ab, losses in runs[1:]:

@@ -39,10 +39,10 @@ def test_gram_is_formed_from_the_factor_only_when_read():
 @pytest.mark.parametrize(
     "kwargs,match",
     [
-        (dict(), "needs 'gram'"),
-        (dict(factor=torch.zeros(4, 2, dtype=DT)), "factor must have shape"),
-        (dict(factor=torch.zeros(4, 3, dtype=DT), qtr=torch.zeros(3, dtype=DT)), "qtr must have shape"),
-        (dict(gram=torch.eye(3, dtype=DT), qtr=torch.zeros(3, dtype=DT)), "needs 'factor'"),
+        ({}, "needs 'gram'"),
+        ({"factor": torch.zeros(4, 2, dtype=DT)}, "factor must have shape"),
+        ({"factor": torch.zeros(4, 3, dtype=DT), "qtr": torch.zeros(3, dtype=DT)}, "qtr must have shape"),
+        ({"gram": torch.eye(3, dtype=DT), "qtr": torch.zeros(3, dtype=DT)}, "needs 'factor'"),
     ],
 )
 def test_bad_square_root_shapes_raise(kwargs, match):
@@ -56,10 +56,10 @@ def test_factor_model_gives_the_gram_model_step(name):
 
     J, r = _jr()
     steps = []
-    for kw in (dict(gram=J.T @ J), dict(factor=J, qtr=r), dict(factor=J)):
+    for kw in ({"gram": J.T @ J}, {"factor": J, "qtr": r}, {"factor": J}):
         x = torch.nn.Parameter(torch.zeros(3, dtype=DT))
         opt = OPTIMIZERS[name]([x])
-        opt.step(lambda: QuadraticModel((r * r).sum(), 2.0 * J.T @ r, **kw) if not opt.state else
+        opt.step(lambda kw=kw, opt=opt: QuadraticModel((r * r).sum(), 2.0 * J.T @ r, **kw) if not opt.state else
                  QuadraticModel(torch.tensor(0.0, dtype=DT), torch.zeros(3, dtype=DT), torch.eye(3, dtype=DT)))
         steps.append(x.detach().clone())
         info = opt.last_step_info()

@@ -50,7 +50,7 @@ def test_solves_on_the_factor_equal_the_gram_solves_where_g_is_well_conditioned(
     J, r = _matrix(m, p, 10.0, seed=1)
     grad = 2.0 * J.T @ r
     G = J.T @ J
-    base = dict(loss=(r * r).sum()[None], grad=grad[None])
+    base = {"loss": (r * r).sum()[None], "grad": grad[None]}
     sq = QuadraticModel(**base, factor=J[None], qtr=r[None] if with_qtr else None)
     dense = QuadraticModel(**base, gram=G[None])
     mu = torch.tensor([0.3], dtype=DT)
@@ -94,7 +94,7 @@ def test_matrix_free_path_gives_the_dense_steps(name):
         x = torch.nn.Parameter(torch.full((10,), 0.1, dtype=DT))
         opt = cls([x])
         opt.jacobian_limit = limit
-        losses = [float(opt.step(lambda: residual(x))) for _ in range(3)]
+        losses = [float(opt.step(lambda x=x: residual(x))) for _ in range(3)]
         runs.append((x.detach().clone(), losses))
     torch.testing.assert_close(runs[1][0], runs[0][0], rtol=1e-6, atol=1e-8)
     assert runs[1][1] == pytest.approx(runs[0][1], rel=1e-8)

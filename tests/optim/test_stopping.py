@@ -7,7 +7,15 @@ import math
 import pytest
 import torch
 
-from difftune_torch.optim import ALM, BFGS, GN, LS, DampedBFGS, LevenbergMarquardt, QuadraticModel
+from difftune_torch.optim import (
+    ALM,
+    BFGS,
+    GN,
+    LS,
+    DampedBFGS,
+    LevenbergMarquardt,
+    QuadraticModel,
+)
 from tests.optim.helpers import DT, OPTIMIZERS, exp_fit_data, exp_residuals
 
 
@@ -49,7 +57,7 @@ def test_ftol_fires_on_a_curve_fit_with_residual_at_the_optimum(cls):
 
 
 def test_ftol_of_a_method_without_trial_evaluations_is_judged_at_the_next_step():
-    opt, ab, _ = _fit(GN, 60, xtol=0.0, gtol=0.0)
+    opt, _ab, _ = _fit(GN, 60, xtol=0.0, gtol=0.0)
     info = opt.last_step_info()
     assert (info.status, info.stop_test, info.decision) == ("converged", "ftol", "converged")
     assert info.step_norm == 0.0 and info.n_evals == 1
@@ -63,8 +71,8 @@ def test_xtol_fires_when_the_steps_become_negligible():
 
 
 def test_defaults_stop_a_curve_fit_near_its_optimum():
-    opt, ab, c = _fit(ALM, 200)
-    tight, ab2, c2 = _fit(ALM, 200, ftol=1e-15, xtol=1e-15, gtol=1e-15)
+    opt, ab, _c = _fit(ALM, 200)
+    tight, ab2, _c2 = _fit(ALM, 200, ftol=1e-15, xtol=1e-15, gtol=1e-15)
     assert opt.last_step_info().status == "converged"
     assert opt.last_step_info().n_steps < tight.last_step_info().n_steps
     torch.testing.assert_close(ab.detach(), ab2.detach(), rtol=1e-4, atol=0)

@@ -1,0 +1,92 @@
+"""Options of the Levenberg-Marquardt family: Moré's scaling and the dogleg trust region."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from difftune_torch.optim import (
+    ALM,
+    LM,
+    QuadraticModel,
+    dogleg_step,
+    solve_least_squares,
+)
+from tests.optim.helpers import DT
+from tests.optim.problems import PROBLEMS
+
+
+def _solve(problem, **kw):
+    x = torch.nn.Parameter(torch.tensor(problem.x0, dtype=DT))
+    opt = ALM([x], **kw)  # default tolerances
+    for _ in range(300):
+        opt.step(lambda: problem.residuals(x))
+        if opt.last_step_info().status != "running":
+            break
+    return float((problem.residuals(x.detach()) ** 2).sum()), opt
+
+
+@pytest.mark.parametrize("kw", [{"scaling": True}, {"dogleg": True}, {"dogleg": True, "scaling": True}],
+                         ids=["more", "dogleg", "dogleg-more"])
+@pytest.mark.parametrize("problem", PROBLEMS, ids=[p.name for p in PROBLEMS])
+def test_options_reach_the_published_minima(problem, kw):
+    f, opt = _solve(problem, **kw)
+    assert opt.last_step_info().status == "converged"
+    if problem.f_star == 0:
+        assert f < 1e-14
+    else:
+        assert f == pytest.approx(problem.f_star, rel=1e-5)
+
+
+@pytest.mark.parametrize("cls,kw", [(LM, {"damping": 0.5}), (ALM, {}), (ALM, {"dogleg": True})])
+def test_more_scaling_makes_the_steps_invariant_to_rescaling_the_parameters(cls, kw):
+    # r(x) on x and on u = c ∘ x: with D = diag(G) the iterates map onto each other, x = u / c
+    problem = PROBLEMS[3]  # box3d
+    c = torch.tensor([1e-2, 10.0, 3.0], dtype=DT)
+    x = torch.nn.Parameter(torch.tensor(problem.x0, dtype=DT))
+    u = torch.nn.Parameter(x.detach() * c)
+    ox, ou = cls([x], scaling=True, **kw), cls([u], scaling=True, **kw)
+    for _ in range(5):
+        ox.step(lambda: problem.residuals(x))
+        ou.step(lambda: problem.residuals(u / c))
+    torch.testing.assert_close(u.detach() / c, x.detach(), rtol=1e-9, atol=1e-12)
+
+
+def test_dogleg_step_pieces():
+    G = torch.tensor([[4.0, 1.0], [1.0, 3.0]], dtype=DT)
+    g = torch.tensor([2.0, -1.0], dtype=DT)
+    model = QuadraticModel(torch.tensor([5.0], dtype=DT), g[None], G[None])
+    gn = solve_least_squares(model)[0]
+    cauchy = -(g @ g) / (2 * g @ G @ g) * g
+    torch.testing.assert_close(dogleg_step(model, torch.tensor([10.0], dtype=DT))[0], gn)  # inside: GN
+    tiny = torch.tensor([0.1 * cauchy.norm().item()], dtype=DT)
+    torch.testing.assert_close(dogleg_step(model, tiny)[0], cauchy * 0.1)  # Cauchy step cut to the radius
+    mid = torch.tensor([0.5 * (cauchy.norm() + gn.norm()).item()], dtype=DT)
+    s = dogleg_step(model, mid)[0]
+    assert s.norm().item() == pytest.approx(mid.item(), rel=1e-12)
+    t = ((s - cauchy) @ (gn - cauchy)) / ((gn - cauchy) @ (gn - cauchy))  # on the segment Cauchy → GN
+    torch.testing.assert_close(s, cauchy + t * (gn - cauchy))
+    assert 0 < t < 1
+
+
+def test_dogleg_keeps_its_steps_in_the_radius_and_adapts_it():
+    problem = PROBLEMS[0]
+    x = torch.nn.Parameter(torch.tensor(problem.x0, dtype=DT))
+    opt = ALM([x], dogleg=True)
+    radii = []
+    for _ in range(8):
+        before = x.detach().clone()
+        radius = opt.state[x]["radius"].clone() if opt.state.get(x) else None
+        opt.step(lambda: problem.residuals(x))
+        if radius is not None:
+            assert (x.detach() - before).norm() <= radius[0] * (1 + 1e-12) or opt.last_step_info().n_evals > 2
+        radii.append(float(opt.state[x]["radius"][0]))
+    assert len(set(radii)) > 1
+
+
+def test_scaling_is_refused_matrix_free():
+    x = torch.nn.Parameter(torch.ones(3, dtype=DT))
+    opt = ALM([x], scaling=True)
+    opt.jacobian_limit = 0
+    with pytest.raises(ValueError, match="scaling=True needs diag"):
+        opt.step(lambda: torch.sin(x) - 0.5)
