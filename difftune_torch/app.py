@@ -29,7 +29,7 @@ def main(cfg: DictConfig) -> None:
     except KeyboardInterrupt:
         if cfg.logging.checkpoint and (output_dir / "checkpoint.pt").exists():
             print(f"difftune: interrupted; continue with: resume=true hydra.run.dir={output_dir}", file=sys.stderr)
-        raise SystemExit(130)
+        raise SystemExit(130) from None
     unit = f" {summary['rmse_unit']}" if summary.get("rmse_unit") else ""
     print(
         f"{summary['experiment']} / {summary['optimizer']}: {summary['iterations']} iterations, "
