@@ -332,7 +332,7 @@ class Tuner:
     def _predicted_reduction(self, evaluation: Evaluation, step: Tensor) -> Tensor | float:
         """``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` of the quadratic model at ``evaluation``."""
         model = evaluation.sensitivities.quadratic_model(self.per_trial)
-        value = -((model.grad * step).sum(-1) + (step.unsqueeze(-2) @ model.gram @ step.unsqueeze(-1)).squeeze(-1).squeeze(-1))
+        value = -((model.grad * step).sum(-1) + model.curvature(step))
         return value if self.per_trial else float(value)
 
     def _unusable(self, evaluation: Evaluation) -> Tensor:
@@ -720,7 +720,9 @@ class Tuner:
                 self._settle(b, "stalled", "no_progress", (
                     f"{where}the optimizer stopped ({messages[b] or tests[b]}), but no convergence test confirms "
                     f"it: gradient cosine {float(measures['cosine'][b]):.3g} > gtol {gtol:g}, the local model "
-                    f"predicts it can remove {reducible:.3g} of the loss" + (f"; {cause}" if cause else "")))
+                    f"predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"))
+                if not cause:
+                    unexplained.append(b)
             else:
                 collapsed = float(step_rel[b]) <= floor and not float(rel_actual[b]) > floor  # no step, no progress
                 self._collapsed[b] = self._collapsed[b] + 1 if collapsed else 0

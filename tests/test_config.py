@@ -228,7 +228,9 @@ def test_model_step_plant_gives_the_sensitivities_the_plants_integrator():
     assert isinstance(exp.model, IntegratedSystem) and isinstance(exp.model.system, Quadrotor)
     assert (exp.model.method, exp.model.substeps) == ("rk4", 2)
     assert isinstance(exp.plant.system, Quadrotor)  # the plant still integrates the system itself
-    assert not isinstance(build_experiment(make_cfg("experiment=quad_circle")).model, IntegratedSystem)
+    assert isinstance(build_experiment(make_cfg("experiment=quad_circle")).model, IntegratedSystem)  # the default
+    paper = build_experiment(make_cfg("experiment=quad_circle", "experiment.model_step=system")).model
+    assert isinstance(paper, Quadrotor) and not isinstance(paper, IntegratedSystem)
 
 
 # -- values the type check lets through, dtype of the gains, the schemas -----------------------------------

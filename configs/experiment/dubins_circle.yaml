@@ -21,6 +21,10 @@ reference:
   _target_: difftune_torch.trajectories.PlanarCircle
   radius: 1.0
   rate: 1.0
+# The sensitivities differentiate the plant's own RK4 step (exact gradients of the simulated loss);
+# experiment.model_step=system gives the paper's mixed setup (the system's discrete step beside the
+# RK4 plant), which the paper presets (optimizer=*_paper, gd, gdm) select.
+model_step: plant
 dt: 0.01
 duration: 6.28
 x0: [0.0, 0.0, 0.0, 0.0, 0.0]

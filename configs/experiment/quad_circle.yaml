@@ -26,6 +26,10 @@ reference:
   rate: 1.0
   height: 0.1
   heading: [1.0, 0.0, 0.0]
+# The sensitivities differentiate the plant's own RK4 step (exact gradients of the simulated loss);
+# experiment.model_step=system gives the paper's mixed setup (the system's discrete step beside the
+# RK4 plant), which the paper presets (optimizer=*_paper, gd, gdm) select.
+model_step: plant
 dt: 0.0025
 duration: 10.0
 # p = v = 0, Omega = (0, 0, 0.001), R = I

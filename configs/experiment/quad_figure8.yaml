@@ -25,6 +25,10 @@ reference:
   amplitude: [1.0, 1.0, 1.0]
   frequency: [2.0, 4.0, 1.0]
   heading: [1.0, 0.0, 0.0]
+# The sensitivities differentiate the plant's own RK4 step (exact gradients of the simulated loss);
+# experiment.model_step=system gives the paper's mixed setup (the system's discrete step beside the
+# RK4 plant), which the paper presets (optimizer=*_paper, gd, gdm) select.
+model_step: plant
 dt: 0.0025
 duration: 10.0
 # p = v = 0, Omega = (0, 0, 0.001), R = I

@@ -64,7 +64,8 @@ class IntegratedSystem(System):
     ``step`` (forward Euler, or the quadrotor's ``R exp(dtΩ^)``) is another discretisation:
     on the quadrotor at tuned gains the two disagree by 5.7× on the slope along the
     gradient (``scripts/model_step_slopes.py``). The Jacobians come from ``jacfwd``
-    through every stage of this step (no hand-derived ``step_jacobians``).
+    through every stage of this step (no hand-derived ``step_jacobians``). Attributes it does
+    not have itself (``mass``, ``inertia``, ...) are read from ``system``.
     """
 
     def __init__(self, system: System, method: str = "rk4", substeps: int = 1) -> None:
@@ -80,6 +81,16 @@ class IntegratedSystem(System):
         self.control_dim = system.control_dim
         self.state_names = system.state_names
         self.state_units = system.state_units
+
+    def __getattr__(self, name: str):
+        """The wrapped system's attributes (``mass``, ``inertia``, ...) read through, as model parameters."""
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            system = self.__dict__.get("_modules", {}).get("system")
+            if system is None or name.startswith("__"):
+                raise
+            return getattr(system, name)
 
     def rhs(self, x: Tensor, u: Tensor) -> Tensor:
         return self.system.rhs(x, u)

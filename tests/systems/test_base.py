@@ -59,3 +59,12 @@ def test_bad_arguments_are_refused():
         IntegratedSystem(DubinsCar(), "dopri5")
     with pytest.raises(ValueError, match="substeps"):
         IntegratedSystem(DubinsCar(), "rk4", 0)
+
+
+def test_the_integrated_system_reads_the_wrapped_systems_attributes_through():
+    quadrotor = Quadrotor()
+    model = IntegratedSystem(quadrotor)
+    assert model.mass == quadrotor.mass and torch.equal(model.inertia, quadrotor.inertia)
+    assert model.method == "rk4" and model.system is quadrotor  # its own attributes first
+    with pytest.raises(AttributeError, match="no_such_attribute"):
+        getattr(model, "no_such_attribute")
