@@ -67,4 +67,4 @@ def test_the_integrated_system_reads_the_wrapped_systems_attributes_through():
     assert model.mass == quadrotor.mass and torch.equal(model.inertia, quadrotor.inertia)
     assert model.method == "rk4" and model.system is quadrotor  # its own attributes first
     with pytest.raises(AttributeError, match="no_such_attribute"):
-        getattr(model, "no_such_attribute")
+        _ = model.no_such_attribute
