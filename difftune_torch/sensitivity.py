@@ -33,6 +33,11 @@ from .trajectories.base import ReferenceSamples
 #: Budget, in tensor elements, for the per-chunk Jacobians and sensitivities.
 _CHUNK_ELEMENTS = 4_000_000
 
+#: The model-trust diagnostic evaluates ``ρ(A_k)`` on about this many steps of a trajectory at most
+#: (every ``⌊(N−1) / RADIUS_SAMPLES⌋``-th step; all of them for shorter runs): ``A_k`` varies slowly
+#: with ``k``, and the eigenvalues cost more than the rest of the propagation on long horizons.
+RADIUS_SAMPLES = 500
+
 #: A spectral radius counts as above 1 when it exceeds ``1 + RADIUS_TOLERANCE``: marginal
 #: eigenvalues (a free integrator, the rotation matrix's neutral directions) sit at 1 up to
 #: round-off, and a double one splits by about the square root of the machine epsilon.
@@ -60,7 +65,7 @@ class Sensitivities:
     #: ``(B,)``: the largest spectral radius of the closed-loop step Jacobians
     #: ``A_k = ∇x f + ∇u f ∇x h`` along the trial (NaN for a diverged trial; ``None`` when not computed).
     spectral_radius_max: Tensor | None = None
-    #: ``(B,)``: the fraction of the trial's steps whose ``A_k`` has spectral radius above 1
+    #: ``(B,)``: the fraction of the trial's (evaluated) steps whose ``A_k`` has spectral radius above 1
     #: (by more than :data:`RADIUS_TOLERANCE`, which marginal eigenvalues reach by round-off).
     unstable_fraction: Tensor | None = None
     #: ``(B,)``: ``Σ_k log ρ(A_k)`` over those steps: the log of the growth that the locally
@@ -264,7 +269,9 @@ def propagate_sensitivities(
     locally unstable and ``S_k`` grows like its powers; if the seen states stay
     bounded there, the model and the loop disagree and ``g`` and ``G`` are not to
     be trusted (:func:`~difftune_torch.diagnostics.check_model_trust`). Its cost
-    is one eigenvalue computation of an ``n × n`` matrix per sample.
+    is one eigenvalue computation of an ``n × n`` matrix per evaluated step (on
+    at most about :data:`RADIUS_SAMPLES` steps, evenly strided; the growth sums
+    ``stride · log ρ`` over them).
     """
     if states.ndim != 3:
         raise ValueError(f"states must be (B, N, n), got shape {tuple(states.shape)}")
@@ -320,6 +327,8 @@ def propagate_sensitivities(
     radius_max = states.new_zeros(batch)
     radius_above = states.new_zeros(batch)
     radius_growth = states.new_zeros(batch)
+    radius_count = 0
+    stride = max(1, steps // RADIUS_SAMPLES)
     kept_states = [states.new_zeros(batch, 1, state_dim, p)] if keep_sensitivities else None
     kept_controls = [] if keep_sensitivities else None
 
@@ -336,11 +345,14 @@ def propagate_sensitivities(
         closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
         forcing = df_du @ dh_dtheta  # (B, T, n, p)
         if spectral_radius:
-            radius = _spectral_radii(closed_loop)  # (B, T)
-            radius_max = torch.maximum(radius_max, radius.amax(dim=1))
-            above = radius > 1.0 + RADIUS_TOLERANCE
-            radius_above += above.sum(dim=1).to(radius_above)
-            radius_growth += torch.where(above, radius.log(), torch.zeros_like(radius)).sum(dim=1)
+            first = (-start) % stride  # the steps start, start+1, ... that are multiples of the stride
+            if first < length:
+                radius = _spectral_radii(closed_loop[:, first::stride])  # (B, T')
+                radius_max = torch.maximum(radius_max, radius.amax(dim=1))
+                above = radius > 1.0 + RADIUS_TOLERANCE
+                radius_above += above.sum(dim=1).to(radius_above)
+                radius_growth += stride * torch.where(above, radius.log(), torch.zeros_like(radius)).sum(dim=1)
+                radius_count += radius.shape[1]
         chunk = _recursion(S, closed_loop, forcing, jacobians.compile, min(chunk_size, steps))  # (B, T+1, n, p)
         S = chunk[:, -1]
 
@@ -379,7 +391,7 @@ def propagate_sensitivities(
     if spectral_radius:
         nan = torch.full_like(radius_max, float("nan"))
         radius_max = torch.where(diverged, nan, radius_max)
-        fraction = torch.where(diverged, nan, radius_above / steps)
+        fraction = torch.where(diverged, nan, radius_above / max(radius_count, 1))
         radius_growth = torch.where(diverged, nan, radius_growth)
     return Sensitivities(
         spectral_radius_max=radius_max if spectral_radius else None,
