@@ -12,7 +12,7 @@ The public surface; the subpackages hold the rest (``optim``, ``estimation``,
 makes the sensitivities the exact derivatives of the simulated loss.
 """
 
-from .builder import Experiment, build_tuner, compose
+from .builder import Experiment, RunOptions, build_tuner, compose
 from .checks import check_model, check_sensitivities
 from .controllers import Controller
 from .loss import TrackingLoss
@@ -32,6 +32,7 @@ __all__ = [
     "ODEPlant",
     "Plant",
     "Reference",
+    "RunOptions",
     "Sensitivities",
     "System",
     "TrackingLoss",

@@ -16,13 +16,14 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
+from torchdiffeq import odeint
 
 from .config import DTYPES, register_configs, validate
 from .controllers.base import Controller
@@ -32,7 +33,28 @@ from .systems.base import IntegratedSystem, System
 from .trajectories.base import ReferenceSamples, sample_times
 from .tuner import Tuner
 
-__all__ = ["Experiment", "build_experiment", "build_optimizer", "build_tuner", "compose", "config_dir"]
+__all__ = ["Experiment", "RunOptions", "build_experiment", "build_optimizer", "build_tuner", "compose", "config_dir"]
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How the problem is run: read from the config once, and read from here by the parts that need it.
+
+    ``trials`` closed loops are simulated together (the batch B); with ``per_trial`` each has
+    its own gains (B tuning problems, ``Controller.batch_gains``), else they share the gains
+    and their losses add up. ``compile`` compiles the closed loop (plant or EKF loop) and the
+    sensitivities' Jacobians. The builder hands them to the plant, the Tuner and the estimator.
+    """
+
+    trials: int = 1
+    per_trial: bool = False
+    compile: bool = False
+
+    @classmethod
+    def from_config(cls, cfg: DictConfig) -> RunOptions:
+        """``trials`` and ``compile`` of ``cfg``; gains are per trial whenever there are several trials."""
+        trials = int(cfg.trials)
+        return cls(trials=trials, per_trial=trials > 1, compile=bool(cfg.compile))
 
 
 @dataclass
@@ -49,6 +71,8 @@ class Experiment:
     loss: TrackingLoss
     #: Produces the seen states when they are not the plant's own (an estimator in the loop).
     simulate: Callable[[Controller], ClosedLoopTrajectory] | None = None
+    #: Trials, per-trial gains and compilation, as the config set them.
+    options: RunOptions = field(default_factory=RunOptions)
 
 
 def config_dir() -> str:
@@ -130,17 +154,32 @@ def _build(node: DictConfig, key: str, **kwargs: Any):
         raise ValueError(f"config error at '{key}': could not build {node.get('_target_')!r}: {error}") from error
 
 
-def _plant_compile(cfg: DictConfig) -> dict[str, bool]:
-    method = cfg.experiment.plant.method
-    if cfg.compile and method not in ODEPlant.COMPILABLE_METHODS:
-        raise ValueError(
-            f"config error at 'compile': compile=true needs plant method one of {ODEPlant.COMPILABLE_METHODS}, "
-            f"got experiment.plant.method={method!r}"
-        )
-    return {"compile": bool(cfg.compile)}
+@contextmanager
+def _keyed(key: str) -> Iterator[None]:
+    """A constructor's ``ValueError`` (its own check of its arguments) re-raised naming the config key."""
+    try:
+        yield
+    except ValueError as error:
+        if str(error).startswith("config error"):
+            raise
+        raise ValueError(f"config error at '{key}': {error}") from error
 
 
-def _build_plant(cfg: DictConfig, model: System, device: torch.device, dtype: torch.dtype) -> Plant:
+def _check_ode_method(method: str, device: torch.device, dtype: torch.dtype) -> None:
+    """Try-and-report: torchdiffeq is the one list of its methods, so ask it (``ẋ = -x`` over one step).
+
+    Its ``Invalid method`` error lists the methods it knows; any error is reported naming the key.
+    """
+    try:
+        odeint(lambda t, y: -y, torch.ones(1, dtype=dtype, device=device),
+               torch.tensor([0.0, 1e-3], dtype=dtype, device=device), method=method)
+    except Exception as error:
+        raise ValueError(f"config error at 'experiment.plant.method': torchdiffeq cannot integrate with "
+                         f"{method!r}: {error}") from error
+
+
+def _build_plant(cfg: DictConfig, model: System, options: RunOptions, device: torch.device,
+                 dtype: torch.dtype) -> Plant:
     exp = cfg.experiment
     plant_system = model
     if exp.plant.system is not None:
@@ -151,16 +190,17 @@ def _build_plant(cfg: DictConfig, model: System, device: torch.device, dtype: to
                 f"{model.state_dim} states"
             )
     if exp.plant.kind == "ode":
-        plant: Plant = ODEPlant(
-            plant_system,
-            method=exp.plant.method,
-            substeps=exp.plant.substeps,
-            rtol=exp.plant.rtol,
-            atol=exp.plant.atol,
-            **_plant_compile(cfg),
-        )
+        _check_ode_method(exp.plant.method, device, dtype)
+        if options.compile and exp.plant.method not in ODEPlant.COMPILABLE_METHODS:
+            raise ValueError(
+                f"config error at 'compile': compile=true needs plant method one of {ODEPlant.COMPILABLE_METHODS}, "
+                f"got experiment.plant.method={exp.plant.method!r}"
+            )
+        with _keyed("experiment.plant"):
+            plant: Plant = ODEPlant(plant_system, method=exp.plant.method, substeps=exp.plant.substeps,
+                                    rtol=exp.plant.rtol, atol=exp.plant.atol, compile=options.compile)
     else:
-        plant = DiscretePlant(plant_system, compile=cfg.compile)
+        plant = DiscretePlant(plant_system, compile=options.compile)
     if exp.plant.wrapper is not None:
         wrap = _build(exp.plant.wrapper, "experiment.plant.wrapper")
         try:
@@ -199,6 +239,7 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
     exp = cfg.experiment
     dtype = DTYPES[cfg.dtype]
     device = torch.device(cfg.device)
+    options = RunOptions.from_config(cfg)
     model = _build(exp.system, "experiment.system").to(device=device, dtype=dtype)
     controller = _build(exp.controller, "experiment.controller").to(device=device, dtype=dtype)
     if not isinstance(model, System):
@@ -208,7 +249,8 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
             f"config error at 'experiment.controller': {type(controller).__name__} is not a difftune_torch Controller"
         )
     reference = _build(exp.reference, "experiment.reference")
-    times = sample_times(exp.duration, exp.dt, dtype=dtype, device=device)
+    with _keyed("experiment.dt"):
+        times = sample_times(exp.duration, exp.dt, dtype=dtype, device=device)
     samples = reference(times)
     x0 = torch.tensor(list(exp.x0), dtype=dtype, device=device)
     if x0.shape != (model.state_dim,):
@@ -216,22 +258,22 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
             f"config error at 'experiment.x0': {x0.numel()} entries, "
             f"{type(model).__name__} has {model.state_dim} states"
         )
-    plant = _build_plant(cfg, model, device, dtype)
+    plant = _build_plant(cfg, model, options, device, dtype)
     if exp.model_step == "plant":  # the sensitivities' model: the model's rhs, integrated as the plant does
-        model = IntegratedSystem(model, exp.plant.method, exp.plant.substeps)
+        with _keyed("experiment.model_step"):
+            model = IntegratedSystem(model, exp.plant.method, exp.plant.substeps)
     gram_weights = exp.loss.get("gram_state_weights")
     gram_control = exp.loss.get("gram_control_weight")
-    try:
+    with _keyed("experiment.loss"):
         loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight),
                             gram_state_weights=None if gram_weights is None else list(gram_weights),
                             gram_control_weight=None if gram_control is None else float(gram_control))
-    except ValueError as error:
-        raise ValueError(f"config error at 'experiment.loss': {error}") from error
-    loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
-    if cfg.trials > 1:
-        controller.batch_gains(cfg.trials)
-        x0 = x0.expand(cfg.trials, -1).clone()
-    experiment = Experiment(exp.name, model, plant, controller, samples, times, x0, loss)
+        loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
+    if options.per_trial:
+        controller.batch_gains(options.trials)
+    if options.trials > 1:
+        x0 = x0.expand(options.trials, -1).clone()
+    experiment = Experiment(exp.name, model, plant, controller, samples, times, x0, loss, options=options)
     if exp.estimator is not None:
         factory = _build(exp.estimator, "experiment.estimator")
         experiment.simulate = factory(experiment)
@@ -269,6 +311,6 @@ def build_tuner(cfg: DictConfig) -> tuple[Experiment, Tuner]:
         plant=None if experiment.simulate is not None else experiment.plant,
         simulate=experiment.simulate,
         chunk_size=cfg.chunk_size,
-        compile=cfg.compile,
+        compile=experiment.options.compile,
     )
     return experiment, tuner

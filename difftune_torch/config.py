@@ -1,8 +1,13 @@
 """Typed configuration schema for the experiment runner (Hydra structured configs).
 
 OmegaConf checks the types when the YAML presets and command-line overrides
-merge into these dataclasses; :func:`validate` checks the values. Both run
-before any computation, and both name the offending key.
+merge into these dataclasses; :func:`validate` checks the values that no
+constructor checks (the run's own keys, and how keys combine). Both run before
+any computation, and both name the offending key; the builder names the key of
+any error a constructor raises.
+
+The optimizer schemas take their defaults from the optimizers' constructors
+(:func:`constructor_default`), so a default lives in one place.
 
 Config groups (``configs/``):
 
@@ -19,6 +24,7 @@ Config groups (``configs/``):
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,7 +32,7 @@ import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from .integrators import INCREMENTS
+from . import optim
 
 PLANT_KINDS = ("ode", "discrete")
 #: Where the model's discrete step comes from: its own ``step``, or the plant's integrator
@@ -35,12 +41,17 @@ MODEL_STEPS = ("system", "plant")
 #: The ``dtype`` names the runner accepts and the torch dtypes they build in.
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
-try:  # the integrators torchdiffeq knows
-    from torchdiffeq._impl.odeint import SOLVERS as _SOLVERS
 
-    ODE_METHODS: tuple[str, ...] = tuple(_SOLVERS)
-except Exception:  # pragma: no cover - private module moved
-    ODE_METHODS = ()
+def constructor_default(cls: type, name: str) -> Any:
+    """The default of keyword ``name`` in ``cls``'s constructor (or the first base constructor that takes it).
+
+    The schema fields below are typed for the command line but restate no default.
+    """
+    for klass in cls.__mro__:
+        parameter = inspect.signature(klass.__init__).parameters.get(name) if "__init__" in vars(klass) else None
+        if parameter is not None and parameter.default is not inspect.Parameter.empty:
+            return parameter.default
+    raise TypeError(f"{cls.__name__}() has no keyword {name!r} with a default")
 
 
 @dataclass
@@ -104,63 +115,70 @@ class OptimizerConfig:
     _target_: str = MISSING
 
 
+_D = constructor_default
+_LS, _GN, _LM, _ALM = optim.LineSearch, optim.GaussNewton, optim.LevenbergMarquardt, optim.AdaptiveLevenbergMarquardt
+_BFGS, _DBFGS = optim.BFGS, optim.DampedBFGS
+
+
 @dataclass
 class SGDConfig(OptimizerConfig):
-    """``torch.optim.SGD``: GD (``momentum: 0``) and GDM (Polyak momentum)."""
+    """``torch.optim.SGD``: GD (``momentum: 0``) and GDM (Polyak momentum); ``lr`` has no default here."""
 
     _target_: str = "torch.optim.SGD"
     lr: float = MISSING
-    momentum: float = 0.0
-    dampening: float = 0.0
-    weight_decay: float = 0.0
-    nesterov: bool = False
+    momentum: float = _D(torch.optim.SGD, "momentum")
+    dampening: float = _D(torch.optim.SGD, "dampening")
+    weight_decay: float = _D(torch.optim.SGD, "weight_decay")
+    nesterov: bool = _D(torch.optim.SGD, "nesterov")
 
 
 @dataclass
 class LineSearchConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.LineSearch"
-    safeguard: bool = False
-    max_backtracks: int = 10
-    warm_start: bool = True
-    projection: str = "pinned"
+    safeguard: bool = _D(_LS, "safeguard")
+    max_backtracks: int = _D(_LS, "max_backtracks")
+    warm_start: bool = _D(_LS, "warm_start")
+    projection: str = _D(_LS, "projection")
 
 
 @dataclass
 class GaussNewtonConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.GaussNewton"
-    rcond: float | None = None
-    projection: str = "pinned"
+    rcond: float | None = _D(_GN, "rcond")
+    projection: str = _D(_GN, "projection")
 
 
 @dataclass
 class LevenbergMarquardtConfig(OptimizerConfig):
+    """``damping`` has no default here: the presets take the paper's per experiment."""
+
     _target_: str = "difftune_torch.optim.LevenbergMarquardt"
     damping: float = MISSING
-    projection: str = "pinned"
+    projection: str = _D(_LM, "projection")
 
 
 @dataclass
 class AdaptiveLevenbergMarquardtConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.AdaptiveLevenbergMarquardt"
-    tau: float = 1e-3
-    eta: float = 1e-3
-    max_trials: int = 10
+    tau: float = _D(_ALM, "tau")
+    eta: float = _D(_ALM, "eta")
+    max_trials: int = _D(_ALM, "max_trials")
 
 
 @dataclass
 class BFGSConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.BFGS"
-    safeguard: bool = False
-    max_backtracks: int = 10
-    warm_start: bool = True
-    projection: str = "pinned"
+    safeguard: bool = _D(_BFGS, "safeguard")
+    max_backtracks: int = _D(_BFGS, "max_backtracks")
+    warm_start: bool = _D(_BFGS, "warm_start")
+    projection: str = _D(_BFGS, "projection")
 
 
 @dataclass
 class DampedBFGSConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.DampedBFGS"
-    max_backtracks: int = 10
-    warm_start: bool = True
+    max_backtracks: int = _D(_DBFGS, "max_backtracks")
+    warm_start: bool = _D(_DBFGS, "warm_start")
 
 
 OPTIMIZER_SCHEMAS = {
@@ -239,7 +257,14 @@ def _validate_device(name: str) -> None:
 
 
 def validate(cfg: DictConfig) -> None:
-    """Reject values that type checks cannot catch, naming the key."""
+    """Reject values that type checks cannot catch and no constructor checks, naming the key.
+
+    The run's own keys (iterations, trials, rtol, threads, device, dtype, chunk_size), the choices
+    the builder switches on (plant kind, model step), how keys combine (duration and dt; a model
+    step integrated as the plant does needs an ODE plant), and that the nodes to build name a
+    ``_target_``. What a constructor checks (loss weights, substeps, the integration method, the
+    optimizer's options) is checked there, when the builder builds it, and named by the builder.
+    """
     if cfg.iterations < 0:
         _fail("iterations", f"must be >= 0, got {cfg.iterations}")
     if cfg.trials < 1:
@@ -254,28 +279,15 @@ def validate(cfg: DictConfig) -> None:
     if cfg.chunk_size is not None and cfg.chunk_size < 1:
         _fail("chunk_size", f"must be >= 1, got {cfg.chunk_size}")
     exp = cfg.experiment
-    if exp.dt <= 0:
-        _fail("experiment.dt", f"must be positive, got {exp.dt}")
-    if exp.duration <= exp.dt:
+    if exp.dt > 0 and exp.duration <= exp.dt:
         _fail("experiment.duration", f"must exceed dt={exp.dt}, got {exp.duration}")
     if exp.plant.kind not in PLANT_KINDS:
         _fail("experiment.plant.kind", f"must be one of {PLANT_KINDS}, got {exp.plant.kind!r}")
-    if exp.plant.kind == "ode" and ODE_METHODS and exp.plant.method not in ODE_METHODS:
-        _fail("experiment.plant.method", f"must be a torchdiffeq method {ODE_METHODS}, got {exp.plant.method!r}")
-    if exp.plant.substeps < 1:
-        _fail("experiment.plant.substeps", f"must be >= 1, got {exp.plant.substeps}")
     if exp.model_step not in MODEL_STEPS:
         _fail("experiment.model_step", f"must be one of {MODEL_STEPS}, got {exp.model_step!r}")
-    if exp.model_step == "plant" and (exp.plant.kind != "ode" or exp.plant.method not in INCREMENTS):
-        _fail(
-            "experiment.model_step",
-            f"'plant' integrates the model as the plant does, which needs experiment.plant.kind=ode with method "
-            f"one of {sorted(INCREMENTS)}; got kind={exp.plant.kind!r}, method={exp.plant.method!r}",
-        )
-    if any(w < 0 for w in exp.loss.state_weights):
-        _fail("experiment.loss.state_weights", f"must be >= 0, got {list(exp.loss.state_weights)}")
-    if exp.loss.control_weight < 0:
-        _fail("experiment.loss.control_weight", f"must be >= 0, got {exp.loss.control_weight}")
+    if exp.model_step == "plant" and exp.plant.kind != "ode":
+        _fail("experiment.model_step", "'plant' integrates the model as the ODE plant does, which needs "
+              f"experiment.plant.kind=ode; got kind={exp.plant.kind!r}")
     for key in ("system", "controller", "reference"):
         node = exp[key]
         if not isinstance(node, DictConfig) or "_target_" not in node:

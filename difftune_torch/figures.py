@@ -189,7 +189,7 @@ def write_figures(cfg, experiment, result, initial_gains, output_dir: Path) -> l
 
     title = f"{experiment.name} / {cfg.optimizer.name}"
     controller = experiment.controller
-    per_trial = controller.num_trials is not None
+    per_trial = experiment.options.per_trial
     loss = result.loss_history if per_trial else result.total_loss_history
     paths = [loss_curve(loss.detach().cpu().numpy(), Path(output_dir) / "loss.png", title=title)]
     final = controller.gains_vector()

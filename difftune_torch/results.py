@@ -23,7 +23,7 @@ def results_summary(cfg: DictConfig, experiment, result: TuningResult) -> dict[s
     trials, their spread (``*_std``) and the gains' mean and std are added.
     """
     controller = experiment.controller
-    per_trial = controller.num_trials is not None
+    per_trial = experiment.options.per_trial
     loss = result.loss_history if per_trial else result.total_loss_history.unsqueeze(-1)
     rmse = result.rmse_history
     out: dict[str, Any] = {

@@ -12,7 +12,7 @@ from torchdiffeq import odeint
 
 from . import _scan_loops
 from .controllers.base import Controller
-from .integrators import fixed_grid_step
+from .integrators import INCREMENTS, fixed_grid_step
 from .systems.base import System
 from .trajectories.base import ReferenceSamples
 
@@ -109,8 +109,8 @@ class ODEPlant(Plant):
     cache adds the C++ build. Off by default.
     """
 
-    #: Methods ``compile=True`` and :meth:`step_function` replicate.
-    COMPILABLE_METHODS = ("euler", "rk4")
+    #: Methods ``compile=True`` and :meth:`step_function` replicate (those :mod:`.integrators` implements).
+    COMPILABLE_METHODS = tuple(INCREMENTS)
 
     _FIXED_GRID = {"euler", "midpoint", "rk4", "explicit_adams", "implicit_adams", "heun3", "heun2", "rk3"}
 

@@ -69,7 +69,7 @@ def test_build_tuner_gives_the_runners_problem(overrides):
         (("experiment.nokey=1",), r"config error at 'experiment.nokey': .*not in 'ExperimentConfig'"),
         (("optimizer=gd", "optimizer.lr=x"), r"config error at 'optimizer.lr'"),
         (("trials=0",), r"config error at 'trials': must be >= 1"),
-        (("experiment.dt=-1",), r"config error at 'experiment.dt': must be positive"),
+        (("experiment.duration=0.001",), r"config error at 'experiment.duration': must exceed dt"),
         (("trials",), r"config error: cannot parse an override: .*'trials'"),
     ],
 )
@@ -81,6 +81,17 @@ def test_a_bad_override_is_named(overrides, message):
 def test_compose_rejects_a_non_string_override():
     with pytest.raises(TypeError, match="overrides are strings"):
         compose(["trials=2"])  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("experiment.dt=-1", r"config error at 'experiment.dt': dt must be positive"),
+    ("experiment.plant.method=rk5", r"config error at 'experiment.plant.method': .*Invalid method \"rk5\""),
+    ("experiment.plant.substeps=0", r"config error at 'experiment.plant': ODEPlant: substeps must be >= 1"),
+])
+def test_what_a_constructor_checks_is_named_by_the_builder(override, message):
+    cfg = compose(*SHORT_DUBINS, override)  # composes: the constructor is the one place that checks it
+    with pytest.raises(ValueError, match=message):
+        build_tuner(cfg)
 
 
 def test_build_tuner_validates_a_hand_edited_config():

@@ -8,8 +8,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException, MissingConfigException
-from omegaconf import OmegaConf
+from omegaconf import MISSING, OmegaConf
 
+from difftune_torch import RunOptions
 from difftune_torch.config import register_configs, validate
 from difftune_torch.experiment import build_experiment, build_optimizer, run_experiment
 
@@ -135,6 +136,11 @@ def test_an_unknown_optimizer_lists_the_available_ones():
         ("experiment.dt=-0.1", "experiment.dt"),
         ("experiment.plant.kind=analog", "experiment.plant.kind"),
         ("experiment.plant.method=rk5", "experiment.plant.method"),
+        ("experiment.plant.substeps=0", "experiment.plant"),
+        ("experiment.loss.state_weights=[1,-1,0,0,0]", "experiment.loss"),
+        ("experiment.loss.control_weight=-1", "experiment.loss"),
+        ("experiment.loss.state_weights=[1,1]", "experiment.loss"),
+        ("experiment.model_step=plant experiment.plant.method=dopri5", "experiment.model_step"),
         ("dtype=float16", "dtype"),
         ("~experiment.hparams.gd_lr", "optimizer.lr"),
         ("experiment.model_step=exact", "experiment.model_step"),
@@ -211,8 +217,10 @@ def test_a_plant_wrapper_that_builds_no_plant_is_rejected():
 
 
 def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
-    exp = build_experiment(make_cfg("experiment=dubins_circle_noisy", "compile=true"))
+    exp = build_experiment(make_cfg("experiment=dubins_circle_noisy", "compile=true", "trials=3"))
     assert exp.plant.compile and exp.simulate.compile
+    assert exp.options == RunOptions(trials=3, per_trial=True, compile=True)
+    assert exp.simulate.noise.num_trials == 3 and exp.controller.num_trials == 3
     exp = build_experiment(make_cfg("experiment=dubins_circle", "plant=discrete", "compile=true"))
     assert exp.plant.compile
     with pytest.raises(ValueError, match="'compile'.*dopri5"):
@@ -229,3 +237,25 @@ def test_model_step_plant_gives_the_sensitivities_the_plants_integrator():
     assert (exp.model.method, exp.model.substeps) == ("rk4", 2)
     assert isinstance(exp.plant.system, Quadrotor)  # the plant still integrates the system itself
     assert not isinstance(build_experiment(make_cfg("experiment=quad_circle")).model, IntegratedSystem)
+
+
+def test_the_optimizer_schemas_take_their_defaults_from_the_constructors():
+    """One place for each default: a schema field without a default of its own is the constructor's."""
+    import dataclasses
+
+    from hydra.utils import get_class
+
+    from difftune_torch.config import OPTIMIZER_SCHEMAS, LineSearchConfig, constructor_default
+
+    checked = 0
+    for schema in OPTIMIZER_SCHEMAS.values():
+        cls = get_class(schema._target_)
+        for f in dataclasses.fields(schema):
+            if f.name in ("name", "_target_") or f.default is MISSING:
+                continue
+            assert f.default == constructor_default(cls, f.name), (schema.__name__, f.name)
+            checked += 1
+    assert checked >= 15
+    assert LineSearchConfig.safeguard is True  # LineSearch(safeguard=True): ls.yaml and the schema agree with it
+    with pytest.raises(TypeError, match="no keyword 'nope'"):
+        constructor_default(torch.optim.SGD, "nope")

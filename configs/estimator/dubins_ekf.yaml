@@ -12,5 +12,3 @@ initial_std: 1.0e-3
 manifold: null
 seed: ${seed}
 jacobian_every: 1
-# compile the per-sample loop (controller, plant, EKF): the runner's top-level flag
-compile: ${compile}

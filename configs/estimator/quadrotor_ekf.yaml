@@ -19,5 +19,3 @@ manifold: quadrotor
 seed: ${seed}
 # reuse F and H for this many steps (1: exact EKF; 10: ~2x cheaper, same accuracy here)
 jacobian_every: 1
-# compile the per-sample loop (controller, plant, EKF): the runner's top-level flag
-compile: ${compile}

@@ -223,7 +223,6 @@ def ekf_in_the_loop(
     manifold: Manifold | str | None = None,
     seed: int = 0,
     jacobian_every: int = 1,
-    compile: bool = False,
 ) -> Callable:
     """The factory ``experiment.estimator`` builds: ``(Experiment) -> EstimatedClosedLoop``.
 
@@ -232,8 +231,9 @@ def ekf_in_the_loop(
     is a :class:`Manifold`, ``"quadrotor"``, or ``None`` (vector space). The
     noise stream has one stream per trial, seeded from ``seed``; the built loop
     is reachable as ``experiment.simulate`` and its stream as
-    ``experiment.simulate.noise`` (to checkpoint). ``compile`` is
-    :class:`EstimatedClosedLoop`'s (the runner's top-level ``compile`` flag).
+    ``experiment.simulate.noise`` (to checkpoint). The number of trials and
+    whether to compile the loop are the experiment's run options
+    (:class:`~difftune_torch.builder.RunOptions`).
     """
     if isinstance(manifold, str):
         if manifold != "quadrotor":
@@ -241,11 +241,11 @@ def ekf_in_the_loop(
         manifold = QuadrotorManifold()
 
     def factory(experiment) -> EstimatedClosedLoop:
-        trials = experiment.x0.shape[0] if experiment.x0.ndim == 2 else (experiment.controller.num_trials or 1)
+        options = experiment.options
         ekf = ExtendedKalmanFilter(experiment.model, sensor, process_std, initial_std, manifold)
         return EstimatedClosedLoop(
-            experiment.plant, ekf, experiment.reference, experiment.times, experiment.x0, NoiseStream(seed, trials),
-            jacobian_every=jacobian_every, compile=compile,
+            experiment.plant, ekf, experiment.reference, experiment.times, experiment.x0,
+            NoiseStream(seed, options.trials), jacobian_every=jacobian_every, compile=options.compile,
         )
 
     return factory
