@@ -85,7 +85,8 @@ def compose(*overrides: str) -> DictConfig:
         detail = " ".join(str(error).strip().splitlines()[:2])
         raise ValueError(f"config error: cannot parse an override: {detail}") from error
     except MissingConfigException as error:
-        options = [line.strip() for line in str(error).splitlines() if line.startswith("\t") and "=" not in line]
+        options = [line.strip() for line in str(error).splitlines() if line.startswith("\t") and "=" not in line
+                   and not line.strip().endswith("schema")]  # the typed schemas are not presets
         available = f" (available: {', '.join(options)})" if options else ""
         key = _missing_group(error, overrides)
         raise ValueError(f"config error at '{key}': {_first_line(error)}{available}") from error

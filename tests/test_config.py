@@ -291,3 +291,11 @@ def test_choosing_a_schema_as_a_preset_is_a_named_error():
     with pytest.raises(ValueError, match=r"config error at 'experiment\.\w+': has no value .*'experiment_schema' "
                                          r"and other schemas are the types the presets fill in, not presets"):
         validate(make_cfg("experiment=experiment_schema"))
+
+
+def test_an_unknown_preset_lists_the_presets_not_the_schemas():
+    from difftune_torch import compose
+
+    with pytest.raises(ValueError, match=r"available: dubins_circle, .*quad_figure8_noisy\)") as info:
+        compose("experiment=nope")
+    assert "schema" not in str(info.value)
