@@ -34,6 +34,7 @@ class CartPole(System):
     state_dim = 4
     control_dim = 1
     state_names = ("p", "theta", "v", "omega")
+    state_units = ("m", "rad", "m/s", "rad/s")
 
     def __init__(self, cart_mass: float = 1.0, pole_mass: float = 0.1, half_length: float = 0.5, gravity: float = 9.81):
         super().__init__()

@@ -39,7 +39,8 @@ class MySystem(System):
 
     state_dim = 4
     control_dim = 2
-    state_names = ("px", "py", "vx", "vy")  # optional, for logs
+    state_names = ("px", "py", "vx", "vy")  # optional, for logs and plots
+    state_units = ("m", "m", "m/s", "m/s")  # optional: plot axes, and the RMSE's unit in the summary
 
     def __init__(self, mass: float = 1.0, drag: float = 0.5) -> None:
         super().__init__()  # nn.Module: always call it first
@@ -62,14 +63,18 @@ class MyController(Controller):
         self,
         k_p: float = 2.0,
         k_d: float = 1.0,
-        lower: float = 0.1,
-        upper: float = 1000.0,
+        k_p_bounds: tuple[float, float] = (0.1, 100.0),
+        k_d_bounds: tuple[float, float] = (0.05, 20.0),
         mass: float = 1.0,
         drag: float = 0.5,
     ) -> None:
         super().__init__()
-        self.add_gain("k_p", k_p, lower=lower, upper=upper, shape=(2,))  # names k_p[0], k_p[1]
-        self.add_gain("k_d", k_d, lower=lower, upper=upper, shape=(2,))
+        # Bounds per gain, each from what that gain does: k_p > 0 keeps the error dynamics
+        # stable, k_p < 100 keeps their frequency well below 1/dt; k_d > 0 keeps them damped,
+        # and k_d dt < 1 (dt = 0.01 here) keeps the discrete velocity loop stable with margin.
+        # One shared lower= for gains of different roles is a common mistake: set them apart.
+        self.add_gain("k_p", k_p, lower=k_p_bounds[0], upper=k_p_bounds[1], shape=(2,))  # names k_p[0], k_p[1]
+        self.add_gain("k_d", k_d, lower=k_d_bounds[0], upper=k_d_bounds[1], shape=(2,))
         self.mass, self.drag = float(mass), float(drag)  # model constants: plain floats, not gains
 
     def forward(self, x: Tensor, ref: dict[str, Tensor]) -> Tensor:

@@ -58,3 +58,21 @@ def test_dubins_controller_is_zero_on_the_reference():
     desired = torch.tensor([0.3, 0.2, 0.5, 1.0, 1.0])
     u = c(desired, {"state": desired, "dv": torch.tensor(0.0), "domega": torch.tensor(0.0)})
     assert torch.allclose(u, torch.zeros(2))
+
+
+def test_dubins_controller_takes_upper_bounds_for_all_or_by_name():
+    import math
+
+    import pytest
+
+    c = DubinsTrackingController(upper=20.0)
+    assert [(s.lower, s.upper) for s in c.gain_specs] == [(0.1, 20.0)] * 4
+    c = DubinsTrackingController(lower={"k_psi": 1.0}, upper={"k_p": 50.0})
+    bounds = {s.name: (s.lower, s.upper) for s in c.gain_specs}
+    assert bounds == {"k_p": (0.1, 50.0), "k_v": (0.1, math.inf), "k_psi": (1.0, math.inf), "k_omega": (0.1, math.inf)}
+    groups = {g["name"]: (g["lower"], g["upper"]) for g in c.gain_param_groups()}
+    assert groups == bounds
+    with pytest.raises(ValueError, match=r"upper names unknown gains \['k_x'\]"):
+        DubinsTrackingController(upper={"k_x": 1.0})
+    with pytest.raises(ValueError, match="outside"):
+        DubinsTrackingController(k_p=30.0, upper={"k_p": 20.0})

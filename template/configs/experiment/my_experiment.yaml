@@ -15,8 +15,8 @@ controller:
   _target_: my_system.MyController
   k_p: 2.0                       # initial gains (a number is broadcast to the gain's shape)
   k_d: 1.0
-  lower: 0.1
-  upper: 1000.0
+  k_p_bounds: [0.1, 100.0]       # [lower, upper] per gain: the projection keeps each inside its own box
+  k_d_bounds: [0.05, 20.0]
   mass: 1.0
   drag: 0.5
 reference:
