@@ -994,7 +994,7 @@ def _extra_methods() -> dict[str, Callable]:
         if "dogleg" in params:
             extra[f"{cls.__name__} (dogleg)"] = _ours(cls, dogleg=True)
         if "scaling" in params:
-            extra[f"{cls.__name__} (Moré scaling)"] = _ours(cls, scaling="more")
+            extra[f"{cls.__name__} (Moré scaling)"] = _ours(cls, scaling=True)
     if hasattr(dto, "Dogleg"):
         extra["Dogleg"] = _ours(dto.Dogleg)
     return extra

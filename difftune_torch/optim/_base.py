@@ -23,7 +23,7 @@ from .quadratic_model import QuadraticModel
 ACCEPTED, REJECTED, CONVERGED = 0, 1, 2
 DECISIONS = ("accepted", "rejected", "converged")
 #: stop tests, indexed by the stop code kept in the state (0: not stopped)
-STOP_TESTS = (None, "ftol", "xtol", "gtol", "step_collapse", "curvature", "no_progress", "zero_step")
+STOP_TESTS = (None, "ftol", "xtol", "gtol", "step_collapse", "curvature", "no_progress", "zero_step", "flat")
 _CONVERGED_CODES = (1, 2, 3)
 _BOUND_KEYS = ("lower", "upper")
 _GLOBAL_EXEMPT = ("lower", "upper", "lr")
@@ -177,11 +177,19 @@ class LeastSquaresOptimizer(Optimizer):
       loss or a zero projected gradient also passes.  Matrix-free, where the
       column norms are not known, only an exactly zero projected gradient passes.
     * ``ftol``: after a step that did not raise the loss, ``actual ≤ ftol·L``,
-      ``predicted ≤ ftol·L`` (relative reductions) and ``actual ≥ predicted/4``
-      (the model agreed).  For methods that do not
+      ``predicted ≤ ftol·L`` (relative reductions), ``actual ≥ predicted/4``
+      (the model agreed), and the reduction the model predicts for its full
+      Gauss-Newton step is ``≤ ftol·L`` too (a step kept short by the damping
+      is no convergence).  For methods that do not
       evaluate their trial points the actual reduction is known at the next
       step's evaluation, which then takes no step.
-    * ``xtol``: after a step that moved θ, ``‖s‖ ≤ xtol · (xtol + ‖θ‖)``.
+    * ``xtol``: after a step that moved θ and did not raise the loss,
+      ``‖Ds‖ ≤ xtol · (xtol + ‖Dθ‖)`` with ``D = diag(‖Jⱼ‖)`` (MINPACK's
+      scaling, 1 for a vanishing column or a matrix-free model), and the
+      model's Gauss-Newton step (pinned components removed) is that short too,
+      so that a step cut short by the damping or a line search is not taken for
+      convergence.  For methods that
+      do not evaluate their trial points it is judged at the next evaluation.
 
     A test that fires sets ``StepInfo.status = "converged"``.  The optimizer
     reports ``"stalled"`` when it cannot go on: every trial of a step was
@@ -189,7 +197,9 @@ class LeastSquaresOptimizer(Optimizer):
     + ‖θ‖)`` (``"step_collapse"``), :attr:`stall_after` steps in a row had every
     trial rejected (``"no_progress"``), the step is zero (from the update rule,
     or after the projection onto the bounds) although the projected gradient
-    is not zero (``"zero_step"``), or a leaf says so
+    is not zero (``"zero_step"``), the Jacobian (and so the gradient) is zero on
+    the free components at a non-zero loss (``"flat"``, checked before
+    ``gtol``), or a leaf says so
     (:meth:`mark_stalled`, e.g. BFGS on ``sᵀy ≤ 0``: ``"curvature"``).  Once a
     problem has converged or stalled, further :meth:`step` calls do not move
     its θ; when every problem has stopped a step costs one loss-only evaluation
@@ -517,7 +527,7 @@ class LeastSquaresOptimizer(Optimizer):
     #: every state tensor to the parameter dtype; these are cast back)
     _integer_state = ("n_accepted", "n_rejected", "last_decision", "n_updates", "stop_code", "n_failed",
                       "last_stop_code")
-    _boolean_state = ("terminated", "check_previous")
+    _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small")
 
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
@@ -544,7 +554,9 @@ class LeastSquaresOptimizer(Optimizer):
             if "stop_code" in st:
                 st["stop_code"] = torch.zeros_like(st["stop_code"])
                 st["n_failed"] = torch.zeros_like(st["n_failed"])
-                st.pop("check_previous", None)
+                for key in ("check_previous", "previous_loss", "previous_predicted", "previous_short",
+                            "previous_step", "previous_model_small"):
+                    st.pop(key, None)
             if "terminated" in st:
                 st["terminated"] = torch.zeros_like(st["terminated"])
 
@@ -603,11 +615,17 @@ class LeastSquaresOptimizer(Optimizer):
         if "check_previous" in st:  # steps taken unevaluated: their actual reduction is known now
             prev = st.pop("check_previous") & ~was_stopped
             prev_loss, prev_pred = st.pop("previous_loss").to(g.dtype), st.pop("previous_predicted").to(g.dtype)
+            short, prev_step = st.pop("previous_short", None), st.pop("previous_step", None)
+            model_small = st.pop("previous_model_small", torch.ones_like(prev))
             act = prev_loss - model.loss
-            hit = prev & _ftol_hit(act, prev_pred, prev_loss, o["ftol"])
+            hit = prev & model_small & _ftol_hit(act, prev_pred, prev_loss, o["ftol"])
             code = torch.where(hit, torch.full_like(code, 1), code)
             st["stop_value"] = torch.where(hit, act / prev_loss.clamp_min(torch.finfo(g.dtype).tiny),
                                            st.get("stop_value", torch.zeros_like(g[:, 0])).to(g.dtype))
+            if short is not None:  # xtol: a short step (and Gauss-Newton step) that did not raise the loss
+                xhit = prev & (code == 0) & short & (act >= 0)
+                code = torch.where(xhit, torch.full_like(code, 2), code)
+                st["stop_value"] = torch.where(xhit, prev_step.to(g.dtype), st["stop_value"])
 
         self.prepare(model, theta0, st)
         code = torch.where((code == 0) & (st["stop_code"] != 0), st["stop_code"], code)
@@ -616,6 +634,10 @@ class LeastSquaresOptimizer(Optimizer):
         cosine = _gradient_cosine(model, gproj)
         if "stop_value" not in st:
             st["stop_value"] = torch.zeros(batch, dtype=g.dtype, device=dev)
+        if not isinstance(model.factor, JacobianOperator):  # J = 0 on the free components: a plateau, no minimum
+            flat = ((code == 0) & (model.loss > 0) & (gproj == 0).all(-1)
+                    & (model.gram_diagonal().masked_fill(pinned, 0.0) == 0).all(-1))
+            code = torch.where(flat, torch.full_like(code, STOP_TESTS.index("flat")), code)
         gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
         code = torch.where(gtol_hit, torch.full_like(code, 3), code)
         st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
@@ -688,19 +710,40 @@ class LeastSquaresOptimizer(Optimizer):
         theta_norm = theta0.norm(dim=-1)
         active = ~stopped_before
         xtol = o["xtol"]
+        tiny = torch.finfo(g.dtype).tiny
+        d = _column_scale(model)  # xtol in the metric of J's column norms: invariant to rescaling θ
+        scaled_step, scaled_theta = (d * (theta - theta0)).norm(dim=-1), (d * theta0).norm(dim=-1)
+        radius = xtol * (xtol + scaled_theta)
+        small = active & accepted & (code == 0) & (scaled_step <= radius)
+        model_small = torch.ones_like(small)
+        few = active & accepted & (code == 0) & (predicted.abs() <= o["ftol"] * model.loss)
+        if bool((small | few).any()):
+            # a step can be short, or reduce the loss little, because it is damped or cut, not because θ
+            # has converged: the model's Gauss-Newton step (pinned components removed) must be as short,
+            # and its predicted reduction as small, for xtol and ftol to fire
+            key = pinned.cpu().numpy().tobytes()
+            masked = masked_models.get(key) or _masked(model, (~pinned).to(g.dtype))
+            if isinstance(model.factor, JacobianOperator):
+                self._scatter(theta0, batched, batch)
+            gn = la.solve_least_squares(masked)
+            small = small & ((d * gn).norm(dim=-1) <= radius)
+            model_small = _reduction(masked, gn) <= o["ftol"] * model.loss
+            self._scatter(theta, batched, batch)
+        relative_step = scaled_step / scaled_theta.clamp_min(tiny)
         if self.evaluates_trials:
-            ftol_hit = active & accepted & _ftol_hit(actual, predicted, model.loss, o["ftol"])
+            ftol_hit = active & accepted & model_small & _ftol_hit(actual, predicted, model.loss, o["ftol"])
             code = torch.where(ftol_hit & (code == 0), torch.full_like(code, 1), code)
-            st["stop_value"] = torch.where(ftol_hit, actual / model.loss.clamp_min(torch.finfo(g.dtype).tiny),
-                                           st["stop_value"])
-        else:
+            st["stop_value"] = torch.where(ftol_hit, actual / model.loss.clamp_min(tiny), st["stop_value"])
+            xtol_hit = small & (code == 0) & (actual >= 0)
+            code = torch.where(xtol_hit, torch.full_like(code, 2), code)
+            st["stop_value"] = torch.where(xtol_hit, relative_step, st["stop_value"])
+        else:  # judged at the next evaluation, when the loss at the new point is known
             st["check_previous"] = active & accepted
             st["previous_loss"] = model.loss.clone()
             st["previous_predicted"] = predicted.clone()
-        xtol_hit = active & accepted & (code == 0) & (step_norm <= xtol * (xtol + theta_norm))
-        code = torch.where(xtol_hit, torch.full_like(code, 2), code)
-        st["stop_value"] = torch.where(xtol_hit, step_norm / theta_norm.clamp_min(torch.finfo(g.dtype).tiny),
-                                       st["stop_value"])
+            st["previous_short"] = small
+            st["previous_step"] = relative_step
+            st["previous_model_small"] = model_small
         failed = active & ~accepted
         st["n_failed"] = torch.where(failed, st["n_failed"] + 1, torch.zeros_like(st["n_failed"]))
         floor = max(xtol, torch.finfo(g.dtype).eps)
@@ -862,12 +905,13 @@ class LeastSquaresOptimizer(Optimizer):
         codes = st.get("last_stop_code", torch.zeros_like(st["last_decision"])).tolist()
         values = st.get("stop_value", torch.zeros(len(codes))).tolist()
         decisions = st["last_decision"].tolist()
+        failed = st["n_failed"].tolist() if "n_failed" in st else [0] * len(codes)
         status, tests, messages = [], [], []
-        for c, v, d in zip(codes, values, decisions):
+        for c, v, d, n in zip(codes, values, decisions, failed):
             test = STOP_TESTS[c]
             status.append("running" if c == 0 else "converged" if c in _CONVERGED_CODES else "stalled")
             tests.append(test)
-            messages.append(self._message(test, v, d, int(st["n_failed"][0]) if "n_failed" in st else 0))
+            messages.append(self._message(test, v, d, int(n)))
         if batched:
             return {"status": tuple(status), "stop_test": tuple(tests), "message": tuple(messages)}
         return {"status": status[0], "stop_test": tests[0], "message": messages[0]}
@@ -878,12 +922,14 @@ class LeastSquaresOptimizer(Optimizer):
         if test is None:
             if decision == ACCEPTED:
                 return f"{name}: step accepted"
-            return f"{name}: step rejected, every trial failed to lower the loss; θ kept"
+            return (f"{name}: step rejected, every trial failed to lower the loss ({n_failed} step(s) in a row; "
+                    f"stalled after {self.stall_after}); θ kept")
         if test == "ftol":
             return (f"converged (ftol): the last step lowered the loss by {value:.2e} of itself and the model "
                     f"predicted no more than ftol={o['ftol']:g} either")
         if test == "xtol":
-            return f"converged (xtol): the last step changed θ by {value:.2e} of ‖θ‖, within xtol={o['xtol']:g}"
+            return (f"converged (xtol): the last step changed θ by {value:.2e} of ‖θ‖ (scaled by J's column "
+                    f"norms), within xtol={o['xtol']:g}, and so would the model's Gauss-Newton step")
         if test == "gtol":
             return (f"converged (gtol): the projected gradient is orthogonal to the residual to within "
                     f"gtol={o['gtol']:g} (largest cosine {value:.2e}, or a zero loss/gradient)")
@@ -897,6 +943,10 @@ class LeastSquaresOptimizer(Optimizer):
         if test == "no_progress":
             return (f"stalled (no_progress): {self.stall_after} steps in a row had every trial rejected; the "
                     "local model does not describe the loss (inaccurate derivatives, noise, or a non-smooth loss)")
+        if test == "flat":
+            return ("stalled (flat): the Jacobian is zero here, the residuals do not depend on θ (a plateau, e.g. "
+                    "an exponential that underflowed, or a closure that ignores the parameters): no derivative "
+                    "can point anywhere; start elsewhere")
         return ("stalled (zero_step): the update rule gives no step, or the bounds cut it to nothing, although "
                 "the projected gradient is not zero (no positive curvature along the direction, every singular "
                 "value below the cut-off, or a step pointing out of the box)")
@@ -914,6 +964,14 @@ def _ftol_hit(actual: Tensor, predicted: Tensor, loss: Tensor, ftol: float) -> T
     # lost in round-off where the model predicted one is no convergence
     agrees = actual >= 0.25 * predicted
     return torch.isfinite(actual) & (actual >= 0) & agrees & (actual <= bound) & (predicted.abs() <= bound)
+
+
+def _column_scale(model: QuadraticModel) -> Tensor:
+    """``Dⱼ = ‖Jⱼ‖ = √Gⱼⱼ`` ``(B, p)`` (1 where a column vanishes, and everywhere for a matrix-free model)."""
+    if isinstance(model.factor, JacobianOperator):
+        return torch.ones_like(model.grad)
+    d = model.gram_diagonal().clamp_min(0.0).sqrt()
+    return torch.where(d > 0, d, torch.ones_like(d))
 
 
 def _gradient_cosine(model: QuadraticModel, gproj: Tensor) -> Tensor:

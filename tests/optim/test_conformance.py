@@ -147,7 +147,7 @@ def test_zero_gradient_takes_no_step(name):
 
     def closure():
         calls.append(1)
-        return QuadraticModel(torch.tensor(3.0, dtype=DT), torch.zeros(2, dtype=DT), torch.zeros(2, 2, dtype=DT))
+        return QuadraticModel(torch.tensor(3.0, dtype=DT), torch.zeros(2, dtype=DT), torch.eye(2, dtype=DT))
 
     for _ in range(2):
         opt.step(closure)

@@ -90,3 +90,26 @@ def test_scaling_is_refused_matrix_free():
     opt.jacobian_limit = 0
     with pytest.raises(ValueError, match="scaling=True needs diag"):
         opt.step(lambda: torch.sin(x) - 0.5)
+
+
+def test_a_re_solve_on_a_bound_leaves_the_state_of_one_compute_step_per_trial():
+    # G couples the components so that the GN step pushes component 0 (on its bound, gradient
+    # inward) outward: the base pins it and solves again, rolling the state back in between
+    from difftune_torch.optim import GN
+
+    class Counting(GN):
+        calls = 0
+
+        def compute_step(self, model, state):
+            Counting.calls += 1
+            state["trials"] = state.get("trials", 0) + 1
+            return super().compute_step(model, state)
+
+    G = torch.tensor([[1.0, 0.9], [0.9, 1.0]], dtype=DT)
+    g = torch.tensor([-0.1, -2.0], dtype=DT)  # inward for component 0, whose GN step is outward
+    x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
+    opt = Counting([{"params": [x], "lower": torch.tensor([0.0, -10.0], dtype=DT)}])
+    opt.step(lambda: QuadraticModel(torch.tensor(5.0, dtype=DT), g, G))
+    assert Counting.calls == 2  # solved twice ...
+    assert opt.state[x]["trials"] == 1  # ... but the state saw one trial
+    assert x[0].item() == 0.0 and x[1].item() == pytest.approx(1.0)  # the free component's GN step: −½ g₁/G₁₁

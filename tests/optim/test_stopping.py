@@ -87,6 +87,15 @@ def test_zero_step_stalls_when_the_model_has_no_curvature():
     assert "curvature" in info.message
 
 
+def test_a_plateau_where_j_vanishes_stalls_rather_than_converges():
+    # r = exp(−x²) − 1 far out: J underflows to exactly 0 at a loss of about 1
+    x = torch.nn.Parameter(torch.tensor([40.0], dtype=DT))
+    opt = ALM([x])
+    opt.step(lambda: torch.exp(-x * x) - 1.0)
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test) == ("stalled", "flat") and "plateau" in info.message
+
+
 def _lying_model(x):
     """The model promises a descent along −g, the true loss rises in every direction by √|x| (far above
     round-off even for the shortest trial)."""
@@ -179,3 +188,16 @@ def test_paper_bfgs_on_a_convex_problem_converges_rather_than_stalls():
 def test_tolerances_are_validated(key, bad):
     with pytest.raises(ValueError, match=key):
         ALM([torch.nn.Parameter(torch.zeros(1, dtype=DT))], **{key: bad})
+
+
+def test_a_step_kept_short_by_the_damping_is_not_convergence():
+    # Meyer's problem (MGH #10; NIST MGH10, start 1): from (2, 4e5, 2.5e4) the damped steps are ~1e-8 of ‖θ‖
+    # while the Gauss-Newton step is 1e4 of it; xtol and ftol must not fire there (they once did, at F = 1.4e9)
+    y = torch.tensor([34780, 28610, 23650, 19630, 16370, 13720, 11540, 9744, 8261, 7030, 6005, 5147, 4427, 3820,
+                      3307, 2872], dtype=DT)
+    t = 45.0 + 5.0 * torch.arange(1, 17, dtype=DT)
+    b = torch.nn.Parameter(torch.tensor([2.0, 4e5, 2.5e4], dtype=DT))
+    opt = ALM([b])
+    for _ in range(10):
+        opt.step(lambda: b[0] * torch.exp(b[1] / (t + b[2])) - y)
+        assert opt.last_step_info().status == "running", opt.last_step_info().message
