@@ -1,8 +1,13 @@
 """Typed configuration schema for the experiment runner (Hydra structured configs).
 
 OmegaConf checks the types when the YAML presets and command-line overrides
-merge into these dataclasses; :func:`validate` checks the values. Both run
-before any computation, and both name the offending key.
+merge into these dataclasses; :func:`validate` checks the values that no
+constructor checks (the run's own keys, and how keys combine). Both run before
+any computation, and both name the offending key; the builder names the key of
+any error a constructor raises.
+
+The optimizer schemas take their defaults from the optimizers' constructors
+(:func:`constructor_default`), so a default lives in one place.
 
 Config groups (``configs/``):
 
@@ -19,14 +24,17 @@ Config groups (``configs/``):
 
 from __future__ import annotations
 
+import inspect
+import math
+import os
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Any
 
 import torch
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from .integrators import INCREMENTS
+from . import optim
 
 PLANT_KINDS = ("ode", "discrete")
 #: Where the model's discrete step comes from: its own ``step``, or the plant's integrator
@@ -35,12 +43,17 @@ MODEL_STEPS = ("system", "plant")
 #: The ``dtype`` names the runner accepts and the torch dtypes they build in.
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
-try:  # the integrators torchdiffeq knows
-    from torchdiffeq._impl.odeint import SOLVERS as _SOLVERS
 
-    ODE_METHODS: tuple[str, ...] = tuple(_SOLVERS)
-except Exception:  # pragma: no cover - private module moved
-    ODE_METHODS = ()
+def constructor_default(cls: type, name: str) -> Any:
+    """The default of keyword ``name`` in ``cls``'s constructor (or the first base constructor that takes it).
+
+    The schema fields below are typed for the command line but restate no default.
+    """
+    for klass in cls.__mro__:
+        parameter = inspect.signature(klass.__init__).parameters.get(name) if "__init__" in vars(klass) else None
+        if parameter is not None and parameter.default is not inspect.Parameter.empty:
+            return parameter.default
+    raise TypeError(f"{cls.__name__}() has no keyword {name!r} with a default")
 
 
 @dataclass
@@ -64,8 +77,8 @@ class LossConfig:
     control_weight: float = 0.0
     # The metric of the Gram matrix G apart from the loss (null: the loss's own weights,
     # the exact Gauss-Newton matrix); L and g always use the loss weights.
-    gram_state_weights: Optional[list[float]] = None
-    gram_control_weight: Optional[float] = None
+    gram_state_weights: list[float] | None = None
+    gram_control_weight: float | None = None
 
 
 @dataclass
@@ -86,7 +99,7 @@ class ExperimentConfig:
     iterations: int = 100
     rtol: float = 0.0
     # The paper's hyperparameters for this case, read by the optimizer presets.
-    hparams: dict[str, float] = field(default_factory=dict)
+    hparams: dict[str, Any] = field(default_factory=dict)
     # What the controller sees instead of the true state (sensors + estimator):
     # a _target_ node building a factory ``(Experiment) -> simulate``, or null
     # for full state feedback. ``simulate(controller) -> ClosedLoopTrajectory``.
@@ -104,63 +117,70 @@ class OptimizerConfig:
     _target_: str = MISSING
 
 
+_D = constructor_default
+_LS, _GN, _LM, _ALM = optim.LineSearch, optim.GaussNewton, optim.LevenbergMarquardt, optim.AdaptiveLevenbergMarquardt
+_BFGS, _DBFGS = optim.BFGS, optim.DampedBFGS
+
+
 @dataclass
 class SGDConfig(OptimizerConfig):
-    """``torch.optim.SGD``: GD (``momentum: 0``) and GDM (Polyak momentum)."""
+    """``torch.optim.SGD``: GD (``momentum: 0``) and GDM (Polyak momentum); ``lr`` has no default here."""
 
     _target_: str = "torch.optim.SGD"
     lr: float = MISSING
-    momentum: float = 0.0
-    dampening: float = 0.0
-    weight_decay: float = 0.0
-    nesterov: bool = False
+    momentum: float = _D(torch.optim.SGD, "momentum")
+    dampening: float = _D(torch.optim.SGD, "dampening")
+    weight_decay: float = _D(torch.optim.SGD, "weight_decay")
+    nesterov: bool = _D(torch.optim.SGD, "nesterov")
 
 
 @dataclass
 class LineSearchConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.LineSearch"
-    safeguard: bool = False
-    max_backtracks: int = 10
-    warm_start: bool = True
-    projection: str = "pinned"
+    safeguard: bool = _D(_LS, "safeguard")
+    max_backtracks: int = _D(_LS, "max_backtracks")
+    warm_start: bool = _D(_LS, "warm_start")
+    projection: str = _D(_LS, "projection")
 
 
 @dataclass
 class GaussNewtonConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.GaussNewton"
-    rcond: Optional[float] = None
-    projection: str = "pinned"
+    rcond: float | None = _D(_GN, "rcond")
+    projection: str = _D(_GN, "projection")
 
 
 @dataclass
 class LevenbergMarquardtConfig(OptimizerConfig):
+    """``damping`` has no default here: the presets take the paper's per experiment."""
+
     _target_: str = "difftune_torch.optim.LevenbergMarquardt"
     damping: float = MISSING
-    projection: str = "pinned"
+    projection: str = _D(_LM, "projection")
 
 
 @dataclass
 class AdaptiveLevenbergMarquardtConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.AdaptiveLevenbergMarquardt"
-    tau: float = 1e-3
-    eta: float = 1e-3
-    max_trials: int = 10
+    tau: float = _D(_ALM, "tau")
+    eta: float = _D(_ALM, "eta")
+    max_trials: int = _D(_ALM, "max_trials")
 
 
 @dataclass
 class BFGSConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.BFGS"
-    safeguard: bool = False
-    max_backtracks: int = 10
-    warm_start: bool = True
-    projection: str = "pinned"
+    safeguard: bool = _D(_BFGS, "safeguard")
+    max_backtracks: int = _D(_BFGS, "max_backtracks")
+    warm_start: bool = _D(_BFGS, "warm_start")
+    projection: str = _D(_BFGS, "projection")
 
 
 @dataclass
 class DampedBFGSConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.DampedBFGS"
-    max_backtracks: int = 10
-    warm_start: bool = True
+    max_backtracks: int = _D(_DBFGS, "max_backtracks")
+    warm_start: bool = _D(_DBFGS, "warm_start")
 
 
 OPTIMIZER_SCHEMAS = {
@@ -205,7 +225,7 @@ class RunConfig:
     threads: int | None = None
     device: str = "cpu"
     dtype: str = "float64"
-    chunk_size: Optional[int] = None
+    chunk_size: int | None = None
     #: torch.compile the closed loop, the EKF step and the sensitivities (a one-time
     #: compilation of seconds to a minute; pays off for long runs, see docs/runner.md).
     compile: bool = False
@@ -238,8 +258,95 @@ def _validate_device(name: str) -> None:
         _fail("device", f"{name!r} requested, but there are {torch.cuda.device_count()} cuda devices")
 
 
+def _check_finite(cfg: DictConfig) -> None:
+    """Every float the run computes with is a finite number (``nan``/``inf`` pass the type check)."""
+    exp = cfg.experiment
+    scalars = {"rtol": cfg.rtol, "experiment.dt": exp.dt, "experiment.duration": exp.duration,
+               "experiment.rtol": exp.rtol, "experiment.plant.rtol": exp.plant.rtol,
+               "experiment.plant.atol": exp.plant.atol, "experiment.loss.control_weight": exp.loss.control_weight}
+    if exp.loss.get("gram_control_weight") is not None:
+        scalars["experiment.loss.gram_control_weight"] = exp.loss.gram_control_weight
+    for key, value in scalars.items():
+        if not math.isfinite(float(value)):
+            _fail(key, f"must be a finite number, got {value}")
+    lists = {"experiment.x0": exp.x0, "experiment.loss.state_weights": exp.loss.state_weights}
+    if exp.loss.get("gram_state_weights") is not None:
+        lists["experiment.loss.gram_state_weights"] = exp.loss.gram_state_weights
+    for key, values in lists.items():
+        bad = [i for i, v in enumerate(values) if not math.isfinite(float(v))]
+        if bad:
+            _fail(f"{key}[{bad[0]}]", f"must be a finite number, got {values[bad[0]]}")
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (MemAvailable on Linux, else the physical memory)."""
+    try:
+        with open("/proc/meminfo") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def required_memory(cfg: DictConfig) -> tuple[int, int]:
+    """``(samples, bytes)``: the samples of one run and a lower bound on the memory it holds.
+
+    The bound counts only the arrays every run keeps whole: the sample times ``(N,)``,
+    the reference state ``(N, n)``, and the seen and simulated states ``(B, N, n)``
+    and controls ``(B, N, n)`` (``n`` the length of ``x0``, at least the control count in
+    every preset), in ``cfg.dtype``. The real peak is higher (the other reference
+    entries, the sensitivities' chunks).
+    """
+    exp = cfg.experiment
+    samples = round(float(exp.duration) / float(exp.dt)) + 1
+    n = max(len(exp.x0), 1)
+    itemsize = torch.empty((), dtype=DTYPES.get(cfg.dtype, torch.float64)).element_size()
+    per_sample = 1 + n + 3 * int(cfg.trials) * n
+    return samples, samples * per_sample * itemsize
+
+
+def _check_memory(cfg: DictConfig) -> None:
+    samples, needed = required_memory(cfg)
+    available = _available_memory()
+    if available is not None and needed > available:
+        exp = cfg.experiment
+        _fail("experiment.duration", f"{exp.duration} s at dt={exp.dt} s is {samples} samples: the run would need at "
+              f"least {needed / 2**30:.3g} GiB, and {available / 2**30:.3g} GiB of memory is available")
+
+
+def _check_complete(cfg: DictConfig) -> None:
+    """A config node left at its schema's ``???`` (``experiment=experiment_schema``, a preset of one's own
+    that forgets a key) is named before anything reads it."""
+    for group in ("experiment", "logging"):
+        node = cfg[group]
+        if not isinstance(node, DictConfig):
+            continue
+        missing = sorted(k if k.startswith(f"{group}.") else f"{group}.{k}" for k in OmegaConf.missing_keys(node))
+        if missing:
+            _fail(missing[0], f"has no value ({', '.join(missing)} unset): "
+                  f"'{group}_schema' and other schemas are the types the presets fill in, not presets; choose one "
+                  f"of configs/{group}/, e.g. {group}={_EXAMPLES[group]}")
+
+
+_EXAMPLES = {"experiment": "dubins_circle", "logging": "default"}
+
+
 def validate(cfg: DictConfig) -> None:
-    """Reject values that type checks cannot catch, naming the key."""
+    """Reject values that type checks cannot catch and no constructor checks, naming the key.
+
+    The run's own keys (iterations, trials, rtol, threads, device, dtype, chunk_size), the choices
+    the builder switches on (plant kind, model step), how keys combine (duration and dt; a model
+    step integrated as the plant does needs an ODE plant), and that the nodes to build name a
+    ``_target_``. What a constructor checks (loss weights, substeps, the integration method, the
+    optimizer's options) is checked there, when the builder builds it, and named by the builder.
+    """
+    _check_complete(cfg)
+    _check_finite(cfg)
     if cfg.iterations < 0:
         _fail("iterations", f"must be >= 0, got {cfg.iterations}")
     if cfg.trials < 1:
@@ -254,28 +361,16 @@ def validate(cfg: DictConfig) -> None:
     if cfg.chunk_size is not None and cfg.chunk_size < 1:
         _fail("chunk_size", f"must be >= 1, got {cfg.chunk_size}")
     exp = cfg.experiment
-    if exp.dt <= 0:
-        _fail("experiment.dt", f"must be positive, got {exp.dt}")
-    if exp.duration <= exp.dt:
+    if exp.dt > 0 and exp.duration <= exp.dt:
         _fail("experiment.duration", f"must exceed dt={exp.dt}, got {exp.duration}")
+    _check_memory(cfg)
     if exp.plant.kind not in PLANT_KINDS:
         _fail("experiment.plant.kind", f"must be one of {PLANT_KINDS}, got {exp.plant.kind!r}")
-    if exp.plant.kind == "ode" and ODE_METHODS and exp.plant.method not in ODE_METHODS:
-        _fail("experiment.plant.method", f"must be a torchdiffeq method {ODE_METHODS}, got {exp.plant.method!r}")
-    if exp.plant.substeps < 1:
-        _fail("experiment.plant.substeps", f"must be >= 1, got {exp.plant.substeps}")
     if exp.model_step not in MODEL_STEPS:
         _fail("experiment.model_step", f"must be one of {MODEL_STEPS}, got {exp.model_step!r}")
-    if exp.model_step == "plant" and (exp.plant.kind != "ode" or exp.plant.method not in INCREMENTS):
-        _fail(
-            "experiment.model_step",
-            f"'plant' integrates the model as the plant does, which needs experiment.plant.kind=ode with method "
-            f"one of {sorted(INCREMENTS)}; got kind={exp.plant.kind!r}, method={exp.plant.method!r}",
-        )
-    if any(w < 0 for w in exp.loss.state_weights):
-        _fail("experiment.loss.state_weights", f"must be >= 0, got {list(exp.loss.state_weights)}")
-    if exp.loss.control_weight < 0:
-        _fail("experiment.loss.control_weight", f"must be >= 0, got {exp.loss.control_weight}")
+    if exp.model_step == "plant" and exp.plant.kind != "ode":
+        _fail("experiment.model_step", "'plant' integrates the model as the ODE plant does, which needs "
+              f"experiment.plant.kind=ode; got kind={exp.plant.kind!r}")
     for key in ("system", "controller", "reference"):
         node = exp[key]
         if not isinstance(node, DictConfig) or "_target_" not in node:

@@ -8,8 +8,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException, MissingConfigException
-from omegaconf import OmegaConf
+from omegaconf import MISSING, OmegaConf
 
+from difftune_torch import RunOptions
 from difftune_torch.config import register_configs, validate
 from difftune_torch.experiment import build_experiment, build_optimizer, run_experiment
 
@@ -135,6 +136,11 @@ def test_an_unknown_optimizer_lists_the_available_ones():
         ("experiment.dt=-0.1", "experiment.dt"),
         ("experiment.plant.kind=analog", "experiment.plant.kind"),
         ("experiment.plant.method=rk5", "experiment.plant.method"),
+        ("experiment.plant.substeps=0", "experiment.plant"),
+        ("experiment.loss.state_weights=[1,-1,0,0,0]", "experiment.loss"),
+        ("experiment.loss.control_weight=-1", "experiment.loss"),
+        ("experiment.loss.state_weights=[1,1]", "experiment.loss"),
+        ("experiment.model_step=plant experiment.plant.method=dopri5", "experiment.model_step"),
         ("dtype=float16", "dtype"),
         ("~experiment.hparams.gd_lr", "optimizer.lr"),
         ("experiment.model_step=exact", "experiment.model_step"),
@@ -206,12 +212,15 @@ def test_the_so3_plant_keeps_the_attitude_orthonormal_at_large_gains():
 
 def test_a_plant_wrapper_that_builds_no_plant_is_rejected():
     with pytest.raises(ValueError, match="config error at 'experiment.plant.wrapper'"):
-        build_experiment(make_cfg("+experiment.plant.wrapper._target_=builtins.dict", "+experiment.plant.wrapper._partial_=true"))
+        build_experiment(make_cfg("+experiment.plant.wrapper._target_=builtins.dict",
+                                  "+experiment.plant.wrapper._partial_=true"))
 
 
 def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
-    exp = build_experiment(make_cfg("experiment=dubins_circle_noisy", "compile=true"))
+    exp = build_experiment(make_cfg("experiment=dubins_circle_noisy", "compile=true", "trials=3"))
     assert exp.plant.compile and exp.simulate.compile
+    assert exp.options == RunOptions(trials=3, per_trial=True, compile=True)
+    assert exp.simulate.noise.num_trials == 3 and exp.controller.num_trials == 3
     exp = build_experiment(make_cfg("experiment=dubins_circle", "plant=discrete", "compile=true"))
     assert exp.plant.compile
     with pytest.raises(ValueError, match="'compile'.*dopri5"):
@@ -222,8 +231,102 @@ def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
 def test_model_step_plant_gives_the_sensitivities_the_plants_integrator():
     from difftune_torch.systems import IntegratedSystem, Quadrotor
 
-    exp = build_experiment(make_cfg("experiment=quad_circle", "experiment.model_step=plant", "experiment.plant.substeps=2"))
+    exp = build_experiment(make_cfg("experiment=quad_circle", "experiment.model_step=plant",
+                                    "experiment.plant.substeps=2"))
     assert isinstance(exp.model, IntegratedSystem) and isinstance(exp.model.system, Quadrotor)
     assert (exp.model.method, exp.model.substeps) == ("rk4", 2)
     assert isinstance(exp.plant.system, Quadrotor)  # the plant still integrates the system itself
     assert not isinstance(build_experiment(make_cfg("experiment=quad_circle")).model, IntegratedSystem)
+
+
+def test_the_optimizer_schemas_take_their_defaults_from_the_constructors():
+    """One place for each default: a schema field without a default of its own is the constructor's."""
+    import dataclasses
+
+    from hydra.utils import get_class
+
+    from difftune_torch.config import OPTIMIZER_SCHEMAS, LineSearchConfig, constructor_default
+
+    checked = 0
+    for schema in OPTIMIZER_SCHEMAS.values():
+        cls = get_class(schema._target_)
+        for f in dataclasses.fields(schema):
+            if f.name in ("name", "_target_") or f.default is MISSING:
+                continue
+            assert f.default == constructor_default(cls, f.name), (schema.__name__, f.name)
+            checked += 1
+    assert checked >= 15
+    assert LineSearchConfig.safeguard is True  # LineSearch(safeguard=True): ls.yaml and the schema agree with it
+    with pytest.raises(TypeError, match="no keyword 'nope'"):
+        constructor_default(torch.optim.SGD, "nope")
+
+
+# -- values the type check lets through, dtype of the gains, the schemas -----------------------------------
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("experiment.dt=nan", "experiment.dt"),
+        ("experiment.duration=inf", "experiment.duration"),
+        ("rtol=nan", "rtol"),
+        ("experiment.plant.atol=nan", "experiment.plant.atol"),
+        ("experiment.x0=[0,nan,0,0,0]", "experiment.x0[1]"),
+        ("experiment.loss.control_weight=nan", "experiment.loss.control_weight"),
+    ],
+)
+def test_a_non_finite_value_is_refused_naming_the_key(override, key):
+    with pytest.raises(ValueError, match=rf"config error at '{key.replace('[', '[[]')}': must be a finite number"):
+        validate(make_cfg(override))
+
+
+def test_a_huge_duration_is_refused_before_any_allocation_with_the_memory_it_needs():
+    from difftune_torch.config import required_memory
+
+    cfg = make_cfg("experiment.duration=1e9")
+    samples, needed = required_memory(cfg)
+    assert samples == 100_000_000_001 and needed > 1e12  # times, reference and states: more than any machine here
+    message = (r"config error at 'experiment.duration': .* 100000000001 samples: the run "
+               r"would need at least [0-9.e+]+ GiB, and [0-9.e+]+ GiB of memory is available")
+    with pytest.raises(ValueError, match=message):
+        validate(cfg)
+
+
+def test_rtol_nan_is_refused_before_the_run_starts_and_leaves_nothing(tmp_path):
+    with pytest.raises(ValueError, match="config error at 'rtol'"):
+        run_experiment(make_cfg("rtol=nan"), tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
+def test_gains_are_built_in_the_runs_dtype(tmp_path):
+    """k_p=0.3 in a float64 run is the double 0.3, not the float32 0.30000001192092896."""
+    saved = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float32)  # torch's own default: float32 gains unless built in the run's dtype
+    try:
+        experiment = build_experiment(make_cfg("experiment.controller.k_p=0.3"))
+        assert torch.get_default_dtype() == torch.float32  # restored
+        results = run_experiment(make_cfg("experiment.controller.k_p=0.3", "iterations=0", "experiment.duration=1.0",
+                                          "logging=minimal"), tmp_path)
+    finally:
+        torch.set_default_dtype(saved)
+    assert experiment.controller.k_p.dtype == torch.float64 and experiment.controller.k_p.item() == 0.3
+    import json
+
+    assert json.loads((tmp_path / "results.json").read_text())["initial_gains"]["k_p"] == 0.3
+    assert results["rmse_unit"] == "m"
+    f32 = build_experiment(make_cfg("experiment.controller.k_p=0.3", "dtype=float32"))
+    assert f32.controller.k_p.dtype == torch.float32
+
+
+def test_choosing_a_schema_as_a_preset_is_a_named_error():
+    with pytest.raises(ValueError, match=r"config error at 'experiment\.\w+': has no value .*'experiment_schema' "
+                                         r"and other schemas are the types the presets fill in, not presets"):
+        validate(make_cfg("experiment=experiment_schema"))
+
+
+def test_an_unknown_preset_lists_the_presets_not_the_schemas():
+    from difftune_torch import compose
+
+    with pytest.raises(ValueError, match=r"available: dubins_circle, .*quad_figure8_noisy\)") as info:
+        compose("experiment=nope")
+    assert "schema" not in str(info.value)
