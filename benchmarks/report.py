@@ -41,8 +41,9 @@ def _device_rows(report) -> list[str]:
                     "not measured (no GPU) | n/a |"]
 
 
-def render(report):
-    env, results, settings = report["environment"], report["results"], report["settings"]
+def _header(report) -> list[str]:
+    """The environment and the settings of the run."""
+    env, settings = report["environment"], report["settings"]
     lines = [
         "# Benchmarks",
         "",
@@ -61,6 +62,12 @@ def render(report):
         f"- GPU: {env['gpu']}",
         "",
     ]
+    return lines
+
+
+def _system_tables(results) -> list[str]:
+    """One table per system: every method per batch, and its ratio to (2) and (2c)."""
+    lines = []
     for system, data in results.items():
         batches = list(data["batches"])
         lines += [f"## {system} (N = {data['samples']})", ""]
@@ -97,7 +104,12 @@ def render(report):
                              "was): " + ", ".join(f"batch {b}: {_fmt(w)}" for b, w in zip(batches, warm)))
         lines.append("")
 
-    lines += ["## Targets", "", "| target | figure | status |", "|---|---|---|"]
+    return lines
+
+
+def _ratio_targets(results) -> list[str]:
+    """The targets on ratios of the medians: (2) against its floor, the peers, the batch."""
+    lines = []
     for system in results:
         for b in results[system]["batches"]:
             ours, floor = _median(results, system, b, OURS), _median(results, system, b, FLOOR)
@@ -130,11 +142,17 @@ def render(report):
                          f"{floor / comp:.2f}×, max Δ "
                          + (f"{diff:.1e}" if diff is not None else "not measured in this run") +
                          f" | {_check(floor / comp >= 3 and (diff is None or diff <= 1e-10))} |")
+    return lines
+
+
+def _run_targets(report) -> list[str]:
+    """The targets on whole tuning runs (estimated from (2), and measured) and on memory."""
+    results = report["results"]
+    lines = []
     if "quadrotor" in results:
         q = results["quadrotor"]["batches"].get("1", {})
         ours = q.get(OURS, {}).get("median_s")
         if ours:
-            warm = q.get(OURS, {}).get("warmup_s", 0)
             est = 100 * ours
             lines.append(f"| quadrotor LS tuning, 100 iterations ≤ 60 s (eager, estimated 100 × (2)) | "
                          f"{est:.0f} s | {_check(est <= 60)} |")
@@ -167,8 +185,12 @@ def render(report):
                      f"{_check(projected <= 2048)} |")
     elif mem:
         lines.append(f"| peak memory | probe failed: {mem.get('error', '')[:80]} | n/a |")
-    lines += _device_rows(report)
+    return lines
 
+
+def _thread_table(report) -> list[str]:
+    """The thread study: 1 against 2 threads."""
+    lines = []
     th = report.get("threads", {}).get("rows", {})
     if th:
         lines += ["", f"## Threads (quadrotor, first {report['threads']['samples']} samples)", "",
@@ -178,5 +200,14 @@ def render(report):
                 base = key[: -len(" threads=1")]
                 a, b = th[key]["median_s"], th[base + " threads=2"]["median_s"]
                 lines.append(f"| {base} | {_fmt(a)} | {_fmt(b)} | {b / a:.2f} |")
+    return lines
+
+
+def render(report) -> str:
+    """RESULTS.md from the report ``python -m benchmarks.run`` writes as JSON."""
+    results = report["results"]
+    lines = _header(report) + _system_tables(results)
+    lines += ["## Targets", "", "| target | figure | status |", "|---|---|---|"]
+    lines += _ratio_targets(results) + _run_targets(report) + _device_rows(report) + _thread_table(report)
     lines += ["", f"Total benchmark wall time: {report.get('total_wall_s', 0):.0f} s.", ""]
     return "\n".join(lines)

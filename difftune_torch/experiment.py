@@ -11,9 +11,6 @@ from .job import default_threads, job_state, seed_everything
 from .results import results_summary, write_results
 from .runner import run_experiment
 
-#: The former name of :func:`~difftune_torch.results.results_summary`.
-summarise = results_summary
-
 __all__ = [
     "Experiment",
     "build_experiment",
@@ -25,7 +22,6 @@ __all__ = [
     "results_summary",
     "run_experiment",
     "seed_everything",
-    "summarise",
     "write_figures",
     "write_results",
 ]

@@ -18,8 +18,8 @@ from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from .config import validate
 from .figures import write_figures
 from .job import default_threads, job_state
-from .recording import Recorder
 from .results import results_summary, rmse_unit, write_results
+from .tensorboard_log import Recorder
 from .tuner import Tuner
 
 __all__ = ["RunOutputError", "run_experiment"]

@@ -116,7 +116,8 @@ def test_help_explains_the_keys_lists_every_preset_and_optimizer_and_no_schema(t
     done = _run(["--help"], tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     text = done.stdout
-    for section in ("== Main keys ==", "== Presets (experiment=) ==", "== Optimizers (optimizer=) ==", "== Examples =="):
+    sections = ("== Main keys ==", "== Presets (experiment=) ==", "== Optimizers (optimizer=) ==", "== Examples ==")
+    for section in sections:
         assert section in text
     configs = REPO / "configs"
     for group in ("experiment", "optimizer"):
