@@ -96,6 +96,7 @@ def test_a_sweep_with_the_basic_launcher(tmp_path):
     assert (gd["optimizer"], ls["optimizer"]) == ("gd", "ls")
 
 
+@pytest.mark.slow  # two worker processes that each import torch and compose: the basic launcher's test covers sweeps
 def test_a_two_job_sweep_with_the_joblib_launcher(tmp_path):
     pytest.importorskip("hydra_plugins.hydra_joblib_launcher")
     gd, ls = _sweep(tmp_path, ["hydra/launcher=joblib", "hydra.launcher.n_jobs=2"])

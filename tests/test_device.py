@@ -45,11 +45,14 @@ def test_the_simulated_device_refuses_what_cuda_refuses():
 
 
 @pytest.mark.parametrize("overrides", [
-    ["experiment=dubins_circle", "optimizer=lm", "experiment.duration=0.3"],
-    ["experiment=quad_circle", "optimizer=ls", "experiment.duration=0.3"],
-    ["experiment=dubins_circle_noisy", "optimizer=gd", "trials=3", "experiment.duration=0.3"],
-    ["experiment=quad_circle_noisy", "optimizer=lm", "trials=2", "experiment.duration=0.1"],
-], ids=["dubins-lm", "quad-ls", "dubins-ekf-3-trials", "quad-ekf-2-trials"])
+    pytest.param(["experiment=dubins_circle", "optimizer=lm", "experiment.duration=0.3"], id="dubins-lm"),
+    pytest.param(["experiment=quad_circle", "optimizer=ls", "experiment.duration=0.3"], id="quad-ls",
+                 marks=pytest.mark.slow),  # the quadrotor's thousands of small ops, each dispatched in Python
+    pytest.param(["experiment=dubins_circle_noisy", "optimizer=gd", "trials=3", "experiment.duration=0.3"],
+                 id="dubins-ekf-3-trials"),
+    pytest.param(["experiment=quad_circle_noisy", "optimizer=lm", "trials=2", "experiment.duration=0.1"],
+                 id="quad-ekf-2-trials", marks=pytest.mark.slow),
+])
 def test_the_runner_gives_the_cpu_results_on_another_device(overrides):
     """The whole runner (model check, rollout, EKF, sensitivities, optimizer step) with device=<simulated>."""
     common = [*overrides, "iterations=2", "logging.progress=false"]
