@@ -353,7 +353,7 @@ def test_results_json_names_the_test_and_counts_frozen_trials(tmp_path):
 
     from difftune_torch.experiment import run_experiment
 
-    from .test_config import make_cfg
+    from difftune_torch import compose as make_cfg
 
     cfg = make_cfg("experiment.duration=1.0", "iterations=2", "optimizer=gn", "logging.figures=false",
                    "logging.progress=false", "experiment.model_step=plant")
