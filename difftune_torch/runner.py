@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -60,15 +61,16 @@ def _progress_bar(cfg: DictConfig, name: str, total: int, initial: int) -> tqdm:
                 dynamic_ncols=True)
 
 
-def _iteration_line(tuner: Tuner, iteration: int, total: int, unit: str | None) -> str:
-    """``iteration 3/20: loss 0.1234, RMSE 0.0123 m, step 0.0456, elapsed 12.3 s`` (means over trials)."""
+def _iteration_line(tuner: Tuner, iteration: int, total: int, unit: str | None, elapsed: float) -> str:
+    """``iteration 3/20: loss 0.1234, RMSE 0.0123 m, step 0.0456, elapsed 12.3 s`` (means over trials;
+    ``elapsed`` is the wall time since this process started the job, building and checks included)."""
     last = tuner.history[-1]
     step = "-"
     if iteration > 0 and len(tuner.history) > 1:
         step = f"{float((last.gains - tuner.history[-2].gains).double().norm(dim=-1).mean()):.4g}"
     rmse = f"{float(last.rmse.double().mean()):.4g}" + (f" {unit}" if unit else "")
     return (f"iteration {iteration}/{total}: loss {float(last.loss.double().mean()):.6g}, RMSE {rmse}, "
-            f"step {step}, elapsed {tuner.elapsed:.1f} s")
+            f"step {step}, elapsed {elapsed:.1f} s")
 
 
 def _check_writable(output_dir: Path) -> None:
@@ -111,6 +113,7 @@ def _resume(cfg: DictConfig, tuner: Tuner, checkpoint: Path | None, extras: dict
 
 
 def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
+    started = time.perf_counter()
     log = cfg.logging
     experiment, tuner = build_tuner(cfg)
     initial_gains = experiment.controller.gains_vector()
@@ -141,7 +144,7 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
                 bar.update(1)
             bar.set_postfix(rmse=f"{float(t.history[-1].rmse.double().mean()):.4g}", refresh=False)
             if not _shows_bar(cfg):
-                logger.info(_iteration_line(t, iteration, iterations, unit))
+                logger.info(_iteration_line(t, iteration, iterations, unit, time.perf_counter() - started))
             if callback is not None:
                 callback(t, iteration)
 
