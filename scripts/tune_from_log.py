@@ -5,7 +5,7 @@
 The model (whose Jacobians the sensitivities use), the controller and the loss
 come from an experiment preset in configs/experiment/, the optimizer from
 configs/optimizer/ (one that needs no trial simulation: gd, gdm, gn, lm,
-ls_paper, bfgs); Hydra overrides go after ``--``, e.g.
+ls_paper, bfgs and the other *_paper presets); Hydra overrides go after ``--``, e.g.
 ``-- experiment.controller.lower=0.5 optimizer.damping=5``. The log's format is
 in docs/noise_and_logged_data.md.
 
@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("log", type=Path, help="recorded experiments (.csv or .npz)")
     parser.add_argument("--experiment", default="quad_circle", help="preset giving model, controller and loss")
     parser.add_argument("--optimizer", "--method", dest="optimizer", default="gd",
-                        help="optimizer config from configs/optimizer/ (gd, gdm, gn, lm, ls_paper, bfgs)")
+                        help="optimizer config from configs/optimizer/ (gd, gdm, gn, lm, bfgs, *_paper)")
     parser.add_argument("--lr", type=_number, default=None, help="sets optimizer.lr (gd/gdm; default: the preset's)")
     parser.add_argument("--momentum", type=_number, default=None, help="sets optimizer.momentum (gdm)")
     parser.add_argument("--damping", type=_number, default=None, help="sets optimizer.damping (lm)")
