@@ -71,12 +71,24 @@ class Sensitivities:
     #: ``(B,)``: ``Σ_k log ρ(A_k)`` over those steps: the log of the growth that the locally
     #: unstable steps alone give the sensitivities (0 when there are none).
     unstable_growth: Tensor | None = None
+    #: ``(B, p, p)``: the square-root form of ``gram``, upper triangular ``R`` with ``RᵀR = G``
+    #: (the R of a QR of the stacked weighted Jacobian rows); ``None`` when not computed.
+    factor: Tensor | None = None
+    #: ``(B, p)``: ``Qᵀr`` with ``grad = 2 Rᵀ qtr`` (an exact Gauss-Newton model only).
+    qtr: Tensor | None = None
 
     def quadratic_model(self, per_trial: bool) -> QuadraticModel:
-        """The local model for the optimizer: per trial (batched) or summed over trials."""
+        """The local model for the optimizer: per trial (batched) or summed over trials.
+
+        With :attr:`factor` the model carries the square-root form; summed over
+        trials it is the QR of the trials' stacked ``R`` (and ``Qᵀr``).
+        """
         if per_trial:
-            return QuadraticModel(self.loss, self.grad, self.gram)
-        return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0))
+            return QuadraticModel(self.loss, self.grad, self.gram, self.factor, self.qtr)
+        if self.factor is None:
+            return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0))
+        factor, qtr = _stacked_qr(self.factor, self.qtr)
+        return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0), factor, qtr)
 
 
 class LocalJacobians:
@@ -188,6 +200,24 @@ def _small_matmuls_as_sums(graph: torch.fx.GraphModule, max_inner: int = 8) -> t
     return graph
 
 
+def _qr_update(factor: Tensor, qtr: Tensor | None, jacobian_rows: list[Tensor],
+               residual_rows: list[Tensor]) -> tuple[Tensor, Tensor | None]:
+    """``R``, ``Qᵀr`` ``(B, p, p)``, ``(B, p)`` of ``[R; rows]``, ``[Qᵀr; residuals]``: one Householder QR."""
+    stacked = torch.cat([factor, *jacobian_rows], dim=1)
+    q, r = torch.linalg.qr(stacked, mode="reduced")
+    if qtr is None:
+        return r, None
+    residuals = torch.cat([qtr, *residual_rows], dim=1)
+    return r, (q.transpose(1, 2) @ residuals.unsqueeze(-1)).squeeze(-1)
+
+
+def _stacked_qr(factor: Tensor, qtr: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    """The ``R`` (and ``Qᵀr``) of all trials together: a QR of their stacked ``R`` ``(B p, p)``."""
+    p = factor.shape[-1]
+    q, r = torch.linalg.qr(factor.reshape(-1, p), mode="reduced")
+    return r, None if qtr is None else q.transpose(0, 1) @ qtr.reshape(-1)
+
+
 def _spectral_radii(matrices: Tensor) -> Tensor:
     """``max |eig(A)|`` of every ``A`` in ``matrices (..., n, n)``; ``inf`` where ``A`` is not finite."""
     finite = torch.isfinite(matrices).flatten(-2).all(-1)
@@ -248,6 +278,7 @@ def propagate_sensitivities(
     chunk_size: int | None = None,
     jacobians: LocalJacobians | None = None,
     spectral_radius: bool = True,
+    square_root: bool = True,
 ) -> Sensitivities:
     """Loss, RMSE, ``g`` and ``G`` of the tracking loss along the seen ``states (B, N, n)``.
 
@@ -261,6 +292,14 @@ def propagate_sensitivities(
     the number of time steps whose Jacobians are held at once (default: as many
     as fit a fixed memory budget). ``jacobians`` reuses a :class:`LocalJacobians`
     (a compiled one, say) for ``system`` and ``controller``.
+
+    ``square_root=True`` also delivers the square-root form of ``G``
+    (:attr:`Sensitivities.factor` ``R``, :attr:`Sensitivities.qtr` ``Qᵀr``): a QR of
+    the stacked weighted Jacobian rows, updated chunk by chunk (``R`` is the QR of
+    ``[R; J_chunk]``, ``Qᵀr`` rotated with it), so memory does not grow with the
+    horizon and ``RᵀR = G``, ``2Rᵀ(Qᵀr) = g`` to round-off. Solvers that use it
+    never form ``G``, whose condition number is the square of ``J``'s. With a Gram
+    metric apart from the loss, ``R`` is that metric's factor and ``Qᵀr`` is absent.
 
     ``spectral_radius=True`` also reports the model-trust diagnostic
     (:attr:`Sensitivities.spectral_radius_max`, :attr:`~Sensitivities.unstable_fraction`):
@@ -331,6 +370,10 @@ def propagate_sensitivities(
     stride = max(1, steps // RADIUS_SAMPLES)
     kept_states = [states.new_zeros(batch, 1, state_dim, p)] if keep_sensitivities else None
     kept_controls = [] if keep_sensitivities else None
+    factor = states.new_zeros(batch, p, p) if square_root else None
+    qtr = states.new_zeros(batch, p) if square_root and not separate_gram else None
+    jacobian_rows: list[Tensor] = []
+    residual_rows: list[Tensor] = []
 
     for start in range(0, steps, chunk_size):
         end = min(start + chunk_size, steps)
@@ -359,10 +402,14 @@ def propagate_sensitivities(
         J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end
         r_x = errors[:, start + 1 : end + 1]
         grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
+        if square_root and not separate_gram:
+            residual_rows.append(r_x.reshape(batch, -1))
         if separate_gram:  # G in its own metric; L and g keep the loss's weights
             J_x = gram_root_w[:, None] * chunk[:, 1:, gram_index, :]
         J_x = J_x.reshape(batch, -1, p)
         gram += J_x.transpose(1, 2) @ J_x
+        if square_root:
+            jacobian_rows.append(J_x)
         if root_lambda > 0 or gram_root_lambda > 0 or keep_sensitivities:
             D = dh_dx @ chunk[:, :-1] + dh_dtheta  # (B, T, m, p)
             if root_lambda > 0:
@@ -373,12 +420,20 @@ def propagate_sensitivities(
                 if not separate_gram:
                     J_u = J_u.reshape(batch, -1, p)
                     gram += J_u.transpose(1, 2) @ J_u
+                    if square_root:
+                        jacobian_rows.append(J_u)
+                        residual_rows.append(r_u.reshape(batch, -1))
             if separate_gram and gram_root_lambda > 0:
                 J_u = (gram_root_lambda * D).reshape(batch, -1, p)
                 gram += J_u.transpose(1, 2) @ J_u
+                if square_root:
+                    jacobian_rows.append(J_u)
             if keep_sensitivities:
                 kept_states.append(chunk[:, 1:])
                 kept_controls.append(D)
+        if square_root:  # R and Qᵀr of every row so far: QR of [R; this chunk's rows]
+            factor, qtr = _qr_update(factor, qtr, jacobian_rows, residual_rows)
+            jacobian_rows, residual_rows = [], []
 
     total = state_loss + control_loss
     unusable = diverged | ~torch.isfinite(total) | ~torch.isfinite(grad).all(-1) | ~torch.isfinite(gram).all(-1).all(-1)
@@ -386,6 +441,10 @@ def propagate_sensitivities(
         total = torch.where(unusable, torch.full_like(total, float("inf")), total)
         grad = torch.where(unusable[:, None], torch.zeros_like(grad), grad)
         gram = torch.where(unusable[:, None, None], torch.zeros_like(gram), gram)
+        if factor is not None:
+            factor = torch.where(unusable[:, None, None], torch.zeros_like(factor), factor)
+        if qtr is not None:
+            qtr = torch.where(unusable[:, None], torch.zeros_like(qtr), qtr)
     rmse = torch.sqrt(state_loss / num_samples)
     rmse = torch.where(unusable, torch.full_like(rmse, float("inf")), rmse)
     if spectral_radius:
@@ -403,6 +462,8 @@ def propagate_sensitivities(
         grad=grad,
         gram=gram,
         diverged=unusable,
+        factor=factor,
+        qtr=qtr,
         state_sensitivities=torch.cat(kept_states, dim=1) if keep_sensitivities else None,
         control_sensitivities=torch.cat(kept_controls, dim=1) if keep_sensitivities else None,
     )

@@ -66,7 +66,7 @@ class Iterate:
 #: The fields of :class:`Sensitivities` a checkpoint keeps (the per-step sensitivities are dropped).
 _SENSITIVITY_FIELDS = ("loss", "state_loss", "rmse", "grad", "gram", "diverged")
 #: Optional fields a checkpoint keeps when present (older checkpoints lack them).
-_OPTIONAL_SENSITIVITY_FIELDS = ("spectral_radius_max", "unstable_fraction", "unstable_growth")
+_OPTIONAL_SENSITIVITY_FIELDS = ("spectral_radius_max", "unstable_fraction", "unstable_growth", "factor", "qtr")
 
 #: Default relative-step tolerance of :meth:`Tuner.run` (MINPACK's recommended √ε of float64).
 XTOL = 1.49e-8

@@ -237,3 +237,45 @@ def test_the_gram_metric_comes_from_the_experiment_config():
     assert index.tolist() == [0, 1, 2, 3, 4] and root[2].item() == pytest.approx(0.1**0.5)
     with pytest.raises(ValueError, match="experiment.loss.*gram_state_weights has 2 entries"):
         build_experiment(make_cfg("experiment.duration=0.5", "experiment.loss.gram_state_weights=[1,1]"))
+
+
+@pytest.mark.parametrize("control_weight", [0.0, 1e-3])
+def test_the_square_root_form_gives_the_gram_and_the_gradient_to_round_off(control_weight):
+    model, controller, times, reference, x0, loss = dubins_problem(control_weight=control_weight, duration=2.0)
+    controller.batch_gains(2)
+    controller.set_gains_vector(torch.tensor([[5.0, 5.0, 5.0, 5.0], [9.0, 4.0, 6.0, 3.0]]))
+    run = rollout(DiscretePlant(model), controller, reference, x0.expand(2, -1), times)
+    sens = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, chunk_size=37)
+    R, qtr = sens.factor, sens.qtr
+    assert R.shape == (2, 4, 4) and qtr.shape == (2, 4)
+    assert torch.equal(R, R.triu())
+    scale = sens.gram.abs().amax(dim=(1, 2), keepdim=True)
+    torch.testing.assert_close(R.transpose(1, 2) @ R, sens.gram, rtol=0, atol=1e-13 * scale.max().item())
+    torch.testing.assert_close(2 * (R.transpose(1, 2) @ qtr.unsqueeze(-1)).squeeze(-1), sens.grad,
+                               rtol=1e-10, atol=1e-13 * sens.grad.abs().max().item())
+    # the factor does not depend on the chunking (up to the signs of R's rows)
+    whole = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
+    torch.testing.assert_close(whole.factor.abs(), R.abs(), rtol=1e-9, atol=1e-12 * R.abs().max().item())
+    # the per-trial model carries the factor; the summed one is the QR of the stacked trials' R
+    assert sens.quadratic_model(per_trial=True).factor is R
+    total = sens.quadratic_model(per_trial=False)
+    torch.testing.assert_close(total.factor.T @ total.factor, sens.gram.sum(0), rtol=0,
+                               atol=1e-13 * sens.gram.sum(0).abs().max().item())
+    torch.testing.assert_close(2 * total.factor.T @ total.qtr, sens.grad.sum(0), rtol=1e-10,
+                               atol=1e-13 * sens.grad.abs().max().item())
+    plain = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, chunk_size=37,
+                                    square_root=False)
+    assert plain.factor is None and torch.equal(plain.gram, sens.gram) and torch.equal(plain.grad, sens.grad)
+
+
+def test_a_gram_metric_apart_from_the_loss_has_its_own_factor_and_no_qtr():
+    from difftune_torch.loss import TrackingLoss
+
+    model, controller, times, reference, x0, loss = dubins_problem(duration=1.0)
+    metric = TrackingLoss([1.0, 1.0, 0.0, 0.0, 0.0], gram_state_weights=[1.0, 1.0, 0.5, 0.5, 0.5],
+                          gram_control_weight=0.1)
+    run = rollout(DiscretePlant(model), controller, reference, x0, times)
+    sens = propagate_sensitivities(model, controller, run.states, run.reference, times, metric)
+    assert sens.qtr is None
+    torch.testing.assert_close(sens.factor[0].T @ sens.factor[0], sens.gram[0], rtol=0,
+                               atol=1e-13 * sens.gram.abs().max().item())
