@@ -80,6 +80,9 @@ MAX_BACKTRACKS = 10
 _COLLAPSE_FLOOR = 1e-12
 #: An actual reduction below this fraction of the predicted one counts as a misprediction.
 _MISMATCH_RATIO = 0.1
+#: What a step across the model's stability margin did (see :meth:`Tuner.run`).
+_MARGIN_CROSSED = ("took the loop across the model's stability margin (the loss rose and the spectral radius of "
+                   "the closed-loop step Jacobians went above 1 along bounded states)")
 #: Placeholder of a stall's cause until :meth:`Tuner._explain_stalls` has probed it.
 _UNEXPLAINED = "<cause being probed>"
 #: The tests a converged status names.
@@ -384,6 +387,44 @@ class Tuner:
         bad = sens_bad if self.per_trial else sens_bad.any().reshape(1)
         return bad & self._active_mask(bad.device)
 
+    def _margin_backtracks(self, previous: Evaluation, backtracks: int, max_backtracks: int
+                           ) -> tuple[Evaluation, Tensor, int]:
+        """Halve the steps that cross the model's stability margin (see :meth:`run`).
+
+        Returns the evaluation (with sensitivities), the ``(P,)`` mask of problems
+        still across the margin after the halvings, and the total halvings made.
+        """
+        before = check_model_trust(previous.sensitivities)
+        current = self.evaluate()
+        none = torch.zeros(len(self._trial_status), dtype=torch.bool, device=previous.gains.device)
+        if before is None:
+            return current, none, backtracks
+        untrusted_before = self._problem_mask(before.untrusted)
+        loss_before = self._problem_loss(previous.sensitivities.loss)
+        active = self._active_mask(none.device)
+        while True:
+            trust = check_model_trust(current.sensitivities)
+            if trust is None:
+                return current, none, backtracks
+            rose = ~(self._problem_loss(current.sensitivities.loss) <= loss_before)
+            crossed = self._problem_mask(trust.untrusted) & ~untrusted_before & rose & active
+            if not crossed.any() or backtracks >= max_backtracks:
+                return current, crossed, backtracks
+            theta = self.controller.gains_vector()
+            half = previous.gains + 0.5 * (theta - previous.gains)
+            if self.per_trial:
+                half = torch.where(crossed[:, None], half, theta)
+            self.controller.set_gains_vector(half)
+            current = self.evaluate()
+            backtracks += 1
+
+    def _problem_mask(self, per_trial: Tensor) -> Tensor:
+        """A ``(B,)`` trial mask as a ``(P,)`` problem mask (any trial, with shared gains)."""
+        return per_trial if self.per_trial else per_trial.any().reshape(1)
+
+    def _problem_loss(self, loss: Tensor) -> Tensor:
+        return loss if self.per_trial else loss.sum().reshape(1)
+
     def _active_mask(self, device) -> Tensor:
         return torch.tensor([s == "running" for s in self._trial_status], dtype=torch.bool, device=device)
 
@@ -415,6 +456,7 @@ class Tuner:
         stall_iterations: int = STALL_ITERATIONS,
         max_backtracks: int = MAX_BACKTRACKS,
         stop_on_rise: bool = False,
+        stability_margin: bool = True,
     ) -> TuningResult:
         """Tune until ``iterations`` updates in all (counting earlier runs), or until every problem stops.
 
@@ -469,6 +511,17 @@ class Tuner:
         (``"diverged"`` when ``max_backtracks=0``, which ends a run at the first
         step into instability, as DiffTune does). Gains at which the loop
         diverges before the first step raise a ``ValueError``.
+
+        The stability margin (``stability_margin=True``): a step that raises the
+        loss *and* takes the model's closed loop from trusted to locally unstable
+        along the new run (:func:`~difftune_torch.diagnostics.check_model_trust`:
+        the spectral radius of the step Jacobians above 1, the sensitivities
+        growing without bound, while the states stay below the divergence
+        threshold) is treated as a step into instability: halved in the same
+        way. With the plant's own step as the model this is the loop itself
+        growing exponentially within the horizon (a run that "diverges slowly");
+        a step that lowers the loss is never shortened for it, so a line search
+        that tests its steps is unaffected.
 
         The run's status is ``"converged"`` when every problem converged,
         ``"stalled"`` when every problem stopped and one stalled,
@@ -543,6 +596,10 @@ class Tuner:
             iteration = len(self.history)
             record["iteration"] = iteration
             evaluation, failed, backtracks = self._stable_evaluation(previous, max_backtracks)
+            margin = False
+            if stability_margin and not failed.any():
+                _, failed, backtracks = self._margin_backtracks(previous, backtracks, max_backtracks)
+                margin = bool(failed.any())
             record["backtracks"] = backtracks
             if failed.any() and not self.per_trial:
                 rejected = self.controller.gains_dict()
@@ -553,8 +610,9 @@ class Tuner:
                     record["predicted_reduction"] = 0.0
                 self.step_info.append(record)
                 tried = "" if max_backtracks == 0 else f", and so did the step halved {backtracks} times"
+                what = (_MARGIN_CROSSED if margin else "the closed loop blew up")
                 cause = (
-                    f"iteration {iteration}: the closed loop blew up with gains {rejected}{tried}; "
+                    f"iteration {iteration}: {what} with gains {rejected}{tried}; "
                     f"the step was undone and tuning stopped"
                 )
                 if max_backtracks == 0:
@@ -574,7 +632,8 @@ class Tuner:
                     self._settle(b, "stalled", "stability_limit", (
                         f"frozen at iteration {iteration - 1}'s gains: the step from there"
                         + (f" and each of its {backtracks} halvings" if backtracks else "")
-                        + " made the closed loop diverge (the loop is at a stability limit)"))
+                        + (f" {_MARGIN_CROSSED}" if margin else " made the closed loop diverge")
+                        + " (the loop is at a stability limit)"))
                 evaluation = self.evaluate(sensitivities=False)
                 failed = self._unusable(evaluation) & self._active_mask(failed.device)
             if newly_frozen:

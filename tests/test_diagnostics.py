@@ -124,3 +124,20 @@ def test_a_semi_implicit_model_step_is_trusted_and_tunes_further_than_euler():
     assert all(record["model_trusted"] for record in result.step_info)
     assert result.status in ("converged", "stalled") and result.stop_test != "model_untrusted"
     assert result.final_rmse.item() < 0.1  # forward Euler stops at 0.129
+
+
+def test_a_step_that_raises_the_loss_across_the_stability_margin_is_halved():
+    # Uphill steps from k_p = 40, k_d = 2 with the RK4 model: the full first step leaves the loop
+    # growing exponentially within the horizon (states bounded, loss up 300x); its half does not.
+    def uphill(margin):
+        model, controller, times, reference, x0, loss = pendulum_problem(k_p=40.0, k_d=2.0)
+        tuner = Tuner(IntegratedSystem(model), controller, reference, times, x0, loss,
+                      torch.optim.SGD(controller.parameters(), lr=10.0, maximize=True), plant=ODEPlant(model))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ModelTrustWarning)
+            return tuner.run(1, stability_margin=margin)
+
+    halved, taken = uphill(True), uphill(False)
+    assert halved.step_info[0]["backtracks"] == 1 and halved.step_info[0]["model_trusted"] is True
+    assert taken.step_info[0]["backtracks"] == 0 and taken.step_info[0]["model_trusted"] is False
+    assert halved.loss_history[1].item() < 20 < 1000 < taken.loss_history[1].item()
