@@ -239,7 +239,8 @@ def _explain_func_error(error: BaseException, function: str) -> ModelCheckError:
             "in-place writes or Python branches on tensor values; then debug it with "
             "`torch.func.vmap(torch.func.jacrev(fn))` on a few samples"
         )
-    return ModelCheckError(function, problem + " (under torch.func.vmap(jacrev(...)))", hint, location, _first_line(error))
+    return ModelCheckError(function, problem + " (under torch.func.vmap(jacrev(...)))", hint, location,
+                           _first_line(error))
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -401,7 +402,8 @@ def _check_types(system: System, controller: Controller) -> None:
                               "subclass System and implement rhs(x, u) (and step(x, u, dt) if Euler is not right)")
     if not isinstance(controller, Controller):
         raise ModelCheckError(type(controller).__name__, "is not a difftune_torch.controllers.Controller",
-                              "subclass Controller, declare gains with self.add_gain(...) and implement forward(x, ref)")
+                              "subclass Controller, declare gains with self.add_gain(...) and implement "
+                              "forward(x, ref)")
 
 
 def _check_dimensions(probe: _Probe) -> None:

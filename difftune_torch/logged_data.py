@@ -294,11 +294,15 @@ def _read_csv(path: Path, n: int, m: int, gain_names: list[str]) -> list[Recordi
             try:
                 values[r - 1, c] = float(text)
             except ValueError:
-                raise RecordingError(f"{name}: column '{header[c]}', row {r} (line {r + 1}): {text!r} is not a number") from None
+                raise RecordingError(
+                    f"{name}: column '{header[c]}', row {r} (line {r + 1}): {text!r} is not a number"
+                ) from None
     bad = ~np.isfinite(values)
     if bad.any():
         r, c = np.argwhere(bad)[0]
-        raise RecordingError(f"{name}: column '{header[c]}', row {r + 1} (line {r + 2}): {values[r, c]} (NaN or infinite)")
+        raise RecordingError(
+            f"{name}: column '{header[c]}', row {r + 1} (line {r + 2}): {values[r, c]} (NaN or infinite)"
+        )
     _check_magnitudes(values, lambda rc: f"{name}: column '{header[rc[1]]}', row {rc[0] + 1} (line {rc[0] + 2})")
     ids = values[:, position["experiment"]]
     if (ids != np.round(ids)).any():
@@ -424,7 +428,9 @@ def _read_npz(path: Path, n: int, m: int, gain_names: list[str]) -> list[Recordi
         steps = np.diff(data["time"][e])
         if (steps <= 0).any():
             k = int(np.argmax(steps <= 0)) + 1
-            raise RecordingError(f"{name}: array 'time', experiment {e}, row {k}: time {data['time'][e, k]} does not increase")
+            raise RecordingError(
+                f"{name}: array 'time', experiment {e}, row {k}: time {data['time'][e, k]} does not increase"
+            )
     return [
         Recording(
             time=torch.from_numpy(data["time"][e].copy()),
@@ -677,7 +683,8 @@ def write_gains(path: str | Path, result: LogTuningResult, controller: Controlle
                              f"{LARGEST_VALUE:.3g}); nothing was written")
     payload = {
         "gain_names": result.gain_names,
-        "gains": {k: (v.item() if v.ndim == 0 else v.tolist()) for k, v in controller.unflatten_gains(result.gains).items()},
+        "gains": {k: (v.item() if v.ndim == 0 else v.tolist())
+                  for k, v in controller.unflatten_gains(result.gains).items()},
         "gains_vector": result.gains.tolist(),
         "initial_gains_vector": result.initial_gains.tolist(),
         "steps": result.steps,

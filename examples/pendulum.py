@@ -1,5 +1,6 @@
 """Inverted pendulum with a PD controller: the smallest complete model (docs/extending.md)."""
 import torch
+
 from difftune_torch.controllers import Controller
 from difftune_torch.systems import System
 from difftune_torch.trajectories import Reference

@@ -151,7 +151,7 @@ class Controller(nn.Module, abc.ABC):
         return out
 
     @torch.no_grad()
-    def batch_gains(self, num_trials: int) -> "Controller":
+    def batch_gains(self, num_trials: int) -> Controller:
         """Give every one of ``num_trials`` trials gains of its own (leading dimension ``B``).
 
         Replaces the parameters, so build optimizers after calling this.

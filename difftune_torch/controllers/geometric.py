@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-
 import math
+from collections.abc import Mapping, Sequence
 
 import torch
 from torch import Tensor
@@ -73,7 +72,7 @@ class GeometricController(Controller):
         self.register_buffer("inertia", rigid_body_inertia(mass, inertia))
 
     @classmethod
-    def for_system(cls, system, **gains) -> "GeometricController":
+    def for_system(cls, system, **gains) -> GeometricController:
         """A controller whose model parameters (mass, inertia, gravity) are those of a ``Quadrotor``."""
         return cls(mass=system.mass, inertia=system.inertia.tolist(), gravity=system.gravity, **gains)
 

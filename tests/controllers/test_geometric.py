@@ -47,7 +47,7 @@ def test_errors_vanish_on_the_commanded_attitude():
     ref = _ref_at(Figure8(), 0.7)
     x = Quadrotor.hover_state()
     out = c.evaluate(x, ref)
-    Rc, omega_c = out["Rc"], out["Omega_c"]
+    Rc = out["Rc"]
     assert orthogonality_error(Rc) < 1e-12 and torch.det(Rc) > 0
     # Rc depends on p, v and the reference only: flying on it zeroes e_R
     x_on = torch.cat([x[:9], Rc.flatten()])
@@ -94,7 +94,8 @@ def test_batched_states_gains_and_vmap_agree_with_single_samples():
     )
     assert torch.allclose(cb(x, ref), per_trial, atol=1e-12)
     # Jacobians are finite at the paper's initial state
-    jx, jt = jacrev(c.control_with_gains, argnums=(0, 2))(Quadrotor.hover_state(), {k: v[0] for k, v in ref.items()}, theta)
+    ref0 = {k: v[0] for k, v in ref.items()}
+    jx, jt = jacrev(c.control_with_gains, argnums=(0, 2))(Quadrotor.hover_state(), ref0, theta)
     assert torch.isfinite(jx).all() and torch.isfinite(jt).all()
 
 
