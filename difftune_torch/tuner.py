@@ -560,6 +560,15 @@ class Tuner:
             if self.check:  # torch.func, shape and bound checks before the first long rollout
                 check_model(self.model, self.controller, self.reference, self.x0, self.times[1] - self.times[0])
             first = self.evaluate()
+            overflowed = first.sensitivities.diverged & torch.isfinite(self.loss(first.trajectory))
+            if overflowed.any():
+                bad = torch.nonzero(overflowed).flatten().tolist()
+                raise ValueError(
+                    f"at the initial gains the closed loop stays bounded (trials {bad}) but its sensitivities are "
+                    f"not finite: the model's discrete step is unstable where the loop is not, so the model gives "
+                    f"no usable gradient (try experiment.model_step=plant, i.e. IntegratedSystem(system) as the "
+                    f"model, or a semi-implicit model step); gains: {self.controller.gains_dict()}"
+                )
             if first.sensitivities.diverged.any():
                 bad = torch.nonzero(first.sensitivities.diverged).flatten().tolist()
                 raise ValueError(

@@ -141,3 +141,38 @@ def test_a_step_that_raises_the_loss_across_the_stability_margin_is_halved():
     assert halved.step_info[0]["backtracks"] == 1 and halved.step_info[0]["model_trusted"] is True
     assert taken.step_info[0]["backtracks"] == 0 and taken.step_info[0]["model_trusted"] is False
     assert halved.loss_history[1].item() < 20 < 1000 < taken.loss_history[1].item()
+
+
+def _long_pendulum(gains):
+    # dt = 0.1 over 400 s: at k_p = 40, k_d = 2 the forward-Euler model's sensitivities overflow
+    # (ρ(A) ≈ 1.14 on every step) while the RK4 loop stays bounded.
+    model, controller, times, reference, x0, loss = pendulum_problem(duration=400.0, dt=0.1)
+    controller.set_gains_vector(torch.tensor(gains))
+    return model, controller, times, reference, x0, loss
+
+
+def test_sensitivities_that_overflow_along_a_bounded_loop_at_the_start_raise_a_clear_error():
+    model, controller, times, reference, x0, loss = _long_pendulum([40.0, 2.0])
+    tuner = Tuner(model, controller, reference, times, x0, loss, LineSearch(controller.gain_param_groups()),
+                  plant=ODEPlant(model))
+    with pytest.raises(ValueError, match="stays bounded .* sensitivities are not finite.*model_step=plant"):
+        tuner.run(3)
+
+
+def test_a_step_to_where_the_sensitivities_overflow_is_undone_and_stalls_the_run():
+    class Jump(torch.optim.Optimizer):  # one step to k_p = 40 (where the Euler model's sensitivities overflow)
+        def __init__(self, params):
+            super().__init__(params, {})
+
+        @torch.no_grad()
+        def step(self, closure=None):
+            self.param_groups[0]["params"][0].fill_(40.0)
+
+    model, controller, times, reference, x0, loss = _long_pendulum([15.0, 1.5])
+    tuner = Tuner(model, controller, reference, times, x0, loss, Jump([controller.k_p]), plant=ODEPlant(model))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ModelTrustWarning)
+        result = tuner.run(3)
+    assert result.status == "stalled" and result.stop_test == "model_unstable", result.message
+    assert "sensitivities overflowed" in result.message and result.iterations == 0
+    assert controller.gains_vector().tolist() == [15.0, 1.5]
