@@ -41,7 +41,6 @@ hparams:
   gdm_lr: 1.0e-3
   gdm_momentum: 0.5
   lm_damping: 20.0
-  # The Gram metric of the paper presets here (docs/paper_reproduction.md, scripts/sweep_gram_metric.py):
-  # gn_paper builds G from the whole state, as eq. 13 is typeset; ls_paper from positions and velocities.
+  # The Gram metric of gn_paper here (docs/paper_reproduction.md, scripts/sweep_gram_metric.py): G from the
+  # whole state, as eq. 13 is typeset. The other paper presets use the loss's own (the position error).
   gn_paper_gram_state_weights: [1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-  ls_paper_gram_state_weights: [1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  0.0, 0.0, 0.0,  0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
