@@ -222,6 +222,10 @@ class RunConfig:
     rtol: float = 0.0
     #: also stop when the loss rises (relative reduction below rtol, the paper's literal rule)
     stop_on_rise: bool = False
+    #: Tuner.run's stall tests (step collapse, model mismatch) after this many steps; null: never
+    stall_iterations: int | None = 5
+    #: Tuner.run's halvings of a step into instability; 0 ends the run at such a step (DiffTune)
+    max_backtracks: int = 10
     threads: int | None = None
     device: str = "cpu"
     dtype: str = "float64"

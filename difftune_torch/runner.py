@@ -145,8 +145,10 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
             if callback is not None:
                 callback(t, iteration)
 
+        stall = cfg.stall_iterations
         result = tuner.run(iterations, rtol=float(cfg.rtol), callback=after_iteration,
-                           stop_on_rise=bool(cfg.stop_on_rise))
+                           stop_on_rise=bool(cfg.stop_on_rise), max_backtracks=int(cfg.max_backtracks),
+                           stall_iterations=iterations + 1 if stall is None else int(stall))
         if save:
             with _writing(checkpoint, "the run finished; results.json was not written"):
                 save_checkpoint(checkpoint, tuner, cfg, extras)

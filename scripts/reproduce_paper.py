@@ -135,6 +135,8 @@ def run_case(case: str, method: str, args: argparse.Namespace) -> dict:
             "projection": cfg.optimizer.get("projection"),
             "gram_state_weights": None if loss.gram_state_weights is None else list(loss.gram_state_weights),
             "stop_on_rise": bool(cfg.stop_on_rise),
+            "stall_iterations": cfg.stall_iterations,
+            "max_backtracks": int(cfg.max_backtracks),
             "rtol": float(cfg.rtol),
             "iteration_budget": int(cfg.iterations),
             "compile": bool(cfg.compile),

@@ -45,6 +45,7 @@ QUAD_SETTINGS: dict[str, list[float] | None] = {
     "pos_vel_0.1omega": [1.0] * 6 + [0.1] * 3 + [0.0] * 9,
     "all_0.1attitude": [1.0] * 6 + [0.1] * 12,
     "pos_0.1vel": [1.0] * 3 + [0.1] * 3 + [0.0] * 12,
+    "pos_0.3vel": [1.0] * 3 + [0.3] * 3 + [0.0] * 12,
     "pos_vel_0.1R": [1.0] * 6 + [0.0] * 3 + [0.1] * 9,
 }
 #: The Dubins car (5 states: x, y, ψ, v, ω).

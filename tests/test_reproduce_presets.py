@@ -35,6 +35,7 @@ def test_a_paper_preset_composes_to_the_paper_setup(preset, case):
     assert cfg.optimizer.get("safeguard", False) is False
     assert cfg.experiment.model_step == "system"
     assert cfg.stop_on_rise is True
+    assert cfg.stall_iterations is None and cfg.max_backtracks == 0  # run the iterations, as the paper does
     assert cfg.rtol == cfg.experiment.rtol  # the experiment's tolerance: 1e-4 Dubins, none (100 it.) quadrotor
     if preset == "lm_paper":
         assert cfg.optimizer.damping == {"dubins_circle": 0.01, "quad_circle": 20.0}[case]

@@ -21,3 +21,6 @@ experiment:
   loss:
     gram_state_weights: ${oc.select:experiment.hparams.ls_paper_gram_state_weights,null}
 stop_on_rise: true
+# the paper runs its iterations: no stall tests, and a step into instability ends the run
+stall_iterations: null
+max_backtracks: 0
