@@ -1,0 +1,81 @@
+#!/usr/bin/env python
+"""The RMSE of the paper's appendix gains on our plant, and how much each differing gain matters.
+
+For each quadrotor trajectory and each method of appendix A.1/A.2, one noise-free rollout at the
+paper's mean gains, and, for every gain where our tuned value (``results/paper/<case>/<method>.json``)
+differs from the paper's by more than ``--threshold``, one rollout at our gains with that one gain
+set to the paper's value. Written to ``results/paper_ablations/paper_gains_rmse.json``; the docs'
+explanation of the gain differences quotes it.
+
+    python scripts/paper_gains_rmse.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+
+def _renderer():
+    spec = importlib.util.spec_from_file_location("render_paper_tables", REPO / "scripts" / "render_paper_tables.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--threshold", type=float, default=0.10)
+    parser.add_argument("--out", type=Path, default=REPO / "results" / "paper_ablations" / "paper_gains_rmse.json")
+    args = parser.parse_args(argv)
+    import torch
+
+    import difftune_torch
+    from difftune_torch.experiment import build_experiment
+    from difftune_torch.rollout import rollout
+
+    renderer = _renderer()
+    paper = renderer._paper_gains()
+    results = renderer.load_results()
+    out: dict = {"command": "python scripts/paper_gains_rmse.py " + " ".join(sys.argv[1:]), "cases": {}}
+    for case in ("quad_circle", "quad_figure8"):
+        exp = build_experiment(difftune_torch.compose(f"experiment={case}", "optimizer=gd"))
+        controller = exp.controller
+        dtype = controller.gains_vector().dtype
+
+        def rmse(gains: list[float]) -> float:
+            controller.set_gains_vector(torch.tensor(gains, dtype=dtype))
+            run = rollout(exp.plant, controller, exp.reference, exp.x0, exp.times)
+            return float(exp.loss(run).double().div(len(exp.times)).sqrt()[0])
+
+        names = [f"{renderer.GAIN_SYMBOLS[n]},{a}" for n, a in renderer.QUAD_GAIN_ROWS]
+        rows = {}
+        for method, theirs in paper[case].items():
+            row = {"paper_gains_rmse": rmse(theirs)}
+            r = results[case].get(method)
+            if r is not None:
+                ours = renderer._flat_gains(r["gains"])
+                row["ours_rmse"] = rmse(ours)
+                swaps = {}
+                for i, (a, b) in enumerate(zip(ours, theirs)):
+                    if abs(a - b) > args.threshold * abs(b):
+                        swapped = list(ours)
+                        swapped[i] = b
+                        swaps[names[i]] = {"ours": a, "paper": b, "rmse_with_paper_value": rmse(swapped)}
+                row["one_gain_at_the_paper_value"] = swaps
+            rows[method] = row
+            print(case, method, json.dumps(row)[:300], flush=True)
+        out["cases"][case] = rows
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
