@@ -68,6 +68,7 @@ def check_model_trust(
     growth_limit: float = GROWTH_LIMIT,
     sustained_growth_limit: float = SUSTAINED_GROWTH_LIMIT,
     sustained_fraction: float = SUSTAINED_FRACTION,
+    exact_model: bool = False,
 ) -> ModelTrust | None:
     """The :class:`ModelTrust` of ``sensitivities``; ``None`` when they carry no spectral radii.
 
@@ -77,6 +78,9 @@ def check_model_trust(
     (``γ > log growth_limit``), or by more than ``sustained_growth_limit`` when
     the instability is sustained (at least ``sustained_fraction`` of the steps
     unstable): the model's loop is then unstable along a run that was not.
+    ``exact_model=True`` says the model is the plant's own step
+    (:class:`~difftune_torch.systems.IntegratedSystem`): the message then names the
+    loop's own stability limit instead of the model step.
     """
     if not growth_limit > 1 or not sustained_growth_limit > 1:
         raise ValueError(
@@ -103,8 +107,10 @@ def check_model_trust(
             f"the model is locally unstable where the seen states stay bounded{trials}: the spectral radius of "
             f"its closed-loop step Jacobian reaches {float(radius[worst]):.4g} on "
             f"{100 * float(fraction[worst]):.3g}% of the samples, so the sensitivities grow without bound "
-            f"(by e^{float(growth[worst]):.3g}) and the gradients are not to be trusted; the model's discrete step "
-            f"is less stable than the loop (try experiment.model_step=plant or a semi-implicit model step), or "
-            f"the gains sit at the loop's stability limit"
+            f"(by e^{float(growth[worst]):.3g}) and the gradients are not to be trusted; "
+            + ("the model is the plant's own step, so the loop itself grows within the horizon: the gains sit at "
+               "its stability limit" if exact_model else
+               "the model's discrete step is less stable than the loop (try experiment.model_step=plant or a "
+               "semi-implicit model step), or the gains sit at the loop's stability limit")
         )
     return ModelTrust(radius, fraction, growth, untrusted, message)

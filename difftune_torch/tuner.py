@@ -21,7 +21,7 @@ from .loss import TrackingLoss
 from .optim.quadratic_model import QuadraticModel
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
-from .systems.base import System
+from .systems.base import IntegratedSystem, System
 from .trajectories.base import ReferenceSamples
 
 try:  # the hyperparameter-free optimizers take the quadratic model instead of .grad
@@ -387,6 +387,9 @@ class Tuner:
         bad = sens_bad if self.per_trial else sens_bad.any().reshape(1)
         return bad & self._active_mask(bad.device)
 
+    def _trust(self, sensitivities: Sensitivities) -> ModelTrust | None:
+        return check_model_trust(sensitivities, exact_model=isinstance(self.model, IntegratedSystem))
+
     def _margin_backtracks(self, previous: Evaluation, backtracks: int, max_backtracks: int
                            ) -> tuple[Evaluation, Tensor, int]:
         """Halve the steps that cross the model's stability margin (see :meth:`run`).
@@ -394,7 +397,7 @@ class Tuner:
         Returns the evaluation (with sensitivities), the ``(P,)`` mask of problems
         still across the margin after the halvings, and the total halvings made.
         """
-        before = check_model_trust(previous.sensitivities)
+        before = self._trust(previous.sensitivities)
         current = self.evaluate()
         none = torch.zeros(len(self._trial_status), dtype=torch.bool, device=previous.gains.device)
         if before is None:
@@ -403,7 +406,7 @@ class Tuner:
         loss_before = self._problem_loss(previous.sensitivities.loss)
         active = self._active_mask(none.device)
         while True:
-            trust = check_model_trust(current.sensitivities)
+            trust = self._trust(current.sensitivities)
             if trust is None:
                 return current, none, backtracks
             rose = ~(self._problem_loss(current.sensitivities.loss) <= loss_before)
@@ -687,7 +690,7 @@ class Tuner:
                 record["actual_reduction"] = (before - after).clone() if self.per_trial else float(before - after)
             self.history.append(iterate)
             self._current = current
-            trust = check_model_trust(current.sensitivities)
+            trust = self._trust(current.sensitivities)
             warned = self._record_trust(record, current, warned, trust)
             self.step_info.append(record)
             self._stopping_tests(record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
@@ -708,7 +711,7 @@ class Tuner:
                       trust: ModelTrust | None = None) -> bool:
         """Put the model-trust diagnostic of ``evaluation`` into ``record``; warn once per call."""
         if trust is None:
-            trust = check_model_trust(evaluation.sensitivities)
+            trust = self._trust(evaluation.sensitivities)
         if trust is None:
             return warned
         radius, fraction = trust.spectral_radius_max, trust.unstable_fraction

@@ -77,6 +77,11 @@ def test_check_model_trust_flags_sustained_instability_along_bounded_states_and_
     assert "grow without bound" in euler.message and "model_step=plant" in euler.message
     exact = propagate_sensitivities(IntegratedSystem(model), controller, run.states, run.reference, times, loss)
     assert check_model_trust(exact).trusted and exact.spectral_radius_max.item() < 1
+    controller.set_gains_vector(torch.tensor([100.0, 2.0]))  # the RK4 loop itself grows here (bounded over 10 s)
+    run = rollout(ODEPlant(model), controller, reference, x0, times)
+    unstable = propagate_sensitivities(IntegratedSystem(model), controller, run.states, run.reference, times, loss)
+    loop = check_model_trust(unstable, exact_model=True)
+    assert not loop.trusted and "the loop itself grows" in loop.message and "model_step=plant" not in loop.message
     with pytest.raises(ValueError, match="growth limits"):
         check_model_trust(exact, growth_limit=1.0)
     with pytest.raises(ValueError, match="sustained_fraction"):
