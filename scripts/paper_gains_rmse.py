@@ -49,7 +49,7 @@ def main(argv=None) -> int:
         controller = exp.controller
         dtype = controller.gains_vector().dtype
 
-        def rmse(gains: list[float]) -> float:
+        def rmse(gains: list[float], exp=exp, controller=controller, dtype=dtype) -> float:
             controller.set_gains_vector(torch.tensor(gains, dtype=dtype))
             run = rollout(exp.plant, controller, exp.reference, exp.x0, exp.times)
             return float(exp.loss(run).double().div(len(exp.times)).sqrt()[0])

@@ -29,7 +29,9 @@ DOC = REPO / "docs" / "paper_reproduction.md"
 FIGURE = REPO / "docs" / "paper_reproduction" / "loss_reduction.png"
 
 CASES = ("dubins_circle", "quad_circle", "quad_figure8")
-CASE_TITLES = {"dubins_circle": "Dubins car", "quad_circle": "quadrotor 3D circle", "quad_figure8": "quadrotor 3D figure 8"}
+CASE_TITLES = {
+    "dubins_circle": "Dubins car", "quad_circle": "quadrotor 3D circle", "quad_figure8": "quadrotor 3D figure 8",
+}
 METHODS = ("gd", "gdm", "lm_paper", "ls_paper", "gn_paper", "bfgs_paper", "alm", "dbfgs")
 LABELS = {
     "gd": "GD (`gd`)", "gdm": "GDM (`gdm`)", "lm_paper": "LM (`lm_paper`)", "ls_paper": "LS (`ls_paper`)",
@@ -77,7 +79,7 @@ def fmt(value: float | None) -> str:
     value = float(value)
     if value != 0 and (abs(value) < 1e-2 or abs(value) >= 1e4):
         return f"{value:.2e}"
-    return f"{value:.3g}" if abs(value) < 1 else f"{value:.4g}"
+    return f"{value:.4g}"
 
 
 def pfmt(value: float) -> str:
@@ -92,7 +94,8 @@ def _ordered(runs: dict) -> list[tuple[str, dict]]:
 
 
 def rel(ours: float, paper: float) -> str:
-    return f"{100.0 * (ours - paper) / paper:+.0f} %"
+    change = 100.0 * (ours - paper) / paper
+    return f"{change:+.1f} %" if abs(change) < 10 else f"{change:+.0f} %"
 
 
 def _flat_gains(gains: dict) -> list[float]:
@@ -100,6 +103,12 @@ def _flat_gains(gains: dict) -> list[float]:
     for value in gains.values():
         flat.extend(value if isinstance(value, list) else [value])
     return flat
+
+
+def _short(text: str | None, limit: int = 160) -> str:
+    """A message cut to its first ``limit`` characters (the results file has all of it)."""
+    text = (text or "").replace("|", "/")
+    return text if len(text) <= limit else text[: limit - 1].rstrip() + "…"
 
 
 def _run_note(r: dict) -> str:
@@ -175,7 +184,7 @@ def runs_block(results: dict, case: str) -> str:
         ratio = max(f / i for f, i in zip(_flat_gains(r["gains"]), _flat_gains(r["initial_gains"])))
         lines.append(
             f"| {LABELS.get(method, method)} | {fmt(r['final_rmse'])} | {fmt(hist[best])} ({best}) | "
-            f"{r['iterations']}, {r['status']} | {r.get('message', '')} | {s.get('model_step')}, "
+            f"{r['iterations']}, {r['status']} | {_short(r.get('message'))} | {s.get('model_step')}, "
             f"{s.get('projection') or '–'}, {metric} | {ratio:.3g} | {r.get('wall_time_s', 0):.0f} |"
         )
     return "\n".join(lines)
@@ -234,7 +243,8 @@ def bfgs_block(results: dict) -> str:
         lines.append(
             f"| {CASE_TITLES[case]} | {r['iterations']}, {r['status']} | {steps.get('accepted', 0)} / "
             f"{steps.get('rejected', 0)} / {steps.get('converged', 0)} | "
-            f"{'none' if still is None else still}{'' if not reason else ': ' + str(reason)} | {r.get('message', '')} |"
+            f"{'none' if still is None else still}{'' if not reason else ': ' + _short(str(reason), 90)} | "
+            f"{_short(r.get('message'), 90)} |"
         )
     return "\n".join(lines)
 

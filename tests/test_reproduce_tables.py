@@ -48,5 +48,5 @@ def test_a_missing_run_is_marked_not_run(tmp_path):
     results = renderer.load_results(tmp_path)
     table = renderer.table1_block(results)
     row = next(line for line in table.splitlines() if line.startswith("| LS"))
-    assert "7.85e-05, 45 it., stalled | -8 %" in row
+    assert "7.85e-05, 45 it., stalled | -7.6 %" in row
     assert row.count("not run") == 2  # the two quadrotor cases
