@@ -254,7 +254,8 @@ def sweep_block(folder: Path = SWEEP) -> str:
     runs = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
     if not runs:
         return "not run"
-    lines = ["| case | method | G from | RMSE after 20 it. | final RMSE (iterations, status) | k_p | k_R | k_Ω |",
+    lines = ["| case | method | G from | RMSE after 20 it. | final RMSE (iterations, status) | k_p | k_R (Dubins: k_ψ) "
+             "| k_Ω (Dubins: k_ω) |",
              "|---|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["case"], r["method"], r["setting"])):
         hist = r["rmse_history"]
