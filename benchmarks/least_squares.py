@@ -547,22 +547,28 @@ def _budget(problem: Problem, factor: int) -> int:
 
 
 def run_ours(problem: Problem, make: Callable, budget: int) -> tuple[float, _Counter, str]:
+    """Our optimizer on ``problem`` with a memoising residual closure.
+
+    The closure evaluates the residual (with its graph) only when the parameters have new values, so the
+    residual of an accepted trial point serves the next step's Jacobian, as in MINPACK; ``nfev`` counts
+    the residual evaluations actually made, ``njev`` the calls that let the optimizer differentiate
+    (every call without ``loss_only=True``).
+    """
     x = torch.tensor(problem.x0, dtype=DT, requires_grad=True)
     opt = make([x])
     count = _Counter(problem)
     res = problem.residual
+    cache: dict[str, Tensor] = {}
 
-    def closure(loss_only: bool = False):
-        count.nfev += 1
-        if loss_only:
-            with torch.no_grad():
-                loss = (res(x) ** 2).sum()
-            count.saw(loss.item())
-            return loss
-        count.njev += 1
-        r = res(x)
-        count.saw((r.detach() ** 2).sum().item())
-        return r
+    def closure(loss_only: bool = False) -> Tensor:
+        if "x" not in cache or not torch.equal(cache["x"], x.detach()):
+            count.nfev += 1
+            r = res(x)
+            cache["x"], cache["r"] = x.detach().clone(), r
+            count.saw(float((r.detach() ** 2).sum()))
+        if not loss_only:
+            count.njev += 1
+        return cache["r"]
 
     stop = "budget"
     for _ in range(budget):
@@ -990,16 +996,16 @@ def _git() -> str:
 
 
 def _extra_methods() -> dict[str, Callable]:
-    """Options of our optimizers that exist only in newer versions (a trust-region dogleg, Moré scaling)."""
+    """Options of our optimizers that newer versions have: Moré's scaling (LM, ALM) and a dogleg trust region."""
     extra = {}
-    for cls in (dto.LevenbergMarquardt, dto.AdaptiveLevenbergMarquardt):
+    for cls, short in ((dto.LevenbergMarquardt, "LM"), (dto.AdaptiveLevenbergMarquardt, "ALM")):
         params = inspect.signature(cls.__init__).parameters
-        if "dogleg" in params:
-            extra[f"{cls.__name__} (dogleg)"] = _ours(cls, dogleg=True)
         if "scaling" in params:
-            extra[f"{cls.__name__} (Moré scaling)"] = _ours(cls, scaling="more")
-    if hasattr(dto, "Dogleg"):
-        extra["Dogleg"] = _ours(dto.Dogleg)
+            extra[f"{short} (Moré scaling)"] = _ours(cls, scaling=True)
+        if "dogleg" in params:
+            extra[f"{short} (dogleg)"] = _ours(cls, dogleg=True)
+            if "scaling" in params:
+                extra[f"{short} (dogleg, Moré scaling)"] = _ours(cls, dogleg=True, scaling=True)
     return extra
 
 
