@@ -224,7 +224,8 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
     try:
         loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight),
                             gram_state_weights=None if gram_weights is None else list(gram_weights),
-                            gram_control_weight=None if gram_control is None else float(gram_control))
+                            gram_control_weight=None if gram_control is None else float(gram_control),
+                            robust=exp.loss.get("robust"), robust_scale=float(exp.loss.get("robust_scale", 1.0)))
     except ValueError as error:
         raise ValueError(f"config error at 'experiment.loss': {error}") from error
     loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run

@@ -68,6 +68,10 @@ class LossConfig:
     # the exact Gauss-Newton matrix); L and g always use the loss weights.
     gram_state_weights: list[float] | None = None
     gram_control_weight: float | None = None
+    # A robust loss on each sample's weighted state error (null: quadratic; "huber", "soft_l1", "cauchy")
+    # and its scale, in the units of the weighted error.
+    robust: str | None = None
+    robust_scale: float = 1.0
 
 
 @dataclass

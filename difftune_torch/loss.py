@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
+from .optim.robust import RobustLoss, irls_weights, robust_loss
+
 if TYPE_CHECKING:  # rollout imports the controllers and systems; the loss needs none of them at run time
     from .rollout import ClosedLoopTrajectory
 
@@ -30,13 +32,26 @@ class TrackingLoss:
     the loss. The loss ``L`` and its gradient ``g`` always use the loss weights;
     a different metric changes only the curvature a second-order step uses
     (weighting the velocities too, say, to regularise an ill-conditioned ``G``).
+
+    ``robust`` (a :class:`~difftune_torch.optim.robust.RobustLoss` or its name:
+    ``"huber"``, ``"soft_l1"``, ``"cauchy"``, ``"linear"``; scale
+    ``robust_scale`` for a name) makes the state part robust to outlying
+    samples, per sample ``k`` on the norm of its weighted error ``e_k``:
+    ``Σ_k s² ρ(‖e_k‖²/s²)`` instead of ``Σ_k ‖e_k‖²``. The sensitivities then
+    give the iteratively reweighted model: the rows of sample ``k`` in ``r`` and
+    ``J`` are scaled by ``√ρ'(‖e_k‖²/s²)``, so ``g = 2 J̃ᵀ r̃`` is the exact
+    gradient and ``G = J̃ᵀ J̃`` the IRLS Gram matrix. The RMSE stays the plain
+    one. ``None`` (the default) is the quadratic loss.
     """
 
     state_weights: Sequence[float] | Tensor
     control_weight: float = 0.0
     gram_state_weights: Sequence[float] | Tensor | None = None
     gram_control_weight: float | None = None
+    robust: str | RobustLoss | None = None
+    robust_scale: float = 1.0
     _weights: Tensor = field(init=False, repr=False)
+    _robust: RobustLoss | None = field(init=False, repr=False)
     _gram_weights: Tensor | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -48,6 +63,10 @@ class TrackingLoss:
         if not (self.control_weight >= 0 and self.control_weight < float("inf")):
             raise ValueError(f"TrackingLoss.control_weight must be finite and >= 0, got {self.control_weight}")
         self._weights = weights
+        try:
+            self._robust = None if self.robust is None else robust_loss(self.robust, scale=self.robust_scale)
+        except ValueError as error:
+            raise ValueError(f"TrackingLoss.robust: {error}") from None
         self._gram_weights = None
         if self.gram_state_weights is not None:
             gram = torch.as_tensor(self.gram_state_weights, dtype=torch.float64).flatten()
@@ -102,6 +121,21 @@ class TrackingLoss:
         root = root.to(states)
         return root * (states[..., index.to(states.device)] - desired[..., index.to(states.device)])
 
+    def sample_weights(self, errors: Tensor) -> Tensor | None:
+        """IRLS weights ``ρ'(‖e_k‖²/s²)`` of the samples, ``(..., N)`` for errors ``(..., N, q)``;
+        ``None`` without a robust loss (every weight 1)."""
+        if self._robust is None:
+            return None
+        return irls_weights(errors.detach().norm(dim=-1), self._robust)
+
+    def error_loss(self, errors: Tensor) -> Tensor:
+        """The state part of the loss, ``(B,)`` for errors ``(B, N, q)``: ``Σ_k ‖e_k‖²``, or
+        ``Σ_k s² ρ(‖e_k‖²/s²)`` with a robust loss."""
+        if self._robust is None:
+            return (errors * errors).sum(dim=(-2, -1))
+        scale = self._robust.scale
+        return scale**2 * self._robust.rho((errors * errors).sum(dim=-1) / scale**2).sum(dim=-1)
+
     def __call__(self, trajectory: ClosedLoopTrajectory) -> Tensor:
         """``(B,)``: the loss of every trial of a closed-loop run (its seen states and controls).
 
@@ -111,7 +145,7 @@ class TrackingLoss:
         """
         states = trajectory.states
         errors = self.state_errors(states, trajectory.reference["state"].to(states))
-        total = (errors * errors).sum(dim=(1, 2))
+        total = self.error_loss(errors)
         if self.control_weight > 0:
             total = total + self.control_weight * (trajectory.controls * trajectory.controls).sum(dim=(1, 2))
         unusable = trajectory.diverged | ~torch.isfinite(total)

@@ -302,6 +302,9 @@ def propagate_sensitivities(
     desired = reference["state"]
     errors = loss.state_errors(states, desired)  # (B, N, q), as TrackingLoss(trajectory) computes them
     state_loss = (errors * errors).sum(dim=(1, 2))
+    # a robust loss: IRLS weights per sample scale the rows of r and J (and of the Gram metric's J)
+    sample_root = None if (w := loss.sample_weights(errors)) is None else w.sqrt()
+    robust_loss = None if sample_root is None else loss.error_loss(errors)
 
     steps = num_samples - 1
     if chunk_size is None:
@@ -346,9 +349,14 @@ def propagate_sensitivities(
 
         J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end
         r_x = errors[:, start + 1 : end + 1]
+        if sample_root is not None:
+            rows = sample_root[:, start + 1 : end + 1, None]
+            r_x, J_x = rows * r_x, rows[..., None] * J_x
         grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
         if separate_gram:  # G in its own metric; L and g keep the loss's weights
             J_x = gram_root_w[:, None] * chunk[:, 1:, gram_index, :]
+            if sample_root is not None:
+                J_x = sample_root[:, start + 1 : end + 1, None, None] * J_x
         J_x = J_x.reshape(batch, -1, p)
         gram += J_x.transpose(1, 2) @ J_x
         if root_lambda > 0 or gram_root_lambda > 0 or keep_sensitivities:
@@ -368,13 +376,15 @@ def propagate_sensitivities(
                 kept_states.append(chunk[:, 1:])
                 kept_controls.append(D)
 
+    rmse = torch.sqrt(state_loss / num_samples)  # the plain tracking RMSE, with or without a robust loss
+    if robust_loss is not None:
+        state_loss = robust_loss
     total = state_loss + control_loss
     unusable = diverged | ~torch.isfinite(total) | ~torch.isfinite(grad).all(-1) | ~torch.isfinite(gram).all(-1).all(-1)
     if unusable.any():
         total = torch.where(unusable, torch.full_like(total, float("inf")), total)
         grad = torch.where(unusable[:, None], torch.zeros_like(grad), grad)
         gram = torch.where(unusable[:, None, None], torch.zeros_like(gram), gram)
-    rmse = torch.sqrt(state_loss / num_samples)
     rmse = torch.where(unusable, torch.full_like(rmse, float("inf")), rmse)
     if spectral_radius:
         nan = torch.full_like(radius_max, float("nan"))
