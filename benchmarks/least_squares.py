@@ -49,6 +49,7 @@ unless ``--out``/``--markdown`` say otherwise.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import math
@@ -880,6 +881,13 @@ def markdown(summary: dict, results: list[RunResult], large: dict, command: str,
              "the RSS first met the solved test (solved cases). Budget: "
              f"{meta['budget_factor']}·(n+1) residual evaluations. Times: {timing}, then the median over cases."),
              ""]
+    lines += ["Notes:", "",
+              "- Our optimizers get a memoising residual closure (a residual computed at an accepted trial point "
+              "serves the next step's Jacobian, as MINPACK reuses it); the baseline of the before/after table "
+              "predates the memoisation fix and used a closure that evaluated the residual afresh at every call.",
+              "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8) and the same "
+              "budget (`max_nfev`); our optimizers run with their default options and stopping tolerances (1e-8).",
+              "- The machine is shared: wall times carry the noise of other processes; counts do not.", ""]
     checks = targets(results, large)
     if checks:
         lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
@@ -1022,8 +1030,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(HERE / "least_squares.json"))
     ap.add_argument("--markdown", default=str(HERE / "LEAST_SQUARES.md"))
     ap.add_argument("--baseline", default=None, help="a JSON written by an earlier run, for a before/after table")
+    ap.add_argument("--render", default=None, help="only rewrite --markdown from this results JSON (no runs)")
     ap.add_argument("--large-p-child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+
+    if args.render is not None:
+        with open(args.render) as f:
+            saved = json.load(f)
+        fields = {f.name for f in dataclasses.fields(RunResult)}
+        results = [RunResult(**{k: v for k, v in row.items() if k in fields}) for row in saved["results"]]
+        baseline = None
+        if args.baseline:
+            with open(args.baseline) as f:
+                baseline = json.load(f)
+        meta = {"repeats": args.repeats if args.repeats is not None else 3,
+                "budget_factor": args.budget_factor, **saved["meta"]}
+        with open(args.markdown, "w") as f:
+            f.write(markdown(saved["summary"], results, saved["large_p"], saved["command"], meta, baseline))
+        print(f"wrote {args.markdown} from {args.render}")
+        return 0
 
     if args.large_p_child is not None:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))

@@ -257,6 +257,11 @@ def propagate_sensitivities(
     as fit a fixed memory budget). ``jacobians`` reuses a :class:`LocalJacobians`
     (a compiled one, say) for ``system`` and ``controller``.
 
+    With a robust loss (:attr:`TrackingLoss.robust`) the state rows of sample ``k``
+    in ``r`` and ``J`` (and in the Gram metric's ``J``) are scaled by
+    ``√ρ'(‖e_k‖²/s²)``: ``L`` is the robust loss, ``g`` its exact gradient and
+    ``G`` the IRLS Gram matrix; the control rows and the RMSE are unchanged.
+
     ``spectral_radius=True`` also reports the model-trust diagnostic
     (:attr:`Sensitivities.spectral_radius_max`, :attr:`~Sensitivities.unstable_fraction`):
     the spectral radius ``max |eig(A_k)|`` of every closed-loop step Jacobian
