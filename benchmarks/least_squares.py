@@ -663,7 +663,7 @@ def run_method(method: str, problem: Problem, budget: int) -> tuple[float, _Coun
 
 
 def benchmark(problems: list[Problem], methods: list[str], repeats: int, budget_factor: int,
-              log=print) -> list[RunResult]:
+              log=print, partial: str | None = None) -> list[RunResult]:
     """Run every method on every problem: one warm-up run (whose counts are kept), then ``repeats`` timed runs.
 
     With ``repeats = 0`` the time reported is that of the warm-up run itself.
@@ -688,6 +688,9 @@ def benchmark(problems: list[Problem], methods: list[str], repeats: int, budget_
             out.append(r)
             log(f"  {problem.case:44s} {method:28s} F={f:.10e} solved={r.solved!s:5s} nfev={r.nfev:5d} "
                 f"njev={r.njev:5d} t={r.time * 1e3:8.1f} ms  {stop}")
+        if partial:  # keep what has been measured, should a later case fail
+            with open(partial, "w") as f:
+                json.dump([{**asdict(r), "time": r.time} for r in out], f)
     return out
 
 
@@ -849,13 +852,15 @@ def summarise(results: list[RunResult], methods: list[str], families: dict[str, 
             if not rs:
                 continue
             solved = [r for r in rs if r.solved]
+            # None where the method stopped right after the step that solved it, never evaluating that point
+            to_solve = [r.nfev_to_solve for r in solved if r.nfev_to_solve is not None]
             applicable = [r for r in rs if not r.stop.startswith("n/a")]
             rows[method] = {
                 "cases": len(applicable), "solved": len(solved),
                 "median_nfev": statistics.median([r.nfev for r in applicable]) if applicable else None,
                 "median_njev": statistics.median([r.njev for r in applicable]) if applicable else None,
                 "median_nfev_solved": statistics.median([r.nfev for r in solved]) if solved else None,
-                "median_nfev_to_solve": statistics.median([r.nfev_to_solve for r in solved]) if solved else None,
+                "median_nfev_to_solve": statistics.median(to_solve) if to_solve else None,
                 "median_time_ms": statistics.median([r.time * 1e3 for r in applicable]) if applicable else None,
                 "total_time_s": sum(r.time for r in applicable),
             }
@@ -1066,7 +1071,8 @@ def main(argv: list[str] | None = None) -> int:
         mgh = mgh_problems()
         problems += mgh[:6] if args.quick else mgh
     print(f"{len(problems)} cases x {len(methods)} methods, {repeats} timed run(s) each")
-    results = benchmark(problems, methods, repeats, args.budget_factor)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    results = benchmark(problems, methods, repeats, args.budget_factor, partial=args.out + ".partial")
 
     families = {
         "NIST StRD, higher difficulty (both starts)": ("nist-higher",),
