@@ -1019,6 +1019,8 @@ def _extra_methods() -> dict[str, Callable]:
             extra[f"{short} (dogleg)"] = _ours(cls, dogleg=True)
             if "scaling" in params:
                 extra[f"{short} (dogleg, Moré scaling)"] = _ours(cls, dogleg=True, scaling=True)
+    if hasattr(dto, "Dogleg"):
+        extra["Dogleg"] = _ours(dto.Dogleg)
     return extra
 
 

@@ -33,6 +33,11 @@ from .trajectories.base import ReferenceSamples
 #: Budget, in tensor elements, for the per-chunk Jacobians and sensitivities.
 _CHUNK_ELEMENTS = 4_000_000
 
+#: The model-trust diagnostic evaluates ``ρ(A_k)`` on about this many steps of a trajectory at most
+#: (every ``⌊(N−1) / RADIUS_SAMPLES⌋``-th step; all of them for shorter runs): ``A_k`` varies slowly
+#: with ``k``, and the eigenvalues cost more than the rest of the propagation on long horizons.
+RADIUS_SAMPLES = 500
+
 #: A spectral radius counts as above 1 when it exceeds ``1 + RADIUS_TOLERANCE``: marginal
 #: eigenvalues (a free integrator, the rotation matrix's neutral directions) sit at 1 up to
 #: round-off, and a double one splits by about the square root of the machine epsilon.
@@ -60,18 +65,30 @@ class Sensitivities:
     #: ``(B,)``: the largest spectral radius of the closed-loop step Jacobians
     #: ``A_k = ∇x f + ∇u f ∇x h`` along the trial (NaN for a diverged trial; ``None`` when not computed).
     spectral_radius_max: Tensor | None = None
-    #: ``(B,)``: the fraction of the trial's steps whose ``A_k`` has spectral radius above 1
+    #: ``(B,)``: the fraction of the trial's (evaluated) steps whose ``A_k`` has spectral radius above 1
     #: (by more than :data:`RADIUS_TOLERANCE`, which marginal eigenvalues reach by round-off).
     unstable_fraction: Tensor | None = None
     #: ``(B,)``: ``Σ_k log ρ(A_k)`` over those steps: the log of the growth that the locally
     #: unstable steps alone give the sensitivities (0 when there are none).
     unstable_growth: Tensor | None = None
+    #: ``(B, p, p)``: the square-root form of ``gram``, upper triangular ``R`` with ``RᵀR = G``
+    #: (the R of a QR of the stacked weighted Jacobian rows); ``None`` when not computed.
+    factor: Tensor | None = None
+    #: ``(B, p)``: ``Qᵀr`` with ``grad = 2 Rᵀ qtr`` (an exact Gauss-Newton model only).
+    qtr: Tensor | None = None
 
     def quadratic_model(self, per_trial: bool) -> QuadraticModel:
-        """The local model for the optimizer: per trial (batched) or summed over trials."""
+        """The local model for the optimizer: per trial (batched) or summed over trials.
+
+        With :attr:`factor` the model carries the square-root form; summed over
+        trials it is the QR of the trials' stacked ``R`` (and ``Qᵀr``).
+        """
         if per_trial:
-            return QuadraticModel(self.loss, self.grad, self.gram)
-        return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0))
+            return QuadraticModel(self.loss, self.grad, self.gram, self.factor, self.qtr)
+        if self.factor is None:
+            return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0))
+        factor, qtr = _stacked_qr(self.factor, self.qtr)
+        return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0), factor, qtr)
 
 
 class LocalJacobians:
@@ -183,6 +200,24 @@ def _small_matmuls_as_sums(graph: torch.fx.GraphModule, max_inner: int = 8) -> t
     return graph
 
 
+def _qr_update(factor: Tensor, qtr: Tensor | None, jacobian_rows: list[Tensor],
+               residual_rows: list[Tensor]) -> tuple[Tensor, Tensor | None]:
+    """``R``, ``Qᵀr`` ``(B, p, p)``, ``(B, p)`` of ``[R; rows]``, ``[Qᵀr; residuals]``: one Householder QR."""
+    stacked = torch.cat([factor, *jacobian_rows], dim=1)
+    q, r = torch.linalg.qr(stacked, mode="reduced")
+    if qtr is None:
+        return r, None
+    residuals = torch.cat([qtr, *residual_rows], dim=1)
+    return r, (q.transpose(1, 2) @ residuals.unsqueeze(-1)).squeeze(-1)
+
+
+def _stacked_qr(factor: Tensor, qtr: Tensor | None) -> tuple[Tensor, Tensor | None]:
+    """The ``R`` (and ``Qᵀr``) of all trials together: a QR of their stacked ``R`` ``(B p, p)``."""
+    p = factor.shape[-1]
+    q, r = torch.linalg.qr(factor.reshape(-1, p), mode="reduced")
+    return r, None if qtr is None else q.transpose(0, 1) @ qtr.reshape(-1)
+
+
 def _spectral_radii(matrices: Tensor) -> Tensor:
     """``max |eig(A)|`` of every ``A`` in ``matrices (..., n, n)``; ``inf`` where ``A`` is not finite."""
     finite = torch.isfinite(matrices).flatten(-2).all(-1)
@@ -243,6 +278,7 @@ def propagate_sensitivities(
     chunk_size: int | None = None,
     jacobians: LocalJacobians | None = None,
     spectral_radius: bool = True,
+    square_root: bool = True,
 ) -> Sensitivities:
     """Loss, RMSE, ``g`` and ``G`` of the tracking loss along the seen ``states (B, N, n)``.
 
@@ -260,7 +296,16 @@ def propagate_sensitivities(
     With a robust loss (:attr:`TrackingLoss.robust`) the state rows of sample ``k``
     in ``r`` and ``J`` (and in the Gram metric's ``J``) are scaled by
     ``√ρ'(‖e_k‖²/s²)``: ``L`` is the robust loss, ``g`` its exact gradient and
-    ``G`` the IRLS Gram matrix; the control rows and the RMSE are unchanged.
+    ``G`` the IRLS Gram matrix (and ``R``, ``Qᵀr`` their square-root form); the
+    control rows and the RMSE are unchanged.
+
+    ``square_root=True`` also delivers the square-root form of ``G``
+    (:attr:`Sensitivities.factor` ``R``, :attr:`Sensitivities.qtr` ``Qᵀr``): a QR of
+    the stacked weighted Jacobian rows, updated chunk by chunk (``R`` is the QR of
+    ``[R; J_chunk]``, ``Qᵀr`` rotated with it), so memory does not grow with the
+    horizon and ``RᵀR = G``, ``2Rᵀ(Qᵀr) = g`` to round-off. Solvers that use it
+    never form ``G``, whose condition number is the square of ``J``'s. With a Gram
+    metric apart from the loss, ``R`` is that metric's factor and ``Qᵀr`` is absent.
 
     ``spectral_radius=True`` also reports the model-trust diagnostic
     (:attr:`Sensitivities.spectral_radius_max`, :attr:`~Sensitivities.unstable_fraction`):
@@ -269,7 +314,9 @@ def propagate_sensitivities(
     locally unstable and ``S_k`` grows like its powers; if the seen states stay
     bounded there, the model and the loop disagree and ``g`` and ``G`` are not to
     be trusted (:func:`~difftune_torch.diagnostics.check_model_trust`). Its cost
-    is one eigenvalue computation of an ``n × n`` matrix per sample.
+    is one eigenvalue computation of an ``n × n`` matrix per evaluated step (on
+    at most about :data:`RADIUS_SAMPLES` steps, evenly strided; the growth sums
+    ``stride · log ρ`` over them).
     """
     if states.ndim != 3:
         raise ValueError(f"states must be (B, N, n), got shape {tuple(states.shape)}")
@@ -328,8 +375,14 @@ def propagate_sensitivities(
     radius_max = states.new_zeros(batch)
     radius_above = states.new_zeros(batch)
     radius_growth = states.new_zeros(batch)
+    radius_count = 0
+    stride = max(1, steps // RADIUS_SAMPLES)
     kept_states = [states.new_zeros(batch, 1, state_dim, p)] if keep_sensitivities else None
     kept_controls = [] if keep_sensitivities else None
+    factor = states.new_zeros(batch, p, p) if square_root else None
+    qtr = states.new_zeros(batch, p) if square_root and not separate_gram else None
+    jacobian_rows: list[Tensor] = []
+    residual_rows: list[Tensor] = []
 
     for start in range(0, steps, chunk_size):
         end = min(start + chunk_size, steps)
@@ -344,11 +397,14 @@ def propagate_sensitivities(
         closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
         forcing = df_du @ dh_dtheta  # (B, T, n, p)
         if spectral_radius:
-            radius = _spectral_radii(closed_loop)  # (B, T)
-            radius_max = torch.maximum(radius_max, radius.amax(dim=1))
-            above = radius > 1.0 + RADIUS_TOLERANCE
-            radius_above += above.sum(dim=1).to(radius_above)
-            radius_growth += torch.where(above, radius.log(), torch.zeros_like(radius)).sum(dim=1)
+            first = (-start) % stride  # the steps start, start+1, ... that are multiples of the stride
+            if first < length:
+                radius = _spectral_radii(closed_loop[:, first::stride])  # (B, T')
+                radius_max = torch.maximum(radius_max, radius.amax(dim=1))
+                above = radius > 1.0 + RADIUS_TOLERANCE
+                radius_above += above.sum(dim=1).to(radius_above)
+                radius_growth += stride * torch.where(above, radius.log(), torch.zeros_like(radius)).sum(dim=1)
+                radius_count += radius.shape[1]
         chunk = _recursion(S, closed_loop, forcing, jacobians.compile, min(chunk_size, steps))  # (B, T+1, n, p)
         S = chunk[:, -1]
 
@@ -358,12 +414,16 @@ def propagate_sensitivities(
             rows = sample_root[:, start + 1 : end + 1, None]
             r_x, J_x = rows * r_x, rows[..., None] * J_x
         grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
+        if square_root and not separate_gram:
+            residual_rows.append(r_x.reshape(batch, -1))
         if separate_gram:  # G in its own metric; L and g keep the loss's weights
             J_x = gram_root_w[:, None] * chunk[:, 1:, gram_index, :]
             if sample_root is not None:
                 J_x = sample_root[:, start + 1 : end + 1, None, None] * J_x
         J_x = J_x.reshape(batch, -1, p)
         gram += J_x.transpose(1, 2) @ J_x
+        if square_root:
+            jacobian_rows.append(J_x)
         if root_lambda > 0 or gram_root_lambda > 0 or keep_sensitivities:
             D = dh_dx @ chunk[:, :-1] + dh_dtheta  # (B, T, m, p)
             if root_lambda > 0:
@@ -374,12 +434,20 @@ def propagate_sensitivities(
                 if not separate_gram:
                     J_u = J_u.reshape(batch, -1, p)
                     gram += J_u.transpose(1, 2) @ J_u
+                    if square_root:
+                        jacobian_rows.append(J_u)
+                        residual_rows.append(r_u.reshape(batch, -1))
             if separate_gram and gram_root_lambda > 0:
                 J_u = (gram_root_lambda * D).reshape(batch, -1, p)
                 gram += J_u.transpose(1, 2) @ J_u
+                if square_root:
+                    jacobian_rows.append(J_u)
             if keep_sensitivities:
                 kept_states.append(chunk[:, 1:])
                 kept_controls.append(D)
+        if square_root:  # R and Qᵀr of every row so far: QR of [R; this chunk's rows]
+            factor, qtr = _qr_update(factor, qtr, jacobian_rows, residual_rows)
+            jacobian_rows, residual_rows = [], []
 
     rmse = torch.sqrt(state_loss / num_samples)  # the plain tracking RMSE, with or without a robust loss
     if robust_loss is not None:
@@ -390,11 +458,15 @@ def propagate_sensitivities(
         total = torch.where(unusable, torch.full_like(total, float("inf")), total)
         grad = torch.where(unusable[:, None], torch.zeros_like(grad), grad)
         gram = torch.where(unusable[:, None, None], torch.zeros_like(gram), gram)
+        if factor is not None:
+            factor = torch.where(unusable[:, None, None], torch.zeros_like(factor), factor)
+        if qtr is not None:
+            qtr = torch.where(unusable[:, None], torch.zeros_like(qtr), qtr)
     rmse = torch.where(unusable, torch.full_like(rmse, float("inf")), rmse)
     if spectral_radius:
         nan = torch.full_like(radius_max, float("nan"))
         radius_max = torch.where(diverged, nan, radius_max)
-        fraction = torch.where(diverged, nan, radius_above / steps)
+        fraction = torch.where(diverged, nan, radius_above / max(radius_count, 1))
         radius_growth = torch.where(diverged, nan, radius_growth)
     return Sensitivities(
         spectral_radius_max=radius_max if spectral_radius else None,
@@ -406,6 +478,8 @@ def propagate_sensitivities(
         grad=grad,
         gram=gram,
         diverged=unusable,
+        factor=factor,
+        qtr=qtr,
         state_sensitivities=torch.cat(kept_states, dim=1) if keep_sensitivities else None,
         control_sensitivities=torch.cat(kept_controls, dim=1) if keep_sensitivities else None,
     )

@@ -67,6 +67,10 @@ def test_robust_model_is_the_irls_model_of_the_kept_sensitivities():
     gram = torch.einsum("k,kip,kiq->pq", w, S, S) + lam * torch.einsum("kip,kiq->pq", D, D)
     torch.testing.assert_close(sens.grad[0], grad, rtol=1e-11, atol=1e-14)
     torch.testing.assert_close(sens.gram[0], gram, rtol=1e-11, atol=1e-14)
+    # and the square-root form is that of the reweighted rows: RᵀR = G, 2Rᵀ(Qᵀr) = g
+    R, qtr = sens.factor[0], sens.qtr[0]
+    torch.testing.assert_close(R.T @ R, gram, rtol=1e-10, atol=1e-12 * gram.abs().max().item())
+    torch.testing.assert_close(2 * R.T @ qtr, grad, rtol=1e-10, atol=1e-12 * grad.abs().max().item())
     # the RMSE stays the plain tracking RMSE
     torch.testing.assert_close(sens.rmse[0], (e * e).sum(-1).mean().sqrt(), rtol=1e-13, atol=0)
 
