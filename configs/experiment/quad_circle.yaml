@@ -26,6 +26,10 @@ reference:
   rate: 1.0
   height: 0.1
   heading: [1.0, 0.0, 0.0]
+# The sensitivities differentiate the plant's own RK4 step (exact gradients of the simulated loss);
+# experiment.model_step=system gives the paper's mixed setup (the system's discrete step beside the
+# RK4 plant), which the paper presets (optimizer=*_paper, gd, gdm) select.
+model_step: plant
 dt: 0.0025
 duration: 10.0
 # p = v = 0, Omega = (0, 0, 0.001), R = I
@@ -41,7 +45,6 @@ hparams:
   gdm_lr: 1.0e-3
   gdm_momentum: 0.5
   lm_damping: 20.0
-  # The Gram metric of the paper presets here (docs/paper_reproduction.md, scripts/sweep_gram_metric.py):
-  # gn_paper builds G from the whole state, as eq. 13 is typeset; ls_paper from positions and velocities.
+  # The Gram metric of gn_paper here (docs/paper_reproduction.md, scripts/sweep_gram_metric.py): G from the
+  # whole state, as eq. 13 is typeset. The other paper presets use the loss's own (the position error).
   gn_paper_gram_state_weights: [1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-  ls_paper_gram_state_weights: [1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  0.0, 0.0, 0.0,  0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
