@@ -49,6 +49,7 @@ unless ``--out``/``--markdown`` say otherwise.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import inspect
 import json
 import math
@@ -547,22 +548,28 @@ def _budget(problem: Problem, factor: int) -> int:
 
 
 def run_ours(problem: Problem, make: Callable, budget: int) -> tuple[float, _Counter, str]:
+    """Our optimizer on ``problem`` with a memoising residual closure.
+
+    The closure evaluates the residual (with its graph) only when the parameters have new values, so the
+    residual of an accepted trial point serves the next step's Jacobian, as in MINPACK; ``nfev`` counts
+    the residual evaluations actually made, ``njev`` the calls that let the optimizer differentiate
+    (every call without ``loss_only=True``).
+    """
     x = torch.tensor(problem.x0, dtype=DT, requires_grad=True)
     opt = make([x])
     count = _Counter(problem)
     res = problem.residual
+    cache: dict[str, Tensor] = {}
 
-    def closure(loss_only: bool = False):
-        count.nfev += 1
-        if loss_only:
-            with torch.no_grad():
-                loss = (res(x) ** 2).sum()
-            count.saw(loss.item())
-            return loss
-        count.njev += 1
-        r = res(x)
-        count.saw((r.detach() ** 2).sum().item())
-        return r
+    def closure(loss_only: bool = False) -> Tensor:
+        if "x" not in cache or not torch.equal(cache["x"], x.detach()):
+            count.nfev += 1
+            r = res(x)
+            cache["x"], cache["r"] = x.detach().clone(), r
+            count.saw(float((r.detach() ** 2).sum()))
+        if not loss_only:
+            count.njev += 1
+        return cache["r"]
 
     stop = "budget"
     for _ in range(budget):
@@ -656,7 +663,7 @@ def run_method(method: str, problem: Problem, budget: int) -> tuple[float, _Coun
 
 
 def benchmark(problems: list[Problem], methods: list[str], repeats: int, budget_factor: int,
-              log=print) -> list[RunResult]:
+              log=print, partial: str | None = None) -> list[RunResult]:
     """Run every method on every problem: one warm-up run (whose counts are kept), then ``repeats`` timed runs.
 
     With ``repeats = 0`` the time reported is that of the warm-up run itself.
@@ -681,6 +688,9 @@ def benchmark(problems: list[Problem], methods: list[str], repeats: int, budget_
             out.append(r)
             log(f"  {problem.case:44s} {method:28s} F={f:.10e} solved={r.solved!s:5s} nfev={r.nfev:5d} "
                 f"njev={r.njev:5d} t={r.time * 1e3:8.1f} ms  {stop}")
+        if partial:  # keep what has been measured, should a later case fail
+            with open(partial, "w") as f:
+                json.dump([{**asdict(r), "time": r.time} for r in out], f)
     return out
 
 
@@ -740,7 +750,8 @@ def large_p_step_subprocess(hidden: int, timeout: float) -> dict:
     cmd = [sys.executable, "-m", "benchmarks.least_squares", "--large-p-child", str(hidden)]
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     try:
-        proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=timeout, cwd=HERE.parent, env=env)
+        proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=timeout, cwd=HERE.parent,
+                              env=env)
     except subprocess.TimeoutExpired:
         return {"hidden": hidden, "error": f"did not finish within {timeout:.0f} s"}
     if proc.returncode != 0:
@@ -841,13 +852,15 @@ def summarise(results: list[RunResult], methods: list[str], families: dict[str, 
             if not rs:
                 continue
             solved = [r for r in rs if r.solved]
+            # None where the method stopped right after the step that solved it, never evaluating that point
+            to_solve = [r.nfev_to_solve for r in solved if r.nfev_to_solve is not None]
             applicable = [r for r in rs if not r.stop.startswith("n/a")]
             rows[method] = {
                 "cases": len(applicable), "solved": len(solved),
                 "median_nfev": statistics.median([r.nfev for r in applicable]) if applicable else None,
                 "median_njev": statistics.median([r.njev for r in applicable]) if applicable else None,
                 "median_nfev_solved": statistics.median([r.nfev for r in solved]) if solved else None,
-                "median_nfev_to_solve": statistics.median([r.nfev_to_solve for r in solved]) if solved else None,
+                "median_nfev_to_solve": statistics.median(to_solve) if to_solve else None,
                 "median_time_ms": statistics.median([r.time * 1e3 for r in applicable]) if applicable else None,
                 "total_time_s": sum(r.time for r in applicable),
             }
@@ -873,6 +886,13 @@ def markdown(summary: dict, results: list[RunResult], large: dict, command: str,
              "the RSS first met the solved test (solved cases). Budget: "
              f"{meta['budget_factor']}·(n+1) residual evaluations. Times: {timing}, then the median over cases."),
              ""]
+    lines += ["Notes:", "",
+              "- Our optimizers get a memoising residual closure (a residual computed at an accepted trial point "
+              "serves the next step's Jacobian, as MINPACK reuses it); the baseline of the before/after table "
+              "predates the memoisation fix and used a closure that evaluated the residual afresh at every call.",
+              "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8) and the same "
+              "budget (`max_nfev`); our optimizers run with their default options and stopping tolerances (1e-8).",
+              "- The machine is shared: wall times carry the noise of other processes; counts do not.", ""]
     checks = targets(results, large)
     if checks:
         lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
@@ -904,7 +924,8 @@ def markdown(summary: dict, results: list[RunResult], large: dict, command: str,
                              f"{row['nfev']} closure calls, decision {row['decision']}.")
         if large.get("fit"):
             lines += ["", "MLP fit (p = 1153, m = 200, same initial weights):", "",
-                      "| method | steps / max_nfev | final RSS | closure calls | time (s) | note |", "|---|---|---|---|---|---|"]
+                      "| method | steps / max_nfev | final RSS | closure calls | time (s) | note |",
+                      "|---|---|---|---|---|---|"]
             for row in large["fit"]:
                 lines.append(f"| {row['method']} | {row['steps']} | {row['loss']:.4e} | {row['nfev']} | "
                              f"{row['seconds']:.2f} | {row['error'] or ''} |")
@@ -967,7 +988,8 @@ def _comparison(summary: dict, baseline: dict) -> list[str]:
         for method, s in rows.items():
             b = old.get(label, {}).get(method)
             if b is None:
-                lines.append(f"| {label} | {method} | – | {s['solved']} / {s['cases']} | – | {_fmt(s['median_nfev'])} |")
+                lines.append(f"| {label} | {method} | – | {s['solved']} / {s['cases']} | – | "
+                             f"{_fmt(s['median_nfev'])} |")
             else:
                 lines.append(f"| {label} | {method} | {b['solved']} / {b['cases']} | {s['solved']} / {s['cases']} | "
                              f"{_fmt(b['median_nfev'])} | {_fmt(s['median_nfev'])} |")
@@ -987,14 +1009,16 @@ def _git() -> str:
 
 
 def _extra_methods() -> dict[str, Callable]:
-    """Options of our optimizers that exist only in newer versions (a trust-region dogleg, Moré scaling)."""
+    """Options of our optimizers that newer versions have: Moré's scaling (LM, ALM) and a dogleg trust region."""
     extra = {}
-    for cls in (dto.LevenbergMarquardt, dto.AdaptiveLevenbergMarquardt):
+    for cls, short in ((dto.LevenbergMarquardt, "LM"), (dto.AdaptiveLevenbergMarquardt, "ALM")):
         params = inspect.signature(cls.__init__).parameters
-        if "dogleg" in params:
-            extra[f"{cls.__name__} (dogleg)"] = _ours(cls, dogleg=True)
         if "scaling" in params:
-            extra[f"{cls.__name__} (Moré scaling)"] = _ours(cls, scaling=True)
+            extra[f"{short} (Moré scaling)"] = _ours(cls, scaling=True)
+        if "dogleg" in params:
+            extra[f"{short} (dogleg)"] = _ours(cls, dogleg=True)
+            if "scaling" in params:
+                extra[f"{short} (dogleg, Moré scaling)"] = _ours(cls, dogleg=True, scaling=True)
     if hasattr(dto, "Dogleg"):
         extra["Dogleg"] = _ours(dto.Dogleg)
     return extra
@@ -1013,8 +1037,25 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=str(HERE / "least_squares.json"))
     ap.add_argument("--markdown", default=str(HERE / "LEAST_SQUARES.md"))
     ap.add_argument("--baseline", default=None, help="a JSON written by an earlier run, for a before/after table")
+    ap.add_argument("--render", default=None, help="only rewrite --markdown from this results JSON (no runs)")
     ap.add_argument("--large-p-child", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+
+    if args.render is not None:
+        with open(args.render) as f:
+            saved = json.load(f)
+        fields = {f.name for f in dataclasses.fields(RunResult)}
+        results = [RunResult(**{k: v for k, v in row.items() if k in fields}) for row in saved["results"]]
+        baseline = None
+        if args.baseline:
+            with open(args.baseline) as f:
+                baseline = json.load(f)
+        meta = {"repeats": args.repeats if args.repeats is not None else 3,
+                "budget_factor": args.budget_factor, **saved["meta"]}
+        with open(args.markdown, "w") as f:
+            f.write(markdown(saved["summary"], results, saved["large_p"], saved["command"], meta, baseline))
+        print(f"wrote {args.markdown} from {args.render}")
+        return 0
 
     if args.large_p_child is not None:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
@@ -1032,7 +1073,8 @@ def main(argv: list[str] | None = None) -> int:
         mgh = mgh_problems()
         problems += mgh[:6] if args.quick else mgh
     print(f"{len(problems)} cases x {len(methods)} methods, {repeats} timed run(s) each")
-    results = benchmark(problems, methods, repeats, args.budget_factor)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    results = benchmark(problems, methods, repeats, args.budget_factor, partial=args.out + ".partial")
 
     families = {
         "NIST StRD, higher difficulty (both starts)": ("nist-higher",),
