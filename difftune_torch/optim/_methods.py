@@ -26,7 +26,8 @@ def _positive_float(value: Any, name: str, allow_zero: bool = False) -> float:
     except (TypeError, ValueError):
         raise ValueError(f"'{name}' must be a number, got {value!r}") from None
     if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ValueError(f"'{name}' must be a {'non-negative' if allow_zero else 'positive'} finite number, got {value!r}")
+        kind = "non-negative" if allow_zero else "positive"
+        raise ValueError(f"'{name}' must be a {kind} finite number, got {value!r}")
     return v
 
 
@@ -126,7 +127,8 @@ class LineSearch(LeastSquaresOptimizer):
         max_backtracks: reductions of α after the first trial (default 10).
         warm_start: start from twice the last accepted fraction of α*
             (default ``True``; no effect without ``safeguard``).
-        lower, upper: default bounds for groups that set none (∓inf).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+        lower, upper: default bounds for groups that set none (∓inf).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
@@ -423,7 +425,8 @@ class BFGS(LineSearch):
         params: parameters or param groups (groups may set ``lower``/``upper``).
         safeguard: evaluate the trial point and shrink α while the loss rises,
             as :class:`LineSearch` does (default ``False``).
-        max_backtracks: reductions of α (default 10).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+        max_backtracks: reductions of α (default 10).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
@@ -507,7 +510,8 @@ class DampedBFGS(BFGS):
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         max_backtracks: reductions of α (default 10).
-        warm_start: as in :class:`LineSearch` (default ``True``).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+        warm_start: as in :class:`LineSearch` (default ``True``).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
