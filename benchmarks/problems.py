@@ -37,8 +37,10 @@ class Problem:
 
     def config(self, *overrides: str) -> DictConfig:
         """The composed run configuration of the preset with this problem's and these ``overrides``."""
-        return copy.deepcopy(_composed((f"experiment={PRESETS[self.name]}", "logging=minimal", *self.overrides,
-                                        *overrides)))
+        # "ours" differentiates the system's own step (the presets default to the plant's);
+        # a method that wants the plant's step passes experiment.model_step=plant after this
+        return copy.deepcopy(_composed((f"experiment={PRESETS[self.name]}", "logging=minimal",
+                                        "experiment.model_step=system", *self.overrides, *overrides)))
 
     @property
     def num_samples(self) -> int:

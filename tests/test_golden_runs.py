@@ -17,7 +17,8 @@ REL = 1e-9  # the same arithmetic every time; room only for a different BLAS sum
 
 
 def _run(*overrides: str) -> dict:
-    return run_experiment(compose(*overrides, "logging=minimal"))
+    # the stored values are those of the paper's mixed model step (the presets now default to the plant's)
+    return run_experiment(compose(*overrides, "logging=minimal", "experiment.model_step=system"))
 
 
 def test_quadrotor_gd_two_iterations_on_one_second_of_the_circle():
