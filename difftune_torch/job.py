@@ -27,7 +27,7 @@ def default_threads(trials: int) -> int:
 
     One trial runs thousands of tiny kernels, where extra threads only add
     overhead; a batch of trials makes the per-sample Jacobians big enough to
-    split across every core (the thread study in benchmarks/RESULTS.md).
+    split across every core (the thread study of ``python -m benchmarks.run``).
     """
     return 1 if trials == 1 else (os.cpu_count() or 1)
 

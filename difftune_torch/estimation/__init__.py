@@ -1,4 +1,4 @@
-"""Noisy sensors, an extended Kalman filter, and the closed loop on estimates (issue 5).
+"""Noisy sensors, an extended Kalman filter, and the closed loop on estimates.
 
 See ``docs/noise_and_logged_data.md``.
 """

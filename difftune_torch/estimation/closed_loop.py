@@ -43,12 +43,12 @@ class EstimatedClosedLoop:
     ``compile=True`` runs each sample through one :func:`torch.compile`-d function
     (controller, the plant's :meth:`~difftune_torch.rollout.Plant.step_function`,
     EKF predict with its ``jacfwd`` Jacobian, sensors, update). The per-sample
-    work is hundreds of tiny operations, so fusing them pays: measured 22.2 ms → 2.06 ms
-    per sample for 100 quadrotor trials on one CPU thread (10.8×,
-    ``scripts/estimation_batch_cost.py``), states equal to
-    the eager loop's to round-off. The one-time compilation takes about 40 s cold on
-    2 CPU cores (a second graph when ``jacobian_every`` > 1). The plant must have a
-    step function (``ODEPlant`` with ``euler``/``rk4``, ``DiscretePlant``).
+    work is hundreds of tiny operations, so fusing them pays (``python -m
+    scripts.estimation_batch_cost --compile`` measures it; figures in
+    docs/noise_and_logged_data.md); states equal the eager loop's to round-off.
+    It costs a one-time compilation per batch shape (a second graph when
+    ``jacobian_every`` > 1). The plant must have a step function (``ODEPlant``
+    with ``euler``/``rk4``, ``DiscretePlant``).
     """
 
     def __init__(
