@@ -740,7 +740,8 @@ def large_p_step_subprocess(hidden: int, timeout: float) -> dict:
     cmd = [sys.executable, "-m", "benchmarks.least_squares", "--large-p-child", str(hidden)]
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     try:
-        proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=timeout, cwd=HERE.parent, env=env)
+        proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=timeout, cwd=HERE.parent,
+                              env=env)
     except subprocess.TimeoutExpired:
         return {"hidden": hidden, "error": f"did not finish within {timeout:.0f} s"}
     if proc.returncode != 0:
@@ -904,7 +905,8 @@ def markdown(summary: dict, results: list[RunResult], large: dict, command: str,
                              f"{row['nfev']} closure calls, decision {row['decision']}.")
         if large.get("fit"):
             lines += ["", "MLP fit (p = 1153, m = 200, same initial weights):", "",
-                      "| method | steps / max_nfev | final RSS | closure calls | time (s) | note |", "|---|---|---|---|---|---|"]
+                      "| method | steps / max_nfev | final RSS | closure calls | time (s) | note |",
+                      "|---|---|---|---|---|---|"]
             for row in large["fit"]:
                 lines.append(f"| {row['method']} | {row['steps']} | {row['loss']:.4e} | {row['nfev']} | "
                              f"{row['seconds']:.2f} | {row['error'] or ''} |")
@@ -967,7 +969,8 @@ def _comparison(summary: dict, baseline: dict) -> list[str]:
         for method, s in rows.items():
             b = old.get(label, {}).get(method)
             if b is None:
-                lines.append(f"| {label} | {method} | – | {s['solved']} / {s['cases']} | – | {_fmt(s['median_nfev'])} |")
+                lines.append(f"| {label} | {method} | – | {s['solved']} / {s['cases']} | – "
+                             f"| {_fmt(s['median_nfev'])} |")
             else:
                 lines.append(f"| {label} | {method} | {b['solved']} / {b['cases']} | {s['solved']} / {s['cases']} | "
                              f"{_fmt(b['median_nfev'])} | {_fmt(s['median_nfev'])} |")

@@ -95,18 +95,15 @@ class ODEPlant(Plant):
     ``odeint`` call on the grid of every sample's sub-steps, the held control
     being computed in the solver's ``callback_step`` hook at each sample time:
     the same states, bit for bit, as one call per interval, without
-    torchdiffeq's per-call setup (about 450 µs a call).
+    torchdiffeq's per-call setup for every interval.
 
     ``compile=True`` (``euler`` and ``rk4`` only, no ``options``) instead runs
     the whole loop as one compiled program (see :class:`_CompiledLoop`): the
     controller and the solver's stages, the same formulas as torchdiffeq's
     (states within ~1e-14 of the eager path), with the time loop itself in
-    C++. Quadrotor, 1 thread: 34 µs a sample against 821 µs eager at batch 1
-    (24×), ``benchmarks/compiled_paths.py``. It costs a one-time compilation
-    per horizon, batch shape and dtype: 5.6–10.3 s for the quadrotor on 2 CPU
-    cores with inductor's on-disk cache as it was (the "first call" line of
-    benchmarks/RESULTS.md, the warm-ups of ``compiled_paths.py``); a cold
-    cache adds the C++ build. Off by default.
+    C++ (``python -m benchmarks.compiled_paths`` measures the gain). It costs a
+    one-time compilation per horizon, batch shape and dtype (a cold inductor
+    cache adds the C++ build). Off by default.
     """
 
     #: Methods ``compile=True`` and :meth:`step_function` replicate (those :mod:`.integrators` implements).
@@ -232,10 +229,9 @@ class _CompiledLoop:
     The loop over the samples is torch's ``scan`` operator, whose body is the
     closed-loop step ``(x_k, ref_k, dt_k) -> (x_{k+1}, u_k)``; inductor lowers
     it to a while-loop, and with its C++ wrapper (``cpp_wrapper``) the loop
-    itself runs in C++: no Python, no dispatcher and no guard checks per sample.
-    Measured on the quadrotor at batch 1 (1 thread, ``benchmarks/compiled_paths.py``):
-    34 µs a sample against 216 µs for the compiled step called from a Python
-    loop and 821 µs eager.
+    itself runs in C++: no Python, no dispatcher and no guard checks per sample
+    (``python -m benchmarks.compiled_paths`` compares it with the compiled step
+    called from a Python loop and with the eager loop).
 
     Where this torch has no ``scan`` the step alone is compiled and called
     once per sample (the same numbers, slower).

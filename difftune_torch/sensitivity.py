@@ -97,8 +97,8 @@ class LocalJacobians:
     ``h`` has few outputs (``m``) and many inputs (``n + p``): reverse mode.
     ``f``'s come from :meth:`System.step_jacobians
     <difftune_torch.systems.base.System.step_jacobians>`: forward mode by
-    default (``f`` has about as many inputs, ``n + m``, as outputs, ``n``;
-    measured 1.6× faster than reverse mode for the quadrotor), or the system's
+    default (``f`` has about as many inputs, ``n + m``, as outputs, ``n``,
+    and ``jacfwd`` pushes ``n + m`` tangents through one evaluation), or the system's
     own hand-derived ones. Both are vmapped over the rows.
 
     ``compile=True`` traces the vmapped Jacobians into a graph of plain ATen
@@ -107,13 +107,10 @@ class LocalJacobians:
     of ``block_rows`` rows (a short last block is padded, so there is one
     compiled shape per dtype and device). The model's and the controller's
     attributes other than the gains are baked into the graph as constants:
-    build a new ``LocalJacobians`` after changing them. Measured on the
-    quadrotor (1 CPU thread, hand-derived step Jacobians,
-    ``benchmarks/compiled_paths.py``): 5.6 µs a row against 17.0 µs eager on
-    4000 rows, 7.0 against 20.6 µs on 40 000; blocks of 128 rows took 9.7 and
-    9.7 µs, of 2048 rows 7.8 and 5.7 µs (the sensitivities call it on about
-    2900 to 4000 rows at a time). The one-time compilation takes 30–60 s cold
-    on 2 cores (seconds once inductor's on-disk cache is warm).
+    build a new ``LocalJacobians`` after changing them. The default
+    ``block_rows`` was chosen with ``python -m benchmarks.compiled_paths``
+    (the sensitivities call it on thousands of rows at a time). The one-time
+    compilation is much shorter once inductor's on-disk cache is warm.
     """
 
     def __init__(
@@ -177,9 +174,8 @@ def _small_matmuls_as_sums(graph: torch.fx.GraphModule, max_inner: int = 8) -> t
     ``(a[..., :, :, None] * b[..., None, :, :]).sum(-2)``.
 
     Inductor leaves ``bmm`` to an external kernel, one call each; as pointwise work the
-    products fuse with their neighbours. On the quadrotor's Jacobians (21 such products a
-    row) ``benchmarks/compiled_paths.py`` gave 8.1 µs a row before this rewrite and 5.6 after
-    (4000 rows, 512-row blocks).
+    products fuse with their neighbours (the quadrotor's Jacobians have 21 such products a
+    row; ``python -m benchmarks.compiled_paths`` measures the effect).
     """
     aten = torch.ops.aten
     for node in list(graph.graph.nodes):

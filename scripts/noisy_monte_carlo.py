@@ -30,8 +30,8 @@ from difftune_torch.estimation import (
     NoiseStream,
     QuadrotorManifold,
     QuadrotorSensor,
-    estimation_rmse,
     TrueRMSERecorder,
+    estimation_rmse,
 )
 from difftune_torch.loss import TrackingLoss
 from difftune_torch.optim import GaussNewton, LevenbergMarquardt, LineSearch

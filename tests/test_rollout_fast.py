@@ -88,7 +88,6 @@ def test_compilable_methods_are_the_replicated_steps():
 
 
 def test_a_loop_torch_cannot_compile_runs_uncompiled_with_a_warning(monkeypatch):
-    from difftune_torch import _scan_loops
 
     real_compile = torch.compile
 

@@ -351,9 +351,8 @@ def test_the_status_survives_a_checkpoint():
 def test_results_json_names_the_test_and_counts_frozen_trials(tmp_path):
     import json
 
-    from difftune_torch.experiment import run_experiment
-
     from difftune_torch import compose as make_cfg
+    from difftune_torch.experiment import run_experiment
 
     cfg = make_cfg("experiment.duration=1.0", "iterations=2", "optimizer=gn", "logging.figures=false",
                    "logging.progress=false", "experiment.model_step=plant")

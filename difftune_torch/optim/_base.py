@@ -110,9 +110,13 @@ def _check_lr(value: Any) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"'lr' (the factor the step of a group is scaled by) must be a number, got {value!r}") from None
+        raise ValueError(
+            f"'lr' (the factor the step of a group is scaled by) must be a number, got {value!r}"
+        ) from None
     if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"'lr' (the factor the step of a group is scaled by) must be positive and finite, got {value!r}")
+        raise ValueError(
+            f"'lr' (the factor the step of a group is scaled by) must be positive and finite, got {value!r}"
+        )
     return v
 
 

@@ -26,7 +26,8 @@ def _positive_float(value: Any, name: str, allow_zero: bool = False) -> float:
     except (TypeError, ValueError):
         raise ValueError(f"'{name}' must be a number, got {value!r}") from None
     if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise ValueError(f"'{name}' must be a {'non-negative' if allow_zero else 'positive'} finite number, got {value!r}")
+        kind = "non-negative" if allow_zero else "positive"
+        raise ValueError(f"'{name}' must be a {kind} finite number, got {value!r}")
     return v
 
 
@@ -113,10 +114,8 @@ class LineSearch(LeastSquaresOptimizer):
     itself. Where the gradient or ``G`` are off by a steady factor, as near
     the optimum of a plant that the Jacobians' model only approximates, this
     saves the same backtracks at every step; the fraction doubles back towards
-    1 while the full step keeps working. The quadrotor LS run of
-    ``benchmarks/run.py`` (RK4 plant, discrete-model Jacobians) took 50
-    rollouts for 100 steps with both rules, against 263 for 67 steps with
-    halving from ``α*`` (the previous RESULTS.md).
+    1 while the full step keeps working (benchmarks/README.md gives the
+    rollouts it saved on the quadrotor).
     ``safeguard=False`` is the paper's variant (no trial evaluation, one
     closure call per step).
 
@@ -126,7 +125,8 @@ class LineSearch(LeastSquaresOptimizer):
         max_backtracks: reductions of α after the first trial (default 10).
         warm_start: start from twice the last accepted fraction of α*
             (default ``True``; no effect without ``safeguard``).
-        lower, upper: default bounds for groups that set none (∓inf).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+        lower, upper: default bounds for groups that set none (∓inf).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
@@ -423,7 +423,8 @@ class BFGS(LineSearch):
         params: parameters or param groups (groups may set ``lower``/``upper``).
         safeguard: evaluate the trial point and shrink α while the loss rises,
             as :class:`LineSearch` does (default ``False``).
-        max_backtracks: reductions of α (default 10).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+        max_backtracks: reductions of α (default 10).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
@@ -507,7 +508,8 @@ class DampedBFGS(BFGS):
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         max_backtracks: reductions of α (default 10).
-        warm_start: as in :class:`LineSearch` (default ``True``).        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
+        warm_start: as in :class:`LineSearch` (default ``True``).
+        **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 

@@ -43,8 +43,8 @@ class System(nn.Module, abc.ABC):
 
         The sensitivities call it under ``vmap``. The default differentiates
         :meth:`step` with ``torch.func.jacfwd``; a system with hand-derived
-        Jacobians may override it to go faster (the quadrotor's: 8.5–9.4× faster,
-        ``benchmarks/step_jacobians.py``),
+        Jacobians may override it to go faster (the quadrotor's;
+        ``python -m benchmarks.step_jacobians`` compares them),
         and :func:`~difftune_torch.checks.check_model` compares an override with
         ``jacfwd`` before the first rollout.
         """
@@ -61,9 +61,9 @@ class IntegratedSystem(System):
     formulas) on ``system.rhs``: the step that ``ODEPlant(system, method, substeps)``
     simulates. As the :class:`~difftune_torch.Tuner`'s model next to that plant, the
     sensitivities are the exact derivatives of the simulated loss, where the system's own
-    ``step`` (forward Euler, or the quadrotor's ``R exp(dtΩ^)``) is another discretisation:
-    on the quadrotor at tuned gains the two disagree by 5.7× on the slope along the
-    gradient (``scripts/model_step_slopes.py``). The Jacobians come from ``jacfwd``
+    ``step`` (forward Euler, or the quadrotor's ``R exp(dtΩ^)``) is another discretisation,
+    whose slope along the gradient can differ from the plant's by a large factor
+    (``python -m scripts.model_step_slopes`` shows it). The Jacobians come from ``jacfwd``
     through every stage of this step (no hand-derived ``step_jacobians``). Attributes it does
     not have itself (``mass``, ``inertia``, ...) are read from ``system``.
     """

@@ -95,7 +95,7 @@ class Quadrotor(System):
     def step_jacobians(self, x: Tensor, u: Tensor, dt) -> tuple[Tensor, Tensor]:
         """:meth:`step`'s Jacobians by hand, for one sample or a batch ``(..., 18)``.
 
-        8.5–9.4× faster than ``jacfwd`` per sample (``benchmarks/step_jacobians.py``).
+        Faster than ``jacfwd`` per sample (``python -m benchmarks.step_jacobians``).
 
         With ``E = exp(dt Ω^)`` and ``R' = R E``: ``∂p'/∂v = dt I``;
         ``∂v'/∂R_{i2} = −dt f/m``, ``∂v'/∂f = −(dt/m) R e3``;

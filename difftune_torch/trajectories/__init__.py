@@ -2,6 +2,17 @@
 
 from .base import Reference, ReferenceSamples, sample_times, stack_references
 from .circle import PlanarCircle
+from .quadrotor import Circle3D, Figure8, FunctionReference, QuadrotorReference, SinusoidReference
 
-__all__ = ["Reference", "ReferenceSamples", "sample_times", "stack_references", "PlanarCircle"]
-from .quadrotor import Circle3D, Figure8, FunctionReference, QuadrotorReference, SinusoidReference; __all__ += ["QuadrotorReference", "SinusoidReference", "Circle3D", "Figure8", "FunctionReference"]  # noqa: E402,E702
+__all__ = [
+    "Reference",
+    "ReferenceSamples",
+    "sample_times",
+    "stack_references",
+    "PlanarCircle",
+    "QuadrotorReference",
+    "SinusoidReference",
+    "Circle3D",
+    "Figure8",
+    "FunctionReference",
+]

@@ -36,11 +36,11 @@ def test_cartpole_passes_the_model_check_and_the_fd_self_check():
 
 
 def test_pendulum_is_a_complete_model_in_40_lines():
-    from examples.pendulum import Pendulum, PendulumPD, Swing
     from difftune_torch.loss import TrackingLoss
     from difftune_torch.optim import LineSearch
     from difftune_torch.trajectories import sample_times
     from difftune_torch.tuner import Tuner
+    from examples.pendulum import Pendulum, PendulumPD, Swing
 
     assert len((ROOT / "examples" / "pendulum.py").read_text().splitlines()) <= 40
     times = sample_times(3.0, 0.01)
@@ -54,6 +54,7 @@ def test_pendulum_is_a_complete_model_in_40_lines():
 def test_template_is_working_code(monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "template"))
     import my_system
+
     from difftune_torch.loss import TrackingLoss
     from difftune_torch.optim import AdaptiveLevenbergMarquardt
     from difftune_torch.trajectories import sample_times

@@ -10,8 +10,8 @@ standard starting point x0, and the published minimiser x* / minimum f*
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable, Optional
 
 import torch
 from torch import Tensor
@@ -23,7 +23,7 @@ class Problem:
     residuals: Callable[[Tensor], Tensor]
     x0: tuple
     f_star: float
-    x_star: Optional[tuple] = None
+    x_star: tuple | None = None
 
 
 def rosenbrock(x: Tensor) -> Tensor:  # MGH #1: x* = (1, 1), f* = 0

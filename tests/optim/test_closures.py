@@ -127,7 +127,10 @@ def test_weights_and_blocks_equal_the_hand_weighted_residual():
             opt, closure = ALM([ab, c], weights=w), lambda ab=ab, c=c: exp_residuals(ab, c, t, y)
         else:
             opt = ALM([ab, c], weights=(w[:8], w[8:]))
-            closure = lambda ab=ab, c=c: (exp_residuals(ab, c, t, y)[:8], exp_residuals(ab, c, t, y)[8:])
+
+            def closure(ab=ab, c=c):
+                return exp_residuals(ab, c, t, y)[:8], exp_residuals(ab, c, t, y)[8:]
+
         losses = [float(opt.step(closure)) for _ in range(6)]
         runs.append((ab.detach().clone(), losses))
     for ab, losses in runs[1:]:

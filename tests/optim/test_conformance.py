@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from difftune_torch.optim import (
-    LS,
     BFGS,
+    LS,
     AdaptiveLevenbergMarquardt,
     DampedBFGS,
     GaussNewton,

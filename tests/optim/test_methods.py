@@ -97,7 +97,8 @@ def test_line_search_all_trials_fail_keeps_params():
 
     def closure():
         loss = 1.0 if x.item() == 0.0 else 2.0  # every move makes it worse
-        return QuadraticModel(torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT), torch.tensor([[1.0]], dtype=DT))
+        return QuadraticModel(torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT),
+                              torch.tensor([[1.0]], dtype=DT))
 
     opt.step(closure)
     info = opt.last_step_info()
@@ -198,7 +199,8 @@ def test_adaptive_lm_rejects_infinite_trial_and_raises_damping():
 
     def closure():
         loss = math.inf if x.abs().item() > 0.01 else 1.0 - x.item()
-        return QuadraticModel(torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT), torch.tensor([[1.0]], dtype=DT))
+        return QuadraticModel(torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT),
+                              torch.tensor([[1.0]], dtype=DT))
 
     opt.step(closure)
     info = opt.last_step_info()

@@ -72,7 +72,8 @@ def test_nonlinear_problems(seed, m, p, log_cond, name, bounded):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 10_000), p=st.integers(1, 4), batch=st.integers(1, 4), name=st.sampled_from(sorted(OPTIMIZERS)),
+@given(seed=st.integers(0, 10_000), p=st.integers(1, 4), batch=st.integers(1, 4),
+       name=st.sampled_from(sorted(OPTIMIZERS)),
        singular=st.booleans())
 def test_random_models_batched(seed, p, batch, name, singular):
     """Random PSD (possibly singular) models, inconsistent with any residual: still no NaN, bounds hold."""
@@ -81,7 +82,8 @@ def test_random_models_batched(seed, p, batch, name, singular):
     opt = OPTIMIZERS[name]([{"params": [x], "lower": 0.0, "upper": 1.0}])
     for _ in range(4):
         J = torch.randn(batch, 1 if singular else p + 1, p, generator=g, dtype=DT)
-        model = QuadraticModel(torch.rand(batch, generator=g, dtype=DT) * 5, torch.randn(batch, p, generator=g, dtype=DT),
+        model = QuadraticModel(torch.rand(batch, generator=g, dtype=DT) * 5,
+                               torch.randn(batch, p, generator=g, dtype=DT),
                                J.transpose(-1, -2) @ J)
         opt.step(lambda: model)
         info = opt.last_step_info()
