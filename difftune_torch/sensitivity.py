@@ -289,6 +289,12 @@ def propagate_sensitivities(
     as fit a fixed memory budget). ``jacobians`` reuses a :class:`LocalJacobians`
     (a compiled one, say) for ``system`` and ``controller``.
 
+    With a robust loss (:attr:`TrackingLoss.robust`) the state rows of sample ``k``
+    in ``r`` and ``J`` (and in the Gram metric's ``J``) are scaled by
+    ``√ρ'(‖e_k‖²/s²)``: ``L`` is the robust loss, ``g`` its exact gradient and
+    ``G`` the IRLS Gram matrix (and ``R``, ``Qᵀr`` their square-root form); the
+    control rows and the RMSE are unchanged.
+
     ``square_root=True`` also delivers the square-root form of ``G``
     (:attr:`Sensitivities.factor` ``R``, :attr:`Sensitivities.qtr` ``Qᵀr``): a QR of
     the stacked weighted Jacobian rows, updated chunk by chunk (``R`` is the QR of
@@ -344,6 +350,9 @@ def propagate_sensitivities(
     desired = reference["state"]
     errors = loss.state_errors(states, desired)  # (B, N, q), as TrackingLoss(trajectory) computes them
     state_loss = (errors * errors).sum(dim=(1, 2))
+    # a robust loss: IRLS weights per sample scale the rows of r and J (and of the Gram metric's J)
+    sample_root = None if (w := loss.sample_weights(errors)) is None else w.sqrt()
+    robust_loss = None if sample_root is None else loss.error_loss(errors)
 
     steps = num_samples - 1
     if chunk_size is None:
@@ -397,11 +406,16 @@ def propagate_sensitivities(
 
         J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end
         r_x = errors[:, start + 1 : end + 1]
+        if sample_root is not None:
+            rows = sample_root[:, start + 1 : end + 1, None]
+            r_x, J_x = rows * r_x, rows[..., None] * J_x
         grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
         if square_root and not separate_gram:
             residual_rows.append(r_x.reshape(batch, -1))
         if separate_gram:  # G in its own metric; L and g keep the loss's weights
             J_x = gram_root_w[:, None] * chunk[:, 1:, gram_index, :]
+            if sample_root is not None:
+                J_x = sample_root[:, start + 1 : end + 1, None, None] * J_x
         J_x = J_x.reshape(batch, -1, p)
         gram += J_x.transpose(1, 2) @ J_x
         if square_root:
@@ -431,6 +445,9 @@ def propagate_sensitivities(
             factor, qtr = _qr_update(factor, qtr, jacobian_rows, residual_rows)
             jacobian_rows, residual_rows = [], []
 
+    rmse = torch.sqrt(state_loss / num_samples)  # the plain tracking RMSE, with or without a robust loss
+    if robust_loss is not None:
+        state_loss = robust_loss
     total = state_loss + control_loss
     unusable = diverged | ~torch.isfinite(total) | ~torch.isfinite(grad).all(-1) | ~torch.isfinite(gram).all(-1).all(-1)
     if unusable.any():
@@ -441,7 +458,6 @@ def propagate_sensitivities(
             factor = torch.where(unusable[:, None, None], torch.zeros_like(factor), factor)
         if qtr is not None:
             qtr = torch.where(unusable[:, None], torch.zeros_like(qtr), qtr)
-    rmse = torch.sqrt(state_loss / num_samples)
     rmse = torch.where(unusable, torch.full_like(rmse, float("inf")), rmse)
     if spectral_radius:
         nan = torch.full_like(radius_max, float("nan"))
