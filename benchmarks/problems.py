@@ -83,9 +83,16 @@ def _composed(overrides: tuple[str, ...]) -> DictConfig:
     return compose(*overrides)
 
 
+#: What every benchmark problem sets beyond its preset: the sensitivities from the system's own
+#: discrete step (what peer (3) differentiates, and the hand-derived quadrotor Jacobians);
+#: ``experiment.model_step=plant`` as an extra override gives the plant's integrator instead.
+BENCHMARK_OVERRIDES = ("experiment.model_step=system",)
+
+
 def problem(name: str, duration: float | None = None) -> Problem:
     """The benchmark problem ``name`` (a key of :data:`PRESETS`), over ``duration`` seconds or the preset's."""
-    return Problem(name, () if duration is None else (f"experiment.duration={duration!r}",))
+    horizon = () if duration is None else (f"experiment.duration={duration!r}",)
+    return Problem(name, (*BENCHMARK_OVERRIDES, *horizon))
 
 
 def dubins(duration: float | None = None) -> Problem:

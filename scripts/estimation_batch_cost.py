@@ -25,7 +25,8 @@ def iteration_time(batch: int, duration: float, repeats: int, jacobian_every: in
                    compile: bool = False) -> dict[str, float]:
     """Best wall times of the EKF loop, the sensitivities and both (one iteration)."""
     experiment = build_experiment(compose(
-        "experiment=quad_circle_noisy", f"experiment.duration={duration!r}", f"trials={batch}",
+        "experiment=quad_circle_noisy", "experiment.model_step=system", f"experiment.duration={duration!r}",
+        f"trials={batch}",
         f"experiment.estimator.jacobian_every={jacobian_every}", f"compile={str(compile).lower()}"))
     model, controller, times, loss, loop = (experiment.model, experiment.controller, experiment.times,
                                             experiment.loss, experiment.simulate)

@@ -11,7 +11,8 @@ preset). Reports the plant's true position RMSE before and after tuning.
     python -m scripts.model_mismatch --iterations 1 --duration 0.5 --no-compile   # a quick run
 
 The problem is the preset's, built by ``difftune_torch.compose``/``build_tuner`` with
-``experiment.plant.system`` set to the heavier quadrotor.
+``experiment.plant.system`` set to the heavier quadrotor and ``experiment.model_step=system``
+(the sensitivities and the EKF from the nominal model's own discrete step).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ def mismatch_overrides(args: argparse.Namespace) -> list[str]:
                     f"inertia:[{inertia}],gravity:{nominal.gravity!r}}}")
     return [f"experiment={preset}_noisy" if args.noisy else f"experiment={preset}", f"optimizer={args.method}",
             f"iterations={args.iterations}", f"experiment.duration={args.duration!r}",
-            f"experiment.plant.system={plant_system}", f"compile={str(args.compile).lower()}",
+            f"experiment.plant.system={plant_system}", "experiment.model_step=system",
+            f"compile={str(args.compile).lower()}",
             *([f"experiment.estimator.jacobian_every={args.jacobian_every}"] if args.noisy else []),
             "logging=minimal"]
 

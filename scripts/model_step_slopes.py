@@ -4,8 +4,9 @@
     python -m scripts.model_step_slopes --iterations 1 --duration 0.5 --no-compile   # a quick run
 
 Tunes the quadrotor circle with the safeguarded LS (RK4 plant, Jacobians from the
-discrete model ``Quadrotor.step``, as the presets do; compiled: ``experiment=quad_circle
-optimizer=ls compile=true`` through ``difftune_torch.compose``/``build_tuner``) for ``--iterations``
+discrete model ``Quadrotor.step``, the paper's setup; compiled: ``experiment=quad_circle
+optimizer=ls experiment.model_step=system compile=true`` through
+``difftune_torch.compose``/``build_tuner``) for ``--iterations``
 steps, then, along ``d = −g/‖g‖`` at the gains reached, prints the slope of the loss
 
 * by central differences of the RK4 plant's loss and of the discrete plant's loss;
@@ -33,7 +34,8 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of the circle (the preset's: 10)")
     parser.add_argument("--no-compile", dest="compile", action="store_false", help="eager loops and Jacobians")
     args = parser.parse_args()
-    cfg = compose("experiment=quad_circle", "optimizer=ls", f"experiment.duration={args.duration!r}",
+    cfg = compose("experiment=quad_circle", "optimizer=ls", "experiment.model_step=system",
+                  f"experiment.duration={args.duration!r}",
                   f"compile={str(args.compile).lower()}", "logging=minimal")
     with job_state(int(cfg.seed), 1):
         experiment, tuner = build_tuner(cfg)

@@ -1,9 +1,10 @@
 """Golden results of the presets through the runner (compose + run_experiment): the numbers stay put.
 
 The stored values were produced by this code on the CPU in float64 (one thread); a change
-that moves them must say why. The short runs are in the default suite; the full Dubins LS
-run (the paper's mixed model step: Euler-model sensitivities on the RK4 plant) and the
-longer quadrotor GD run are ``slow``.
+that moves them must say why. Every run pins ``experiment.model_step=system`` (the paper's
+mixed setup: the system's own discrete step for the sensitivities beside the RK4 plant),
+whatever the presets' default. The short runs are in the default suite; the full Dubins LS
+run and the longer quadrotor GD run are ``slow``.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ REL = 1e-9  # the same arithmetic every time; room only for a different BLAS sum
 
 
 def _run(*overrides: str) -> dict:
-    return run_experiment(compose(*overrides, "logging=minimal"))
+    return run_experiment(compose(*overrides, "experiment.model_step=system", "logging=minimal"))
 
 
 def test_quadrotor_gd_two_iterations_on_one_second_of_the_circle():
