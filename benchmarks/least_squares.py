@@ -1115,6 +1115,7 @@ def main(argv: list[str] | None = None) -> int:
                    "results": [{**asdict(r), "time": r.time} for r in results]}, f, indent=1)
     with open(args.markdown, "w") as f:
         f.write(markdown(summary, results, large, command.strip(), meta, baseline))
+    Path(args.out + ".partial").unlink(missing_ok=True)
     for label, rows in summary.items():
         print(f"\n{label}")
         for method, s in rows.items():
