@@ -8,6 +8,7 @@ set to the paper's value. Written to ``results/paper_ablations/paper_gains_rmse.
 explanation of the gain differences quotes it.
 
     python scripts/paper_gains_rmse.py
+    python scripts/paper_gains_rmse.py --cases quad_circle --methods gn_paper   # one row, the others kept
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ def _renderer():
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--threshold", type=float, default=0.10)
+    parser.add_argument("--cases", nargs="+", default=["quad_circle", "quad_figure8"])
+    parser.add_argument("--methods", nargs="+", default=None, help="appendix columns (default: all five)")
     parser.add_argument("--out", type=Path, default=REPO / "results" / "paper_ablations" / "paper_gains_rmse.json")
     args = parser.parse_args(argv)
     import torch
@@ -43,8 +46,11 @@ def main(argv=None) -> int:
     renderer = _renderer()
     paper = renderer._paper_gains()
     results = renderer.load_results()
-    out: dict = {"command": "python scripts/paper_gains_rmse.py " + " ".join(sys.argv[1:]), "cases": {}}
-    for case in ("quad_circle", "quad_figure8"):
+    # a partial run (--cases, --methods) updates the rows it computes and keeps the others
+    out: dict = json.loads(args.out.read_text()) if args.out.exists() else {"cases": {}}
+    out.setdefault("commands", []).append("python scripts/paper_gains_rmse.py " + " ".join(sys.argv[1:]))
+    out.pop("command", None)
+    for case in args.cases:
         exp = build_experiment(difftune_torch.compose(f"experiment={case}", "optimizer=gd"))
         controller = exp.controller
         dtype = controller.gains_vector().dtype
@@ -55,8 +61,10 @@ def main(argv=None) -> int:
             return float(exp.loss(run).double().div(len(exp.times)).sqrt()[0])
 
         names = [f"{renderer.GAIN_SYMBOLS[n]},{a}" for n, a in renderer.QUAD_GAIN_ROWS]
-        rows = {}
+        rows = out["cases"].setdefault(case, {})
         for method, theirs in paper[case].items():
+            if args.methods is not None and method not in args.methods:
+                continue
             row = {"paper_gains_rmse": rmse(theirs)}
             r = results[case].get(method)
             if r is not None:
@@ -71,7 +79,6 @@ def main(argv=None) -> int:
                 row["one_gain_at_the_paper_value"] = swaps
             rows[method] = row
             print(case, method, json.dumps(row)[:300], flush=True)
-        out["cases"][case] = rows
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1) + "\n")
     return 0
