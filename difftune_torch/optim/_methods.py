@@ -114,10 +114,8 @@ class LineSearch(LeastSquaresOptimizer):
     itself. Where the gradient or ``G`` are off by a steady factor, as near
     the optimum of a plant that the Jacobians' model only approximates, this
     saves the same backtracks at every step; the fraction doubles back towards
-    1 while the full step keeps working. The quadrotor LS run of
-    ``benchmarks/run.py`` (RK4 plant, discrete-model Jacobians) took 50
-    rollouts for 100 steps with both rules, against 263 for 67 steps with
-    halving from ``α*`` (the previous RESULTS.md).
+    1 while the full step keeps working (benchmarks/README.md gives the
+    rollouts it saved on the quadrotor).
     ``safeguard=False`` is the paper's variant (no trial evaluation, one
     closure call per step).
 
