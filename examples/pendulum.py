@@ -1,9 +1,7 @@
 """Inverted pendulum with a PD controller: the smallest complete model (docs/extending.md)."""
 import torch
 
-from difftune_torch.controllers import Controller
-from difftune_torch.systems import System
-from difftune_torch.trajectories import Reference
+from difftune_torch import Controller, Reference, System
 
 
 class Pendulum(System):
@@ -24,8 +22,8 @@ class PendulumPD(Controller):
     """u = k_p (θ_d − θ) + k_d (ω_d − ω). Upright is stable for k_p > I g/l: hence lower=10."""
     def __init__(self, k_p: float = 12.0, k_d: float = 1.0):
         super().__init__()
-        self.add_gain("k_p", k_p, lower=10.0)
-        self.add_gain("k_d", k_d, lower=0.1)
+        self.add_gain("k_p", k_p, lower=10.0, upper=200.0)  # bounds per gain, from what each does
+        self.add_gain("k_d", k_d, lower=0.1, upper=20.0)
 
     def forward(self, x, ref):  # gains are scalars, or (B,) with per-trial gains: elementwise
         error = ref["state"] - x
