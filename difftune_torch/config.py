@@ -79,6 +79,10 @@ class LossConfig:
     # the exact Gauss-Newton matrix); L and g always use the loss weights.
     gram_state_weights: list[float] | None = None
     gram_control_weight: float | None = None
+    # A robust loss on each sample's weighted state error (null: quadratic; "huber", "soft_l1", "cauchy")
+    # and its scale, in the units of the weighted error.
+    robust: str | None = None
+    robust_scale: float = 1.0
 
 
 @dataclass
@@ -231,7 +235,7 @@ class RunConfig:
     dtype: str = "float64"
     chunk_size: int | None = None
     #: torch.compile the closed loop, the EKF step and the sensitivities (a one-time
-    #: compilation of seconds to a minute; pays off for long runs, see docs/runner.md).
+    #: compilation; pays off for long runs, see docs/runner.md).
     compile: bool = False
     #: Continue from ``checkpoint.pt`` in the run directory (start afresh when there is none).
     resume: bool = False

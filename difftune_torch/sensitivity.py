@@ -97,8 +97,8 @@ class LocalJacobians:
     ``h`` has few outputs (``m``) and many inputs (``n + p``): reverse mode.
     ``f``'s come from :meth:`System.step_jacobians
     <difftune_torch.systems.base.System.step_jacobians>`: forward mode by
-    default (``f`` has about as many inputs, ``n + m``, as outputs, ``n``;
-    measured 1.6× faster than reverse mode for the quadrotor), or the system's
+    default (``f`` has about as many inputs, ``n + m``, as outputs, ``n``,
+    and ``jacfwd`` pushes ``n + m`` tangents through one evaluation), or the system's
     own hand-derived ones. Both are vmapped over the rows.
 
     ``compile=True`` traces the vmapped Jacobians into a graph of plain ATen
@@ -107,13 +107,10 @@ class LocalJacobians:
     of ``block_rows`` rows (a short last block is padded, so there is one
     compiled shape per dtype and device). The model's and the controller's
     attributes other than the gains are baked into the graph as constants:
-    build a new ``LocalJacobians`` after changing them. Measured on the
-    quadrotor (1 CPU thread, hand-derived step Jacobians,
-    ``benchmarks/compiled_paths.py``): 5.6 µs a row against 17.0 µs eager on
-    4000 rows, 7.0 against 20.6 µs on 40 000; blocks of 128 rows took 9.7 and
-    9.7 µs, of 2048 rows 7.8 and 5.7 µs (the sensitivities call it on about
-    2900 to 4000 rows at a time). The one-time compilation takes 30–60 s cold
-    on 2 cores (seconds once inductor's on-disk cache is warm).
+    build a new ``LocalJacobians`` after changing them. The default
+    ``block_rows`` was chosen with ``python -m benchmarks.compiled_paths``
+    (the sensitivities call it on thousands of rows at a time). The one-time
+    compilation is much shorter once inductor's on-disk cache is warm.
     """
 
     def __init__(
@@ -177,9 +174,8 @@ def _small_matmuls_as_sums(graph: torch.fx.GraphModule, max_inner: int = 8) -> t
     ``(a[..., :, :, None] * b[..., None, :, :]).sum(-2)``.
 
     Inductor leaves ``bmm`` to an external kernel, one call each; as pointwise work the
-    products fuse with their neighbours. On the quadrotor's Jacobians (21 such products a
-    row) ``benchmarks/compiled_paths.py`` gave 8.1 µs a row before this rewrite and 5.6 after
-    (4000 rows, 512-row blocks).
+    products fuse with their neighbours (the quadrotor's Jacobians have 21 such products a
+    row; ``python -m benchmarks.compiled_paths`` measures the effect).
     """
     aten = torch.ops.aten
     for node in list(graph.graph.nodes):
@@ -293,6 +289,12 @@ def propagate_sensitivities(
     as fit a fixed memory budget). ``jacobians`` reuses a :class:`LocalJacobians`
     (a compiled one, say) for ``system`` and ``controller``.
 
+    With a robust loss (:attr:`TrackingLoss.robust`) the state rows of sample ``k``
+    in ``r`` and ``J`` (and in the Gram metric's ``J``) are scaled by
+    ``√ρ'(‖e_k‖²/s²)``: ``L`` is the robust loss, ``g`` its exact gradient and
+    ``G`` the IRLS Gram matrix (and ``R``, ``Qᵀr`` their square-root form); the
+    control rows and the RMSE are unchanged.
+
     ``square_root=True`` also delivers the square-root form of ``G``
     (:attr:`Sensitivities.factor` ``R``, :attr:`Sensitivities.qtr` ``Qᵀr``): a QR of
     the stacked weighted Jacobian rows, updated chunk by chunk (``R`` is the QR of
@@ -348,6 +350,9 @@ def propagate_sensitivities(
     desired = reference["state"]
     errors = loss.state_errors(states, desired)  # (B, N, q), as TrackingLoss(trajectory) computes them
     state_loss = (errors * errors).sum(dim=(1, 2))
+    # a robust loss: IRLS weights per sample scale the rows of r and J (and of the Gram metric's J)
+    sample_root = None if (w := loss.sample_weights(errors)) is None else w.sqrt()
+    robust_loss = None if sample_root is None else loss.error_loss(errors)
 
     steps = num_samples - 1
     if chunk_size is None:
@@ -401,11 +406,16 @@ def propagate_sensitivities(
 
         J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end
         r_x = errors[:, start + 1 : end + 1]
+        if sample_root is not None:
+            rows = sample_root[:, start + 1 : end + 1, None]
+            r_x, J_x = rows * r_x, rows[..., None] * J_x
         grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
         if square_root and not separate_gram:
             residual_rows.append(r_x.reshape(batch, -1))
         if separate_gram:  # G in its own metric; L and g keep the loss's weights
             J_x = gram_root_w[:, None] * chunk[:, 1:, gram_index, :]
+            if sample_root is not None:
+                J_x = sample_root[:, start + 1 : end + 1, None, None] * J_x
         J_x = J_x.reshape(batch, -1, p)
         gram += J_x.transpose(1, 2) @ J_x
         if square_root:
@@ -435,6 +445,9 @@ def propagate_sensitivities(
             factor, qtr = _qr_update(factor, qtr, jacobian_rows, residual_rows)
             jacobian_rows, residual_rows = [], []
 
+    rmse = torch.sqrt(state_loss / num_samples)  # the plain tracking RMSE, with or without a robust loss
+    if robust_loss is not None:
+        state_loss = robust_loss
     total = state_loss + control_loss
     unusable = diverged | ~torch.isfinite(total) | ~torch.isfinite(grad).all(-1) | ~torch.isfinite(gram).all(-1).all(-1)
     if unusable.any():
@@ -445,7 +458,6 @@ def propagate_sensitivities(
             factor = torch.where(unusable[:, None, None], torch.zeros_like(factor), factor)
         if qtr is not None:
             qtr = torch.where(unusable[:, None], torch.zeros_like(qtr), qtr)
-    rmse = torch.sqrt(state_loss / num_samples)
     rmse = torch.where(unusable, torch.full_like(rmse, float("inf")), rmse)
     if spectral_radius:
         nan = torch.full_like(radius_max, float("nan"))
