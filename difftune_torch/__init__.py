@@ -15,6 +15,7 @@ makes the sensitivities the exact derivatives of the simulated loss.
 from .builder import Experiment, RunOptions, build_tuner, compose
 from .checks import check_model, check_sensitivities
 from .controllers import Controller
+from .diagnostics import ModelTrustWarning, check_model_trust
 from .loss import TrackingLoss
 from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant, rollout
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
@@ -29,6 +30,7 @@ __all__ = [
     "Experiment",
     "IntegratedSystem",
     "LocalJacobians",
+    "ModelTrustWarning",
     "ODEPlant",
     "Plant",
     "Reference",
@@ -40,6 +42,7 @@ __all__ = [
     "TuningResult",
     "build_tuner",
     "check_model",
+    "check_model_trust",
     "check_sensitivities",
     "compose",
     "propagate_sensitivities",
