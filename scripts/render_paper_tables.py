@@ -318,7 +318,6 @@ def render_all(folder: Path = RESULTS, write: bool = True) -> list[Path]:
 
 def loss_figure(folder: Path = RESULTS, path: Path = FIGURE) -> Path:
     """The paper's loss-reduction figure (one panel per case, loss per iteration per method)."""
-    sys.path.insert(0, str(REPO))
     from difftune_torch.figures import loss_reduction_figure
 
     results = load_results(folder)

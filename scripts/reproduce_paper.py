@@ -34,6 +34,7 @@ recursion compiled once per run); ``--no-compile`` runs them eagerly.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import subprocess
 import sys
@@ -42,7 +43,6 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))  # the checkout's package, not an installed copy
 
 CASES = ("dubins_circle", "quad_circle", "quad_figure8")
 #: preset -> extra overrides that make it the paper's setup
@@ -57,6 +57,14 @@ METHODS: dict[str, list[str]] = {
     "dbfgs": [],
 }
 RESULTS = REPO / "results" / "paper"
+
+
+def _renderer():
+    """``scripts/render_paper_tables.py`` as a module, however this script was started."""
+    spec = importlib.util.spec_from_file_location("render_paper_tables", REPO / "scripts" / "render_paper_tables.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -178,8 +186,7 @@ def main(argv=None) -> int:
                       f"{r['final_rmse']:.4g} m ({time.perf_counter() - t0:.0f} s)", flush=True)
     if args.noisy or args.no_render:
         return 0
-    sys.path.insert(0, str(REPO / "scripts"))
-    import render_paper_tables
+    render_paper_tables = _renderer()
 
     for path in render_paper_tables.render_all(args.results, write=True):
         print(f"rendered {path}")
