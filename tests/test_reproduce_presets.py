@@ -43,8 +43,9 @@ def test_a_paper_preset_composes_to_the_paper_setup(preset, case):
 
 @pytest.mark.parametrize("case", ["dubins_circle", "quad_circle", "quad_figure8"])
 def test_the_plain_presets_follow_the_experiment(case):
-    experiment_default = OmegaConf.select(_compose(f"experiment={case}", "optimizer=gd"), "experiment.model_step")
-    for name in ("gn", "ls", "lm", "bfgs"):
+    experiment_default = OmegaConf.select(_compose(f"experiment={case}", "optimizer=alm"), "experiment.model_step")
+    assert experiment_default == "plant"  # exact gradients by default in simulation
+    for name in ("gn", "ls", "lm", "bfgs", "dbfgs"):
         cfg = _compose(f"experiment={case}", f"optimizer={name}")
         assert cfg.experiment.model_step == experiment_default
         assert cfg.stop_on_rise is False
@@ -75,3 +76,13 @@ def test_without_stop_on_rise_a_rising_loss_runs_on():
     assert (result.loss_history[1:] > result.loss_history[:-1]).all()
     # rtol = 0 means no tolerance test: stop_on_rise alone never stops a run
     assert _uphill_tuner().run(2, rtol=0.0, stop_on_rise=True).iterations == 2
+
+
+@pytest.mark.parametrize("case", ["dubins_circle", "quad_circle"])
+@pytest.mark.parametrize("name", ["gd", "gdm"])
+def test_gd_and_gdm_are_paper_presets_with_the_papers_model_step(case, name):
+    cfg = _compose(f"experiment={case}", f"optimizer={name}")
+    assert cfg.experiment.model_step == "system"
+    assert cfg.optimizer.lr == cfg.experiment.hparams[f"{name}_lr"]
+    overridden = _compose(f"experiment={case}", f"optimizer={name}", "experiment.model_step=plant")
+    assert overridden.experiment.model_step == "plant"
