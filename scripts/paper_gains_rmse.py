@@ -14,19 +14,11 @@ explanation of the gain differences quotes it.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def _renderer():
-    spec = importlib.util.spec_from_file_location("render_paper_tables", REPO / "scripts" / "render_paper_tables.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def main(argv=None) -> int:
@@ -36,13 +28,13 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", nargs="+", default=None, help="appendix columns (default: all five)")
     parser.add_argument("--out", type=Path, default=REPO / "results" / "paper_ablations" / "paper_gains_rmse.json")
     args = parser.parse_args(argv)
+    import render_paper_tables as renderer  # beside this script: its folder is sys.path[0]
     import torch
 
     import difftune_torch
     from difftune_torch.experiment import build_experiment
     from difftune_torch.rollout import rollout
 
-    renderer = _renderer()
     paper = renderer._paper_gains()
     results = renderer.load_results()
     # a partial run (--cases, --methods) updates the rows it computes and keeps the others

@@ -34,7 +34,6 @@ recursion compiled once per run); ``--no-compile`` runs them eagerly.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import subprocess
 import sys
@@ -57,14 +56,6 @@ METHODS: dict[str, list[str]] = {
     "dbfgs": [],
 }
 RESULTS = REPO / "results" / "paper"
-
-
-def _renderer():
-    """``scripts/render_paper_tables.py`` as a module, however this script was started."""
-    spec = importlib.util.spec_from_file_location("render_paper_tables", REPO / "scripts" / "render_paper_tables.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -186,7 +177,8 @@ def main(argv=None) -> int:
                       f"{r['final_rmse']:.4g} m ({time.perf_counter() - t0:.0f} s)", flush=True)
     if args.noisy or args.no_render:
         return 0
-    render_paper_tables = _renderer()
+    import render_paper_tables  # beside this script: its folder is sys.path[0]
+
 
     for path in render_paper_tables.render_all(args.results, write=True):
         print(f"rendered {path}")
