@@ -314,20 +314,8 @@ def propagate_sensitivities(
     at most about :data:`RADIUS_SAMPLES` steps, evenly strided; the growth sums
     ``stride · log ρ`` over them).
     """
-    if states.ndim != 3:
-        raise ValueError(f"states must be (B, N, n), got shape {tuple(states.shape)}")
+    reference = _checked_reference(system, controller, states, reference, times)
     batch, num_samples, state_dim = states.shape
-    if state_dim != system.state_dim:
-        raise ValueError(f"states have {state_dim} entries, {type(system).__name__} has {system.state_dim}")
-    if times.shape != (num_samples,):
-        raise ValueError(f"times must be ({num_samples},), got {tuple(times.shape)}")
-    if num_samples < 2:
-        raise ValueError("need at least two samples")
-    if controller.num_trials not in (None, batch):
-        raise ValueError(f"the controller has gains for {controller.num_trials} trials, states for {batch}")
-    reference = expand_reference(reference, batch)
-    if reference["state"].shape[1] != num_samples:
-        raise ValueError(f"the reference has {reference['state'].shape[1]} samples, states have {num_samples}")
 
     theta = controller.gains_vector().to(states)
     theta = theta.expand(batch, -1) if theta.ndim == 1 else theta
@@ -338,21 +326,7 @@ def propagate_sensitivities(
     if diverged.any():
         states = torch.where(diverged[:, None, None], torch.zeros_like(states), states)
 
-    index, root_w = loss.weighted_indices(state_dim)
-    index = index.to(states.device)
-    root_w = root_w.to(states)
-    root_lambda = float(loss.control_weight) ** 0.5
-    separate_gram = loss.separate_gram
-    gram_index, gram_root_w = loss.gram_indices(state_dim)
-    gram_index = gram_index.to(states.device)
-    gram_root_w = gram_root_w.to(states)
-    gram_root_lambda = loss.gram_metric_control_weight ** 0.5 if separate_gram else 0.0
-    desired = reference["state"]
-    errors = loss.state_errors(states, desired)  # (B, N, q), as TrackingLoss(trajectory) computes them
-    state_loss = (errors * errors).sum(dim=(1, 2))
-    # a robust loss: IRLS weights per sample scale the rows of r and J (and of the Gram metric's J)
-    sample_root = None if (w := loss.sample_weights(errors)) is None else w.sqrt()
-    robust_loss = None if sample_root is None else loss.error_loss(errors)
+    rows, state_loss, robust_loss = _residual_rows(loss, states, reference["state"], state_dim)
 
     steps = num_samples - 1
     if chunk_size is None:
@@ -364,21 +338,8 @@ def propagate_sensitivities(
         raise ValueError("propagate_sensitivities: jacobians were built for another system or controller")
     dts = times.diff()
 
-    S = states.new_zeros(batch, state_dim, p)
-    grad = states.new_zeros(batch, p)
-    gram = states.new_zeros(batch, p, p)
-    control_loss = states.new_zeros(batch)
-    radius_max = states.new_zeros(batch)
-    radius_above = states.new_zeros(batch)
-    radius_growth = states.new_zeros(batch)
-    radius_count = 0
+    sums = _zero_sums(states, p, keep_sensitivities, square_root, rows.separate_gram)
     stride = max(1, steps // RADIUS_SAMPLES)
-    kept_states = [states.new_zeros(batch, 1, state_dim, p)] if keep_sensitivities else None
-    kept_controls = [] if keep_sensitivities else None
-    factor = states.new_zeros(batch, p, p) if square_root else None
-    qtr = states.new_zeros(batch, p) if square_root and not separate_gram else None
-    jacobian_rows: list[Tensor] = []
-    residual_rows: list[Tensor] = []
 
     for start in range(0, steps, chunk_size):
         end = min(start + chunk_size, steps)
@@ -393,62 +354,177 @@ def propagate_sensitivities(
         closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
         forcing = df_du @ dh_dtheta  # (B, T, n, p)
         if spectral_radius:
-            first = (-start) % stride  # the steps start, start+1, ... that are multiples of the stride
-            if first < length:
-                radius = _spectral_radii(closed_loop[:, first::stride])  # (B, T')
-                radius_max = torch.maximum(radius_max, radius.amax(dim=1))
-                above = radius > 1.0 + RADIUS_TOLERANCE
-                radius_above += above.sum(dim=1).to(radius_above)
-                radius_growth += stride * torch.where(above, radius.log(), torch.zeros_like(radius)).sum(dim=1)
-                radius_count += radius.shape[1]
-        chunk = _recursion(S, closed_loop, forcing, jacobians.compile, min(chunk_size, steps))  # (B, T+1, n, p)
-        S = chunk[:, -1]
+            _add_spectral_radii(sums, closed_loop, start, length, stride)
+        chunk = _recursion(sums.S, closed_loop, forcing, jacobians.compile, min(chunk_size, steps))  # (B, T+1, n, p)
+        sums.S = chunk[:, -1]
+        _add_chunk(sums, rows, chunk, u, dh_dx, dh_dtheta, start, end, keep_sensitivities, square_root)
 
-        J_x = root_w[:, None] * chunk[:, 1:, index, :]  # sensitivities of the errors at start+1 .. end
-        r_x = errors[:, start + 1 : end + 1]
+    return _finished(sums, diverged, state_loss, robust_loss, num_samples, spectral_radius, keep_sensitivities)
+
+
+@dataclass
+class _ResidualRows:
+    """How the rows of ``r`` and ``J`` (and of the Gram metric's ``J``) are weighted and selected."""
+
+    index: Tensor
+    root_w: Tensor
+    root_lambda: float
+    separate_gram: bool
+    gram_index: Tensor
+    gram_root_w: Tensor
+    gram_root_lambda: float
+    errors: Tensor
+    sample_root: Tensor | None
+
+
+@dataclass
+class _Sums:
+    """What :func:`propagate_sensitivities` accumulates over the chunks, and the last sensitivities ``S``."""
+
+    S: Tensor
+    grad: Tensor
+    gram: Tensor
+    control_loss: Tensor
+    radius_max: Tensor
+    radius_above: Tensor
+    radius_growth: Tensor
+    radius_count: int
+    kept_states: list[Tensor] | None
+    kept_controls: list[Tensor] | None
+    factor: Tensor | None
+    qtr: Tensor | None
+
+
+def _checked_reference(system: System, controller: Controller, states: Tensor, reference: ReferenceSamples,
+                       times: Tensor) -> ReferenceSamples:
+    """The reference expanded to the trials of ``states``; a ``ValueError`` for inconsistent shapes."""
+    if states.ndim != 3:
+        raise ValueError(f"states must be (B, N, n), got shape {tuple(states.shape)}")
+    batch, num_samples, state_dim = states.shape
+    if state_dim != system.state_dim:
+        raise ValueError(f"states have {state_dim} entries, {type(system).__name__} has {system.state_dim}")
+    if times.shape != (num_samples,):
+        raise ValueError(f"times must be ({num_samples},), got {tuple(times.shape)}")
+    if num_samples < 2:
+        raise ValueError("need at least two samples")
+    if controller.num_trials not in (None, batch):
+        raise ValueError(f"the controller has gains for {controller.num_trials} trials, states for {batch}")
+    reference = expand_reference(reference, batch)
+    if reference["state"].shape[1] != num_samples:
+        raise ValueError(f"the reference has {reference['state'].shape[1]} samples, states have {num_samples}")
+    return reference
+
+
+def _residual_rows(loss: TrackingLoss, states: Tensor, desired: Tensor,
+                   state_dim: int) -> tuple[_ResidualRows, Tensor, Tensor | None]:
+    """The row weights of the loss, its state loss per trial and its robust loss (``None`` without one)."""
+    index, root_w = loss.weighted_indices(state_dim)
+    index = index.to(states.device)
+    root_w = root_w.to(states)
+    root_lambda = float(loss.control_weight) ** 0.5
+    separate_gram = loss.separate_gram
+    gram_index, gram_root_w = loss.gram_indices(state_dim)
+    gram_index = gram_index.to(states.device)
+    gram_root_w = gram_root_w.to(states)
+    gram_root_lambda = loss.gram_metric_control_weight ** 0.5 if separate_gram else 0.0
+    errors = loss.state_errors(states, desired)  # (B, N, q), as TrackingLoss(trajectory) computes them
+    state_loss = (errors * errors).sum(dim=(1, 2))
+    # a robust loss: IRLS weights per sample scale the rows of r and J (and of the Gram metric's J)
+    sample_root = None if (w := loss.sample_weights(errors)) is None else w.sqrt()
+    robust_loss = None if sample_root is None else loss.error_loss(errors)
+    rows = _ResidualRows(index, root_w, root_lambda, separate_gram, gram_index, gram_root_w, gram_root_lambda,
+                         errors, sample_root)
+    return rows, state_loss, robust_loss
+
+
+def _zero_sums(states: Tensor, p: int, keep_sensitivities: bool, square_root: bool, separate_gram: bool) -> _Sums:
+    """Empty sums for ``states (B, N, n)`` and ``p`` gains, with ``S_0 = 0``."""
+    batch, _, state_dim = states.shape
+    return _Sums(
+        S=states.new_zeros(batch, state_dim, p),
+        grad=states.new_zeros(batch, p),
+        gram=states.new_zeros(batch, p, p),
+        control_loss=states.new_zeros(batch),
+        radius_max=states.new_zeros(batch),
+        radius_above=states.new_zeros(batch),
+        radius_growth=states.new_zeros(batch),
+        radius_count=0,
+        kept_states=[states.new_zeros(batch, 1, state_dim, p)] if keep_sensitivities else None,
+        kept_controls=[] if keep_sensitivities else None,
+        factor=states.new_zeros(batch, p, p) if square_root else None,
+        qtr=states.new_zeros(batch, p) if square_root and not separate_gram else None,
+    )
+
+
+def _add_spectral_radii(sums: _Sums, closed_loop: Tensor, start: int, length: int, stride: int) -> None:
+    """Add the spectral radii of the chunk's step Jacobians at the multiples of ``stride`` to ``sums``."""
+    first = (-start) % stride  # the steps start, start+1, ... that are multiples of the stride
+    if first < length:
+        radius = _spectral_radii(closed_loop[:, first::stride])  # (B, T')
+        sums.radius_max = torch.maximum(sums.radius_max, radius.amax(dim=1))
+        above = radius > 1.0 + RADIUS_TOLERANCE
+        sums.radius_above += above.sum(dim=1).to(sums.radius_above)
+        sums.radius_growth += stride * torch.where(above, radius.log(), torch.zeros_like(radius)).sum(dim=1)
+        sums.radius_count += radius.shape[1]
+
+
+def _add_chunk(sums: _Sums, rows: _ResidualRows, chunk: Tensor, u: Tensor, dh_dx: Tensor, dh_dtheta: Tensor,
+               start: int, end: int, keep_sensitivities: bool, square_root: bool) -> None:
+    """Add the rows of the steps ``start+1 .. end`` (sensitivities ``chunk (B, T+1, n, p)``) to ``sums``."""
+    batch, p = sums.grad.shape
+    separate_gram, sample_root = rows.separate_gram, rows.sample_root
+    jacobian_rows: list[Tensor] = []
+    residual_rows: list[Tensor] = []
+    J_x = rows.root_w[:, None] * chunk[:, 1:, rows.index, :]  # sensitivities of the errors at start+1 .. end
+    r_x = rows.errors[:, start + 1 : end + 1]
+    if sample_root is not None:
+        weights = sample_root[:, start + 1 : end + 1, None]
+        r_x, J_x = weights * r_x, weights[..., None] * J_x
+    sums.grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
+    if square_root and not separate_gram:
+        residual_rows.append(r_x.reshape(batch, -1))
+    if separate_gram:  # G in its own metric; L and g keep the loss's weights
+        J_x = rows.gram_root_w[:, None] * chunk[:, 1:, rows.gram_index, :]
         if sample_root is not None:
-            rows = sample_root[:, start + 1 : end + 1, None]
-            r_x, J_x = rows * r_x, rows[..., None] * J_x
-        grad += 2.0 * torch.einsum("btq,btqp->bp", r_x, J_x)
-        if square_root and not separate_gram:
-            residual_rows.append(r_x.reshape(batch, -1))
-        if separate_gram:  # G in its own metric; L and g keep the loss's weights
-            J_x = gram_root_w[:, None] * chunk[:, 1:, gram_index, :]
-            if sample_root is not None:
-                J_x = sample_root[:, start + 1 : end + 1, None, None] * J_x
-        J_x = J_x.reshape(batch, -1, p)
-        gram += J_x.transpose(1, 2) @ J_x
-        if square_root:
-            jacobian_rows.append(J_x)
-        if root_lambda > 0 or gram_root_lambda > 0 or keep_sensitivities:
-            D = dh_dx @ chunk[:, :-1] + dh_dtheta  # (B, T, m, p)
-            if root_lambda > 0:
-                r_u = root_lambda * u
-                J_u = root_lambda * D
-                control_loss += (r_u * r_u).sum(dim=(1, 2))
-                grad += 2.0 * torch.einsum("btm,btmp->bp", r_u, J_u)
-                if not separate_gram:
-                    J_u = J_u.reshape(batch, -1, p)
-                    gram += J_u.transpose(1, 2) @ J_u
-                    if square_root:
-                        jacobian_rows.append(J_u)
-                        residual_rows.append(r_u.reshape(batch, -1))
-            if separate_gram and gram_root_lambda > 0:
-                J_u = (gram_root_lambda * D).reshape(batch, -1, p)
-                gram += J_u.transpose(1, 2) @ J_u
+            J_x = sample_root[:, start + 1 : end + 1, None, None] * J_x
+    J_x = J_x.reshape(batch, -1, p)
+    sums.gram += J_x.transpose(1, 2) @ J_x
+    if square_root:
+        jacobian_rows.append(J_x)
+    root_lambda, gram_root_lambda = rows.root_lambda, rows.gram_root_lambda
+    if root_lambda > 0 or gram_root_lambda > 0 or keep_sensitivities:
+        D = dh_dx @ chunk[:, :-1] + dh_dtheta  # (B, T, m, p)
+        if root_lambda > 0:
+            r_u = root_lambda * u
+            J_u = root_lambda * D
+            sums.control_loss += (r_u * r_u).sum(dim=(1, 2))
+            sums.grad += 2.0 * torch.einsum("btm,btmp->bp", r_u, J_u)
+            if not separate_gram:
+                J_u = J_u.reshape(batch, -1, p)
+                sums.gram += J_u.transpose(1, 2) @ J_u
                 if square_root:
                     jacobian_rows.append(J_u)
-            if keep_sensitivities:
-                kept_states.append(chunk[:, 1:])
-                kept_controls.append(D)
-        if square_root:  # R and Qᵀr of every row so far: QR of [R; this chunk's rows]
-            factor, qtr = _qr_update(factor, qtr, jacobian_rows, residual_rows)
-            jacobian_rows, residual_rows = [], []
+                    residual_rows.append(r_u.reshape(batch, -1))
+        if separate_gram and gram_root_lambda > 0:
+            J_u = (gram_root_lambda * D).reshape(batch, -1, p)
+            sums.gram += J_u.transpose(1, 2) @ J_u
+            if square_root:
+                jacobian_rows.append(J_u)
+        if keep_sensitivities:
+            sums.kept_states.append(chunk[:, 1:])
+            sums.kept_controls.append(D)
+    if square_root:  # R and Qᵀr of every row so far: QR of [R; this chunk's rows]
+        sums.factor, sums.qtr = _qr_update(sums.factor, sums.qtr, jacobian_rows, residual_rows)
 
+
+def _finished(sums: _Sums, diverged: Tensor, state_loss: Tensor, robust_loss: Tensor | None, num_samples: int,
+              spectral_radius: bool, keep_sensitivities: bool) -> Sensitivities:
+    """The :class:`Sensitivities` of the sums; an unusable trial gets an infinite loss and zero ``g``, ``G``."""
+    grad, gram, factor, qtr = sums.grad, sums.gram, sums.factor, sums.qtr
     rmse = torch.sqrt(state_loss / num_samples)  # the plain tracking RMSE, with or without a robust loss
     if robust_loss is not None:
         state_loss = robust_loss
-    total = state_loss + control_loss
+    total = state_loss + sums.control_loss
     unusable = diverged | ~torch.isfinite(total) | ~torch.isfinite(grad).all(-1) | ~torch.isfinite(gram).all(-1).all(-1)
     if unusable.any():
         total = torch.where(unusable, torch.full_like(total, float("inf")), total)
@@ -459,10 +535,11 @@ def propagate_sensitivities(
         if qtr is not None:
             qtr = torch.where(unusable[:, None], torch.zeros_like(qtr), qtr)
     rmse = torch.where(unusable, torch.full_like(rmse, float("inf")), rmse)
+    radius_max, radius_growth = sums.radius_max, sums.radius_growth
     if spectral_radius:
         nan = torch.full_like(radius_max, float("nan"))
         radius_max = torch.where(diverged, nan, radius_max)
-        fraction = torch.where(diverged, nan, radius_above / max(radius_count, 1))
+        fraction = torch.where(diverged, nan, sums.radius_above / max(sums.radius_count, 1))
         radius_growth = torch.where(diverged, nan, radius_growth)
     return Sensitivities(
         spectral_radius_max=radius_max if spectral_radius else None,
@@ -476,6 +553,6 @@ def propagate_sensitivities(
         diverged=unusable,
         factor=factor,
         qtr=qtr,
-        state_sensitivities=torch.cat(kept_states, dim=1) if keep_sensitivities else None,
-        control_sensitivities=torch.cat(kept_controls, dim=1) if keep_sensitivities else None,
+        state_sensitivities=torch.cat(sums.kept_states, dim=1) if keep_sensitivities else None,
+        control_sensitivities=torch.cat(sums.kept_controls, dim=1) if keep_sensitivities else None,
     )

@@ -546,38 +546,26 @@ class Tuner:
         so a checkpoint taken there (:meth:`state_dict`) resumes exactly. A run
         restored with :meth:`load_state_dict` continues from its last iterate.
         """
-        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-            raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
-        for name, value in (("rtol", rtol), ("xtol", xtol), ("gtol", gtol)):
-            if not (value >= 0 and value < math.inf):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
-        if time_limit is not None and not time_limit >= 0:
-            raise ValueError(f"time_limit must be None or >= 0 seconds, got {time_limit}")
-        if isinstance(stall_iterations, bool) or not isinstance(stall_iterations, int) or stall_iterations < 1:
-            raise ValueError(f"stall_iterations must be an integer >= 1, got {stall_iterations!r}")
-        if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int) or max_backtracks < 0:
-            raise ValueError(f"max_backtracks must be an integer >= 0, got {max_backtracks!r}")
+        _check_run_arguments(iterations, rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks)
         started = call_started = time.perf_counter()
+        warned = self._begin_run(iterations, callback)
+        started = self._run_iterations(
+            iterations, rtol, callback, xtol, gtol, time_limit, stall_iterations, max_backtracks, stop_on_rise,
+            stability_margin, started, call_started, warned,
+        )
+        if self.status == "running":
+            self._finish_run(iterations)
+        self._elapsed += time.perf_counter() - started
+        return self.result()
+
+    def _begin_run(self, iterations: int, callback: Callable[[Tuner, int], None] | None) -> bool:
+        """Evaluate the initial gains (iteration 0) of a fresh run, or reopen a run that is to continue.
+
+        Returns whether a model-trust warning was issued (at the initial evaluation).
+        """
         warned = False
         if not self.history:
-            if self.check:  # torch.func, shape and bound checks before the first long rollout
-                check_model(self.model, self.controller, self.reference, self.x0, self.times[1] - self.times[0])
-            first = self.evaluate()
-            overflowed = first.sensitivities.diverged & torch.isfinite(self.loss(first.trajectory))
-            if overflowed.any():
-                bad = torch.nonzero(overflowed).flatten().tolist()
-                raise ValueError(
-                    f"at the initial gains the closed loop stays bounded (trials {bad}) but its sensitivities are "
-                    f"not finite: the model's discrete step is unstable where the loop is not, so the model gives "
-                    f"no usable gradient (try experiment.model_step=plant, i.e. IntegratedSystem(system) as the "
-                    f"model, or a semi-implicit model step); gains: {self.controller.gains_dict()}"
-                )
-            if first.sensitivities.diverged.any():
-                bad = torch.nonzero(first.sensitivities.diverged).flatten().tolist()
-                raise ValueError(
-                    f"the closed loop diverges at the initial gains (trials {bad}); "
-                    f"gains: {self.controller.gains_dict()}"
-                )
+            first = self._first_evaluation()
             self.history.append(Iterate.of(first))
             self._current = first
             self.status = "running"
@@ -590,6 +578,36 @@ class Tuner:
             if self.status != "running" or len(self._trial_status) != num_problems:
                 self._reopen(num_problems)
             self.status, self.message, self.stop_test = "running", "", None
+        return warned
+
+    def _first_evaluation(self) -> Evaluation:
+        """The evaluation at the initial gains; a ``ValueError`` where the loop or its sensitivities diverge."""
+        if self.check:  # torch.func, shape and bound checks before the first long rollout
+            check_model(self.model, self.controller, self.reference, self.x0, self.times[1] - self.times[0])
+        first = self.evaluate()
+        overflowed = first.sensitivities.diverged & torch.isfinite(self.loss(first.trajectory))
+        if overflowed.any():
+            bad = torch.nonzero(overflowed).flatten().tolist()
+            raise ValueError(
+                f"at the initial gains the closed loop stays bounded (trials {bad}) but its sensitivities are "
+                f"not finite: the model's discrete step is unstable where the loop is not, so the model gives "
+                f"no usable gradient (try experiment.model_step=plant, i.e. IntegratedSystem(system) as the "
+                f"model, or a semi-implicit model step); gains: {self.controller.gains_dict()}"
+            )
+        if first.sensitivities.diverged.any():
+            bad = torch.nonzero(first.sensitivities.diverged).flatten().tolist()
+            raise ValueError(
+                f"the closed loop diverges at the initial gains (trials {bad}); "
+                f"gains: {self.controller.gains_dict()}"
+            )
+        return first
+
+    def _run_iterations(self, iterations, rtol, callback, xtol, gtol, time_limit, stall_iterations, max_backtracks,
+                        stop_on_rise, stability_margin, started: float, call_started: float, warned: bool) -> float:
+        """The update loop of :meth:`run`, while the run is ``"running"``.
+
+        Returns the ``perf_counter`` time up to which the elapsed time has been counted.
+        """
         while self.status == "running":
             if self.iteration >= iterations:
                 break
@@ -607,105 +625,137 @@ class Tuner:
                 self._hold(previous.gains, ~self._active_mask(previous.gains.device))
             iteration = len(self.history)
             record["iteration"] = iteration
-            evaluation, failed, backtracks = self._stable_evaluation(previous, max_backtracks)
-            margin = False
-            if stability_margin and not failed.any():
-                _, failed, backtracks = self._margin_backtracks(previous, backtracks, max_backtracks)
-                margin = bool(failed.any())
-            record["backtracks"] = backtracks
-            if failed.any() and not self.per_trial:
-                rejected = self.controller.gains_dict()
-                self.controller.set_gains_vector(previous.gains)
-                self._cache = previous
-                record["undone"] = True
-                if record.get("predicted_reduction") is None:
-                    record["predicted_reduction"] = 0.0
-                self.step_info.append(record)
-                tried = "" if max_backtracks == 0 else f", and so did the step halved {backtracks} times"
-                what = (_MARGIN_CROSSED if margin else "the closed loop blew up")
-                cause = (
-                    f"iteration {iteration}: {what} with gains {rejected}{tried}; "
-                    f"the step was undone and tuning stopped"
-                )
-                if max_backtracks == 0:
-                    self._settle(0, "diverged", "stability_limit", cause)
-                else:
-                    self._settle(0, "stalled", "stability_limit",
-                                 f"{cause}: the loop is at a stability limit along the optimizer's direction")
-                self._finish_run(iterations)
+            taken = self._stable_step(previous, record, iteration, iterations, max_backtracks, stability_margin)
+            if taken is None:
                 break
-            newly_frozen = []
-            while failed.any():  # per-trial gains: freeze every trial that diverges at its shortest step
-                rows = failed.clone()
-                self._hold(previous.gains, rows)
-                for b in torch.nonzero(rows).flatten().tolist():
-                    self._frozen[b] = True
-                    newly_frozen.append(b)
-                    self._settle(b, "stalled", "stability_limit", (
-                        f"frozen at iteration {iteration - 1}'s gains: the step from there"
-                        + (f" and each of its {backtracks} halvings" if backtracks else "")
-                        + (f" {_MARGIN_CROSSED}" if margin else " made the closed loop diverge")
-                        + " (the loop is at a stability limit)"))
-                evaluation = self.evaluate(sensitivities=False)
-                failed = self._unusable(evaluation) & self._active_mask(failed.device)
-            if newly_frozen:
-                record["frozen"] = newly_frozen
-            current = self.evaluate()
-            broken = self._broken_model(current)
-            if broken.any():  # the rollout is finite but the sensitivities overflowed: the model is unstable
-                message = (f"iteration {iteration}: the loop stayed bounded but the sensitivities overflowed "
-                           f"(not finite): the model is unstable where the loop is not, so its gradients are "
-                           f"unusable; the step was undone (try experiment.model_step=plant or a semi-implicit "
-                           f"model step)")
-                if not self.per_trial:
-                    self.controller.set_gains_vector(previous.gains)
-                    self._cache = previous
-                    record["undone"] = True
-                    record["predicted_reduction"] = record.get("predicted_reduction") or 0.0
-                    self.step_info.append(record)
-                    self._settle(0, "stalled", "model_unstable", message)
-                    self._finish_run(iterations)
-                    break
-                self._hold(previous.gains, broken)
-                for b in torch.nonzero(broken).flatten().tolist():
-                    self._frozen[b] = True
-                    self._settle(b, "stalled", "model_unstable", message)
-                record.setdefault("frozen", []).extend(torch.nonzero(broken).flatten().tolist())
-                newly_frozen = newly_frozen + torch.nonzero(broken).flatten().tolist()
-                current = self.evaluate()
-            step = current.gains - previous.gains
-            if backtracks or newly_frozen or record.get("predicted_reduction") is None:
-                record["predicted_reduction"] = self._predicted_reduction(previous, step)
-                if backtracks or newly_frozen:
-                    record["actual_reduction"] = None  # the optimizer's trial was not the step taken
-            iterate = Iterate.of(current)
-            if self.per_trial:  # a trial that blew up (frozen, re-simulated) keeps its last good values
-                last = self.history[-1]
-                bad = ~torch.isfinite(iterate.loss)
-                iterate = Iterate(iterate.gains, torch.where(bad, last.loss, iterate.loss),
-                                  torch.where(bad, last.rmse, iterate.rmse))
-            before = self.history[-1].loss if self.per_trial else self.history[-1].loss.sum().reshape(1)
-            after = iterate.loss if self.per_trial else iterate.loss.sum().reshape(1)
-            if record.get("actual_reduction") is None:
-                record["actual_reduction"] = (before - after).clone() if self.per_trial else float(before - after)
-            self.history.append(iterate)
-            self._current = current
-            trust = self._trust(current.sensitivities)
-            warned = self._record_trust(record, current, warned, trust)
-            self.step_info.append(record)
-            self._stopping_tests(record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
-                                 backtracks, trust, stop_on_rise)
-            if "running" not in self._trial_status or len(self.history) - 1 >= iterations:
-                self._finish_run(iterations)
+            current, backtracks, newly_frozen = taken
+            warned = self._accept_step(previous, current, record, backtracks, newly_frozen, iterations, rtol, xtol,
+                                       gtol, stall_iterations, stop_on_rise, warned)
             if callback is not None:
                 # After the status is settled, so that a checkpoint taken here resumes exactly.
                 self._elapsed += time.perf_counter() - started
                 started = time.perf_counter()
                 callback(self, iteration)
-        if self.status == "running":
+        return started
+
+    def _stable_step(self, previous: Evaluation, record: dict, iteration: int, iterations: int, max_backtracks: int,
+                     stability_margin: bool) -> tuple[Evaluation, int, list[int]] | None:
+        """Evaluate the step just applied: halved, undone or frozen where the loop diverges (see :meth:`run`).
+
+        Returns the evaluation at the gains taken, the number of halvings and the trials newly frozen; ``None``
+        when the step was undone and the run stopped (shared gains).
+        """
+        _, failed, backtracks = self._stable_evaluation(previous, max_backtracks)
+        margin = False
+        if stability_margin and not failed.any():
+            _, failed, backtracks = self._margin_backtracks(previous, backtracks, max_backtracks)
+            margin = bool(failed.any())
+        record["backtracks"] = backtracks
+        if failed.any() and not self.per_trial:
+            self._stop_at_stability_limit(previous, record, iteration, iterations, max_backtracks, backtracks, margin)
+            return None
+        newly_frozen = self._freeze_diverged(previous, failed, iteration, backtracks, margin)
+        if newly_frozen:
+            record["frozen"] = newly_frozen
+        current = self.evaluate()
+        broken = self._broken_model(current)
+        if broken.any():  # the rollout is finite but the sensitivities overflowed: the model is unstable
+            message = (f"iteration {iteration}: the loop stayed bounded but the sensitivities overflowed "
+                       f"(not finite): the model is unstable where the loop is not, so its gradients are "
+                       f"unusable; the step was undone (try experiment.model_step=plant or a semi-implicit "
+                       f"model step)")
+            if not self.per_trial:
+                self.controller.set_gains_vector(previous.gains)
+                self._cache = previous
+                record["undone"] = True
+                record["predicted_reduction"] = record.get("predicted_reduction") or 0.0
+                self.step_info.append(record)
+                self._settle(0, "stalled", "model_unstable", message)
+                self._finish_run(iterations)
+                return None
+            self._hold(previous.gains, broken)
+            for b in torch.nonzero(broken).flatten().tolist():
+                self._frozen[b] = True
+                self._settle(b, "stalled", "model_unstable", message)
+            record.setdefault("frozen", []).extend(torch.nonzero(broken).flatten().tolist())
+            newly_frozen = newly_frozen + torch.nonzero(broken).flatten().tolist()
+            current = self.evaluate()
+        return current, backtracks, newly_frozen
+
+    def _stop_at_stability_limit(self, previous: Evaluation, record: dict, iteration: int, iterations: int,
+                                 max_backtracks: int, backtracks: int, margin: bool) -> None:
+        """Shared gains whose shortest step diverges: undo the step and stop the run at the stability limit."""
+        rejected = self.controller.gains_dict()
+        self.controller.set_gains_vector(previous.gains)
+        self._cache = previous
+        record["undone"] = True
+        if record.get("predicted_reduction") is None:
+            record["predicted_reduction"] = 0.0
+        self.step_info.append(record)
+        tried = "" if max_backtracks == 0 else f", and so did the step halved {backtracks} times"
+        what = (_MARGIN_CROSSED if margin else "the closed loop blew up")
+        cause = (
+            f"iteration {iteration}: {what} with gains {rejected}{tried}; "
+            f"the step was undone and tuning stopped"
+        )
+        if max_backtracks == 0:
+            self._settle(0, "diverged", "stability_limit", cause)
+        else:
+            self._settle(0, "stalled", "stability_limit",
+                         f"{cause}: the loop is at a stability limit along the optimizer's direction")
+        self._finish_run(iterations)
+
+    def _freeze_diverged(self, previous: Evaluation, failed: Tensor, iteration: int, backtracks: int,
+                         margin: bool) -> list[int]:
+        """Per-trial gains: freeze every trial that diverges at its shortest step; returns the trials frozen."""
+        newly_frozen = []
+        while failed.any():  # per-trial gains: freeze every trial that diverges at its shortest step
+            rows = failed.clone()
+            self._hold(previous.gains, rows)
+            for b in torch.nonzero(rows).flatten().tolist():
+                self._frozen[b] = True
+                newly_frozen.append(b)
+                self._settle(b, "stalled", "stability_limit", (
+                    f"frozen at iteration {iteration - 1}'s gains: the step from there"
+                    + (f" and each of its {backtracks} halvings" if backtracks else "")
+                    + (f" {_MARGIN_CROSSED}" if margin else " made the closed loop diverge")
+                    + " (the loop is at a stability limit)"))
+            evaluation = self.evaluate(sensitivities=False)
+            failed = self._unusable(evaluation) & self._active_mask(failed.device)
+        return newly_frozen
+
+    def _accept_step(self, previous: Evaluation, current: Evaluation, record: dict, backtracks: int,
+                     newly_frozen: list[int], iterations: int, rtol: float, xtol: float, gtol: float,
+                     stall_iterations: int, stop_on_rise: bool, warned: bool) -> bool:
+        """Record the step taken to ``current`` and run the stopping tests.
+
+        Returns whether a model-trust warning has been issued in this call.
+        """
+        step = current.gains - previous.gains
+        if backtracks or newly_frozen or record.get("predicted_reduction") is None:
+            record["predicted_reduction"] = self._predicted_reduction(previous, step)
+            if backtracks or newly_frozen:
+                record["actual_reduction"] = None  # the optimizer's trial was not the step taken
+        iterate = Iterate.of(current)
+        if self.per_trial:  # a trial that blew up (frozen, re-simulated) keeps its last good values
+            last = self.history[-1]
+            bad = ~torch.isfinite(iterate.loss)
+            iterate = Iterate(iterate.gains, torch.where(bad, last.loss, iterate.loss),
+                              torch.where(bad, last.rmse, iterate.rmse))
+        before = self.history[-1].loss if self.per_trial else self.history[-1].loss.sum().reshape(1)
+        after = iterate.loss if self.per_trial else iterate.loss.sum().reshape(1)
+        if record.get("actual_reduction") is None:
+            record["actual_reduction"] = (before - after).clone() if self.per_trial else float(before - after)
+        self.history.append(iterate)
+        self._current = current
+        trust = self._trust(current.sensitivities)
+        warned = self._record_trust(record, current, warned, trust)
+        self.step_info.append(record)
+        self._stopping_tests(record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
+                             backtracks, trust, stop_on_rise)
+        if "running" not in self._trial_status or len(self.history) - 1 >= iterations:
             self._finish_run(iterations)
-        self._elapsed += time.perf_counter() - started
-        return self.result()
+        return warned
 
     def _record_trust(self, record: dict, evaluation: Evaluation, warned: bool,
                       trust: ModelTrust | None = None) -> bool:
@@ -1028,6 +1078,20 @@ class Tuner:
             trial_message=list(self._trial_message),
             frozen_trials=sum(self._frozen),
         )
+
+def _check_run_arguments(iterations, rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks) -> None:
+    """Raise a ``ValueError`` for an argument of :meth:`Tuner.run` out of its range."""
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
+    for name, value in (("rtol", rtol), ("xtol", xtol), ("gtol", gtol)):
+        if not (value >= 0 and value < math.inf):
+            raise ValueError(f"{name} must be finite and >= 0, got {value}")
+    if time_limit is not None and not time_limit >= 0:
+        raise ValueError(f"time_limit must be None or >= 0 seconds, got {time_limit}")
+    if isinstance(stall_iterations, bool) or not isinstance(stall_iterations, int) or stall_iterations < 1:
+        raise ValueError(f"stall_iterations must be an integer >= 1, got {stall_iterations!r}")
+    if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int) or max_backtracks < 0:
+        raise ValueError(f"max_backtracks must be an integer >= 0, got {max_backtracks!r}")
 
 
 def _as_dict(record) -> dict:
