@@ -126,6 +126,23 @@ class _Evaluation:
     batched: bool
 
 
+@dataclass
+class _Trials:
+    """What the trials of one step did, per problem ``(B,)`` unless noted."""
+
+    theta: Tensor  #: the point the step ends at ``(B, p)``
+    accepted: Tensor  #: whether a trial was accepted
+    zero_step: Tensor  #: whether a trial step vanished
+    predicted: Tensor  #: predicted reduction of the final trial
+    actual: Tensor  #: actual reduction of the final trial (NaN if not evaluated)
+    length: Tensor  #: step length α of the final trial (NaN if none)
+    damping: Tensor  #: damping μ of the final trial (NaN if none)
+    last_step: Tensor  #: the final trial's projected step ``(B, p)``
+    n_evals: int  #: closure calls made by the step so far
+    pinned: Tensor  #: the pinned components ``(B, p)``
+    masked_models: dict  #: the pinned-masked models, by pinned mask
+
+
 class LeastSquaresOptimizer(Optimizer):
     r"""Base class of the optimizers that minimise a least-squares loss ``L(θ) = ‖r(θ)‖²``.
 
@@ -609,9 +626,35 @@ class LeastSquaresOptimizer(Optimizer):
         lr = self._per_group("lr", batched, batch)
         p = theta0.shape[1]
         st = self._state(batch, p, ref)
+        g = model.grad
+        code = self._judge_previous_step(st, model)
+
+        self.prepare(model, theta0, st)
+        code = torch.where((code == 0) & (st["stop_code"] != 0), st["stop_code"], code)
+        pinned = ((theta0 <= lower) & (g > 0)) | ((theta0 >= upper) & (g < 0))
+        code = self._stop_tests_before_step(st, model, code, pinned)
+        stopped_before = code != 0
+        st["stop_code"] = code
+
+        trials = self._run_trials(closure, model, st, theta0, lower, upper, pinned, lr, batched, stopped_before)
+        step_norm = (trials.theta - theta0).norm(dim=-1)
+        code = self._stop_tests_after_step(st, model, code, theta0, trials, ~stopped_before, batched)
+
+        decision = torch.full((batch,), REJECTED, dtype=torch.long, device=g.device)
+        decision[trials.accepted] = ACCEPTED
+        converged_before = stopped_before & _is_converged(code)
+        decision[converged_before] = CONVERGED
+        predicted = torch.where(stopped_before, torch.zeros_like(trials.predicted), trials.predicted)
+        self.finish(st, decision)
+        self._record(st, model.loss, step_norm, trials.length, trials.damping, predicted, trials.actual, decision,
+                     trials.n_evals, batched)
+        return model.loss.clone() if batched else model.loss[0].clone()
+
+    def _judge_previous_step(self, st: dict, model: QuadraticModel) -> Tensor:
+        """Apply the ftol and xtol tests to the previous step where it was taken unevaluated (its actual
+        reduction is known now that the loss at the current point is); returns the stop codes ``(B,)``."""
         o = self.defaults
         g = model.grad
-        dev = g.device
         code = st["stop_code"]
         was_stopped = code != 0
         if "check_previous" in st:  # steps taken unevaluated: their actual reduction is known now
@@ -628,14 +671,17 @@ class LeastSquaresOptimizer(Optimizer):
                 xhit = prev & (code == 0) & short & (act >= 0)
                 code = torch.where(xhit, torch.full_like(code, 2), code)
                 st["stop_value"] = torch.where(xhit, prev_step.to(g.dtype), st["stop_value"])
+        return code
 
-        self.prepare(model, theta0, st)
-        code = torch.where((code == 0) & (st["stop_code"] != 0), st["stop_code"], code)
-        pinned = ((theta0 <= lower) & (g > 0)) | ((theta0 >= upper) & (g < 0))
+    def _stop_tests_before_step(self, st: dict, model: QuadraticModel, code: Tensor, pinned: Tensor) -> Tensor:
+        """Apply the flat and gtol tests at the start point (``pinned``: the components on a bound
+        that the gradient pushes outward); returns the stop codes ``(B,)``."""
+        o = self.defaults
+        g = model.grad
         gproj = g.masked_fill(pinned, 0.0)
         cosine = _gradient_cosine(model, gproj)
         if "stop_value" not in st:
-            st["stop_value"] = torch.zeros(batch, dtype=g.dtype, device=dev)
+            st["stop_value"] = torch.zeros(g.shape[0], dtype=g.dtype, device=g.device)
         if not isinstance(model.factor, JacobianOperator):  # J = 0 on the free components: a plateau, no minimum
             flat = ((code == 0) & (model.loss > 0) & (gproj == 0).all(-1)
                     & (model.gram_diagonal().masked_fill(pinned, 0.0) == 0).all(-1))
@@ -643,9 +689,18 @@ class LeastSquaresOptimizer(Optimizer):
         gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
         code = torch.where(gtol_hit, torch.full_like(code, 3), code)
         st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
-        stopped_before = code != 0
-        st["stop_code"] = code
+        return code
 
+    def _run_trials(
+        self, closure: Closure, model: QuadraticModel, st: dict, theta0: Tensor, lower: Tensor, upper: Tensor,
+        pinned: Tensor, lr: Tensor, batched: bool, stopped_before: Tensor,
+    ) -> _Trials:
+        """Compute, evaluate and judge trial steps for the problems not stopped before the step, at most
+        ``max_trials`` of them (one unless the method evaluates its trials); leaves the parameters at the
+        resulting point and returns what the trials did."""
+        g = model.grad
+        dev = g.device
+        batch = model.loss.shape[0]
         nan = torch.full((batch,), math.nan, dtype=g.dtype, device=dev)
         pending = ~stopped_before
         theta = theta0.clone()
@@ -662,15 +717,8 @@ class LeastSquaresOptimizer(Optimizer):
         for _ in range(n_trials):
             if not pending.any():
                 break
-            if isinstance(model.factor, JacobianOperator):
-                self._scatter(theta0, batched, batch)  # the operator reads the residual's graph at θ0
-            if o["projection"] == "clip":  # the paper's P_Θ: full model, plain clipping
-                raw = self.compute_step(model, st) * lr
-                raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
-                s = torch.minimum(torch.maximum(theta0 + raw, lower), upper) - theta0
-            else:
-                raw, pinned = self._trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr)
-                s = self._project(theta0, raw, lower, upper, model)
+            s, pinned = self._projected_trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr,
+                                                   batched)
             pred = _reduction(model, s)
             predicted = torch.where(pending, pred, predicted)
             if "step_length" in st:
@@ -688,14 +736,7 @@ class LeastSquaresOptimizer(Optimizer):
                 break
             if not pending.any():
                 break
-            self._scatter(cand, batched, batch)
-            trial = self._evaluate_loss(closure)
-            if trial.shape != model.loss.shape:
-                self._scatter(theta0, batched, batch)
-                raise ValueError(
-                    f"{type(self).__name__}: the closure gave {trial.numel()} loss value(s) at the trial point "
-                    f"and {batch} at the start point; the parameters were restored"
-                )
+            trial = self._evaluate_trial(closure, model, theta0, cand, batched)
             n_evals += 1
             act = torch.where(torch.isfinite(trial), model.loss - trial, torch.full_like(trial, -math.inf))
             actual = torch.where(pending, act, actual)
@@ -706,67 +747,112 @@ class LeastSquaresOptimizer(Optimizer):
             pending = pending & ~ok
         st.pop("step", None)
         self._scatter(theta, batched, batch)
+        return _Trials(theta, accepted, zero_step, predicted, actual, length, damping, last_step, n_evals, pinned,
+                       masked_models)
 
-        # ---- stopping tests after the step
-        step_norm = (theta - theta0).norm(dim=-1)
-        theta_norm = theta0.norm(dim=-1)
-        active = ~stopped_before
+    def _projected_trial_step(
+        self, model: QuadraticModel, masked_models: dict, st: dict, theta0: Tensor, lower: Tensor, upper: Tensor,
+        pinned: Tensor, lr: Tensor, batched: bool,
+    ) -> tuple[Tensor, Tensor]:
+        """The step of one trial, kept in the box as the ``projection`` option says; returns the step
+        and the pinned mask."""
+        if isinstance(model.factor, JacobianOperator):
+            self._scatter(theta0, batched, model.loss.shape[0])  # the operator reads the residual's graph at θ0
+        if self.defaults["projection"] == "clip":  # the paper's P_Θ: full model, plain clipping
+            raw = self.compute_step(model, st) * lr
+            raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
+            s = torch.minimum(torch.maximum(theta0 + raw, lower), upper) - theta0
+        else:
+            raw, pinned = self._trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr)
+            s = self._project(theta0, raw, lower, upper, model)
+        return s, pinned
+
+    def _evaluate_trial(self, closure: Closure, model: QuadraticModel, theta0: Tensor, cand: Tensor,
+                        batched: bool) -> Tensor:
+        """The loss ``(B,)`` at the trial point ``cand``; the parameters are left there (restored to
+        ``theta0`` if the closure gives another number of losses, which raises)."""
+        batch = model.loss.shape[0]
+        self._scatter(cand, batched, batch)
+        trial = self._evaluate_loss(closure)
+        if trial.shape != model.loss.shape:
+            self._scatter(theta0, batched, batch)
+            raise ValueError(
+                f"{type(self).__name__}: the closure gave {trial.numel()} loss value(s) at the trial point "
+                f"and {batch} at the start point; the parameters were restored"
+            )
+        return trial
+
+    def _stop_tests_after_step(self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials,
+                               active: Tensor, batched: bool) -> Tensor:
+        """Apply the ftol and xtol tests to the step taken (or keep them for the next step when the
+        trials were not evaluated) and the stall tests to the problems whose step failed; writes the
+        stop codes to the state and returns them ``(B,)``."""
+        o = self.defaults
         xtol = o["xtol"]
-        tiny = torch.finfo(g.dtype).tiny
+        tiny = torch.finfo(model.grad.dtype).tiny
         d = _column_scale(model)  # xtol in the metric of J's column norms: invariant to rescaling θ
-        scaled_step, scaled_theta = (d * (theta - theta0)).norm(dim=-1), (d * theta0).norm(dim=-1)
+        scaled_step, scaled_theta = (d * (t.theta - theta0)).norm(dim=-1), (d * theta0).norm(dim=-1)
         radius = xtol * (xtol + scaled_theta)
-        small = active & accepted & (code == 0) & (scaled_step <= radius)
+        small = active & t.accepted & (code == 0) & (scaled_step <= radius)
         model_small = torch.ones_like(small)
-        few = active & accepted & (code == 0) & (predicted.abs() <= o["ftol"] * model.loss)
+        few = active & t.accepted & (code == 0) & (t.predicted.abs() <= o["ftol"] * model.loss)
         if bool((small | few).any()):
-            # a step can be short, or reduce the loss little, because it is damped or cut, not because θ
-            # has converged: the model's Gauss-Newton step (pinned components removed) must be as short,
-            # and its predicted reduction as small, for xtol and ftol to fire
-            key = pinned.cpu().numpy().tobytes()
-            masked = masked_models.get(key) or _masked(model, (~pinned).to(g.dtype))
-            if isinstance(model.factor, JacobianOperator):
-                self._scatter(theta0, batched, batch)
-            gn = la.solve_least_squares(masked)
-            small = small & ((d * gn).norm(dim=-1) <= radius)
-            model_small = _reduction(masked, gn) <= o["ftol"] * model.loss
-            self._scatter(theta, batched, batch)
+            small, model_small = self._gauss_newton_small(model, theta0, t, d, radius, small, batched)
         relative_step = scaled_step / scaled_theta.clamp_min(tiny)
         if self.evaluates_trials:
-            ftol_hit = active & accepted & model_small & _ftol_hit(actual, predicted, model.loss, o["ftol"])
+            ftol_hit = active & t.accepted & model_small & _ftol_hit(t.actual, t.predicted, model.loss, o["ftol"])
             code = torch.where(ftol_hit & (code == 0), torch.full_like(code, 1), code)
-            st["stop_value"] = torch.where(ftol_hit, actual / model.loss.clamp_min(tiny), st["stop_value"])
-            xtol_hit = small & (code == 0) & (actual >= 0)
+            st["stop_value"] = torch.where(ftol_hit, t.actual / model.loss.clamp_min(tiny), st["stop_value"])
+            xtol_hit = small & (code == 0) & (t.actual >= 0)
             code = torch.where(xtol_hit, torch.full_like(code, 2), code)
             st["stop_value"] = torch.where(xtol_hit, relative_step, st["stop_value"])
         else:  # judged at the next evaluation, when the loss at the new point is known
-            st["check_previous"] = active & accepted
+            st["check_previous"] = active & t.accepted
             st["previous_loss"] = model.loss.clone()
-            st["previous_predicted"] = predicted.clone()
+            st["previous_predicted"] = t.predicted.clone()
             st["previous_short"] = small
             st["previous_step"] = relative_step
             st["previous_model_small"] = model_small
-        failed = active & ~accepted
-        st["n_failed"] = torch.where(failed, st["n_failed"] + 1, torch.zeros_like(st["n_failed"]))
-        floor = max(xtol, torch.finfo(g.dtype).eps)
-        collapsed = failed & (code == 0) & ~zero_step & (last_step.norm(dim=-1) <= floor * (floor + theta_norm))
-        code = torch.where(collapsed, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
-        zero_hit = failed & (code == 0) & zero_step
-        code = torch.where(zero_hit, torch.full_like(code, STOP_TESTS.index("zero_step")), code)
-        stuck = failed & (code == 0) & (st["n_failed"] >= self.stall_after)
-        code = torch.where(stuck, torch.full_like(code, STOP_TESTS.index("no_progress")), code)
+        code = self._stall_tests(st, model, code, theta0, t, active)
         st["stop_code"] = code
         if "check_previous" in st:
             st["check_previous"] = st["check_previous"] & (code == 0)
+        return code
 
-        decision = torch.full((batch,), REJECTED, dtype=torch.long, device=dev)
-        decision[accepted] = ACCEPTED
-        converged_before = stopped_before & _is_converged(code)
-        decision[converged_before] = CONVERGED
-        predicted = torch.where(stopped_before, torch.zeros_like(predicted), predicted)
-        self.finish(st, decision)
-        self._record(st, model.loss, step_norm, length, damping, predicted, actual, decision, n_evals, batched)
-        return model.loss.clone() if batched else model.loss[0].clone()
+    def _gauss_newton_small(self, model: QuadraticModel, theta0: Tensor, t: _Trials, d: Tensor, radius: Tensor,
+                            small: Tensor, batched: bool) -> tuple[Tensor, Tensor]:
+        """Whether the model's Gauss-Newton step (pinned components removed) is short as well, and
+        whether its predicted reduction is small; returns the narrowed ``small`` and ``model_small``."""
+        # a step can be short, or reduce the loss little, because it is damped or cut, not because θ
+        # has converged: the model's Gauss-Newton step (pinned components removed) must be as short,
+        # and its predicted reduction as small, for xtol and ftol to fire
+        batch = model.loss.shape[0]
+        key = t.pinned.cpu().numpy().tobytes()
+        masked = t.masked_models.get(key) or _masked(model, (~t.pinned).to(model.grad.dtype))
+        if isinstance(model.factor, JacobianOperator):
+            self._scatter(theta0, batched, batch)
+        gn = la.solve_least_squares(masked)
+        small = small & ((d * gn).norm(dim=-1) <= radius)
+        model_small = _reduction(masked, gn) <= self.defaults["ftol"] * model.loss
+        self._scatter(t.theta, batched, batch)
+        return small, model_small
+
+    def _stall_tests(self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials,
+                     active: Tensor) -> Tensor:
+        """Count the failed steps and apply the step_collapse, zero_step and no_progress tests to the
+        problems whose step failed; returns the stop codes ``(B,)``."""
+        failed = active & ~t.accepted
+        st["n_failed"] = torch.where(failed, st["n_failed"] + 1, torch.zeros_like(st["n_failed"]))
+        theta_norm = theta0.norm(dim=-1)
+        floor = max(self.defaults["xtol"], torch.finfo(model.grad.dtype).eps)
+        collapsed = (failed & (code == 0) & ~t.zero_step
+                     & (t.last_step.norm(dim=-1) <= floor * (floor + theta_norm)))
+        code = torch.where(collapsed, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
+        zero_hit = failed & (code == 0) & t.zero_step
+        code = torch.where(zero_hit, torch.full_like(code, STOP_TESTS.index("zero_step")), code)
+        stuck = failed & (code == 0) & (st["n_failed"] >= self.stall_after)
+        code = torch.where(stuck, torch.full_like(code, STOP_TESTS.index("no_progress")), code)
+        return code
 
     def _stopped_step(self, closure: Closure, st: dict) -> Tensor:
         """Every problem has stopped: one loss-only evaluation, no step."""
