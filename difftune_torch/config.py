@@ -24,6 +24,7 @@ Config groups (``configs/``):
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import math
 import os
@@ -288,13 +289,11 @@ def _check_finite(cfg: DictConfig) -> None:
 
 def _available_memory() -> int | None:
     """Bytes of memory available to a new allocation (MemAvailable on Linux, else the physical memory)."""
-    try:
+    with contextlib.suppress(OSError):  # no /proc/meminfo (not Linux): the physical memory below
         with open("/proc/meminfo") as handle:
             for line in handle:
                 if line.startswith("MemAvailable:"):
                     return int(line.split()[1]) * 1024
-    except OSError:
-        pass
     try:
         return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     except (ValueError, OSError, AttributeError):
