@@ -66,6 +66,7 @@ from torch import Tensor
 from .controllers.base import Controller
 from .loss import TrackingLoss
 from .optim import LeastSquaresOptimizer, QuadraticModel
+from .results import finite_json
 from .rollout import DIVERGENCE_THRESHOLD
 from .sensitivity import propagate_sensitivities
 from .systems.base import System
@@ -642,16 +643,6 @@ def _log_step(rec: Recording, theta: Tensor, model: System, controller: Controll
     }
 
 
-def _finite_json(value):
-    """``value`` with every non-finite float replaced by its string ('inf', 'nan'): strict JSON."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    if isinstance(value, dict):
-        return {k: _finite_json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite_json(v) for v in value]
-    return value
-
 
 def check_output_path(path: str | Path) -> Path:
     """Check, before computing, that a gains file can be written at ``path``: not a directory,
@@ -690,7 +681,7 @@ def write_gains(path: str | Path, result: LogTuningResult, controller: Controlle
         "steps": result.steps,
         **(extra or {}),
     }
-    text = json.dumps(_finite_json(payload), indent=2, allow_nan=False)
+    text = json.dumps(finite_json(payload), indent=2, allow_nan=False)
     check_output_path(path)
     tmp = path.parent / f".{path.name}.{os.getpid()}.tmp"
     try:

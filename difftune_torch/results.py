@@ -61,7 +61,7 @@ def results_summary(cfg: DictConfig, experiment, result: TuningResult) -> dict[s
 def write_results(summary: dict[str, Any], path: Path) -> Path:
     """``summary`` as indented JSON; non-finite floats are written as strings (``"nan"``, ``"inf"``)."""
     path = Path(path)
-    text = json.dumps(_jsonable(summary), indent=2)
+    text = json.dumps(finite_json(summary), indent=2)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # written whole, then renamed: never a partial file
     try:
         tmp.write_text(text)
@@ -107,11 +107,12 @@ def _named(controller: Controller, theta: torch.Tensor) -> dict[str, Any]:
     return out
 
 
-def _jsonable(value: Any) -> Any:
+def finite_json(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by its string ('inf', 'nan'): strict JSON."""
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
     if isinstance(value, dict):
-        return {k: _jsonable(v) for k, v in value.items()}
+        return {k: finite_json(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [finite_json(v) for v in value]
     return value
