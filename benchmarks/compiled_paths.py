@@ -47,11 +47,15 @@ def closed_loops(problem, batch: int, repeats: int) -> None:
     eager = rollout(experiment.plant, controller, reference, x0, times).states
     steps = problem.num_samples - 1
     scan = _scan_loops.scan
+
     def compiled():  # a plant of its own per path: each caches its compiled program
         return problem.build(batch, "cpu", True, "compile=true").plant
 
-    paths = [("eager", experiment.plant, scan), ("compiled step, Python loop", compiled(), None),
-             ("compiled scan (default)", compiled(), scan)]
+    paths = [
+        ("eager", experiment.plant, scan),
+        ("compiled step, Python loop", compiled(), None),
+        ("compiled scan (default)", compiled(), scan),
+    ]
     baseline = None
     for label, plant, scan_operator in paths:
 
@@ -65,8 +69,10 @@ def closed_loops(problem, batch: int, repeats: int) -> None:
         warmup, median = median_time(run, repeats)
         baseline = baseline or median
         diff = (run().states - eager).abs().max().item()
-        print(f"B={batch:<4} {label:<28} {median * 1e3:9.1f} ms  {median / steps * 1e6:7.1f} µs/sample  "
-              f"{baseline / median:5.2f}× eager  max |Δ state| {diff:.1e}  (warm-up {warmup:.1f} s)")
+        print(
+            f"B={batch:<4} {label:<28} {median * 1e3:9.1f} ms  {median / steps * 1e6:7.1f} µs/sample  "
+            f"{baseline / median:5.2f}× eager  max |Δ state| {diff:.1e}  (warm-up {warmup:.1f} s)"
+        )
 
 
 def jacobian_blocks(problem, blocks: list[int], repeats: int) -> None:
@@ -87,8 +93,10 @@ def jacobian_blocks(problem, blocks: list[int], repeats: int) -> None:
             compiled = LocalJacobians(experiment.model, controller, compile=True, block_rows=block)
             warmup, median = median_time(lambda: compiled(x, ref, theta, dt), repeats)
             diff = max((a - b).abs().max().item() for a, b in zip(compiled(x, ref, theta, dt), want))
-            print(f"{rows} rows  compiled, block_rows={block:<5} {median / rows * 1e6:6.2f} µs/row  "
-                  f"{eager_s / median:5.2f}× eager  max |Δ| {diff:.1e}  (warm-up {warmup:.1f} s)")
+            print(
+                f"{rows} rows  compiled, block_rows={block:<5} {median / rows * 1e6:6.2f} µs/row  "
+                f"{eager_s / median:5.2f}× eager  max |Δ| {diff:.1e}  (warm-up {warmup:.1f} s)"
+            )
 
 
 def main() -> None:

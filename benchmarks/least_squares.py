@@ -157,11 +157,19 @@ def nist_problems(names: tuple[str, ...] | None = None) -> list[Problem]:
         rec = load_nist(name)
         res = nist_residual(name, rec)
         for k in (1, 2):
-            out.append(Problem(
-                name=name, family=f"nist-{rec['difficulty']}", start=f"start {k}", x0=tuple(rec[f"start{k}"]),
-                residual=res, f_min=rec["certified_rss"], m=len(rec["y"]), n=len(rec[f"start{k}"]),
-                x_min=tuple(rec["certified_values"]),
-            ))
+            out.append(
+                Problem(
+                    name=name,
+                    family=f"nist-{rec['difficulty']}",
+                    start=f"start {k}",
+                    x0=tuple(rec[f"start{k}"]),
+                    residual=res,
+                    f_min=rec["certified_rss"],
+                    m=len(rec["y"]),
+                    n=len(rec[f"start{k}"]),
+                    x_min=tuple(rec["certified_values"]),
+                )
+            )
     order = {"nist-higher": 0, "nist-average": 1, "nist-lower": 2}
     return sorted(out, key=lambda p: (order[p.family], p.name, p.start))
 
@@ -172,20 +180,134 @@ def _t(values) -> Tensor:
 
 
 _BARD_Y = _t([0.14, 0.18, 0.22, 0.25, 0.29, 0.32, 0.35, 0.39, 0.37, 0.58, 0.73, 0.96, 1.34, 2.10, 4.39])
-_GAUSS_Y = _t([0.0009, 0.0044, 0.0175, 0.0540, 0.1295, 0.2420, 0.3521, 0.3989, 0.3521, 0.2420, 0.1295,
-               0.0540, 0.0175, 0.0044, 0.0009])
-_MEYER_Y = _t([34780, 28610, 23650, 19630, 16370, 13720, 11540, 9744, 8261, 7030, 6005, 5147, 4427, 3820,
-               3307, 2872])
+_GAUSS_Y = _t(
+    [
+        0.0009,
+        0.0044,
+        0.0175,
+        0.0540,
+        0.1295,
+        0.2420,
+        0.3521,
+        0.3989,
+        0.3521,
+        0.2420,
+        0.1295,
+        0.0540,
+        0.0175,
+        0.0044,
+        0.0009,
+    ]
+)
+_MEYER_Y = _t([34780, 28610, 23650, 19630, 16370, 13720, 11540, 9744, 8261, 7030, 6005, 5147, 4427, 3820, 3307, 2872])
 _KOWALIK_Y = _t([0.1957, 0.1947, 0.1735, 0.1600, 0.0844, 0.0627, 0.0456, 0.0342, 0.0323, 0.0235, 0.0246])
 _KOWALIK_U = _t([4.0, 2.0, 1.0, 0.5, 0.25, 0.167, 0.125, 0.1, 0.0833, 0.0714, 0.0625])
-_OSB1_Y = _t([0.844, 0.908, 0.932, 0.936, 0.925, 0.908, 0.881, 0.850, 0.818, 0.784, 0.751, 0.718, 0.685, 0.658,
-              0.628, 0.603, 0.580, 0.558, 0.538, 0.522, 0.506, 0.490, 0.478, 0.467, 0.457, 0.448, 0.438, 0.431,
-              0.424, 0.420, 0.414, 0.411, 0.406])
-_OSB2_Y = _t([1.366, 1.191, 1.112, 1.013, 0.991, 0.885, 0.831, 0.847, 0.786, 0.725, 0.746, 0.679, 0.608, 0.655,
-              0.616, 0.606, 0.602, 0.626, 0.651, 0.724, 0.649, 0.649, 0.694, 0.644, 0.624, 0.661, 0.612, 0.558,
-              0.533, 0.495, 0.500, 0.423, 0.395, 0.375, 0.372, 0.391, 0.396, 0.405, 0.428, 0.429, 0.523, 0.562,
-              0.607, 0.653, 0.672, 0.708, 0.633, 0.668, 0.645, 0.632, 0.591, 0.559, 0.597, 0.625, 0.739, 0.710,
-              0.729, 0.720, 0.636, 0.581, 0.428, 0.292, 0.162, 0.098, 0.054])
+_OSB1_Y = _t(
+    [
+        0.844,
+        0.908,
+        0.932,
+        0.936,
+        0.925,
+        0.908,
+        0.881,
+        0.850,
+        0.818,
+        0.784,
+        0.751,
+        0.718,
+        0.685,
+        0.658,
+        0.628,
+        0.603,
+        0.580,
+        0.558,
+        0.538,
+        0.522,
+        0.506,
+        0.490,
+        0.478,
+        0.467,
+        0.457,
+        0.448,
+        0.438,
+        0.431,
+        0.424,
+        0.420,
+        0.414,
+        0.411,
+        0.406,
+    ]
+)
+_OSB2_Y = _t(
+    [
+        1.366,
+        1.191,
+        1.112,
+        1.013,
+        0.991,
+        0.885,
+        0.831,
+        0.847,
+        0.786,
+        0.725,
+        0.746,
+        0.679,
+        0.608,
+        0.655,
+        0.616,
+        0.606,
+        0.602,
+        0.626,
+        0.651,
+        0.724,
+        0.649,
+        0.649,
+        0.694,
+        0.644,
+        0.624,
+        0.661,
+        0.612,
+        0.558,
+        0.533,
+        0.495,
+        0.500,
+        0.423,
+        0.395,
+        0.375,
+        0.372,
+        0.391,
+        0.396,
+        0.405,
+        0.428,
+        0.429,
+        0.523,
+        0.562,
+        0.607,
+        0.653,
+        0.672,
+        0.708,
+        0.633,
+        0.668,
+        0.645,
+        0.632,
+        0.591,
+        0.559,
+        0.597,
+        0.625,
+        0.739,
+        0.710,
+        0.729,
+        0.720,
+        0.636,
+        0.581,
+        0.428,
+        0.292,
+        0.162,
+        0.098,
+        0.054,
+    ]
+)
 
 
 def rosenbrock(x):
@@ -241,7 +363,7 @@ def meyer(x):
 def gulf(x, m: int = 99):
     t = torch.arange(1, m + 1, dtype=DT) / 100
     y = 25 + (-50 * torch.log(t)) ** (2 / 3)
-    return torch.exp(-torch.abs(y - x[1]) ** x[2] / x[0]) - t
+    return torch.exp(-(torch.abs(y - x[1]) ** x[2]) / x[0]) - t
 
 
 def box_3d(x, m: int = 10):
@@ -250,13 +372,22 @@ def box_3d(x, m: int = 10):
 
 
 def powell_singular(x):
-    return torch.stack([x[0] + 10 * x[1], math.sqrt(5) * (x[2] - x[3]), (x[1] - 2 * x[2]) ** 2,
-                        math.sqrt(10) * (x[0] - x[3]) ** 2])
+    return torch.stack(
+        [x[0] + 10 * x[1], math.sqrt(5) * (x[2] - x[3]), (x[1] - 2 * x[2]) ** 2, math.sqrt(10) * (x[0] - x[3]) ** 2]
+    )
 
 
 def wood(x):
-    return torch.stack([10 * (x[1] - x[0] ** 2), 1 - x[0], math.sqrt(90) * (x[3] - x[2] ** 2), 1 - x[2],
-                        math.sqrt(10) * (x[1] + x[3] - 2), (x[1] - x[3]) / math.sqrt(10)])
+    return torch.stack(
+        [
+            10 * (x[1] - x[0] ** 2),
+            1 - x[0],
+            math.sqrt(90) * (x[3] - x[2] ** 2),
+            1 - x[2],
+            math.sqrt(10) * (x[1] + x[3] - 2),
+            (x[1] - x[3]) / math.sqrt(10),
+        ]
+    )
 
 
 def kowalik_osborne(x):
@@ -282,8 +413,12 @@ def biggs_exp6(x, m: int = 13):
 
 def osborne2(x):
     t = torch.arange(65, dtype=DT) / 10
-    model = (x[0] * torch.exp(-t * x[4]) + x[1] * torch.exp(-((t - x[8]) ** 2) * x[5])
-             + x[2] * torch.exp(-((t - x[9]) ** 2) * x[6]) + x[3] * torch.exp(-((t - x[10]) ** 2) * x[7]))
+    model = (
+        x[0] * torch.exp(-t * x[4])
+        + x[1] * torch.exp(-((t - x[8]) ** 2) * x[5])
+        + x[2] * torch.exp(-((t - x[9]) ** 2) * x[6])
+        + x[3] * torch.exp(-((t - x[10]) ** 2) * x[7])
+    )
     return _OSB2_Y - model
 
 
@@ -303,8 +438,9 @@ def extended_rosenbrock(x):
 
 def extended_powell_singular(x):
     a, b, c, d = x[0::4], x[1::4], x[2::4], x[3::4]
-    return torch.stack([a + 10 * b, math.sqrt(5) * (c - d), (b - 2 * c) ** 2, math.sqrt(10) * (a - d) ** 2],
-                       dim=1).reshape(-1)
+    return torch.stack(
+        [a + 10 * b, math.sqrt(5) * (c - d), (b - 2 * c) ** 2, math.sqrt(10) * (a - d) ** 2], dim=1
+    ).reshape(-1)
 
 
 def penalty1(x):
@@ -411,8 +547,17 @@ def chebyquad(x, m: int | None = None):
 
 
 def _mgh(name, fn, x0, f_min, m, x_min=None) -> Problem:
-    return Problem(name=name, family="mgh", start="standard", x0=tuple(float(v) for v in x0), residual=fn,
-                   f_min=f_min, m=m, n=len(x0), x_min=None if x_min is None else tuple(float(v) for v in x_min))
+    return Problem(
+        name=name,
+        family="mgh",
+        start="standard",
+        x0=tuple(float(v) for v in x0),
+        residual=fn,
+        f_min=f_min,
+        m=m,
+        n=len(x0),
+        x_min=None if x_min is None else tuple(float(v) for v in x_min),
+    )
 
 
 #: Known minima of ‖r‖² from Moré, Garbow & Hillstrom (1981), published to six digits, next to the refined
@@ -420,12 +565,12 @@ def _mgh(name, fn, x0, f_min, m, x_min=None) -> Problem:
 #: standard start; the test checks that both agree to the published digits).  Problems whose minimum is 0, or
 #: known in closed form (the linear ones), are not listed.
 MGH_MINIMA: dict[str, tuple[float, float]] = {
-    "Jennrich-Sampson": (124.362, 1.24362182355615e+02),
+    "Jennrich-Sampson": (124.362, 1.24362182355615e02),
     "Bard": (8.21487e-3, 8.21487730657896e-03),
     "Gaussian": (1.12793e-8, 1.12793276961875e-08),
-    "Meyer": (87.9458, 8.79458551706678e+01),
+    "Meyer": (87.9458, 8.79458551706678e01),
     "Kowalik-Osborne": (3.07505e-4, 3.07505603849237e-04),
-    "Brown-Dennis": (85822.2, 8.58222016263564e+04),
+    "Brown-Dennis": (85822.2, 8.58222016263564e04),
     "Osborne 1": (5.46489e-5, 5.46489469748260e-05),
     "Osborne 2": (4.01377e-2, 4.01377362935477e-02),
     "Watson (n=6)": (2.28767e-3, 2.28767005355230e-03),
@@ -463,30 +608,43 @@ def mgh_problems() -> list[Problem]:
         _mgh("Brown-Dennis", brown_dennis, (25.0, 5.0, -5.0, -1.0), _known("Brown-Dennis"), 20),
         _mgh("Osborne 1", osborne1, (0.5, 1.5, -1.0, 0.01, 0.02), _known("Osborne 1"), 33),
         _mgh("Biggs EXP6", biggs_exp6, (1.0, 2.0, 1.0, 1.0, 1.0, 1.0), 0.0, 13, (1, 10, 1, 5, 4, 3)),
-        _mgh("Osborne 2", osborne2, (1.3, 0.65, 0.65, 0.7, 0.6, 3.0, 5.0, 7.0, 2.0, 4.5, 5.5),
-             _known("Osborne 2"), 65),
+        _mgh("Osborne 2", osborne2, (1.3, 0.65, 0.65, 0.7, 0.6, 3.0, 5.0, 7.0, 2.0, 4.5, 5.5), _known("Osborne 2"), 65),
         _mgh("Watson (n=6)", watson, (0.0,) * 6, _known("Watson (n=6)"), 31),
         _mgh("Watson (n=9)", watson, (0.0,) * 9, _known("Watson (n=9)"), 31),
         _mgh("Extended Rosenbrock (n=10)", extended_rosenbrock, (-1.2, 1.0) * 5, 0.0, 10, (1,) * 10),
-        _mgh("Extended Powell singular (n=8)", extended_powell_singular, (3.0, -1.0, 0.0, 1.0) * 2, 0.0, 8,
-             (0,) * 8),
+        _mgh("Extended Powell singular (n=8)", extended_powell_singular, (3.0, -1.0, 0.0, 1.0) * 2, 0.0, 8, (0,) * 8),
         _mgh("Penalty I (n=10)", penalty1, tuple(range(1, 11)), _known("Penalty I (n=10)"), 11),
         _mgh("Penalty II (n=10)", penalty2, (0.5,) * 10, _known("Penalty II (n=10)"), 20),
-        _mgh("Variably dimensioned (n=10)", variably_dimensioned, [1 - j / n10 for j in range(1, 11)], 0.0, 12,
-             (1,) * 10),
+        _mgh(
+            "Variably dimensioned (n=10)", variably_dimensioned, [1 - j / n10 for j in range(1, 11)], 0.0, 12, (1,) * 10
+        ),
         _mgh("Trigonometric (n=10)", trigonometric, (1 / n10,) * 10, 0.0, 10),
         _mgh("Brown almost-linear (n=10)", brown_almost_linear, (0.5,) * 10, 0.0, 10, (1,) * 10),
-        _mgh("Discrete boundary value (n=10)", discrete_boundary_value,
-             [t * (t - 1) for t in _bv_grid(10)[1].tolist()], 0.0, 10),
-        _mgh("Discrete integral equation (n=10)", discrete_integral_equation,
-             [t * (t - 1) for t in _bv_grid(10)[1].tolist()], 0.0, 10),
+        _mgh(
+            "Discrete boundary value (n=10)",
+            discrete_boundary_value,
+            [t * (t - 1) for t in _bv_grid(10)[1].tolist()],
+            0.0,
+            10,
+        ),
+        _mgh(
+            "Discrete integral equation (n=10)",
+            discrete_integral_equation,
+            [t * (t - 1) for t in _bv_grid(10)[1].tolist()],
+            0.0,
+            10,
+        ),
         _mgh("Broyden tridiagonal (n=10)", broyden_tridiagonal, (-1.0,) * 10, 0.0, 10),
         _mgh("Broyden banded (n=10)", broyden_banded, (-1.0,) * 10, 0.0, 10),
         _mgh("Linear full rank (n=5, m=10)", linear_full_rank, (1.0,) * 5, float(lfr_m - 5), lfr_m),
-        _mgh("Linear rank 1 (n=5, m=10)", linear_rank1, (1.0,) * 5, lfr_m * (lfr_m - 1) / (2 * (2 * lfr_m + 1)),
-             lfr_m),
-        _mgh("Linear rank 1, zero columns and rows (n=5, m=10)", linear_rank1_zero, (1.0,) * 5,
-             (lfr_m**2 + 3 * lfr_m - 6) / (2 * (2 * lfr_m - 3)), lfr_m),
+        _mgh("Linear rank 1 (n=5, m=10)", linear_rank1, (1.0,) * 5, lfr_m * (lfr_m - 1) / (2 * (2 * lfr_m + 1)), lfr_m),
+        _mgh(
+            "Linear rank 1, zero columns and rows (n=5, m=10)",
+            linear_rank1_zero,
+            (1.0,) * 5,
+            (lfr_m**2 + 3 * lfr_m - 6) / (2 * (2 * lfr_m - 3)),
+            lfr_m,
+        ),
         _mgh("Chebyquad (n=8)", chebyquad, [j / 9 for j in range(1, 9)], _known("Chebyquad (n=8)"), 8),
     ]
 
@@ -662,8 +820,9 @@ def run_method(method: str, problem: Problem, budget: int) -> tuple[float, _Coun
     raise ValueError(f"unknown method {method!r}; expected one of {list(OURS) + list(REFERENCE)}")
 
 
-def benchmark(problems: list[Problem], methods: list[str], repeats: int, budget_factor: int,
-              log=print, partial: str | None = None) -> list[RunResult]:
+def benchmark(
+    problems: list[Problem], methods: list[str], repeats: int, budget_factor: int, log=print, partial: str | None = None
+) -> list[RunResult]:
     """Run every method on every problem: one warm-up run (whose counts are kept), then ``repeats`` timed runs.
 
     With ``repeats = 0`` the time reported is that of the warm-up run itself.
@@ -682,12 +841,26 @@ def benchmark(problems: list[Problem], methods: list[str], repeats: int, budget_
                 times.append(time.perf_counter() - t0)
             if not times:  # no timed runs asked for: report the counting run's time
                 times = [first]
-            r = RunResult(method=method, case=problem.case, family=problem.family, n=problem.n, m=problem.m,
-                          f_min=problem.f_min, f_final=f, solved=is_solved(f, problem.f_min), nfev=count.nfev,
-                          njev=count.njev, nfev_to_solve=count.to_solve, stop=stop, times=times)
+            r = RunResult(
+                method=method,
+                case=problem.case,
+                family=problem.family,
+                n=problem.n,
+                m=problem.m,
+                f_min=problem.f_min,
+                f_final=f,
+                solved=is_solved(f, problem.f_min),
+                nfev=count.nfev,
+                njev=count.njev,
+                nfev_to_solve=count.to_solve,
+                stop=stop,
+                times=times,
+            )
             out.append(r)
-            log(f"  {problem.case:44s} {method:28s} F={f:.10e} solved={r.solved!s:5s} nfev={r.nfev:5d} "
-                f"njev={r.njev:5d} t={r.time * 1e3:8.1f} ms  {stop}")
+            log(
+                f"  {problem.case:44s} {method:28s} F={f:.10e} solved={r.solved!s:5s} nfev={r.nfev:5d} "
+                f"njev={r.njev:5d} t={r.time * 1e3:8.1f} ms  {stop}"
+            )
         if partial:  # keep what has been measured, should a later case fail
             with open(partial, "w") as f:
                 json.dump([{**asdict(r), "time": r.time} for r in out], f)
@@ -697,8 +870,13 @@ def benchmark(problems: list[Problem], methods: list[str], repeats: int, budget_
 # ============================================================== large p
 def _mlp(hidden: int) -> torch.nn.Module:
     torch.manual_seed(0)
-    return torch.nn.Sequential(torch.nn.Linear(1, hidden), torch.nn.Tanh(), torch.nn.Linear(hidden, hidden),
-                               torch.nn.Tanh(), torch.nn.Linear(hidden, 1)).to(DT)
+    return torch.nn.Sequential(
+        torch.nn.Linear(1, hidden),
+        torch.nn.Tanh(),
+        torch.nn.Linear(hidden, hidden),
+        torch.nn.Tanh(),
+        torch.nn.Linear(hidden, 1),
+    ).to(DT)
 
 
 def _mlp_data(m: int = 200) -> tuple[Tensor, Tensor]:
@@ -740,9 +918,18 @@ def large_p_step(hidden: int) -> dict:
     with torch.no_grad():
         f1 = float(((net(x) - y) ** 2).sum())
     info = opt.last_step_info()
-    return {"p": p, "m": 200, "seconds": elapsed, "rss_before_mib": before, "peak_rss_mib": peak,
-                "peak_increase_mib": peak - before, "loss_before": f0, "loss_after": f1, "nfev": nfev,
-                "decision": info.decision if info else None}
+    return {
+        "p": p,
+        "m": 200,
+        "seconds": elapsed,
+        "rss_before_mib": before,
+        "peak_rss_mib": peak,
+        "peak_increase_mib": peak - before,
+        "loss_before": f0,
+        "loss_after": f1,
+        "nfev": nfev,
+        "decision": info.decision if info else None,
+    }
 
 
 def large_p_step_subprocess(hidden: int, timeout: float) -> dict:
@@ -750,8 +937,9 @@ def large_p_step_subprocess(hidden: int, timeout: float) -> dict:
     cmd = [sys.executable, "-m", "benchmarks.least_squares", "--large-p-child", str(hidden)]
     env = dict(os.environ, OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
     try:
-        proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=timeout, cwd=HERE.parent,
-                              env=env)
+        proc = subprocess.run(
+            cmd, check=False, capture_output=True, text=True, timeout=timeout, cwd=HERE.parent, env=env
+        )
     except subprocess.TimeoutExpired:
         return {"hidden": hidden, "error": f"did not finish within {timeout:.0f} s"}
     if proc.returncode != 0:
@@ -767,8 +955,10 @@ def mlp_fit(hidden: int, methods: list[str], steps: int, log=print) -> list[dict
     out = []
     for method in methods:
         row = _fit_one(method, hidden, steps)
-        log(f"  MLP p={row['p']} {method:28s} loss={row['loss']:.4e} nfev={row['nfev']} t={row['seconds']:.2f} s "
-            f"{row['error'] or ''}")
+        log(
+            f"  MLP p={row['p']} {method:28s} loss={row['loss']:.4e} nfev={row['nfev']} t={row['seconds']:.2f} s "
+            f"{row['error'] or ''}"
+        )
         out.append(row)
     return out
 
@@ -856,7 +1046,8 @@ def summarise(results: list[RunResult], methods: list[str], families: dict[str, 
             to_solve = [r.nfev_to_solve for r in solved if r.nfev_to_solve is not None]
             applicable = [r for r in rs if not r.stop.startswith("n/a")]
             rows[method] = {
-                "cases": len(applicable), "solved": len(solved),
+                "cases": len(applicable),
+                "solved": len(solved),
                 "median_nfev": statistics.median([r.nfev for r in applicable]) if applicable else None,
                 "median_njev": statistics.median([r.njev for r in applicable]) if applicable else None,
                 "median_nfev_solved": statistics.median([r.nfev for r in solved]) if solved else None,
@@ -872,44 +1063,72 @@ def _fmt(v, spec: str = ".0f") -> str:
     return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
-def markdown(summary: dict, results: list[RunResult], large: dict, command: str, meta: dict,
-             baseline: dict | None = None) -> str:
-    timing = ("wall time of the single (counting) run of each case" if meta["repeats"] == 0 else
-              f"median wall time of {meta['repeats']} timed run(s) per case after an untimed warm-up run")
-    lines = ["# Least-squares benchmark", "",
-             "Generated by `benchmarks/least_squares.py`; do not edit by hand. Command:", "", f"    {command}", "",
-             (f"Machine: {meta['machine']}; torch {meta['torch']}, scipy {meta['scipy']}, "
-             f"{meta['threads']} thread(s); git {meta['git']}; {meta['date']}."), "",
-             ("*Solved*: final RSS within a relative 1e-6 of the certified (NIST) or known (MGH) minimum, or ≤ 1e-10 "
-             "where that minimum is 0. *nfev*/*njev*: residual/Jacobian evaluations until the method stopped "
-             "(torch LBFGS: closure calls, each a residual and a gradient). *to solve*: residual evaluations until "
-             "the RSS first met the solved test (solved cases). Budget: "
-             f"{meta['budget_factor']}·(n+1) residual evaluations. Times: {timing}, then the median over cases."),
-             ""]
-    lines += ["Notes:", "",
-              "- Our optimizers get a memoising residual closure (a residual computed at an accepted trial point "
-              "serves the next step's Jacobian, as MINPACK reuses it); the baseline of the before/after table "
-              "predates the memoisation fix and used a closure that evaluated the residual afresh at every call.",
-              "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8) and the same "
-              "budget (`max_nfev`); our optimizers run with their default options and stopping tolerances (1e-8).",
-              "- The machine is shared: wall times carry the noise of other processes; counts do not.", ""]
+def markdown(
+    summary: dict, results: list[RunResult], large: dict, command: str, meta: dict, baseline: dict | None = None
+) -> str:
+    timing = (
+        "wall time of the single (counting) run of each case"
+        if meta["repeats"] == 0
+        else f"median wall time of {meta['repeats']} timed run(s) per case after an untimed warm-up run"
+    )
+    lines = [
+        "# Least-squares benchmark",
+        "",
+        "Generated by `benchmarks/least_squares.py`; do not edit by hand. Command:",
+        "",
+        f"    {command}",
+        "",
+        (
+            f"Machine: {meta['machine']}; torch {meta['torch']}, scipy {meta['scipy']}, "
+            f"{meta['threads']} thread(s); git {meta['git']}; {meta['date']}."
+        ),
+        "",
+        (
+            "*Solved*: final RSS within a relative 1e-6 of the certified (NIST) or known (MGH) minimum, or ≤ 1e-10 "
+            "where that minimum is 0. *nfev*/*njev*: residual/Jacobian evaluations until the method stopped "
+            "(torch LBFGS: closure calls, each a residual and a gradient). *to solve*: residual evaluations until "
+            "the RSS first met the solved test (solved cases). Budget: "
+            f"{meta['budget_factor']}·(n+1) residual evaluations. Times: {timing}, then the median over cases."
+        ),
+        "",
+    ]
+    lines += [
+        "Notes:",
+        "",
+        "- Our optimizers get a memoising residual closure (a residual computed at an accepted trial point "
+        "serves the next step's Jacobian, as MINPACK reuses it); the baseline of the before/after table "
+        "predates the memoisation fix and used a closure that evaluated the residual afresh at every call.",
+        "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8) and the same "
+        "budget (`max_nfev`); our optimizers run with their default options and stopping tolerances (1e-8).",
+        "- The machine is shared: wall times carry the noise of other processes; counts do not.",
+        "",
+    ]
     checks = targets(results, large)
     if checks:
         lines += ["## Targets", "", "| target | measured | met |", "|---|---|---|"]
-        lines += [f"| {what} | {measured} | {'–' if met is None else ('yes' if met else 'no')} |"
-                  for what, measured, met in checks]
+        lines += [
+            f"| {what} | {measured} | {'–' if met is None else ('yes' if met else 'no')} |"
+            for what, measured, met in checks
+        ]
         lines.append("")
     if baseline:
         lines += _comparison(summary, baseline)
     for label, rows in summary.items():
-        lines += [f"## {label}", "",
-                  ("| method | solved | median nfev | median njev | median nfev (solved) | median nfev to solve "
-                  "| median time per case (ms) |"),
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## {label}",
+            "",
+            (
+                "| method | solved | median nfev | median njev | median nfev (solved) | median nfev to solve "
+                "| median time per case (ms) |"
+            ),
+            "|---|---|---|---|---|---|---|",
+        ]
         for method, s in rows.items():
-            lines.append(f"| {method} | {s['solved']} / {s['cases']} | {_fmt(s['median_nfev'])} | "
-                         f"{_fmt(s['median_njev'])} | {_fmt(s['median_nfev_solved'])} | "
-                         f"{_fmt(s['median_nfev_to_solve'])} | {_fmt(s['median_time_ms'], '.1f')} |")
+            lines.append(
+                f"| {method} | {s['solved']} / {s['cases']} | {_fmt(s['median_nfev'])} | "
+                f"{_fmt(s['median_njev'])} | {_fmt(s['median_nfev_solved'])} | "
+                f"{_fmt(s['median_nfev_to_solve'])} | {_fmt(s['median_time_ms'], '.1f')} |"
+            )
         lines.append("")
     if large:
         lines += ["## Large parameter counts", ""]
@@ -917,24 +1136,38 @@ def markdown(summary: dict, results: list[RunResult], large: dict, command: str,
             if "error" in row:
                 lines.append(f"- One ALM step, hidden {row['hidden']}: {row['error']}.")
             else:
-                lines.append(f"- One ALM step on a 1→h→h→1 tanh MLP, p = {row['p']}, m = {row['m']}: "
-                             f"{row['seconds']:.2f} s, peak resident size {row['peak_rss_mib']:.0f} MiB "
-                             f"(+{row['peak_increase_mib']:.0f} MiB over the {row['rss_before_mib']:.0f} MiB "
-                             f"before the step), loss {row['loss_before']:.4g} → {row['loss_after']:.4g}, "
-                             f"{row['nfev']} closure calls, decision {row['decision']}.")
+                lines.append(
+                    f"- One ALM step on a 1→h→h→1 tanh MLP, p = {row['p']}, m = {row['m']}: "
+                    f"{row['seconds']:.2f} s, peak resident size {row['peak_rss_mib']:.0f} MiB "
+                    f"(+{row['peak_increase_mib']:.0f} MiB over the {row['rss_before_mib']:.0f} MiB "
+                    f"before the step), loss {row['loss_before']:.4g} → {row['loss_after']:.4g}, "
+                    f"{row['nfev']} closure calls, decision {row['decision']}."
+                )
         if large.get("fit"):
-            lines += ["", "MLP fit (p = 1153, m = 200, same initial weights):", "",
-                      "| method | steps / max_nfev | final RSS | closure calls | time (s) | note |",
-                      "|---|---|---|---|---|---|"]
+            lines += [
+                "",
+                "MLP fit (p = 1153, m = 200, same initial weights):",
+                "",
+                "| method | steps / max_nfev | final RSS | closure calls | time (s) | note |",
+                "|---|---|---|---|---|---|",
+            ]
             for row in large["fit"]:
-                lines.append(f"| {row['method']} | {row['steps']} | {row['loss']:.4e} | {row['nfev']} | "
-                             f"{row['seconds']:.2f} | {row['error'] or ''} |")
+                lines.append(
+                    f"| {row['method']} | {row['steps']} | {row['loss']:.4e} | {row['nfev']} | "
+                    f"{row['seconds']:.2f} | {row['error'] or ''} |"
+                )
         lines.append("")
-    lines += ["## Per case", "", "| case | method | final RSS | solved | nfev | njev | to solve | time (ms) | stop |",
-              "|---|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "## Per case",
+        "",
+        "| case | method | final RSS | solved | nfev | njev | to solve | time (ms) | stop |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in results:
-        lines.append(f"| {r.case} | {r.method} | {r.f_final:.10e} | {'yes' if r.solved else 'no'} | {r.nfev} | "
-                     f"{r.njev} | {_fmt(r.nfev_to_solve)} | {_fmt(r.time * 1e3, '.1f')} | {r.stop} |")
+        lines.append(
+            f"| {r.case} | {r.method} | {r.f_final:.10e} | {'yes' if r.solved else 'no'} | {r.nfev} | "
+            f"{r.njev} | {_fmt(r.nfev_to_solve)} | {_fmt(r.time * 1e3, '.1f')} | {r.stop} |"
+        )
     return "\n".join(lines) + "\n"
 
 
@@ -949,18 +1182,33 @@ def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool 
     hi_alm, hi_trf, hi_lm, hi_gn = (rows(m, "nist-higher") for m in (alm, "scipy trf", "scipy lm", gn))
     if hi_alm and hi_trf:
         missed = [c for c, r in hi_trf.items() if r.solved and not (c in hi_alm and hi_alm[c].solved)]
-        out.append(("NIST higher difficulty, both starts: ALM solves every case scipy trf solves",
-                    f"trf solves {sum(r.solved for r in hi_trf.values())}, ALM misses {len(missed)}"
-                    + (f" ({', '.join(missed)})" if missed else ""), not missed))
+        out.append(
+            (
+                "NIST higher difficulty, both starts: ALM solves every case scipy trf solves",
+                f"trf solves {sum(r.solved for r in hi_trf.values())}, ALM misses {len(missed)}"
+                + (f" ({', '.join(missed)})" if missed else ""),
+                not missed,
+            )
+        )
     if hi_alm and hi_lm:
         a = statistics.median(r.nfev for r in hi_alm.values())
         b = statistics.median(r.nfev for r in hi_lm.values())
-        out.append(("NIST higher difficulty: ALM's median residual evaluations ≤ 1.5 × scipy lm's",
-                    f"{a:.0f} vs {b:.0f} (ratio {a / b:.2f})", a <= 1.5 * b))
+        out.append(
+            (
+                "NIST higher difficulty: ALM's median residual evaluations ≤ 1.5 × scipy lm's",
+                f"{a:.0f} vs {b:.0f} (ratio {a / b:.2f})",
+                a <= 1.5 * b,
+            )
+        )
     if hi_gn:
         solved = sum(r.solved for r in hi_gn.values())
-        out.append(("NIST higher difficulty: GaussNewton solves ≥ 14 of its 16 cases",
-                    f"{solved} / {len(hi_gn)}", solved >= 14))
+        out.append(
+            (
+                "NIST higher difficulty: GaussNewton solves ≥ 14 of its 16 cases",
+                f"{solved} / {len(hi_gn)}",
+                solved >= 14,
+            )
+        )
     mgh_alm, mgh_trf = rows(alm, "mgh"), rows("scipy trf", "mgh")
     if mgh_alm and mgh_trf:
         a, b = sum(r.solved for r in mgh_alm.values()), sum(r.solved for r in mgh_trf.values())
@@ -971,39 +1219,54 @@ def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool 
         if "error" in row:
             out.append(("One ALM step, p = 9601, m = 200: ≤ 10 s and ≤ 1 GB", row["error"], False))
         else:
-            out.append(("One ALM step, p = 9601, m = 200: ≤ 10 s and ≤ 1 GB",
-                        (f"{row['seconds']:.2f} s, peak resident size {row['peak_rss_mib']:.0f} MiB "
-                        f"(+{row['peak_increase_mib']:.0f} MiB during the step)"),
-                        row["seconds"] <= 10 and row["peak_rss_mib"] <= 1024))
+            out.append(
+                (
+                    "One ALM step, p = 9601, m = 200: ≤ 10 s and ≤ 1 GB",
+                    (
+                        f"{row['seconds']:.2f} s, peak resident size {row['peak_rss_mib']:.0f} MiB "
+                        f"(+{row['peak_increase_mib']:.0f} MiB during the step)"
+                    ),
+                    row["seconds"] <= 10 and row["peak_rss_mib"] <= 1024,
+                )
+            )
     return out
 
 
 def _comparison(summary: dict, baseline: dict) -> list[str]:
     """Before/after rows: solved and median nfev of each method against a baseline JSON of this benchmark."""
     old = baseline["summary"]
-    lines = [f"## Before and after (baseline: git {baseline['meta']['git']}, {baseline['meta']['date']})", "",
-             "| set | method | solved before | solved after | median nfev before | median nfev after |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        f"## Before and after (baseline: git {baseline['meta']['git']}, {baseline['meta']['date']})",
+        "",
+        "| set | method | solved before | solved after | median nfev before | median nfev after |",
+        "|---|---|---|---|---|---|",
+    ]
     for label, rows in summary.items():
         for method, s in rows.items():
             b = old.get(label, {}).get(method)
             if b is None:
-                lines.append(f"| {label} | {method} | – | {s['solved']} / {s['cases']} | – | "
-                             f"{_fmt(s['median_nfev'])} |")
+                lines.append(
+                    f"| {label} | {method} | – | {s['solved']} / {s['cases']} | – | {_fmt(s['median_nfev'])} |"
+                )
             else:
-                lines.append(f"| {label} | {method} | {b['solved']} / {b['cases']} | {s['solved']} / {s['cases']} | "
-                             f"{_fmt(b['median_nfev'])} | {_fmt(s['median_nfev'])} |")
+                lines.append(
+                    f"| {label} | {method} | {b['solved']} / {b['cases']} | {s['solved']} / {s['cases']} | "
+                    f"{_fmt(b['median_nfev'])} | {_fmt(s['median_nfev'])} |"
+                )
     for old_row in baseline.get("large_p", {}).get("steps", []):
         if "error" not in old_row:
-            lines.append(f"\nBaseline large-p step: p = {old_row['p']}: {old_row['seconds']:.2f} s, peak resident "
-                         f"size {old_row['peak_rss_mib']:.0f} MiB.")
+            lines.append(
+                f"\nBaseline large-p step: p = {old_row['p']}: {old_row['seconds']:.2f} s, peak resident "
+                f"size {old_row['peak_rss_mib']:.0f} MiB."
+            )
     return [*lines, ""]
 
 
 def _git() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=HERE.parent, check=True).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE.parent, check=True
+        ).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -1027,8 +1290,12 @@ def _extra_methods() -> dict[str, Callable]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="NIST higher difficulty and six MGH problems, 1 timed run")
-    ap.add_argument("--repeats", type=int, default=None,
-                    help="timed runs per case after the warm-up (default 3, quick 1; 0: time the warm-up run)")
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=None,
+        help="timed runs per case after the warm-up (default 3, quick 1; 0: time the warm-up run)",
+    )
     ap.add_argument("--budget-factor", type=int, default=100, help="residual-evaluation budget per unit of n+1")
     ap.add_argument("--methods", nargs="*", default=None, help="subset of methods to run")
     ap.add_argument("--sets", nargs="*", default=["nist", "mgh", "large"], choices=["nist", "mgh", "large"])
@@ -1050,8 +1317,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.baseline:
             with open(args.baseline) as f:
                 baseline = json.load(f)
-        meta = {"repeats": args.repeats if args.repeats is not None else 3,
-                "budget_factor": args.budget_factor, **saved["meta"]}
+        meta = {
+            "repeats": args.repeats if args.repeats is not None else 3,
+            "budget_factor": args.budget_factor,
+            **saved["meta"],
+        }
         with open(args.markdown, "w") as f:
             f.write(markdown(saved["summary"], results, saved["large_p"], saved["command"], meta, baseline))
         print(f"wrote {args.markdown} from {args.render}")
@@ -1096,31 +1366,50 @@ def main(argv: list[str] | None = None) -> int:
             print("  ", row)
             large["steps"].append(row)
         if not args.quick:
-            large["fit"] = mlp_fit(32, [m for m in methods if m in ours or m in ("torch LBFGS", "scipy trf")],
-                                   args.fit_steps)
+            large["fit"] = mlp_fit(
+                32, [m for m in methods if m in ours or m in ("torch LBFGS", "scipy trf")], args.fit_steps
+            )
 
-    meta = {"machine": f"{platform.machine()} {os.cpu_count()} CPUs", "torch": torch.__version__,
-            "scipy": __import__("scipy").__version__, "threads": torch.get_num_threads(), "git": _git(),
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "repeats": repeats,
-            "budget_factor": args.budget_factor}
+    meta = {
+        "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
+        "torch": torch.__version__,
+        "scipy": __import__("scipy").__version__,
+        "threads": torch.get_num_threads(),
+        "git": _git(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "repeats": repeats,
+        "budget_factor": args.budget_factor,
+    }
     baseline = None
     if args.baseline:
         with open(args.baseline) as f:
             baseline = json.load(f)
-    command = "OMP_NUM_THREADS=1 python -m benchmarks.least_squares " + " ".join(argv if argv is not None
-                                                                                 else sys.argv[1:])
+    command = "OMP_NUM_THREADS=1 python -m benchmarks.least_squares " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "w") as f:
-        json.dump({"meta": meta, "command": command, "summary": summary, "large_p": large,
-                   "results": [{**asdict(r), "time": r.time} for r in results]}, f, indent=1)
+        json.dump(
+            {
+                "meta": meta,
+                "command": command,
+                "summary": summary,
+                "large_p": large,
+                "results": [{**asdict(r), "time": r.time} for r in results],
+            },
+            f,
+            indent=1,
+        )
     with open(args.markdown, "w") as f:
         f.write(markdown(summary, results, large, command.strip(), meta, baseline))
     Path(args.out + ".partial").unlink(missing_ok=True)
     for label, rows in summary.items():
         print(f"\n{label}")
         for method, s in rows.items():
-            print(f"  {method:32s} solved {s['solved']:3d}/{s['cases']:<3d} median nfev {_fmt(s['median_nfev'])}"
-                  f"  median time {_fmt(s['median_time_ms'], '.1f')} ms")
+            print(
+                f"  {method:32s} solved {s['solved']:3d}/{s['cases']:<3d} median nfev {_fmt(s['median_nfev'])}"
+                f"  median time {_fmt(s['median_time_ms'], '.1f')} ms"
+            )
     print(f"\nwrote {args.out} and {args.markdown}")
     return 0
 

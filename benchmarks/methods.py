@@ -48,8 +48,9 @@ def make_rollout(problem, batch, device, plant="ode", compile=False):
     """``rollout()`` with the preset's plant (``plant="discrete"``: the model's own step), optionally compiled."""
     overrides = [f"compile={str(compile).lower()}"] + (["plant=discrete"] if plant == "discrete" else [])
     experiment = problem.build(batch, device, True, *overrides)
-    return lambda: rollout(experiment.plant, experiment.controller, experiment.reference, experiment.x0,
-                           experiment.times)
+    return lambda: rollout(
+        experiment.plant, experiment.controller, experiment.reference, experiment.x0, experiment.times
+    )
 
 
 # (2) our tuning iteration ----------------------------------------------------------------
@@ -80,8 +81,9 @@ def make_sensitivities_only(problem, batch, device, compile=False):
     experiment, controller, times, reference, x0 = _setup(problem, batch, device)
     run = rollout(experiment.plant, controller, reference, x0, times)
     jacobians = LocalJacobians(experiment.model, controller, compile=compile)
-    return lambda: propagate_sensitivities(experiment.model, controller, run.states, run.reference, times,
-                                           experiment.loss, jacobians=jacobians)
+    return lambda: propagate_sensitivities(
+        experiment.model, controller, run.states, run.reference, times, experiment.loss, jacobians=jacobians
+    )
 
 
 def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant="ode", model_step="system"):
@@ -104,11 +106,22 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant=
     result = tuner.run(iterations, callback=stop_at_limit)
     tuning = time.perf_counter() - start
     accepted = sum(1 for info in result.step_info if info.get("accepted"))
-    return {"compile": compile, "plant": plant, "model_step": model_step, "accepted_steps": accepted,
-            "iterations": result.iterations, "requested_iterations": iterations,
-            "status": result.status, "rollouts": tuner.num_rollouts, "propagations": tuner.num_propagations,
-            "first_evaluation_s": first, "tuning_s": tuning, "total_s": first + tuning,
-            "final_rmse": float(result.final_rmse.mean()), "initial_rmse": float(result.initial_rmse.mean())}
+    return {
+        "compile": compile,
+        "plant": plant,
+        "model_step": model_step,
+        "accepted_steps": accepted,
+        "iterations": result.iterations,
+        "requested_iterations": iterations,
+        "status": result.status,
+        "rollouts": tuner.num_rollouts,
+        "propagations": tuner.num_propagations,
+        "first_evaluation_s": first,
+        "tuning_s": tuning,
+        "total_s": first + tuning,
+        "final_rmse": float(result.final_rmse.mean()),
+        "initial_rmse": float(result.initial_rmse.mean()),
+    }
 
 
 # (3) per-step Jacobians inside the time loop --------------------------------------------
@@ -226,8 +239,14 @@ def make_adjoint(problem, batch, device):
     def run():
         controller.zero_grad(set_to_none=True)
         with torch.enable_grad():
-            solution = odeint_adjoint(func, x0.clone(), times, method="rk4", adjoint_params=params,
-                                      options={"grid_constructor": lambda f, y0, t: t})
+            solution = odeint_adjoint(
+                func,
+                x0.clone(),
+                times,
+                method="rk4",
+                adjoint_params=params,
+                options={"grid_constructor": lambda f, y0, t: t},
+            )
             loss = _weighted_loss(experiment, solution.transpose(0, 1), ref)
             loss.backward()
         return [g.grad for g in params]

@@ -37,8 +37,9 @@ class Problem:
 
     def config(self, *overrides: str) -> DictConfig:
         """The composed run configuration of the preset with this problem's and these ``overrides``."""
-        return copy.deepcopy(_composed((f"experiment={PRESETS[self.name]}", "logging=minimal", *self.overrides,
-                                        *overrides)))
+        return copy.deepcopy(
+            _composed((f"experiment={PRESETS[self.name]}", "logging=minimal", *self.overrides, *overrides))
+        )
 
     @property
     def num_samples(self) -> int:

@@ -34,11 +34,14 @@ def _device_rows(report) -> list[str]:
     for system, data in report["results"].items():
         for b, d in data.get("device_equality", {}).items():
             worst = max(d["max_abs_state"], d["rel_loss"], d["rel_grad"], d["rel_gram"])
-            rows.append(f"| {system} B={b}: device={device} equal to the CPU within {DEVICE_TOLERANCE:g} | "
-                        f"max abs Δ state {d['max_abs_state']:.1e}; relative Δ L {d['rel_loss']:.1e}, "
-                        f"g {d['rel_grad']:.1e}, G {d['rel_gram']:.1e} | {_check(worst <= DEVICE_TOLERANCE)} |")
-    return rows or [f"| device=cuda equal to CPU within {DEVICE_TOLERANCE:g}; batch 1000 on GPU | "
-                    "not measured (no GPU) | n/a |"]
+            rows.append(
+                f"| {system} B={b}: device={device} equal to the CPU within {DEVICE_TOLERANCE:g} | "
+                f"max abs Δ state {d['max_abs_state']:.1e}; relative Δ L {d['rel_loss']:.1e}, "
+                f"g {d['rel_grad']:.1e}, G {d['rel_gram']:.1e} | {_check(worst <= DEVICE_TOLERANCE)} |"
+            )
+    return rows or [
+        f"| device=cuda equal to CPU within {DEVICE_TOLERANCE:g}; batch 1000 on GPU | not measured (no GPU) | n/a |"
+    ]
 
 
 def _header(report) -> list[str]:
@@ -58,8 +61,9 @@ def _header(report) -> list[str]:
         f"- peers (3)-(6) marked † were timed on the first {settings['peer_samples']} samples and scaled linearly "
         "to N (their cost per step is constant)",
         "- **CUDA was not measured** (no GPU in this session); batch 1000 is for a GPU run: "
-        "`python -m benchmarks.run --device cuda --batches 1 100 1000`" if not env["cuda_available"] else
-        f"- GPU: {env['gpu']}",
+        "`python -m benchmarks.run --device cuda --batches 1 100 1000`"
+        if not env["cuda_available"]
+        else f"- GPU: {env['gpu']}",
         "",
     ]
     return lines
@@ -72,9 +76,14 @@ def _system_tables(results) -> list[str]:
         batches = list(data["batches"])
         lines += [f"## {system} (N = {data['samples']})", ""]
         compiled = any(OURS_COMPILED in data["batches"][b] for b in batches)
-        lines.append("| method | " + " | ".join(f"batch {b}" for b in batches) + " | " +
-                     " | ".join(f"÷ (2), batch {b}" for b in batches) +
-                     ("".join(f" | ÷ (2c), batch {b}" for b in batches) if compiled else "") + " |")
+        lines.append(
+            "| method | "
+            + " | ".join(f"batch {b}" for b in batches)
+            + " | "
+            + " | ".join(f"÷ (2), batch {b}" for b in batches)
+            + ("".join(f" | ÷ (2c), batch {b}" for b in batches) if compiled else "")
+            + " |"
+        )
         lines.append("|---" * (1 + (3 if compiled else 2) * len(batches)) + "|")
         labels = list(next(iter(data["batches"].values())))
         for label in labels:
@@ -96,12 +105,16 @@ def _system_tables(results) -> list[str]:
             diffs = ", ".join(f"batch {b}: {d:.1e}" for b, d in data["compiled_max_abs_diff"].items())
             lines += ["", f"compile=True vs eager, max |Δ state|: {diffs}"]
             warm = [data["batches"][b].get(COMPILED, {}).get("warmup_s") for b in batches]
-            lines.append("compile=True first call (one-time compile, includes one rollout): " +
-                         ", ".join(f"batch {b}: {_fmt(w)}" for b, w in zip(batches, warm)))
+            lines.append(
+                "compile=True first call (one-time compile, includes one rollout): "
+                + ", ".join(f"batch {b}: {_fmt(w)}" for b, w in zip(batches, warm))
+            )
             warm = [data["batches"][b].get(OURS_COMPILED, {}).get("warmup_s") for b in batches]
             if any(warm):
-                lines.append("(2c) warm-up (compiles the loop and the Jacobians, with inductor's on-disk cache as it "
-                             "was): " + ", ".join(f"batch {b}: {_fmt(w)}" for b, w in zip(batches, warm)))
+                lines.append(
+                    "(2c) warm-up (compiles the loop and the Jacobians, with inductor's on-disk cache as it "
+                    "was): " + ", ".join(f"batch {b}: {_fmt(w)}" for b, w in zip(batches, warm))
+                )
         lines.append("")
 
     return lines
@@ -117,31 +130,41 @@ def _ratio_targets(results) -> list[str]:
                 lines.append(f"| {system} B={b}: (2)/(1) ≤ 1.3 | {ours / floor:.2f} | {_check(ours / floor <= 1.3)} |")
             ours_c, floor_c = _median(results, system, b, OURS_COMPILED), _median(results, system, b, COMPILED)
             if ours_c and floor_c:
-                lines.append(f"| {system} B={b}, both compiled: (2c)/(1c) ≤ 1.3 | {ours_c / floor_c:.2f} | "
-                             f"{_check(ours_c / floor_c <= 1.3)} |")
+                lines.append(
+                    f"| {system} B={b}, both compiled: (2c)/(1c) ≤ 1.3 | {ours_c / floor_c:.2f} | "
+                    f"{_check(ours_c / floor_c <= 1.3)} |"
+                )
             for label, bound in (("(3)", 10), ("(4)", 3), ("(5)", 10)):
                 key = next((k for k in results[system]["batches"][b] if k.startswith(label)), None)
                 peer = _median(results, system, b, key) if key else None
                 if peer and ours:
-                    lines.append(f"| {system} B={b}: {label}/(2) ≥ {bound} | {peer / ours:.2f} | "
-                                 f"{_check(peer / ours >= bound)} |")
+                    lines.append(
+                        f"| {system} B={b}: {label}/(2) ≥ {bound} | {peer / ours:.2f} | "
+                        f"{_check(peer / ours >= bound)} |"
+                    )
         bs = list(results[system]["batches"])
         if len(bs) >= 2:
             one, big = _median(results, system, bs[0], OURS), _median(results, system, bs[-1], OURS)
             if one and big:
-                lines.append(f"| {system}: (2) at batch {bs[-1]} ≤ 2× batch {bs[0]} | {big / one:.2f}× | "
-                             f"{_check(big / one <= 2)} |")
+                lines.append(
+                    f"| {system}: (2) at batch {bs[-1]} ≤ 2× batch {bs[0]} | {big / one:.2f}× | "
+                    f"{_check(big / one <= 2)} |"
+                )
             one, big = _median(results, system, bs[0], OURS_COMPILED), _median(results, system, bs[-1], OURS_COMPILED)
             if one and big:
-                lines.append(f"| {system}: (2c) at batch {bs[-1]} ≤ 2× batch {bs[0]} | {big / one:.2f}× | "
-                             f"{_check(big / one <= 2)} |")
+                lines.append(
+                    f"| {system}: (2c) at batch {bs[-1]} ≤ 2× batch {bs[0]} | {big / one:.2f}× | "
+                    f"{_check(big / one <= 2)} |"
+                )
         floor, comp = _median(results, system, bs[-1], FLOOR), _median(results, system, bs[-1], COMPILED)
         diff = results[system].get("compiled_max_abs_diff", {}).get(bs[-1])
         if floor and comp and system == "quadrotor":
-            lines.append(f"| quadrotor B={bs[-1]}: compiled (1) ≥ 3× faster, within 1e-10 | "
-                         f"{floor / comp:.2f}×, max Δ "
-                         + (f"{diff:.1e}" if diff is not None else "not measured in this run") +
-                         f" | {_check(floor / comp >= 3 and (diff is None or diff <= 1e-10))} |")
+            lines.append(
+                f"| quadrotor B={bs[-1]}: compiled (1) ≥ 3× faster, within 1e-10 | "
+                f"{floor / comp:.2f}×, max Δ "
+                + (f"{diff:.1e}" if diff is not None else "not measured in this run")
+                + f" | {_check(floor / comp >= 3 and (diff is None or diff <= 1e-10))} |"
+            )
     return lines
 
 
@@ -154,35 +177,43 @@ def _run_targets(report) -> list[str]:
         ours = q.get(OURS, {}).get("median_s")
         if ours:
             est = 100 * ours
-            lines.append(f"| quadrotor LS tuning, 100 iterations ≤ 60 s (eager, estimated 100 × (2)) | "
-                         f"{est:.0f} s | {_check(est <= 60)} |")
+            lines.append(
+                f"| quadrotor LS tuning, 100 iterations ≤ 60 s (eager, estimated 100 × (2)) | "
+                f"{est:.0f} s | {_check(est <= 60)} |"
+            )
             ours_c = q.get(OURS_COMPILED, {}).get("median_s")
             if ours_c:
                 est_c = 100 * ours_c
                 compile_s = q.get(COMPILED, {}).get("warmup_s", 0)
-                lines.append(f"| … with compile=True (estimated 100 × (2c) + the (1c) warm-up) | "
-                             f"{est_c:.0f} s + {compile_s:.0f} s | {_check(est_c + compile_s <= 60)} |")
+                lines.append(
+                    f"| … with compile=True (estimated 100 × (2c) + the (1c) warm-up) | "
+                    f"{est_c:.0f} s + {compile_s:.0f} s | {_check(est_c + compile_s <= 60)} |"
+                )
     for run in report.get("ls_run", []):
         requested = run.get("requested_iterations", run["iterations"])
         done = run["iterations"] >= requested or run["status"] == "converged"
         verdict = _check(done and run["total_s"] <= 60) if requested >= 100 else "n/a (short run)"
-        lines.append(f"| quadrotor LS tuning, {requested} iterations ≤ 60 s, measured, compile={run['compile']}, "
-                     f"plant={run.get('plant', 'ode')}, model_step={run.get('model_step', 'system')} "
-                     f"| {run['total_s']:.0f} s for {run['iterations']} iterations ({run.get('accepted_steps', '?')} "
-                     f"steps accepted), {run.get('rollouts', '?')} "
-                     f"rollouts and {run.get('propagations', '?')} propagations "
-                     f"({run['first_evaluation_s']:.0f} s first evaluation"
-                     f"{' incl. compilation' if run['compile'] else ''} + {run['tuning_s']:.0f} s tuning; "
-                     f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']})"
-                     f"{'; ' + run['note'] if run.get('note') else ''} | {verdict} |")
+        lines.append(
+            f"| quadrotor LS tuning, {requested} iterations ≤ 60 s, measured, compile={run['compile']}, "
+            f"plant={run.get('plant', 'ode')}, model_step={run.get('model_step', 'system')} "
+            f"| {run['total_s']:.0f} s for {run['iterations']} iterations ({run.get('accepted_steps', '?')} "
+            f"steps accepted), {run.get('rollouts', '?')} "
+            f"rollouts and {run.get('propagations', '?')} propagations "
+            f"({run['first_evaluation_s']:.0f} s first evaluation"
+            f"{' incl. compilation' if run['compile'] else ''} + {run['tuning_s']:.0f} s tuning; "
+            f"RMSE {run['initial_rmse']:.4f} → {run['final_rmse']:.4f}, {run['status']})"
+            f"{'; ' + run['note'] if run.get('note') else ''} | {verdict} |"
+        )
     mem = report.get("memory", {})
     if "peak_rss_mb" in mem:
         per = mem["peak_rss_mb_per_callback"]
         growth = (per[-1] - per[0]) / max(len(per) - 1, 1) if len(per) > 1 else 0.0
         projected = per[-1] + growth * (100 - mem["iterations"])
-        lines.append(f"| peak RSS of {mem['batch']}-trial quadrotor tuning ≤ 2 GB | {mem['peak_rss_mb']:.0f} MB after "
-                     f"{mem['iterations']} iterations (+{growth:.0f} MB/iteration → ~{projected:.0f} MB at 100) | "
-                     f"{_check(projected <= 2048)} |")
+        lines.append(
+            f"| peak RSS of {mem['batch']}-trial quadrotor tuning ≤ 2 GB | {mem['peak_rss_mb']:.0f} MB after "
+            f"{mem['iterations']} iterations (+{growth:.0f} MB/iteration → ~{projected:.0f} MB at 100) | "
+            f"{_check(projected <= 2048)} |"
+        )
     elif mem:
         lines.append(f"| peak memory | probe failed: {mem.get('error', '')[:80]} | n/a |")
     return lines
@@ -193,8 +224,13 @@ def _thread_table(report) -> list[str]:
     lines = []
     th = report.get("threads", {}).get("rows", {})
     if th:
-        lines += ["", f"## Threads (quadrotor, first {report['threads']['samples']} samples)", "",
-                  "| case | 1 thread | 2 threads | 2 ÷ 1 |", "|---|---|---|---|"]
+        lines += [
+            "",
+            f"## Threads (quadrotor, first {report['threads']['samples']} samples)",
+            "",
+            "| case | 1 thread | 2 threads | 2 ÷ 1 |",
+            "|---|---|---|---|",
+        ]
         for key in th:
             if key.endswith("threads=1"):
                 base = key[: -len(" threads=1")]

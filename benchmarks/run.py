@@ -95,8 +95,10 @@ def bench_problem(problem, batch, args, log):
         except Exception as error:  # a peer that does not apply is reported, not fatal
             record = {"median_s": None, "error": f"{type(error).__name__}: {error}"}
         out[label] = record
-        log(f"  {problem.name} B={batch} {label}: {record.get('median_s')} "
-            f"({record.get('runs')} runs, warm-up {record.get('warmup_s', 0):.2f}s)")
+        log(
+            f"  {problem.name} B={batch} {label}: {record.get('median_s')} "
+            f"({record.get('runs')} runs, warm-up {record.get('warmup_s', 0):.2f}s)"
+        )
     return out
 
 
@@ -112,8 +114,10 @@ def thread_study(problem, args, log):
                 rows[f"{problem.name} B={batch} {label} threads={threads}"] = measure(
                     fn, args.repeats, args.device, args.slow_after
                 )
-                log(f"  threads={threads} {problem.name} B={batch} {label}: "
-                    f"{rows[f'{problem.name} B={batch} {label} threads={threads}']['median_s']:.4f}")
+                log(
+                    f"  threads={threads} {problem.name} B={batch} {label}: "
+                    f"{rows[f'{problem.name} B={batch} {label} threads={threads}']['median_s']:.4f}"
+                )
     torch.set_num_threads(args.threads)
     return {"samples": short.num_samples, "rows": rows}
 
@@ -135,8 +139,9 @@ def device_equality(problem, batch: int, device) -> dict:
     for where in ("cpu", device):
         experiment = problem.build(batch, where)
         run = rollout(experiment.plant, experiment.controller, experiment.reference, experiment.x0, experiment.times)
-        sens = propagate_sensitivities(experiment.model, experiment.controller, run.states, run.reference,
-                                       experiment.times, experiment.loss)
+        sens = propagate_sensitivities(
+            experiment.model, experiment.controller, run.states, run.reference, experiment.times, experiment.loss
+        )
         ran_on = str(run.states.device)
         outputs.append([t.detach().cpu() for t in (run.states, sens.loss, sens.grad, sens.gram)])
     (states, loss, grad, gram), (states_d, loss_d, grad_d, gram_d) = outputs
@@ -144,14 +149,28 @@ def device_equality(problem, batch: int, device) -> dict:
     def relative(on_device, on_cpu):
         return float((on_device - on_cpu).abs().max() / on_cpu.abs().max().clamp_min(torch.finfo(on_cpu.dtype).tiny))
 
-    return {"device": ran_on, "max_abs_state": float((states_d - states).abs().max()),
-            "rel_loss": relative(loss_d, loss), "rel_grad": relative(grad_d, grad), "rel_gram": relative(gram_d, gram)}
+    return {
+        "device": ran_on,
+        "max_abs_state": float((states_d - states).abs().max()),
+        "rel_loss": relative(loss_d, loss),
+        "rel_grad": relative(grad_d, grad),
+        "rel_gram": relative(gram_d, gram),
+    }
 
 
 def memory_probe(args):
     """Peak RSS of 100-trial quadrotor tuning (subprocess, so the figure is its own)."""
-    cmd = [sys.executable, "-m", "benchmarks.run", "--_memory-probe", str(args.memory_iterations),
-           "--device", args.device, "--threads", str(args.threads)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "benchmarks.run",
+        "--_memory-probe",
+        str(args.memory_iterations),
+        "--device",
+        args.device,
+        "--threads",
+        str(args.threads),
+    ]
     if args.quick:
         cmd.append("--quick")
     result = subprocess.run(cmd, capture_output=True, text=True, cwd=HERE.parent)
@@ -167,35 +186,60 @@ def _run_memory_probe(iterations, args):
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     rss = []
     tuner.run(iterations, callback=lambda t, i: rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
-    print(json.dumps({
-        "batch": batch, "samples": problem.num_samples, "iterations": iterations,
-        "peak_rss_mb_at_start": before / 1024, "peak_rss_mb_per_callback": [r / 1024 for r in rss],
-        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "cuda_peak_mb": torch.cuda.max_memory_allocated() / 2**20 if torch.cuda.is_available() else None,
-    }))
+    print(
+        json.dumps(
+            {
+                "batch": batch,
+                "samples": problem.num_samples,
+                "iterations": iterations,
+                "peak_rss_mb_at_start": before / 1024,
+                "peak_rss_mb_per_callback": [r / 1024 for r in rss],
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "cuda_peak_mb": torch.cuda.max_memory_allocated() / 2**20 if torch.cuda.is_available() else None,
+            }
+        )
+    )
 
 
 def _arguments(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="short horizons, batches 1 and 10, 2 repeats")
-    parser.add_argument("--check", action="store_true",
-                        help="no timing: check that the peers give our g and G and that every method runs on --device")
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="no timing: check that the peers give our g and G and that every method runs on --device",
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (the app's default is 1)")
     parser.add_argument("--batches", type=int, nargs="+", default=None)
     parser.add_argument("--systems", nargs="+", default=list(problems.PROBLEMS))
     parser.add_argument("--repeats", type=int, default=None)
-    parser.add_argument("--slow-after", type=float, default=20.0,
-                        help="a method whose warm-up run takes longer is timed once")
-    parser.add_argument("--peer-samples", type=int, default=None,
-                        help="time the peers (3)-(6) on this many samples and scale linearly to N "
-                             "(default: 1001; 0 = full)")
-    parser.add_argument("--no-compile", dest="compile", action="store_false",
-                        help="skip the compiled rows (1c), (2c), (2sc) and the compiled LS run")
-    parser.add_argument("--ls-iterations", type=int, default=None,
-                        help="iterations of the timed quadrotor LS run (default 100; --quick 5; 0 skips it)")
-    parser.add_argument("--ls-eager", action="store_true",
-                        help="also time the eager LS run (its lower bound, 100 x (1), is reported anyway)")
+    parser.add_argument(
+        "--slow-after", type=float, default=20.0, help="a method whose warm-up run takes longer is timed once"
+    )
+    parser.add_argument(
+        "--peer-samples",
+        type=int,
+        default=None,
+        help="time the peers (3)-(6) on this many samples and scale linearly to N (default: 1001; 0 = full)",
+    )
+    parser.add_argument(
+        "--no-compile",
+        dest="compile",
+        action="store_false",
+        help="skip the compiled rows (1c), (2c), (2sc) and the compiled LS run",
+    )
+    parser.add_argument(
+        "--ls-iterations",
+        type=int,
+        default=None,
+        help="iterations of the timed quadrotor LS run (default 100; --quick 5; 0 skips it)",
+    )
+    parser.add_argument(
+        "--ls-eager",
+        action="store_true",
+        help="also time the eager LS run (its lower bound, 100 x (1), is reported anyway)",
+    )
     parser.add_argument("--ls-max-seconds", type=float, default=300.0, help="stop a timed LS run after this long")
     parser.add_argument("--memory-iterations", type=int, default=2)
     parser.add_argument("--out", default=None, help="JSON file (default benchmarks/results.json)")
@@ -245,10 +289,12 @@ def _ls_runs(args, quad, report: dict) -> None:
     if args.compile:
         runs += [(True, "discrete", "system"), (True, "ode", "plant")]
     for compile, plant, model_step in runs:
-        _log(f"quadrotor LS run, {ls_iterations} iterations, compile={compile}, plant={plant}, "
-             f"model_step={model_step}")
-        report["ls_run"].append(methods.ls_tuning_run(quad, ls_iterations, args.device, compile,
-                                                      args.ls_max_seconds, plant=plant, model_step=model_step))
+        _log(f"quadrotor LS run, {ls_iterations} iterations, compile={compile}, plant={plant}, model_step={model_step}")
+        report["ls_run"].append(
+            methods.ls_tuning_run(
+                quad, ls_iterations, args.device, compile, args.ls_max_seconds, plant=plant, model_step=model_step
+            )
+        )
         _log(f"  {report['ls_run'][-1]}")
 
 
@@ -281,14 +327,18 @@ def self_check(args) -> list[str]:
         problem = problems.PROBLEMS[name]().truncated(41)
         for key, model_step in (("per_step_jacobians", "system"), ("jacfwd", "plant")):
             experiment = problem.build(1, "cpu", True, f"experiment.model_step={model_step}")
-            run = rollout(experiment.plant, experiment.controller, experiment.reference, experiment.x0,
-                          experiment.times)
-            ours = propagate_sensitivities(experiment.model, experiment.controller, run.states, run.reference,
-                                           experiment.times, experiment.loss)
+            run = rollout(
+                experiment.plant, experiment.controller, experiment.reference, experiment.x0, experiment.times
+            )
+            ours = propagate_sensitivities(
+                experiment.model, experiment.controller, run.states, run.reference, experiment.times, experiment.loss
+            )
             grad, gram = methods.METHOD_SETUPS[key](problem, 1, "cpu")()
             errors = _relative(grad, ours.grad), _relative(gram, ours.gram)
-            _log(f"{name} {key}: relative difference from ours (model_step={model_step}): g {errors[0]:.1e}, "
-                 f"G {errors[1]:.1e}")
+            _log(
+                f"{name} {key}: relative difference from ours (model_step={model_step}): g {errors[0]:.1e}, "
+                f"G {errors[1]:.1e}"
+            )
             if max(errors) > 1e-12:
                 failures.append(f"{name} {key}: g and G differ from ours by {errors[0]:.1e}, {errors[1]:.1e}")
         short = problems.PROBLEMS[name]().truncated(21)
@@ -302,8 +352,9 @@ def self_check(args) -> list[str]:
         if device.type != "cpu":
             equality = device_equality(short, 2, device)
             _log(f"{name} {device} against the CPU: {equality}")
-            rows = _device_rows({"environment": {"device": str(device)},
-                                 "results": {name: {"device_equality": {"2": equality}}}})
+            rows = _device_rows(
+                {"environment": {"device": str(device)}, "results": {name: {"device_equality": {"2": equality}}}}
+            )
             _log(f"the report's row: {rows[0]}")
             worst = max(v for k, v in equality.items() if k != "device")
             if equality["device"] != str(device) or worst > DEVICE_TOLERANCE:

@@ -48,8 +48,10 @@ def main() -> None:
         t_auto = median_time(lambda: auto(x, u, dt), args.repeats)
         t_own = median_time(lambda: own(x, u, dt), args.repeats)
         diff = max(float((a - b).abs().max()) for a, b in zip(auto(x, u, dt), own(x, u, dt)))
-        print(f"{rows} rows: jacfwd {t_auto / rows * 1e6:.2f} us/sample, hand-derived {t_own / rows * 1e6:.2f} "
-              f"us/sample, {t_auto / t_own:.1f}x faster, max |diff| {diff:.1e}")
+        print(
+            f"{rows} rows: jacfwd {t_auto / rows * 1e6:.2f} us/sample, hand-derived {t_own / rows * 1e6:.2f} "
+            f"us/sample, {t_auto / t_own:.1f}x faster, max |diff| {diff:.1e}"
+        )
 
 
 if __name__ == "__main__":

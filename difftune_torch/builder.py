@@ -109,8 +109,11 @@ def compose(*overrides: str) -> DictConfig:
         detail = " ".join(str(error).strip().splitlines()[:2])
         raise ValueError(f"config error: cannot parse an override: {detail}") from error
     except MissingConfigException as error:
-        options = [line.strip() for line in str(error).splitlines() if line.startswith("\t") and "=" not in line
-                   and not line.strip().endswith("schema")]  # the typed schemas are not presets
+        options = [
+            line.strip()
+            for line in str(error).splitlines()
+            if line.startswith("\t") and "=" not in line and not line.strip().endswith("schema")
+        ]  # the typed schemas are not presets
         available = f" (available: {', '.join(options)})" if options else ""
         key = _missing_group(error, overrides)
         raise ValueError(f"config error at '{key}': {_first_line(error)}{available}") from error
@@ -172,23 +175,28 @@ def _check_ode_method(method: str, device: torch.device, dtype: torch.dtype) -> 
     Its ``Invalid method`` error lists the methods it knows; any error is reported naming the key.
     """
     try:
-        odeint(lambda t, y: -y, torch.ones(1, dtype=dtype, device=device),
-               torch.tensor([0.0, 1e-3], dtype=dtype, device=device), method=method)
+        odeint(
+            lambda t, y: -y,
+            torch.ones(1, dtype=dtype, device=device),
+            torch.tensor([0.0, 1e-3], dtype=dtype, device=device),
+            method=method,
+        )
     except Exception as error:
-        raise ValueError(f"config error at 'experiment.plant.method': torchdiffeq cannot integrate with "
-                         f"{method!r}: {error}") from error
+        raise ValueError(
+            f"config error at 'experiment.plant.method': torchdiffeq cannot integrate with {method!r}: {error}"
+        ) from error
 
 
-def _build_plant(cfg: DictConfig, model: System, options: RunOptions, device: torch.device,
-                 dtype: torch.dtype) -> Plant:
+def _build_plant(
+    cfg: DictConfig, model: System, options: RunOptions, device: torch.device, dtype: torch.dtype
+) -> Plant:
     exp = cfg.experiment
     plant_system = model
     if exp.plant.system is not None:
         plant_system = _build(exp.plant.system, "experiment.plant.system").to(device=device, dtype=dtype)
         if not isinstance(plant_system, System) or plant_system.state_dim != model.state_dim:
             raise ValueError(
-                "config error at 'experiment.plant.system': must be a System with the model's "
-                f"{model.state_dim} states"
+                f"config error at 'experiment.plant.system': must be a System with the model's {model.state_dim} states"
             )
     if exp.plant.kind == "ode":
         _check_ode_method(exp.plant.method, device, dtype)
@@ -198,8 +206,14 @@ def _build_plant(cfg: DictConfig, model: System, options: RunOptions, device: to
                 f"got experiment.plant.method={exp.plant.method!r}"
             )
         with _keyed("experiment.plant"):
-            plant: Plant = ODEPlant(plant_system, method=exp.plant.method, substeps=exp.plant.substeps,
-                                    rtol=exp.plant.rtol, atol=exp.plant.atol, compile=options.compile)
+            plant: Plant = ODEPlant(
+                plant_system,
+                method=exp.plant.method,
+                substeps=exp.plant.substeps,
+                rtol=exp.plant.rtol,
+                atol=exp.plant.atol,
+                compile=options.compile,
+            )
     else:
         plant = DiscretePlant(plant_system, compile=options.compile)
     if exp.plant.wrapper is not None:
@@ -266,10 +280,14 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
     gram_weights = exp.loss.get("gram_state_weights")
     gram_control = exp.loss.get("gram_control_weight")
     with _keyed("experiment.loss"):
-        loss = TrackingLoss(list(exp.loss.state_weights), float(exp.loss.control_weight),
-                            gram_state_weights=None if gram_weights is None else list(gram_weights),
-                            gram_control_weight=None if gram_control is None else float(gram_control),
-                            robust=exp.loss.get("robust"), robust_scale=float(exp.loss.get("robust_scale", 1.0)))
+        loss = TrackingLoss(
+            list(exp.loss.state_weights),
+            float(exp.loss.control_weight),
+            gram_state_weights=None if gram_weights is None else list(gram_weights),
+            gram_control_weight=None if gram_control is None else float(gram_control),
+            robust=exp.loss.get("robust"),
+            robust_scale=float(exp.loss.get("robust_scale", 1.0)),
+        )
         loss.weighted_indices(model.state_dim)  # checks the weight count now, not mid-run
     if options.per_trial:
         controller.batch_gains(options.trials)

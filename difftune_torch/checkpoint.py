@@ -74,8 +74,10 @@ def load_checkpoint(path: Path, cfg: DictConfig, extras: dict[str, Any] | None =
     """
     payload = torch.load(Path(path), map_location="cpu", weights_only=False)
     if payload.get("version") != FORMAT_VERSION:
-        raise ValueError(f"config error at 'resume': {path} has checkpoint format {payload.get('version')!r}, "
-                         f"expected {FORMAT_VERSION}")
+        raise ValueError(
+            f"config error at 'resume': {path} has checkpoint format {payload.get('version')!r}, "
+            f"expected {FORMAT_VERSION}"
+        )
     diff = _differences(payload["config"], config_fingerprint(cfg))
     if diff:
         shown = "; ".join(diff[:5]) + ("; ..." if len(diff) > 5 else "")

@@ -239,8 +239,9 @@ def _explain_func_error(error: BaseException, function: str) -> ModelCheckError:
             "in-place writes or Python branches on tensor values; then debug it with "
             "`torch.func.vmap(torch.func.jacrev(fn))` on a few samples"
         )
-    return ModelCheckError(function, problem + " (under torch.func.vmap(jacrev(...)))", hint, location,
-                           _first_line(error))
+    return ModelCheckError(
+        function, problem + " (under torch.func.vmap(jacrev(...)))", hint, location, _first_line(error)
+    )
 
 
 # -- helpers ---------------------------------------------------------------------------------
@@ -289,21 +290,26 @@ def _eager(function: str, fn, what: str, hint: str = _GENERIC_HINT, suspects: Se
         ) from error
 
 
-def _check_output(function: str, out, expected: tuple[int, ...], like: Tensor, what: str, name: str,
-                  suspects: Sequence = ()) -> None:
+def _check_output(
+    function: str, out, expected: tuple[int, ...], like: Tensor, what: str, name: str, suspects: Sequence = ()
+) -> None:
     if not isinstance(out, Tensor):
         raise ModelCheckError(
-            function, f"returns {type(out).__name__}, expected a tensor of shape {expected}",
+            function,
+            f"returns {type(out).__name__}, expected a tensor of shape {expected}",
             "return a torch.Tensor, e.g. `torch.stack([...], dim=-1)`",
         )
     if tuple(out.shape) != expected:
         raise ModelCheckError(
-            function, f"returns shape {tuple(out.shape)} for {what}, expected {expected} ({name})", _BATCH_HINT,
+            function,
+            f"returns shape {tuple(out.shape)} for {what}, expected {expected} ({name})",
+            _BATCH_HINT,
             _suspect_location(suspects),
         )
     if out.dtype != like.dtype:
         raise ModelCheckError(
-            function, f"returns {out.dtype} for {like.dtype} inputs",
+            function,
+            f"returns {out.dtype} for {like.dtype} inputs",
             "create constants with the input's dtype and device: `torch.as_tensor(c).to(x)`, or plain Python floats",
         )
 
@@ -398,20 +404,28 @@ class _Probe:
 
 def _check_types(system: System, controller: Controller) -> None:
     if not isinstance(system, System):
-        raise ModelCheckError(type(system).__name__, "is not a difftune_torch.systems.System",
-                              "subclass System and implement rhs(x, u) (and step(x, u, dt) if Euler is not right)")
+        raise ModelCheckError(
+            type(system).__name__,
+            "is not a difftune_torch.systems.System",
+            "subclass System and implement rhs(x, u) (and step(x, u, dt) if Euler is not right)",
+        )
     if not isinstance(controller, Controller):
-        raise ModelCheckError(type(controller).__name__, "is not a difftune_torch.controllers.Controller",
-                              "subclass Controller, declare gains with self.add_gain(...) and implement "
-                              "forward(x, ref)")
+        raise ModelCheckError(
+            type(controller).__name__,
+            "is not a difftune_torch.controllers.Controller",
+            "subclass Controller, declare gains with self.add_gain(...) and implement forward(x, ref)",
+        )
 
 
 def _check_dimensions(probe: _Probe) -> None:
     for attr in ("state_dim", "control_dim"):
         value = getattr(probe.system, attr, None)
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ModelCheckError(probe.sys_name, f"{attr} must be a positive int, got {value!r}",
-                                  f"set the class attribute, e.g. `{attr} = 2`")
+            raise ModelCheckError(
+                probe.sys_name,
+                f"{attr} must be a positive int, got {value!r}",
+                f"set the class attribute, e.g. `{attr} = 2`",
+            )
     probe.n, probe.m = probe.system.state_dim, probe.system.control_dim
 
 
@@ -422,7 +436,8 @@ def _check_gains(probe: _Probe) -> None:
         stray = [key for key, _ in controller.named_parameters()]
         extra = f" (it has parameters {stray} that were not declared as gains)" if stray else ""
         raise ModelCheckError(
-            name, f"declares no gains{extra}, so there is nothing to tune",
+            name,
+            f"declares no gains{extra}, so there is nothing to tune",
             "declare each gain in __init__ with `self.add_gain('k_p', 1.0, lower=0.1)` and read it as `self.k_p`",
         )
     gain_ids = {id(p) for p in controller.gain_parameters()}
@@ -435,7 +450,7 @@ def _check_gains(probe: _Probe) -> None:
             name,
             f"gains {unbounded} have no finite bound; DiffTune projects the gains onto their "
             f"bounds after every step to keep the loop stable. Pass lower= (or upper=) to add_gain "
-            f"(e.g. the edge of the stability region), or silence this warning if any value is fine"
+            f"(e.g. the edge of the stability region), or silence this warning if any value is fine",
         )
     theta_all = controller.gains_vector()
     lower, upper = controller.bounds()
@@ -443,13 +458,17 @@ def _check_gains(probe: _Probe) -> None:
     if outside.any():
         names = controller.gain_names()
         bad = sorted({names[i] for i in torch.nonzero(outside.reshape(-1, len(names)))[:, 1].tolist()})
-        raise ModelCheckError(name, f"gains {bad} lie outside their bounds",
-                              "call controller.project_() or pick initial values inside [lower, upper]")
+        raise ModelCheckError(
+            name,
+            f"gains {bad} lie outside their bounds",
+            "call controller.project_() or pick initial values inside [lower, upper]",
+        )
     probe.theta = theta_all.reshape(-1, controller.num_gains)[0]
 
 
-def _prepare_inputs(probe: _Probe, reference: ReferenceSamples | Reference, x0: Tensor, dt: float | Tensor,
-                    seed: int) -> None:
+def _prepare_inputs(
+    probe: _Probe, reference: ReferenceSamples | Reference, x0: Tensor, dt: float | Tensor, seed: int
+) -> None:
     """The state at x0, the sample interval, the reference (sampled if need be, trial 0) and the test batch."""
     n, batch = probe.n, probe.batch
     x0 = torch.as_tensor(x0)
@@ -461,14 +480,20 @@ def _prepare_inputs(probe: _Probe, reference: ReferenceSamples | Reference, x0: 
     if isinstance(reference, Reference):
         reference = reference(torch.arange(max(batch + 1, 2), dtype=x.dtype, device=x.device) * probe.dt)
     if not isinstance(reference, Mapping) or "state" not in reference:
-        raise ModelCheckError("reference", "must be a dict of sampled tensors with a 'state' entry",
-                              "sample it: `reference = MyReference()(times)`")
+        raise ModelCheckError(
+            "reference",
+            "must be a dict of sampled tensors with a 'state' entry",
+            "sample it: `reference = MyReference()(times)`",
+        )
     if reference["state"].ndim == 3:  # batched (B, N, ...): check trial 0
         reference = {key: value[0] for key, value in reference.items()}
     ref_state = reference["state"]
     if ref_state.ndim != 2 or ref_state.shape[-1] != n:
-        raise ModelCheckError("reference", f"'state' has shape {tuple(ref_state.shape)}, expected (N, {n})",
-                              "return the desired state as an (N, n) tensor under the key 'state'")
+        raise ModelCheckError(
+            "reference",
+            f"'state' has shape {tuple(ref_state.shape)}, expected (N, {n})",
+            "return the desired state as an (N, n) tensor under the key 'state'",
+        )
     num_samples = ref_state.shape[0]
     for key, value in reference.items():
         if not isinstance(value, Tensor) or value.shape[:1] != (num_samples,):
@@ -493,8 +518,11 @@ def _check_one_sample(probe: _Probe) -> None:
     _check_untouched(name, before, inputs)
     _check_output(name, u, (m,), x, f"one sample x of shape ({n},)", f"control_dim of {probe.sys_name}")
     if not torch.isfinite(u).all():
-        raise ModelCheckError(name, f"returns non-finite controls {u.tolist()} at x0 = {x.tolist()}",
-                              "check for divisions by zero and the initial gains")
+        raise ModelCheckError(
+            name,
+            f"returns non-finite controls {u.tolist()} at x0 = {x.tolist()}",
+            "check for divisions by zero and the initial gains",
+        )
     inputs = {"x": x, "u": u}
     before = _snapshot(inputs)
     x_next = _eager(probe.step_name, lambda: probe.system.step(x, u, probe.dt), f"one sample (x ({n},), u ({m},))")
@@ -540,12 +568,19 @@ def _check_under_func(probe: _Probe) -> _Jacobians:
         LocalJacobians(probe.system, probe.controller)(probe.X, probe.refs, probe.trial_theta, dts)
     except Exception as error:
         raise _explain_func_error(error, f"{probe.controller_name} or {probe.step_name}") from error
-    for name, value, fn in (("∂u/∂x", dh_dx, probe.controller_name), ("∂u/∂θ", dh_dtheta, probe.controller_name),
-                            ("∂x⁺/∂x", df_dx, probe.step_name), ("∂x⁺/∂u", df_du, probe.step_name)):
+    for name, value, fn in (
+        ("∂u/∂x", dh_dx, probe.controller_name),
+        ("∂u/∂θ", dh_dtheta, probe.controller_name),
+        ("∂x⁺/∂x", df_dx, probe.step_name),
+        ("∂x⁺/∂u", df_du, probe.step_name),
+    ):
         if not torch.isfinite(value[0]).all():
-            raise ModelCheckError(fn, f"has a non-finite Jacobian {name} at x0 = {probe.x.tolist()}",
-                                  "avoid functions that are not differentiable there (sqrt(0), norm of a zero vector, "
-                                  "division by zero); add a small epsilon or rewrite the expression")
+            raise ModelCheckError(
+                fn,
+                f"has a non-finite Jacobian {name} at x0 = {probe.x.tolist()}",
+                "avoid functions that are not differentiable there (sqrt(0), norm of a zero vector, "
+                "division by zero); add a small epsilon or rewrite the expression",
+            )
     return jac
 
 
@@ -558,8 +593,11 @@ def _check_own_step_jacobians(probe: _Probe, jac: _Jacobians, dts: Tensor) -> No
     tol = 1e-8 if probe.x.dtype == torch.float64 else 1e-4
     for name, own, auto in (("∂x⁺/∂x", own_dx, jac.df_dx), ("∂x⁺/∂u", own_du, jac.df_du)):
         if own.shape != auto.shape:
-            raise ModelCheckError(own_name, f"returns {name} of shape {tuple(own.shape[1:])}, step's is "
-                                  f"{tuple(auto.shape[1:])}", "return (∂f/∂x (n, n), ∂f/∂u (n, m)) for one sample")
+            raise ModelCheckError(
+                own_name,
+                f"returns {name} of shape {tuple(own.shape[1:])}, step's is {tuple(auto.shape[1:])}",
+                "return (∂f/∂x (n, n), ∂f/∂u (n, m)) for one sample",
+            )
         error = _relative(own, auto)
         if not error <= tol:
             raise ModelCheckError(
@@ -575,22 +613,41 @@ def _check_batch(probe: _Probe, jac: _Jacobians) -> Tensor:
     name, step_name = probe.controller_name, probe.step_name
     singles_u = torch.stack([probe.control(X[b], _reference_at(refs, b), theta) for b in range(batch)])
     if not torch.allclose(jac.U, singles_u, rtol=1e-6, atol=1e-9):
-        raise ModelCheckError(name, "gives different controls under torch.func.vmap than when called directly",
-                              "avoid Python-side state and branches on tensor values")
+        raise ModelCheckError(
+            name,
+            "gives different controls under torch.func.vmap than when called directly",
+            "avoid Python-side state and branches on tensor values",
+        )
     what = f"a batch (x of shape ({batch}, {n}))"
     U = _eager(name, lambda: probe.control(X, refs, theta), what, _BATCH_HINT, probe.controller_suspects())
-    _check_output(name, U, (batch, probe.m), X, f"a batch x of shape ({batch}, {n})", "(B, control_dim)",
-                  probe.controller_suspects())
+    _check_output(
+        name,
+        U,
+        (batch, probe.m),
+        X,
+        f"a batch x of shape ({batch}, {n})",
+        "(B, control_dim)",
+        probe.controller_suspects(),
+    )
     if not torch.allclose(U, singles_u, rtol=1e-6, atol=1e-9):
-        raise ModelCheckError(name, "gives different controls for a batch than for its samples one by one",
-                              _BATCH_HINT, _suspect_location(probe.controller_suspects()))
+        raise ModelCheckError(
+            name,
+            "gives different controls for a batch than for its samples one by one",
+            _BATCH_HINT,
+            _suspect_location(probe.controller_suspects()),
+        )
     singles_x = torch.stack([probe.system.step(X[b], U[b], probe.dt) for b in range(batch)])
     X_next = _eager(step_name, lambda: probe.system.step(X, U, probe.dt), what, _BATCH_HINT, probe.step_suspects())
-    _check_output(step_name, X_next, (batch, n), X, f"a batch x of shape ({batch}, {n})", "(B, state_dim)",
-                  probe.step_suspects())
+    _check_output(
+        step_name, X_next, (batch, n), X, f"a batch x of shape ({batch}, {n})", "(B, state_dim)", probe.step_suspects()
+    )
     if not torch.allclose(X_next, singles_x, rtol=1e-6, atol=1e-9):
-        raise ModelCheckError(step_name, "gives different states for a batch than for its samples one by one",
-                              _BATCH_HINT, _suspect_location(probe.step_suspects()))
+        raise ModelCheckError(
+            step_name,
+            "gives different states for a batch than for its samples one by one",
+            _BATCH_HINT,
+            _suspect_location(probe.step_suspects()),
+        )
     return U
 
 
@@ -653,7 +710,7 @@ def _check_gain_effects(probe: _Probe, jac: _Jacobians) -> None:
         probe.controller_name,
         f"{which} at any checked sample (∂u/∂θ = 0), so tuning cannot move them; "
         f"read each gain as a parameter (`self.k_p`) in forward(), do not copy it into a float in __init__, "
-        f"or remove it"
+        f"or remove it",
     )
 
 
@@ -756,8 +813,10 @@ def check_tuner_inputs(
     dtype, device = like.dtype, like.device
     hint = f"build every tensor of a run with dtype={dtype} (e.g. `.to({dtype})`)"
     for other in sorted(_floating_dtypes(model) - {dtype}, key=str):
-        raise ValueError(f"Tuner: {type(model).__name__} has {other} parameters or buffers, the controller's gains "
-                         f"are {dtype}; {hint}, or `model.to({dtype})`")
+        raise ValueError(
+            f"Tuner: {type(model).__name__} has {other} parameters or buffers, the controller's gains "
+            f"are {dtype}; {hint}, or `model.to({dtype})`"
+        )
 
     def as_tensor(name: str, value) -> Tensor:
         if isinstance(value, Tensor):
@@ -767,22 +826,28 @@ def check_tuner_inputs(
         try:
             return torch.as_tensor(value, dtype=dtype, device=device)
         except (TypeError, ValueError, RuntimeError) as error:
-            raise ValueError(f"Tuner: {name} must be a tensor or a sequence of numbers, got "
-                             f"{type(value).__name__} ({error})") from None
+            raise ValueError(
+                f"Tuner: {name} must be a tensor or a sequence of numbers, got {type(value).__name__} ({error})"
+            ) from None
 
     times = as_tensor("times", times)
     if times.ndim != 1 or times.shape[0] < 2:
-        raise ValueError(f"Tuner: times must be one-dimensional with at least 2 samples, got shape "
-                         f"{tuple(times.shape)}")
+        raise ValueError(
+            f"Tuner: times must be one-dimensional with at least 2 samples, got shape {tuple(times.shape)}"
+        )
     if not torch.isfinite(times).all() or not (times[1:] > times[:-1]).all():
-        raise ValueError("Tuner: times must be finite and strictly increasing "
-                         "(e.g. difftune_torch.trajectories.sample_times(duration, dt))")
+        raise ValueError(
+            "Tuner: times must be finite and strictly increasing "
+            "(e.g. difftune_torch.trajectories.sample_times(duration, dt))"
+        )
     x0 = as_tensor("x0", x0)
     if isinstance(reference, Reference):
         reference = reference(times)
     if not isinstance(reference, Mapping) or "state" not in reference:
-        raise ValueError(f"Tuner: reference must be a Reference or its samples, a dict with a 'state' entry, got "
-                         f"{type(reference).__name__}; sample it at the times: `reference = MyReference()(times)`")
+        raise ValueError(
+            f"Tuner: reference must be a Reference or its samples, a dict with a 'state' entry, got "
+            f"{type(reference).__name__}; sample it at the times: `reference = MyReference()(times)`"
+        )
     for key, value in reference.items():
         as_tensor(f"reference[{key!r}]", value)
     return reference, times, x0
@@ -886,14 +951,16 @@ def check_sensitivities(
 
     def loss_at(theta):  # the controls are recomputed from the gains set now: evaluate right away
         trajectory = run(theta)
-        value = propagate_sensitivities(system, controller, trajectory.states, trajectory.reference, times, loss,
-                                        chunk_size=chunk_size).loss
+        value = propagate_sensitivities(
+            system, controller, trajectory.states, trajectory.reference, times, loss, chunk_size=chunk_size
+        ).loss
         return trajectory, value
 
     try:
         base = run(theta0)
-        sens = propagate_sensitivities(system, controller, base.states, base.reference, times, loss,
-                                       keep_sensitivities=True, chunk_size=chunk_size)
+        sens = propagate_sensitivities(
+            system, controller, base.states, base.reference, times, loss, keep_sensitivities=True, chunk_size=chunk_size
+        )
         if sens.diverged.any():
             raise ValueError("check_sensitivities: the closed loop diverges at the current gains")
         analytic, numeric, rel, traj = [], [], [], []

@@ -270,9 +270,15 @@ def _validate_device(name: str) -> None:
 def _check_finite(cfg: DictConfig) -> None:
     """Every float the run computes with is a finite number (``nan``/``inf`` pass the type check)."""
     exp = cfg.experiment
-    scalars = {"rtol": cfg.rtol, "experiment.dt": exp.dt, "experiment.duration": exp.duration,
-               "experiment.rtol": exp.rtol, "experiment.plant.rtol": exp.plant.rtol,
-               "experiment.plant.atol": exp.plant.atol, "experiment.loss.control_weight": exp.loss.control_weight}
+    scalars = {
+        "rtol": cfg.rtol,
+        "experiment.dt": exp.dt,
+        "experiment.duration": exp.duration,
+        "experiment.rtol": exp.rtol,
+        "experiment.plant.rtol": exp.plant.rtol,
+        "experiment.plant.atol": exp.plant.atol,
+        "experiment.loss.control_weight": exp.loss.control_weight,
+    }
     if exp.loss.get("gram_control_weight") is not None:
         scalars["experiment.loss.gram_control_weight"] = exp.loss.gram_control_weight
     for key, value in scalars.items():
@@ -322,8 +328,11 @@ def _check_memory(cfg: DictConfig) -> None:
     available = _available_memory()
     if available is not None and needed > available:
         exp = cfg.experiment
-        _fail("experiment.duration", f"{exp.duration} s at dt={exp.dt} s is {samples} samples: the run would need at "
-              f"least {needed / 2**30:.3g} GiB, and {available / 2**30:.3g} GiB of memory is available")
+        _fail(
+            "experiment.duration",
+            f"{exp.duration} s at dt={exp.dt} s is {samples} samples: the run would need at "
+            f"least {needed / 2**30:.3g} GiB, and {available / 2**30:.3g} GiB of memory is available",
+        )
 
 
 def _check_complete(cfg: DictConfig) -> None:
@@ -335,9 +344,12 @@ def _check_complete(cfg: DictConfig) -> None:
             continue
         missing = sorted(k if k.startswith(f"{group}.") else f"{group}.{k}" for k in OmegaConf.missing_keys(node))
         if missing:
-            _fail(missing[0], f"has no value ({', '.join(missing)} unset): "
-                  f"'{group}_schema' and other schemas are the types the presets fill in, not presets; choose one "
-                  f"of configs/{group}/, e.g. {group}={_EXAMPLES[group]}")
+            _fail(
+                missing[0],
+                f"has no value ({', '.join(missing)} unset): "
+                f"'{group}_schema' and other schemas are the types the presets fill in, not presets; choose one "
+                f"of configs/{group}/, e.g. {group}={_EXAMPLES[group]}",
+            )
 
 
 _EXAMPLES = {"experiment": "dubins_circle", "logging": "default"}
@@ -376,8 +388,11 @@ def validate(cfg: DictConfig) -> None:
     if exp.model_step not in MODEL_STEPS:
         _fail("experiment.model_step", f"must be one of {MODEL_STEPS}, got {exp.model_step!r}")
     if exp.model_step == "plant" and exp.plant.kind != "ode":
-        _fail("experiment.model_step", "'plant' integrates the model as the ODE plant does, which needs "
-              f"experiment.plant.kind=ode; got kind={exp.plant.kind!r}")
+        _fail(
+            "experiment.model_step",
+            "'plant' integrates the model as the ODE plant does, which needs "
+            f"experiment.plant.kind=ode; got kind={exp.plant.kind!r}",
+        )
     for key in ("system", "controller", "reference"):
         node = exp[key]
         if not isinstance(node, DictConfig) or "_target_" not in node:

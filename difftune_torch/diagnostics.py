@@ -108,9 +108,12 @@ def check_model_trust(
             f"its closed-loop step Jacobian reaches {float(radius[worst]):.4g} on "
             f"{100 * float(fraction[worst]):.3g}% of the samples, so the sensitivities grow without bound "
             f"(by e^{float(growth[worst]):.3g}) and the gradients are not to be trusted; "
-            + ("the model is the plant's own step, so the loop itself grows within the horizon: the gains sit at "
-               "its stability limit" if exact_model else
-               "the model's discrete step is less stable than the loop (try experiment.model_step=plant or a "
-               "semi-implicit model step), or the gains sit at the loop's stability limit")
+            + (
+                "the model is the plant's own step, so the loop itself grows within the horizon: the gains sit at "
+                "its stability limit"
+                if exact_model
+                else "the model's discrete step is less stable than the loop (try experiment.model_step=plant or a "
+                "semi-implicit model step), or the gains sit at the loop's stability limit"
+            )
         )
     return ModelTrust(radius, fraction, growth, untrusted, message)

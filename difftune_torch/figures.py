@@ -115,8 +115,9 @@ def loss_reduction_figure(
             line = ax.plot(np.arange(loss.size), loss, label=method.upper())[0]
             if bands and case in bands and method in bands[case]:
                 std = np.asarray(bands[case][method], dtype=float)
-                ax.fill_between(np.arange(loss.size), _positive(loss - 3 * std), loss + 3 * std,
-                                color=line.get_color(), alpha=0.2)
+                ax.fill_between(
+                    np.arange(loss.size), _positive(loss - 3 * std), loss + 3 * std, color=line.get_color(), alpha=0.2
+                )
         ax.set_yscale("log")
         ax.set_xlabel("iteration")
         ax.set_ylabel("loss")
@@ -167,8 +168,14 @@ def paper_case_figure(
     ax.plot(reference[:, i], reference[:, j], "k--", label="reference")
     for method, states in tracking.items():
         initial = method == "initial"
-        ax.plot(states[:, i], states[:, j], label="initial gains" if initial else method.upper(),
-                color="0.6" if initial else colors.get(method), lw=1.0, ls=":" if initial else "-")
+        ax.plot(
+            states[:, i],
+            states[:, j],
+            label="initial gains" if initial else method.upper(),
+            color="0.6" if initial else colors.get(method),
+            lw=1.0,
+            ls=":" if initial else "-",
+        )
     ax.set(xlabel=names[0], ylabel=names[1], title=f"({'c' if noisy else 'b'}) tracking (noise-free)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
@@ -208,7 +215,14 @@ def write_figures(cfg, experiment, result, initial_gains, output_dir: Path) -> l
     if len(units) == len(names):  # axis labels with units: "x [m]"
         names = [f"{name} [{unit}]" if unit else name for name, unit in zip(names, units, strict=True)]
     paths.append(
-        tracking_plot(experiment.times.cpu().numpy(), reference, runs, index.tolist()[:3], names,
-                      Path(output_dir) / "tracking.png", title=title)
+        tracking_plot(
+            experiment.times.cpu().numpy(),
+            reference,
+            runs,
+            index.tolist()[:3],
+            names,
+            Path(output_dir) / "tracking.png",
+            title=title,
+        )
     )
     return paths

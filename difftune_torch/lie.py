@@ -76,8 +76,11 @@ def right_jacobian_so3(w: Tensor) -> Tensor:
     safe_sq = torch.where(small, torch.ones_like(theta_sq), theta_sq)
     theta = torch.sqrt(safe_sq)
     c = torch.where(small, 0.5 - theta_sq / 24.0 + theta_sq * theta_sq / 720.0, (1.0 - torch.cos(theta)) / safe_sq)
-    d = torch.where(small, 1.0 / 6.0 - theta_sq / 120.0 + theta_sq * theta_sq / 5040.0,
-                    (theta - torch.sin(theta)) / (safe_sq * theta))
+    d = torch.where(
+        small,
+        1.0 / 6.0 - theta_sq / 120.0 + theta_sq * theta_sq / 5040.0,
+        (theta - torch.sin(theta)) / (safe_sq * theta),
+    )
     W = hat(w)
     eye = torch.eye(3, dtype=w.dtype, device=w.device)
     return eye - c[..., None, None] * W + d[..., None, None] * (W @ W)

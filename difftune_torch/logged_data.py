@@ -183,9 +183,7 @@ def write_recordings(path: str | Path, recordings: Sequence[Recording], gain_nam
 # -- reading and validation ----------------------------------------------------------------------------
 
 
-def read_recordings(
-    path: str | Path, state_dim: int, control_dim: int, gain_names: Sequence[str]
-) -> list[Recording]:
+def read_recordings(path: str | Path, state_dim: int, control_dim: int, gain_names: Sequence[str]) -> list[Recording]:
     """Read and validate a CSV or NPZ log against the model's dimensions and the controller's gain names."""
     path = Path(path)
     if not path.exists():
@@ -211,9 +209,7 @@ def _csv_rows(path: Path) -> list[list[str]]:
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as error:
-        raise RecordingError(
-            f"{name}: not a text CSV file (byte {error.start} is not UTF-8 text)"
-        ) from None
+        raise RecordingError(f"{name}: not a text CSV file (byte {error.start} is not UTF-8 text)") from None
     try:
         return [row for row in csv.reader(io.StringIO(text, newline="")) if row]
     except csv.Error as error:
@@ -277,8 +273,10 @@ def _read_csv(path: Path, n: int, m: int, gain_names: list[str]) -> list[Recordi
             ref_columns.setdefault(match["key"], []).append((int(match["index"]), i))
     both = sorted(set(scalar_refs) & set(ref_columns))
     if both:
-        raise RecordingError(f"{name}: column 'ref.{both[0]}' and columns 'ref.{both[0]}[j]': "
-                             "give a reference entry either one unindexed column or indexed ones")
+        raise RecordingError(
+            f"{name}: column 'ref.{both[0]}' and columns 'ref.{both[0]}[j]': "
+            "give a reference entry either one unindexed column or indexed ones"
+        )
     for key, cols in ref_columns.items():
         indices = sorted(j for j, _ in cols)
         if indices != list(range(len(indices))):
@@ -372,8 +370,9 @@ def _read_npz(path: Path, n: int, m: int, gain_names: list[str]) -> list[Recordi
     if magic.startswith(b"\x93NUMPY"):
         raise RecordingError(f"{name}: a single .npy array, not an NPZ archive (write the log with numpy.savez)")
     if not magic.startswith((b"PK\x03\x04", b"PK\x05\x06")):
-        raise RecordingError(f"{name}: not a valid NPZ file (an NPZ is a zip archive of .npy arrays, "
-                             "as numpy.savez writes)")
+        raise RecordingError(
+            f"{name}: not a valid NPZ file (an NPZ is a zip archive of .npy arrays, as numpy.savez writes)"
+        )
     try:
         with np.load(path, allow_pickle=False) as archive:
             data = {}
@@ -381,17 +380,23 @@ def _read_npz(path: Path, n: int, m: int, gain_names: list[str]) -> list[Recordi
                 try:
                     data[key] = archive[key]
                 except ValueError:
-                    raise RecordingError(f"{name}: array '{key}' holds Python objects, not numbers "
-                                         "(store numeric arrays, and gain_names as strings)") from None
+                    raise RecordingError(
+                        f"{name}: array '{key}' holds Python objects, not numbers "
+                        "(store numeric arrays, and gain_names as strings)"
+                    ) from None
     except RecordingError:
         raise
     except (zipfile.BadZipFile, OSError, EOFError, ValueError) as error:  # a damaged archive or .npy member
         raise RecordingError(f"{name}: not a valid NPZ file ({type(error).__name__}: {error})") from None
-    unknown = sorted(k for k in data if k not in ("time", "states", "controls", "gains", "gain_names")
-                     and not k.startswith("ref/"))
+    unknown = sorted(
+        k for k in data if k not in ("time", "states", "controls", "gains", "gain_names") and not k.startswith("ref/")
+    )
     if unknown:
-        warnings.warn(f"{name}: ignoring {len(unknown)} array(s) the log format does not know: {', '.join(unknown)}",
-                      RecordingWarning, stacklevel=3)
+        warnings.warn(
+            f"{name}: ignoring {len(unknown)} array(s) the log format does not know: {', '.join(unknown)}",
+            RecordingWarning,
+            stacklevel=3,
+        )
     for key in ("time", "states", "controls", "gains", "ref/state"):
         if key not in data:
             raise RecordingError(f"{name}: missing array '{key}' (found: {', '.join(sorted(data))})")
@@ -486,8 +491,10 @@ def check_log_optimizer(optimizer: torch.optim.Optimizer, controller: Controller
     (a log holds no simulator to evaluate them with)."""
     own = {id(p) for p in controller.gain_parameters()}
     if any(id(p) not in own for group in optimizer.param_groups for p in group["params"]):
-        raise ValueError("tune_from_recordings: the optimizer holds a parameter that is not one of the "
-                         "controller's gains (build it on controller.gain_param_groups())")
+        raise ValueError(
+            "tune_from_recordings: the optimizer holds a parameter that is not one of the "
+            "controller's gains (build it on controller.gain_param_groups())"
+        )
     if isinstance(optimizer, LeastSquaresOptimizer) and optimizer.evaluates_trials:
         raise ValueError(
             f"tune_from_recordings: {type(optimizer).__name__} tests each step by simulating the trial gains, "
@@ -496,8 +503,16 @@ def check_log_optimizer(optimizer: torch.optim.Optimizer, controller: Controller
         )
 
 
-def _locate_non_finite(rec: Recording, model: System, controller: Controller, loss: TrackingLoss,
-                       states: Tensor, reference: dict[str, Tensor], times: Tensor, path_name: str) -> str:
+def _locate_non_finite(
+    rec: Recording,
+    model: System,
+    controller: Controller,
+    loss: TrackingLoss,
+    states: Tensor,
+    reference: dict[str, Tensor],
+    times: Tensor,
+    path_name: str,
+) -> str:
     """Where along a recording the loss or its gradient stops being finite, in the file's terms:
     the first sample whose state is beyond :data:`~difftune_torch.rollout.DIVERGENCE_THRESHOLD` (a
     blown-up run), whose control is not finite, whose loss term is not, after which the running sum
@@ -505,8 +520,10 @@ def _locate_non_finite(rec: Recording, model: System, controller: Controller, lo
     huge = states.abs() >= DIVERGENCE_THRESHOLD
     if huge.any():
         k, i = (int(v) for v in torch.nonzero(huge)[0])
-        return (f"{path_name}: {rec.where(k)}: column 'x[{i}]': {float(states[k, i]):.6g} is beyond "
-                f"{DIVERGENCE_THRESHOLD:g}, where a run counts as blown up")
+        return (
+            f"{path_name}: {rec.where(k)}: column 'x[{i}]': {float(states[k, i]):.6g} is beyond "
+            f"{DIVERGENCE_THRESHOLD:g}, where a run counts as blown up"
+        )
     with torch.no_grad():
         controls = controller(states, reference)
         errors = loss.state_errors(states, reference["state"].to(states))
@@ -514,8 +531,10 @@ def _locate_non_finite(rec: Recording, model: System, controller: Controller, lo
     if rows.any():
         k = int(torch.nonzero(rows)[0])
         j = int(torch.nonzero(~torch.isfinite(controls[k]))[0])
-        return (f"{path_name}: {rec.where(k)}: the controller's control u[{j}] is not finite at this sample's "
-                f"state, reference and gains (columns x[..], ref.*, gain.*)")
+        return (
+            f"{path_name}: {rec.where(k)}: the controller's control u[{j}] is not finite at this sample's "
+            f"state, reference and gains (columns x[..], ref.*, gain.*)"
+        )
     index, _ = loss.weighted_indices(states.shape[-1])
     terms = (errors * errors).sum(-1)[:-1]
     if loss.control_weight > 0:
@@ -525,17 +544,23 @@ def _locate_non_finite(rec: Recording, model: System, controller: Controller, lo
         k = int(torch.nonzero(~torch.isfinite(running))[0])
         i = int(index[int(errors[k].abs().argmax())])
         what = "this sample's loss term is" if not torch.isfinite(terms[k]) else "the loss summed up to this sample is"
-        return (f"{path_name}: {rec.where(k)}: {what} not finite in {states.dtype} "
-                f"(columns 'x[{i}]', 'ref.state[{i}]': error {float(errors[k].abs().max()):.3g}; "
-                f"control {float(controls[k].abs().max()):.3g})")
+        return (
+            f"{path_name}: {rec.where(k)}: {what} not finite in {states.dtype} "
+            f"(columns 'x[{i}]', 'ref.state[{i}]': error {float(errors[k].abs().max()):.3g}; "
+            f"control {float(controls[k].abs().max()):.3g})"
+        )
     sens = propagate_sensitivities(model, controller, states[None], reference, times, loss, keep_sensitivities=True)
     blown = ~torch.isfinite(sens.state_sensitivities[0]).flatten(1).all(-1)
     if blown.any():
         k = int(torch.nonzero(blown)[0])
-        return (f"{path_name}: {rec.where(k)}: the state sensitivities dx/dθ overflow here: the closed loop "
-                f"linearised along the logged states grows without bound (check the states and the gains used)")
-    return (f"{path_name}: experiment {rec.name}: the loss is finite but its gradient or Gram matrix is not "
-            f"(the sensitivities are too large to square in {states.dtype})")
+        return (
+            f"{path_name}: {rec.where(k)}: the state sensitivities dx/dθ overflow here: the closed loop "
+            f"linearised along the logged states grows without bound (check the states and the gains used)"
+        )
+    return (
+        f"{path_name}: experiment {rec.name}: the loss is finite but its gradient or Gram matrix is not "
+        f"(the sensitivities are too large to square in {states.dtype})"
+    )
 
 
 def tune_from_recordings(
@@ -572,8 +597,9 @@ def tune_from_recordings(
     check_log_optimizer(optimizer, controller)
     for rec in recordings:
         if rec.states.shape[-1] != model.state_dim:
-            raise RecordingError(f"{path_name}: experiment {rec.name}: {rec.states.shape[-1]} states, "
-                                 f"the model has {model.state_dim}")
+            raise RecordingError(
+                f"{path_name}: experiment {rec.name}: {rec.states.shape[-1]} states, the model has {model.state_dim}"
+            )
         check_compatible(rec, controller, path_name)
     like = next(iter(controller.gain_parameters()))  # the logs are read on the CPU: go to the gains' device
     dtype, device = like.dtype, like.device
@@ -596,8 +622,17 @@ def _unusable_gains(theta: Tensor) -> Tensor:
     return ~torch.isfinite(theta) | (theta.abs() > LARGEST_VALUE)
 
 
-def _log_step(rec: Recording, theta: Tensor, model: System, controller: Controller, loss: TrackingLoss,
-              optimizer: torch.optim.Optimizer, path_name: str, dtype: torch.dtype, device: torch.device) -> dict:
+def _log_step(
+    rec: Recording,
+    theta: Tensor,
+    model: System,
+    controller: Controller,
+    loss: TrackingLoss,
+    optimizer: torch.optim.Optimizer,
+    path_name: str,
+    dtype: torch.dtype,
+    device: torch.device,
+) -> dict:
     """Experiment ``rec``'s step from the running gains ``theta``; leaves the controller at the new gains."""
     used = rec.gains.to(dtype=dtype, device=device)
     controller.set_gains_vector(used)
@@ -643,7 +678,6 @@ def _log_step(rec: Recording, theta: Tensor, model: System, controller: Controll
     }
 
 
-
 def check_output_path(path: str | Path) -> Path:
     """Check, before computing, that a gains file can be written at ``path``: not a directory,
     and its folder exists (or can be made) and is writable. Raises ``OSError`` naming the path."""
@@ -670,12 +704,15 @@ def write_gains(path: str | Path, result: LogTuningResult, controller: Controlle
     """
     path = Path(path)
     if _unusable_gains(result.gains).any():
-        raise LogTuningError(f"{path}: the gains {result.gains.tolist()} are not finite (or beyond "
-                             f"{LARGEST_VALUE:.3g}); nothing was written")
+        raise LogTuningError(
+            f"{path}: the gains {result.gains.tolist()} are not finite (or beyond "
+            f"{LARGEST_VALUE:.3g}); nothing was written"
+        )
     payload = {
         "gain_names": result.gain_names,
-        "gains": {k: (v.item() if v.ndim == 0 else v.tolist())
-                  for k, v in controller.unflatten_gains(result.gains).items()},
+        "gains": {
+            k: (v.item() if v.ndim == 0 else v.tolist()) for k, v in controller.unflatten_gains(result.gains).items()
+        },
         "gains_vector": result.gains.tolist(),
         "initial_gains_vector": result.initial_gains.tolist(),
         "steps": result.steps,

@@ -83,8 +83,10 @@ class TrackingLoss:
             raise ValueError(
                 f"TrackingLoss.gram_control_weight must be None or finite and >= 0, got {self.gram_control_weight}"
             )
-        if self._gram_weights is not None and not (self._gram_weights > 0).any() and not (
-            self.gram_metric_control_weight > 0
+        if (
+            self._gram_weights is not None
+            and not (self._gram_weights > 0).any()
+            and not (self.gram_metric_control_weight > 0)
         ):
             raise ValueError("TrackingLoss: the Gram metric weights nothing (all gram weights are zero)")
 

@@ -380,9 +380,7 @@ def rollout(
     """
     num_samples = times.shape[0]
     if reference["state"].shape[-2] != num_samples:
-        raise ValueError(
-            f"the reference has {reference['state'].shape[-2]} samples, the time grid has {num_samples}"
-        )
+        raise ValueError(f"the reference has {reference['state'].shape[-2]} samples, the time grid has {num_samples}")
     state_dim = x0.shape[-1]
     batch = batch_size_of(x0, reference, controller, state_dim)
     reference = expand_reference(reference, batch)

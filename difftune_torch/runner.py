@@ -57,8 +57,9 @@ def _shows_bar(cfg: DictConfig) -> bool:
 
 
 def _progress_bar(cfg: DictConfig, name: str, total: int, initial: int) -> tqdm:
-    return tqdm(total=total, initial=initial, desc=name, unit="it", disable=not _shows_bar(cfg), leave=False,
-                dynamic_ncols=True)
+    return tqdm(
+        total=total, initial=initial, desc=name, unit="it", disable=not _shows_bar(cfg), leave=False, dynamic_ncols=True
+    )
 
 
 def _iteration_line(tuner: Tuner, iteration: int, total: int, unit: str | None, elapsed: float) -> str:
@@ -69,8 +70,10 @@ def _iteration_line(tuner: Tuner, iteration: int, total: int, unit: str | None, 
     if iteration > 0 and len(tuner.history) > 1:
         step = f"{float((last.gains - tuner.history[-2].gains).double().norm(dim=-1).mean()):.4g}"
     rmse = f"{float(last.rmse.double().mean()):.4g}" + (f" {unit}" if unit else "")
-    return (f"iteration {iteration}/{total}: loss {float(last.loss.double().mean()):.6g}, RMSE {rmse}, "
-            f"step {step}, elapsed {elapsed:.1f} s")
+    return (
+        f"iteration {iteration}/{total}: loss {float(last.loss.double().mean()):.6g}, RMSE {rmse}, "
+        f"step {step}, elapsed {elapsed:.1f} s"
+    )
 
 
 def _check_writable(output_dir: Path) -> None:
@@ -81,8 +84,10 @@ def _check_writable(output_dir: Path) -> None:
         probe.open("x").close()
         probe.unlink()
     except OSError as error:
-        raise RunOutputError(f"cannot write to the run directory {output_dir}: {error.strerror or error}; "
-                             "nothing was computed (choose another with hydra.run.dir=<folder>)") from None
+        raise RunOutputError(
+            f"cannot write to the run directory {output_dir}: {error.strerror or error}; "
+            "nothing was computed (choose another with hydra.run.dir=<folder>)"
+        ) from None
 
 
 @contextmanager
@@ -125,8 +130,12 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
         checkpoint = output_dir / CHECKPOINT_NAME
     resumed_at = _resume(cfg, tuner, checkpoint, extras)
     save = checkpoint is not None and bool(log.checkpoint)
-    recorder = Recorder(output_dir, enabled=bool(log.tensorboard) and output_dir is not None,
-                        purge_step=None if resumed_at is None else resumed_at + 1, flush_secs=int(log.flush_secs))
+    recorder = Recorder(
+        output_dir,
+        enabled=bool(log.tensorboard) and output_dir is not None,
+        purge_step=None if resumed_at is None else resumed_at + 1,
+        flush_secs=int(log.flush_secs),
+    )
     bar = _progress_bar(cfg, f"{experiment.name}/{cfg.optimizer.name}", iterations, tuner.iteration)
     unit = rmse_unit(experiment)
     try:
@@ -149,9 +158,14 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
                 callback(t, iteration)
 
         stall = cfg.stall_iterations
-        result = tuner.run(iterations, rtol=float(cfg.rtol), callback=after_iteration,
-                           stop_on_rise=bool(cfg.stop_on_rise), max_backtracks=int(cfg.max_backtracks),
-                           stall_iterations=iterations + 1 if stall is None else int(stall))
+        result = tuner.run(
+            iterations,
+            rtol=float(cfg.rtol),
+            callback=after_iteration,
+            stop_on_rise=bool(cfg.stop_on_rise),
+            max_backtracks=int(cfg.max_backtracks),
+            stall_iterations=iterations + 1 if stall is None else int(stall),
+        )
         if save:
             with _writing(checkpoint, "the run finished; results.json was not written"):
                 save_checkpoint(checkpoint, tuner, cfg, extras)

@@ -113,9 +113,7 @@ class LocalJacobians:
     compilation is much shorter once inductor's on-disk cache is warm.
     """
 
-    def __init__(
-        self, system: System, controller: Controller, compile: bool = False, block_rows: int = 512
-    ) -> None:
+    def __init__(self, system: System, controller: Controller, compile: bool = False, block_rows: int = 512) -> None:
         if block_rows < 1:
             raise ValueError(f"LocalJacobians: block_rows must be >= 1, got {block_rows}")
         self.block_rows = int(block_rows)
@@ -196,8 +194,9 @@ def _small_matmuls_as_sums(graph: torch.fx.GraphModule, max_inner: int = 8) -> t
     return graph
 
 
-def _qr_update(factor: Tensor, qtr: Tensor | None, jacobian_rows: list[Tensor],
-               residual_rows: list[Tensor]) -> tuple[Tensor, Tensor | None]:
+def _qr_update(
+    factor: Tensor, qtr: Tensor | None, jacobian_rows: list[Tensor], residual_rows: list[Tensor]
+) -> tuple[Tensor, Tensor | None]:
     """``R``, ``Qᵀr`` ``(B, p, p)``, ``(B, p)`` of ``[R; rows]``, ``[Qᵀr; residuals]``: one Householder QR."""
     stacked = torch.cat([factor, *jacobian_rows], dim=1)
     q, r = torch.linalg.qr(stacked, mode="reduced")
@@ -348,9 +347,7 @@ def propagate_sensitivities(
         ref = {key: value[:, start:end].reshape(batch * length, *value.shape[2:]) for key, value in reference.items()}
         th = theta.unsqueeze(1).expand(batch, length, p).reshape(batch * length, p)
         dt = dts[start:end].unsqueeze(0).expand(batch, length).reshape(-1)
-        u, dh_dx, dh_dtheta, df_dx, df_du = (
-            t.reshape(batch, length, *t.shape[1:]) for t in jacobians(x, ref, th, dt)
-        )
+        u, dh_dx, dh_dtheta, df_dx, df_du = (t.reshape(batch, length, *t.shape[1:]) for t in jacobians(x, ref, th, dt))
         closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
         forcing = df_du @ dh_dtheta  # (B, T, n, p)
         if spectral_radius:
@@ -395,8 +392,9 @@ class _Sums:
     qtr: Tensor | None
 
 
-def _checked_reference(system: System, controller: Controller, states: Tensor, reference: ReferenceSamples,
-                       times: Tensor) -> ReferenceSamples:
+def _checked_reference(
+    system: System, controller: Controller, states: Tensor, reference: ReferenceSamples, times: Tensor
+) -> ReferenceSamples:
     """The reference expanded to the trials of ``states``; a ``ValueError`` for inconsistent shapes."""
     if states.ndim != 3:
         raise ValueError(f"states must be (B, N, n), got shape {tuple(states.shape)}")
@@ -415,8 +413,9 @@ def _checked_reference(system: System, controller: Controller, states: Tensor, r
     return reference
 
 
-def _residual_rows(loss: TrackingLoss, states: Tensor, desired: Tensor,
-                   state_dim: int) -> tuple[_ResidualRows, Tensor, Tensor | None]:
+def _residual_rows(
+    loss: TrackingLoss, states: Tensor, desired: Tensor, state_dim: int
+) -> tuple[_ResidualRows, Tensor, Tensor | None]:
     """The row weights of the loss, its state loss per trial and its robust loss (``None`` without one)."""
     index, root_w = loss.weighted_indices(state_dim)
     index = index.to(states.device)
@@ -426,14 +425,15 @@ def _residual_rows(loss: TrackingLoss, states: Tensor, desired: Tensor,
     gram_index, gram_root_w = loss.gram_indices(state_dim)
     gram_index = gram_index.to(states.device)
     gram_root_w = gram_root_w.to(states)
-    gram_root_lambda = loss.gram_metric_control_weight ** 0.5 if separate_gram else 0.0
+    gram_root_lambda = loss.gram_metric_control_weight**0.5 if separate_gram else 0.0
     errors = loss.state_errors(states, desired)  # (B, N, q), as TrackingLoss(trajectory) computes them
     state_loss = (errors * errors).sum(dim=(1, 2))
     # a robust loss: IRLS weights per sample scale the rows of r and J (and of the Gram metric's J)
     sample_root = None if (w := loss.sample_weights(errors)) is None else w.sqrt()
     robust_loss = None if sample_root is None else loss.error_loss(errors)
-    rows = _ResidualRows(index, root_w, root_lambda, separate_gram, gram_index, gram_root_w, gram_root_lambda,
-                         errors, sample_root)
+    rows = _ResidualRows(
+        index, root_w, root_lambda, separate_gram, gram_index, gram_root_w, gram_root_lambda, errors, sample_root
+    )
     return rows, state_loss, robust_loss
 
 
@@ -468,8 +468,18 @@ def _add_spectral_radii(sums: _Sums, closed_loop: Tensor, start: int, length: in
         sums.radius_count += radius.shape[1]
 
 
-def _add_chunk(sums: _Sums, rows: _ResidualRows, chunk: Tensor, u: Tensor, dh_dx: Tensor, dh_dtheta: Tensor,
-               start: int, end: int, keep_sensitivities: bool, square_root: bool) -> None:
+def _add_chunk(
+    sums: _Sums,
+    rows: _ResidualRows,
+    chunk: Tensor,
+    u: Tensor,
+    dh_dx: Tensor,
+    dh_dtheta: Tensor,
+    start: int,
+    end: int,
+    keep_sensitivities: bool,
+    square_root: bool,
+) -> None:
     """Add the rows of the steps ``start+1 .. end`` (sensitivities ``chunk (B, T+1, n, p)``) to ``sums``."""
     batch, p = sums.grad.shape
     separate_gram, sample_root = rows.separate_gram, rows.sample_root
@@ -517,8 +527,15 @@ def _add_chunk(sums: _Sums, rows: _ResidualRows, chunk: Tensor, u: Tensor, dh_dx
         sums.factor, sums.qtr = _qr_update(sums.factor, sums.qtr, jacobian_rows, residual_rows)
 
 
-def _finished(sums: _Sums, diverged: Tensor, state_loss: Tensor, robust_loss: Tensor | None, num_samples: int,
-              spectral_radius: bool, keep_sensitivities: bool) -> Sensitivities:
+def _finished(
+    sums: _Sums,
+    diverged: Tensor,
+    state_loss: Tensor,
+    robust_loss: Tensor | None,
+    num_samples: int,
+    spectral_radius: bool,
+    keep_sensitivities: bool,
+) -> Sensitivities:
     """The :class:`Sensitivities` of the sums; an unusable trial gets an infinite loss and zero ``g``, ``G``."""
     grad, gram, factor, qtr = sums.grad, sums.gram, sums.factor, sums.qtr
     rmse = torch.sqrt(state_loss / num_samples)  # the plain tracking RMSE, with or without a robust loss

@@ -68,8 +68,9 @@ class Recorder:
     Use as a context manager, or call :meth:`close`.
     """
 
-    def __init__(self, log_dir: Path | None, enabled: bool = True, purge_step: int | None = None,
-                 flush_secs: int = 10) -> None:
+    def __init__(
+        self, log_dir: Path | None, enabled: bool = True, purge_step: int | None = None, flush_secs: int = 10
+    ) -> None:
         self.writer = None
         self._accepted_total = 0.0
         self._rejected_total = 0.0

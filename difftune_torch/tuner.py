@@ -81,8 +81,10 @@ _COLLAPSE_FLOOR = 1e-12
 #: An actual reduction below this fraction of the predicted one counts as a misprediction.
 _MISMATCH_RATIO = 0.1
 #: What a step across the model's stability margin did (see :meth:`Tuner.run`).
-_MARGIN_CROSSED = ("took the loop across the model's stability margin (the loss rose and the spectral radius of "
-                   "the closed-loop step Jacobians went above 1 along bounded states)")
+_MARGIN_CROSSED = (
+    "took the loop across the model's stability margin (the loss rose and the spectral radius of "
+    "the closed-loop step Jacobians went above 1 along bounded states)"
+)
 #: Placeholder of a stall's cause until :meth:`Tuner._explain_stalls` has probed it.
 _UNEXPLAINED = "<cause being probed>"
 #: The tests a converged status names.
@@ -390,8 +392,9 @@ class Tuner:
     def _trust(self, sensitivities: Sensitivities) -> ModelTrust | None:
         return check_model_trust(sensitivities, exact_model=isinstance(self.model, IntegratedSystem))
 
-    def _margin_backtracks(self, previous: Evaluation, backtracks: int, max_backtracks: int
-                           ) -> tuple[Evaluation, Tensor, int]:
+    def _margin_backtracks(
+        self, previous: Evaluation, backtracks: int, max_backtracks: int
+    ) -> tuple[Evaluation, Tensor, int]:
         """Halve the steps that cross the model's stability margin (see :meth:`run`).
 
         Returns the evaluation (with sensitivities), the ``(P,)`` mask of problems
@@ -550,8 +553,19 @@ class Tuner:
         started = call_started = time.perf_counter()
         warned = self._begin_run(iterations, callback)
         started = self._run_iterations(
-            iterations, rtol, callback, xtol, gtol, time_limit, stall_iterations, max_backtracks, stop_on_rise,
-            stability_margin, started, call_started, warned,
+            iterations,
+            rtol,
+            callback,
+            xtol,
+            gtol,
+            time_limit,
+            stall_iterations,
+            max_backtracks,
+            stop_on_rise,
+            stability_margin,
+            started,
+            call_started,
+            warned,
         )
         if self.status == "running":
             self._finish_run(iterations)
@@ -597,13 +611,26 @@ class Tuner:
         if first.sensitivities.diverged.any():
             bad = torch.nonzero(first.sensitivities.diverged).flatten().tolist()
             raise ValueError(
-                f"the closed loop diverges at the initial gains (trials {bad}); "
-                f"gains: {self.controller.gains_dict()}"
+                f"the closed loop diverges at the initial gains (trials {bad}); gains: {self.controller.gains_dict()}"
             )
         return first
 
-    def _run_iterations(self, iterations, rtol, callback, xtol, gtol, time_limit, stall_iterations, max_backtracks,
-                        stop_on_rise, stability_margin, started: float, call_started: float, warned: bool) -> float:
+    def _run_iterations(
+        self,
+        iterations,
+        rtol,
+        callback,
+        xtol,
+        gtol,
+        time_limit,
+        stall_iterations,
+        max_backtracks,
+        stop_on_rise,
+        stability_margin,
+        started: float,
+        call_started: float,
+        warned: bool,
+    ) -> float:
         """The update loop of :meth:`run`, while the run is ``"running"``.
 
         Returns the ``perf_counter`` time up to which the elapsed time has been counted.
@@ -629,8 +656,20 @@ class Tuner:
             if taken is None:
                 break
             current, backtracks, newly_frozen = taken
-            warned = self._accept_step(previous, current, record, backtracks, newly_frozen, iterations, rtol, xtol,
-                                       gtol, stall_iterations, stop_on_rise, warned)
+            warned = self._accept_step(
+                previous,
+                current,
+                record,
+                backtracks,
+                newly_frozen,
+                iterations,
+                rtol,
+                xtol,
+                gtol,
+                stall_iterations,
+                stop_on_rise,
+                warned,
+            )
             if callback is not None:
                 # After the status is settled, so that a checkpoint taken here resumes exactly.
                 self._elapsed += time.perf_counter() - started
@@ -638,8 +677,15 @@ class Tuner:
                 callback(self, iteration)
         return started
 
-    def _stable_step(self, previous: Evaluation, record: dict, iteration: int, iterations: int, max_backtracks: int,
-                     stability_margin: bool) -> tuple[Evaluation, int, list[int]] | None:
+    def _stable_step(
+        self,
+        previous: Evaluation,
+        record: dict,
+        iteration: int,
+        iterations: int,
+        max_backtracks: int,
+        stability_margin: bool,
+    ) -> tuple[Evaluation, int, list[int]] | None:
         """Evaluate the step just applied: halved, undone or frozen where the loop diverges (see :meth:`run`).
 
         Returns the evaluation at the gains taken, the number of halvings and the trials newly frozen; ``None``
@@ -660,10 +706,12 @@ class Tuner:
         current = self.evaluate()
         broken = self._broken_model(current)
         if broken.any():  # the rollout is finite but the sensitivities overflowed: the model is unstable
-            message = (f"iteration {iteration}: the loop stayed bounded but the sensitivities overflowed "
-                       f"(not finite): the model is unstable where the loop is not, so its gradients are "
-                       f"unusable; the step was undone (try experiment.model_step=plant or a semi-implicit "
-                       f"model step)")
+            message = (
+                f"iteration {iteration}: the loop stayed bounded but the sensitivities overflowed "
+                f"(not finite): the model is unstable where the loop is not, so its gradients are "
+                f"unusable; the step was undone (try experiment.model_step=plant or a semi-implicit "
+                f"model step)"
+            )
             if not self.per_trial:
                 self.controller.set_gains_vector(previous.gains)
                 self._cache = previous
@@ -682,8 +730,16 @@ class Tuner:
             current = self.evaluate()
         return current, backtracks, newly_frozen
 
-    def _stop_at_stability_limit(self, previous: Evaluation, record: dict, iteration: int, iterations: int,
-                                 max_backtracks: int, backtracks: int, margin: bool) -> None:
+    def _stop_at_stability_limit(
+        self,
+        previous: Evaluation,
+        record: dict,
+        iteration: int,
+        iterations: int,
+        max_backtracks: int,
+        backtracks: int,
+        margin: bool,
+    ) -> None:
         """Shared gains whose shortest step diverges: undo the step and stop the run at the stability limit."""
         rejected = self.controller.gains_dict()
         self.controller.set_gains_vector(previous.gains)
@@ -693,20 +749,22 @@ class Tuner:
             record["predicted_reduction"] = 0.0
         self.step_info.append(record)
         tried = "" if max_backtracks == 0 else f", and so did the step halved {backtracks} times"
-        what = (_MARGIN_CROSSED if margin else "the closed loop blew up")
-        cause = (
-            f"iteration {iteration}: {what} with gains {rejected}{tried}; "
-            f"the step was undone and tuning stopped"
-        )
+        what = _MARGIN_CROSSED if margin else "the closed loop blew up"
+        cause = f"iteration {iteration}: {what} with gains {rejected}{tried}; the step was undone and tuning stopped"
         if max_backtracks == 0:
             self._settle(0, "diverged", "stability_limit", cause)
         else:
-            self._settle(0, "stalled", "stability_limit",
-                         f"{cause}: the loop is at a stability limit along the optimizer's direction")
+            self._settle(
+                0,
+                "stalled",
+                "stability_limit",
+                f"{cause}: the loop is at a stability limit along the optimizer's direction",
+            )
         self._finish_run(iterations)
 
-    def _freeze_diverged(self, previous: Evaluation, failed: Tensor, iteration: int, backtracks: int,
-                         margin: bool) -> list[int]:
+    def _freeze_diverged(
+        self, previous: Evaluation, failed: Tensor, iteration: int, backtracks: int, margin: bool
+    ) -> list[int]:
         """Per-trial gains: freeze every trial that diverges at its shortest step; returns the trials frozen."""
         newly_frozen = []
         while failed.any():  # per-trial gains: freeze every trial that diverges at its shortest step
@@ -715,18 +773,36 @@ class Tuner:
             for b in torch.nonzero(rows).flatten().tolist():
                 self._frozen[b] = True
                 newly_frozen.append(b)
-                self._settle(b, "stalled", "stability_limit", (
-                    f"frozen at iteration {iteration - 1}'s gains: the step from there"
-                    + (f" and each of its {backtracks} halvings" if backtracks else "")
-                    + (f" {_MARGIN_CROSSED}" if margin else " made the closed loop diverge")
-                    + " (the loop is at a stability limit)"))
+                self._settle(
+                    b,
+                    "stalled",
+                    "stability_limit",
+                    (
+                        f"frozen at iteration {iteration - 1}'s gains: the step from there"
+                        + (f" and each of its {backtracks} halvings" if backtracks else "")
+                        + (f" {_MARGIN_CROSSED}" if margin else " made the closed loop diverge")
+                        + " (the loop is at a stability limit)"
+                    ),
+                )
             evaluation = self.evaluate(sensitivities=False)
             failed = self._unusable(evaluation) & self._active_mask(failed.device)
         return newly_frozen
 
-    def _accept_step(self, previous: Evaluation, current: Evaluation, record: dict, backtracks: int,
-                     newly_frozen: list[int], iterations: int, rtol: float, xtol: float, gtol: float,
-                     stall_iterations: int, stop_on_rise: bool, warned: bool) -> bool:
+    def _accept_step(
+        self,
+        previous: Evaluation,
+        current: Evaluation,
+        record: dict,
+        backtracks: int,
+        newly_frozen: list[int],
+        iterations: int,
+        rtol: float,
+        xtol: float,
+        gtol: float,
+        stall_iterations: int,
+        stop_on_rise: bool,
+        warned: bool,
+    ) -> bool:
         """Record the step taken to ``current`` and run the stopping tests.
 
         Returns whether a model-trust warning has been issued in this call.
@@ -740,8 +816,9 @@ class Tuner:
         if self.per_trial:  # a trial that blew up (frozen, re-simulated) keeps its last good values
             last = self.history[-1]
             bad = ~torch.isfinite(iterate.loss)
-            iterate = Iterate(iterate.gains, torch.where(bad, last.loss, iterate.loss),
-                              torch.where(bad, last.rmse, iterate.rmse))
+            iterate = Iterate(
+                iterate.gains, torch.where(bad, last.loss, iterate.loss), torch.where(bad, last.rmse, iterate.rmse)
+            )
         before = self.history[-1].loss if self.per_trial else self.history[-1].loss.sum().reshape(1)
         after = iterate.loss if self.per_trial else iterate.loss.sum().reshape(1)
         if record.get("actual_reduction") is None:
@@ -751,14 +828,27 @@ class Tuner:
         trust = self._trust(current.sensitivities)
         warned = self._record_trust(record, current, warned, trust)
         self.step_info.append(record)
-        self._stopping_tests(record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
-                             backtracks, trust, stop_on_rise)
+        self._stopping_tests(
+            record,
+            previous,
+            current,
+            before,
+            after,
+            rtol,
+            xtol,
+            gtol,
+            stall_iterations,
+            backtracks,
+            trust,
+            stop_on_rise,
+        )
         if "running" not in self._trial_status or len(self.history) - 1 >= iterations:
             self._finish_run(iterations)
         return warned
 
-    def _record_trust(self, record: dict, evaluation: Evaluation, warned: bool,
-                      trust: ModelTrust | None = None) -> bool:
+    def _record_trust(
+        self, record: dict, evaluation: Evaluation, warned: bool, trust: ModelTrust | None = None
+    ) -> bool:
         """Put the model-trust diagnostic of ``evaluation`` into ``record``; warn once per call."""
         if trust is None:
             trust = self._trust(evaluation.sensitivities)
@@ -773,8 +863,21 @@ class Tuner:
             return True
         return warned
 
-    def _stopping_tests(self, record, previous, current, before, after, rtol, xtol, gtol, stall_iterations,
-                        backtracks, trust, stop_on_rise=False) -> None:
+    def _stopping_tests(
+        self,
+        record,
+        previous,
+        current,
+        before,
+        after,
+        rtol,
+        xtol,
+        gtol,
+        stall_iterations,
+        backtracks,
+        trust,
+        stop_on_rise=False,
+    ) -> None:
         """Settle every active problem whose stopping test fires (see :meth:`run`)."""
         model = current.sensitivities.quadratic_model(self.per_trial)
         theta = current.gains.reshape(len(self._trial_status), -1)
@@ -806,42 +909,89 @@ class Tuner:
             untrusted = trust is not None and bool(trust.untrusted[b] if self.per_trial else trust.untrusted.any())
             if statuses[b] == "stalled":
                 test = tests[b] or "no_progress"
-                self._settle(b, "stalled", test, f"{where}the optimizer stalled ({test}): {messages[b] or ''}"
-                             + (f"; {cause}" if cause else ""))
-            elif untrusted and (float(measures["cosine"][b]) <= gtol or (rtol > 0 and float(rel_actual[b]) < rtol)
-                                or (float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol)):
-                self._settle(b, "stalled", "model_untrusted", (
-                    f"{where}a convergence test fired, but on a model that cannot be trusted here: {trust.message}"))
+                self._settle(
+                    b,
+                    "stalled",
+                    test,
+                    f"{where}the optimizer stalled ({test}): {messages[b] or ''}" + (f"; {cause}" if cause else ""),
+                )
+            elif untrusted and (
+                float(measures["cosine"][b]) <= gtol
+                or (rtol > 0 and float(rel_actual[b]) < rtol)
+                or (float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol)
+            ):
+                self._settle(
+                    b,
+                    "stalled",
+                    "model_untrusted",
+                    (f"{where}a convergence test fired, but on a model that cannot be trusted here: {trust.message}"),
+                )
             elif float(measures["cosine"][b]) <= gtol:
-                self._settle(b, "converged", "gtol", (
-                    f"{where}the projected gradient is orthogonal to the residuals "
-                    f"(cosine {float(measures['cosine'][b]):.3g} <= gtol {gtol:g})"))
+                self._settle(
+                    b,
+                    "converged",
+                    "gtol",
+                    (
+                        f"{where}the projected gradient is orthogonal to the residuals "
+                        f"(cosine {float(measures['cosine'][b]):.3g} <= gtol {gtol:g})"
+                    ),
+                )
             elif rtol > 0 and 0 <= float(rel_actual[b]) < rtol:
                 if reducible < rtol:
-                    self._settle(b, "converged", "ftol", (
-                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}, and the "
-                        f"local model can remove only {reducible:.3g} of the loss"))
+                    self._settle(
+                        b,
+                        "converged",
+                        "ftol",
+                        (
+                            f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}, and the "
+                            f"local model can remove only {reducible:.3g} of the loss"
+                        ),
+                    )
                 else:
-                    self._settle(b, "stalled", "no_progress", (
-                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g} while the "
-                        f"local model predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"))
+                    self._settle(
+                        b,
+                        "stalled",
+                        "no_progress",
+                        (
+                            f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g} while the "
+                            f"local model predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"
+                        ),
+                    )
                     if not cause:
                         unexplained.append(b)
             elif stop_on_rise and rtol > 0 and float(rel_actual[b]) < 0:
-                self._settle(b, "stalled", "loss_rise", (
-                    f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}: the loss rose, "
-                    f"and stop_on_rise stops there" + (f" ({cause})" if cause else "")))
+                self._settle(
+                    b,
+                    "stalled",
+                    "loss_rise",
+                    (
+                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}: "
+                        f"the loss rose, and stop_on_rise stops there" + (f" ({cause})" if cause else "")
+                    ),
+                )
             elif float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol:
-                self._settle(b, "converged", "xtol", (
-                    f"{where}the step ({float(step_rel[b]):.3g} of |theta|) and the model's Gauss-Newton step "
-                    f"({float(gn_rel[b]):.3g}) are below xtol {xtol:g}"))
+                self._settle(
+                    b,
+                    "converged",
+                    "xtol",
+                    (
+                        f"{where}the step ({float(step_rel[b]):.3g} of |theta|) and the model's Gauss-Newton step "
+                        f"({float(gn_rel[b]):.3g}) are below xtol {xtol:g}"
+                    ),
+                )
             elif statuses[b] == "converged" and self._confirms(tests[b], measures, b, step_rel, gn_rel):
                 self._settle(b, "converged", tests[b], f"{where}{messages[b]}")
             elif statuses[b] == "converged":
-                self._settle(b, "stalled", "no_progress", (
-                    f"{where}the optimizer stopped ({messages[b] or tests[b]}), but no convergence test confirms "
-                    f"it: gradient cosine {float(measures['cosine'][b]):.3g} > gtol {gtol:g}, the local model "
-                    f"predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"))
+                self._settle(
+                    b,
+                    "stalled",
+                    "no_progress",
+                    (
+                        f"{where}the optimizer stopped ({messages[b] or tests[b]}), but no convergence test confirms "
+                        f"it: gradient cosine {float(measures['cosine'][b]):.3g} > gtol {gtol:g}, the local model "
+                        f"predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"
+                    ),
+                )
                 if not cause:
                     unexplained.append(b)
             else:
@@ -850,17 +1000,28 @@ class Tuner:
                 mispredicted = least_squares and not float(ratio[b]) >= _MISMATCH_RATIO
                 self._mispredicted[b] = self._mispredicted[b] + 1 if mispredicted else 0
                 if self._collapsed[b] >= stall_iterations:
-                    self._settle(b, "stalled", "step_collapse", (
-                        f"{where}the last {self._collapsed[b]} steps were shorter than {floor:g} of |theta| while "
-                        f"the model's Gauss-Newton step is {float(gn_rel[b]):.3g} of it: "
-                        + (cause or _UNEXPLAINED)))
+                    self._settle(
+                        b,
+                        "stalled",
+                        "step_collapse",
+                        (
+                            f"{where}the last {self._collapsed[b]} steps were shorter than {floor:g} of |theta| while "
+                            f"the model's Gauss-Newton step is {float(gn_rel[b]):.3g} of it: " + (cause or _UNEXPLAINED)
+                        ),
+                    )
                     if not cause:
                         unexplained.append(b)
                 elif self._mispredicted[b] >= stall_iterations:
-                    self._settle(b, "stalled", "model_mismatch", (
-                        f"{where}for {self._mispredicted[b]} steps the loss fell by less than "
-                        f"{_MISMATCH_RATIO:g} of the model's prediction (last ratio {float(ratio[b]):.3g}): "
-                        + (cause or "the model's gradients are wrong here: try experiment.model_step=plant")))
+                    self._settle(
+                        b,
+                        "stalled",
+                        "model_mismatch",
+                        (
+                            f"{where}for {self._mispredicted[b]} steps the loss fell by less than "
+                            f"{_MISMATCH_RATIO:g} of the model's prediction (last ratio {float(ratio[b]):.3g}): "
+                            + (cause or "the model's gradients are wrong here: try experiment.model_step=plant")
+                        ),
+                    )
 
         if unexplained:
             self._explain_stalls(current, unexplained, measures, theta)
@@ -891,7 +1052,7 @@ class Tuner:
         scale = 1e-3 * theta.norm(dim=-1, keepdim=True) / length.clamp_min(torch.finfo(theta.dtype).tiny)
         rows = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
         rows[problems] = True
-        rows &= (length.squeeze(-1) > 0)
+        rows &= length.squeeze(-1) > 0
         if not rows.any():
             return
         lower, upper = (b.to(theta) for b in self.controller.bounds())
@@ -918,11 +1079,15 @@ class Tuner:
             else:
                 found = ""
             if found:
-                why = (f"{found}: the gains sit at a stability limit of the loop (or a cliff of the loss) that the "
-                       f"local model does not see")
+                why = (
+                    f"{found}: the gains sit at a stability limit of the loop (or a cliff of the loss) that the "
+                    f"local model does not see"
+                )
             else:
-                why = ("a step of 1e-3 |theta| along the model's step lowers the loss: the optimizer's steps are "
-                       "too short (a larger learning rate, or a second-order method)")
+                why = (
+                    "a step of 1e-3 |theta| along the model's step lowers the loss: the optimizer's steps are "
+                    "too short (a larger learning rate, or a second-order method)"
+                )
             self._trial_message[b] = self._trial_message[b].replace(_UNEXPLAINED, why)
 
     def _cause(self, b: int, ratio: float, trust: ModelTrust | None, backtracked: bool) -> str:
@@ -991,8 +1156,11 @@ class Tuner:
             current = {
                 "gains": self._current.gains.clone(),
                 **{name: getattr(sens, name).detach().clone() for name in _SENSITIVITY_FIELDS},
-                **{name: getattr(sens, name).detach().clone() for name in _OPTIONAL_SENSITIVITY_FIELDS
-                   if getattr(sens, name) is not None},
+                **{
+                    name: getattr(sens, name).detach().clone()
+                    for name in _OPTIONAL_SENSITIVITY_FIELDS
+                    if getattr(sens, name) is not None
+                },
             }
         return {
             "gains": self.controller.gains_vector(),
@@ -1027,15 +1195,18 @@ class Tuner:
         self.controller.set_gains_vector(state["gains"].to(like))
         self.optimizer.load_state_dict(state["optimizer"])
         hist = state["history"]
-        self.history = [Iterate(g.to(device), l.to(device), r.to(device))
-                        for g, l, r in zip(hist["gains"], hist["loss"], hist["rmse"])]
+        self.history = [
+            Iterate(g.to(device), l.to(device), r.to(device))
+            for g, l, r in zip(hist["gains"], hist["loss"], hist["rmse"])
+        ]
         self._current = None
         self._cache = None
         current = state.get("current")
         if current is not None:
-            sens = Sensitivities(**{name: current[name].to(device) for name in _SENSITIVITY_FIELDS},
-                                 **{name: current[name].to(device) for name in _OPTIONAL_SENSITIVITY_FIELDS
-                                    if name in current})
+            sens = Sensitivities(
+                **{name: current[name].to(device) for name in _SENSITIVITY_FIELDS},
+                **{name: current[name].to(device) for name in _OPTIONAL_SENSITIVITY_FIELDS if name in current},
+            )
             self._current = Evaluation(gains=current["gains"].to(device), trajectory=None, sensitivities=sens)
             self._cache = self._current
         self.step_info = list(state["step_info"])
@@ -1078,6 +1249,7 @@ class Tuner:
             trial_message=list(self._trial_message),
             frozen_trials=sum(self._frozen),
         )
+
 
 def _check_run_arguments(iterations, rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks) -> None:
     """Raise a ``ValueError`` for an argument of :meth:`Tuner.run` out of its range."""
@@ -1151,8 +1323,11 @@ def _model_measures(model: QuadraticModel, theta: Tensor, lower: Tensor, upper: 
     diag = torch.diagonal(G, dim1=-2, dim2=-1).clamp_min(0)
     tiny = torch.finfo(grad.dtype).tiny
     denominator = 2.0 * torch.sqrt(diag * loss[:, None])
-    cos = torch.where(denominator > 0, g.abs() / denominator.clamp_min(tiny),
-                      torch.where(g == 0, torch.zeros_like(g), torch.full_like(g, math.inf)))
+    cos = torch.where(
+        denominator > 0,
+        g.abs() / denominator.clamp_min(tiny),
+        torch.where(g == 0, torch.zeros_like(g), torch.full_like(g, math.inf)),
+    )
     cosine = torch.where(loss > 0, cos.amax(-1), torch.zeros_like(loss))
     eigenvalues, vectors = torch.linalg.eigh(G)
     cut = eigenvalues.amax(-1, keepdim=True).clamp_min(0) * grad.shape[-1] * torch.finfo(grad.dtype).eps

@@ -84,7 +84,10 @@ class CartPoleFeedback(Controller):
     def forward(self, x: Tensor, ref: dict[str, Tensor]) -> Tensor:
         e = x - ref["state"]  # (..., 4); gains are scalars or (B,) per trial: all elementwise
         force = (
-            self.k_p * e[..., 0] + self.k_theta * e[..., 1] + self.k_v * e[..., 2] + self.k_omega * e[..., 3]
+            self.k_p * e[..., 0]
+            + self.k_theta * e[..., 1]
+            + self.k_v * e[..., 2]
+            + self.k_omega * e[..., 3]
             + self.total_mass * ref["accel"]
         )
         return force.unsqueeze(-1)

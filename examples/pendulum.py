@@ -1,4 +1,5 @@
 """Inverted pendulum with a PD controller: the smallest complete model (docs/extending.md)."""
+
 import torch
 
 from difftune_torch import Controller, Reference, System
@@ -6,6 +7,7 @@ from difftune_torch import Controller, Reference, System
 
 class Pendulum(System):
     """θ̈ = (g/l) sin θ − b θ̇ + u/I; state (θ, ω) with θ = 0 upright, control the torque u."""
+
     state_dim, control_dim = 2, 1
 
     def __init__(self, g_over_l: float = 9.81, damping: float = 0.1, inertia: float = 1.0):
@@ -20,6 +22,7 @@ class Pendulum(System):
 
 class PendulumPD(Controller):
     """u = k_p (θ_d − θ) + k_d (ω_d − ω). Upright is stable for k_p > I g/l: hence lower=10."""
+
     def __init__(self, k_p: float = 12.0, k_d: float = 1.0):
         super().__init__()
         self.add_gain("k_p", k_p, lower=10.0, upper=200.0)  # bounds per gain, from what each does

@@ -32,14 +32,21 @@ def mismatch_overrides(args: argparse.Namespace) -> list[str]:
     preset = {"circle": "quad_circle", "figure8": "quad_figure8"}[args.trajectory]
     nominal = compose(f"experiment={preset}").experiment.system
     inertia = ",".join(repr(float(j) * args.inertia_factor) for j in nominal.inertia)
-    plant_system = (f"{{_target_:{nominal._target_},mass:{nominal.mass * args.mass_factor!r},"
-                    f"inertia:[{inertia}],gravity:{nominal.gravity!r}}}")
-    return [f"experiment={preset}_noisy" if args.noisy else f"experiment={preset}", f"optimizer={args.method}",
-            f"iterations={args.iterations}", f"experiment.duration={args.duration!r}",
-            f"experiment.plant.system={plant_system}", "experiment.model_step=system",
-            f"compile={str(args.compile).lower()}",
-            *([f"experiment.estimator.jacobian_every={args.jacobian_every}"] if args.noisy else []),
-            "logging=minimal"]
+    plant_system = (
+        f"{{_target_:{nominal._target_},mass:{nominal.mass * args.mass_factor!r},"
+        f"inertia:[{inertia}],gravity:{nominal.gravity!r}}}"
+    )
+    return [
+        f"experiment={preset}_noisy" if args.noisy else f"experiment={preset}",
+        f"optimizer={args.method}",
+        f"iterations={args.iterations}",
+        f"experiment.duration={args.duration!r}",
+        f"experiment.plant.system={plant_system}",
+        "experiment.model_step=system",
+        f"compile={str(args.compile).lower()}",
+        *([f"experiment.estimator.jacobian_every={args.jacobian_every}"] if args.noisy else []),
+        "logging=minimal",
+    ]
 
 
 def main() -> None:
@@ -75,8 +82,10 @@ def main() -> None:
         "wall_time_s": time.perf_counter() - started,
     }
     h = out["true_rmse_history"]
-    print(f"true plant RMSE {h[0]:.4f} -> {h[-1]:.4f} m ({100 * (1 - h[-1] / h[0]):.0f} % lower) "
-          f"after {result.iterations} {args.method} iterations, {out['wall_time_s']:.0f} s")
+    print(
+        f"true plant RMSE {h[0]:.4f} -> {h[-1]:.4f} m ({100 * (1 - h[-1] / h[0]):.0f} % lower) "
+        f"after {result.iterations} {args.method} iterations, {out['wall_time_s']:.0f} s"
+    )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1))
 

@@ -34,9 +34,14 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=10.0, help="seconds of the circle (the preset's: 10)")
     parser.add_argument("--no-compile", dest="compile", action="store_false", help="eager loops and Jacobians")
     args = parser.parse_args()
-    cfg = compose("experiment=quad_circle", "optimizer=ls", "experiment.model_step=system",
-                  f"experiment.duration={args.duration!r}",
-                  f"compile={str(args.compile).lower()}", "logging=minimal")
+    cfg = compose(
+        "experiment=quad_circle",
+        "optimizer=ls",
+        "experiment.model_step=system",
+        f"experiment.duration={args.duration!r}",
+        f"compile={str(args.compile).lower()}",
+        "logging=minimal",
+    )
     with job_state(int(cfg.seed), 1):
         experiment, tuner = build_tuner(cfg)
         result = tuner.run(args.iterations)
@@ -66,10 +71,13 @@ def slopes(args: argparse.Namespace, experiment, result) -> None:
         controller.set_gains_vector(theta)
         states = rollout(plant, controller, reference, x0, times)
         sens = propagate_sensitivities(model, controller, states.states, states.reference, times, loss)
-        print(f"{name:>15}: central differences {slope:+.6f}   sensitivities (model_step=system) "
-              f"{(sens.grad[0] @ direction).item():+.6f}")
-    integrated = propagate_sensitivities(IntegratedSystem(system, "rk4"), controller, run.states, run.reference,
-                                         times, loss)
+        print(
+            f"{name:>15}: central differences {slope:+.6f}   sensitivities (model_step=system) "
+            f"{(sens.grad[0] @ direction).item():+.6f}"
+        )
+    integrated = propagate_sensitivities(
+        IntegratedSystem(system, "rk4"), controller, run.states, run.reference, times, loss
+    )
     print(f"{'RK4 plant':>15}: sensitivities with model_step=plant {(integrated.grad[0] @ direction).item():+.6f}")
 
 

@@ -20,28 +20,148 @@ GROUPS = [("k_x", "k_p", 16), ("k_v", "k_v", 5.6), ("k_R", "k_R", 8.8), ("k_Omeg
 # Paper appendix tables A.1 (3D circle) and A.2 (3D figure 8): (mean, std) per gain, x/y/z, per method.
 PAPER = {
     "circle": {
-        "gd": [(16.07, 0), (16.74, .002), (16.01, 0), (5.78, 0), (8.12, .004), (5.61, 0),
-               (9.49, .001), (9.00, 0), (8.81, 0), (.5, 0), (1.84, 0), (2.54, 0)],
-        "gdm": [(16.10, 0), (17.18, .003), (16.01, 0), (5.88, 0), (9.48, .006), (5.61, 0),
-                (9.86, .001), (9.10, 0), (8.81, 0), (.5, 0), (1.31, .001), (2.54, 0)],
-        "ls": [(16.18, .001), (19.61, .037), (16.01, .002), (6.11, .002), (14.15, .017), (5.72, .007),
-               (11.80, .012), (9.29, .002), (8.81, 0), (.5, 0), (.5, 0), (2.55, 0)],
-        "gn": [(86.05, .242), (99.48, .084), (103.59, .259), (14.90, .063), (18.92, .029), (11.37, .050),
-               (173.08, 2.316), (57.91, .556), (3.82, .016), (19.00, .289), (4.00, .038), (.5, 0)],
-        "lm": [(16.33, .001), (22.33, .018), (15.96, .003), (6.45, .002), (16.16, .015), (5.74, .006),
-               (10.37, .002), (9.38, 0), (8.83, 0), (.5, 0), (.5, 0), (2.47, 0)],
+        "gd": [
+            (16.07, 0),
+            (16.74, 0.002),
+            (16.01, 0),
+            (5.78, 0),
+            (8.12, 0.004),
+            (5.61, 0),
+            (9.49, 0.001),
+            (9.00, 0),
+            (8.81, 0),
+            (0.5, 0),
+            (1.84, 0),
+            (2.54, 0),
+        ],
+        "gdm": [
+            (16.10, 0),
+            (17.18, 0.003),
+            (16.01, 0),
+            (5.88, 0),
+            (9.48, 0.006),
+            (5.61, 0),
+            (9.86, 0.001),
+            (9.10, 0),
+            (8.81, 0),
+            (0.5, 0),
+            (1.31, 0.001),
+            (2.54, 0),
+        ],
+        "ls": [
+            (16.18, 0.001),
+            (19.61, 0.037),
+            (16.01, 0.002),
+            (6.11, 0.002),
+            (14.15, 0.017),
+            (5.72, 0.007),
+            (11.80, 0.012),
+            (9.29, 0.002),
+            (8.81, 0),
+            (0.5, 0),
+            (0.5, 0),
+            (2.55, 0),
+        ],
+        "gn": [
+            (86.05, 0.242),
+            (99.48, 0.084),
+            (103.59, 0.259),
+            (14.90, 0.063),
+            (18.92, 0.029),
+            (11.37, 0.050),
+            (173.08, 2.316),
+            (57.91, 0.556),
+            (3.82, 0.016),
+            (19.00, 0.289),
+            (4.00, 0.038),
+            (0.5, 0),
+        ],
+        "lm": [
+            (16.33, 0.001),
+            (22.33, 0.018),
+            (15.96, 0.003),
+            (6.45, 0.002),
+            (16.16, 0.015),
+            (5.74, 0.006),
+            (10.37, 0.002),
+            (9.38, 0),
+            (8.83, 0),
+            (0.5, 0),
+            (0.5, 0),
+            (2.47, 0),
+        ],
     },
     "figure8": {
-        "gd": [(17.12, 0), (19.23, .009), (16.35, .001), (7.61, .001), (9.53, .009), (6.23, .002),
-               (9.85, .002), (9.45, 0), (8.82, 0), (.5, 0), (.5, 0), (2.55, 0)],
-        "gdm": [(17.92, 0), (21.16, .015), (16.61, .002), (8.93, .001), (11.24, .011), (6.78, .003),
-                (10.93, .003), (9.78, .001), (8.82, 0), (.5, 0), (.5, 0), (2.57, 0)],
-        "ls": [(18.38, .014), (22.53, .060), (16.74, .007), (9.45, .029), (12.10, .041), (6.85, .015),
-               (11.88, .019), (9.96, .009), (8.81, 0), (.5, 0), (.5, 0), (2.59, 0)],
-        "gn": [(83.29, .752), (74.41, 1.282), (112.13, 17.798), (14.70, .320), (12.71, .517), (47.01, 8.629),
-               (82.66, 63.496), (739.05, 148.869), (10.86, .336), (7.29, 4.968), (23.69, 3.283), (.93, .189)],
-        "lm": [(26.08, .003), (35.47, .034), (19.89, .008), (12.77, .003), (14.23, .020), (11.71, .011),
-               (11.60, .007), (8.40, .002), (8.46, .002), (.5, 0), (.5, 0), (2.80, .004)],
+        "gd": [
+            (17.12, 0),
+            (19.23, 0.009),
+            (16.35, 0.001),
+            (7.61, 0.001),
+            (9.53, 0.009),
+            (6.23, 0.002),
+            (9.85, 0.002),
+            (9.45, 0),
+            (8.82, 0),
+            (0.5, 0),
+            (0.5, 0),
+            (2.55, 0),
+        ],
+        "gdm": [
+            (17.92, 0),
+            (21.16, 0.015),
+            (16.61, 0.002),
+            (8.93, 0.001),
+            (11.24, 0.011),
+            (6.78, 0.003),
+            (10.93, 0.003),
+            (9.78, 0.001),
+            (8.82, 0),
+            (0.5, 0),
+            (0.5, 0),
+            (2.57, 0),
+        ],
+        "ls": [
+            (18.38, 0.014),
+            (22.53, 0.060),
+            (16.74, 0.007),
+            (9.45, 0.029),
+            (12.10, 0.041),
+            (6.85, 0.015),
+            (11.88, 0.019),
+            (9.96, 0.009),
+            (8.81, 0),
+            (0.5, 0),
+            (0.5, 0),
+            (2.59, 0),
+        ],
+        "gn": [
+            (83.29, 0.752),
+            (74.41, 1.282),
+            (112.13, 17.798),
+            (14.70, 0.320),
+            (12.71, 0.517),
+            (47.01, 8.629),
+            (82.66, 63.496),
+            (739.05, 148.869),
+            (10.86, 0.336),
+            (7.29, 4.968),
+            (23.69, 3.283),
+            (0.93, 0.189),
+        ],
+        "lm": [
+            (26.08, 0.003),
+            (35.47, 0.034),
+            (19.89, 0.008),
+            (12.77, 0.003),
+            (14.23, 0.020),
+            (11.71, 0.011),
+            (11.60, 0.007),
+            (8.40, 0.002),
+            (8.46, 0.002),
+            (0.5, 0),
+            (0.5, 0),
+            (2.80, 0.004),
+        ],
     },
 }
 TITLES = {"circle": "A.1 — 3D circle", "figure8": "A.2 — 3D figure 8"}
@@ -64,8 +184,9 @@ def figure(runs: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     trajectories = [t for t in ("circle", "figure8") if any(key[0] == t for key in runs)]
-    fig, axes = plt.subplots(len(trajectories), len(METHODS), figsize=(3.2 * len(METHODS), 2.8 * len(trajectories)),
-                             squeeze=False)
+    fig, axes = plt.subplots(
+        len(trajectories), len(METHODS), figsize=(3.2 * len(METHODS), 2.8 * len(trajectories)), squeeze=False
+    )
     for row, trajectory in enumerate(trajectories):
         for col, method in enumerate(METHODS):
             ax = axes[row][col]
@@ -78,8 +199,13 @@ def figure(runs: dict, path: Path) -> None:
             mean = noisy["loss_history_mean"]
             std = noisy["loss_history_std"]
             k = range(len(mean))
-            ax.fill_between(k, [m - 3 * s for m, s in zip(mean, std)], [m + 3 * s for m, s in zip(mean, std)],
-                            alpha=0.3, label="noisy mean ± 3 std")
+            ax.fill_between(
+                k,
+                [m - 3 * s for m, s in zip(mean, std)],
+                [m + 3 * s for m, s in zip(mean, std)],
+                alpha=0.3,
+                label="noisy mean ± 3 std",
+            )
             ax.plot(k, mean, marker="o", markersize=2, label=f"noisy mean ({noisy['trials']} trials)")
             if "noise_free" in record:
                 ax.plot(record["noise_free"]["loss_history_mean"], "k--", marker="x", markersize=3, label="noise-free")
@@ -100,8 +226,11 @@ def main(folder: Path) -> None:
         if not methods:
             continue
         first = runs[(trajectory, methods[0])]["noisy"]
-        print(f"\n### Table {TITLES[trajectory]} (ours: {first['trials']} trials, {first['iterations']} iterations; "
-              f"paper: 100 trials, 100 iterations)\n")
+        print(
+            f"\n### Table {TITLES[trajectory]} (ours: {first['trials']} trials, {first['iterations']} iterations; "
+            f"paper: 100 trials, 100 iterations)\n"
+        )
+
         def ours(m, trajectory=trajectory, first=first):  # a run that stopped early: gains of its last iteration
             done = runs[(trajectory, m)]["noisy"]["iterations"]
             return f"{m.upper()} ours" + ("" if done == first["iterations"] else f" (iteration {done}: stopped)")
@@ -119,10 +248,12 @@ def main(folder: Path) -> None:
                 head = f"{label} (init. {init})" if a == 0 else ""
                 print(f"| {head} | {axis} | " + " | ".join(cells) + " |")
         print(f"\n#### Noisy vs noise-free, {trajectory}\n")
-        print("| method | iterations noise-free / noisy (status) | compared at iteration "
-              "| loss noise-free (first → there) | mean noisy loss (first → there) | largest relative gap "
-              "| true RMSE noisy (m, there) "
-              "| RMSE noise-free (m, there) | EKF RMSE p / v / Ω / θ | wall s (clean / noisy) |")
+        print(
+            "| method | iterations noise-free / noisy (status) | compared at iteration "
+            "| loss noise-free (first → there) | mean noisy loss (first → there) | largest relative gap "
+            "| true RMSE noisy (m, there) "
+            "| RMSE noise-free (m, there) | EKF RMSE p / v / Ω / θ | wall s (clean / noisy) |"
+        )
         print("|---|---|---|---|---|---|---|---|---|---|")
         for m in methods:
             clean, noisy = runs[(trajectory, m)].get("noise_free"), runs[(trajectory, m)]["noisy"]
@@ -130,14 +261,16 @@ def main(folder: Path) -> None:
             n = min(len(lc), len(ln))
             gap = max(abs(ln[k] - lc[k]) / lc[k] for k in range(n))
             e = noisy["ekf_rmse_final"]
-            print(f"| {m.upper()} | {clean['iterations']} / {noisy['iterations']} "
-                  f"({clean['status']} / {noisy['status']}) "
-                  f"| {n - 1} | {lc[0]:.2f} → {lc[n - 1]:.2f} | {ln[0]:.2f} → {ln[n - 1]:.2f} "
-                  f"(std {noisy['loss_history_std'][n - 1]:.2f}) | {100 * gap:.2f} % "
-                  f"| {noisy['true_rmse_history_mean'][n - 1]:.4f} ± {noisy['true_rmse_history_std'][n - 1]:.4f} "
-                  f"| {clean['rmse_history_mean'][n - 1]:.4f} "
-                  f"| {e['position_m']:.4f} m / {e['velocity_m_s']:.4f} m/s / {e['angular_velocity_rad_s']:.5f} rad/s "
-                  f"/ {e['attitude_rad']:.5f} rad | {clean['wall_time_s']:.0f} / {noisy['wall_time_s']:.0f} |")
+            print(
+                f"| {m.upper()} | {clean['iterations']} / {noisy['iterations']} "
+                f"({clean['status']} / {noisy['status']}) "
+                f"| {n - 1} | {lc[0]:.2f} → {lc[n - 1]:.2f} | {ln[0]:.2f} → {ln[n - 1]:.2f} "
+                f"(std {noisy['loss_history_std'][n - 1]:.2f}) | {100 * gap:.2f} % "
+                f"| {noisy['true_rmse_history_mean'][n - 1]:.4f} ± {noisy['true_rmse_history_std'][n - 1]:.4f} "
+                f"| {clean['rmse_history_mean'][n - 1]:.4f} "
+                f"| {e['position_m']:.4f} m / {e['velocity_m_s']:.4f} m/s / {e['angular_velocity_rad_s']:.5f} rad/s "
+                f"/ {e['attitude_rad']:.5f} rad | {clean['wall_time_s']:.0f} / {noisy['wall_time_s']:.0f} |"
+            )
 
 
 if __name__ == "__main__":

@@ -62,9 +62,20 @@ def make_optimizer(method: str, controller):
     raise ValueError(f"unknown method {method!r}")
 
 
-def run(trajectory: str, method: str, trials: int, iterations: int, noisy: bool, seed: int,
-        duration: float, jacobian_every: int, mass_factor: float = 1.0, compile: bool = True,
-        on_iteration=None, model_step: str = "system") -> dict:
+def run(
+    trajectory: str,
+    method: str,
+    trials: int,
+    iterations: int,
+    noisy: bool,
+    seed: int,
+    duration: float,
+    jacobian_every: int,
+    mass_factor: float = 1.0,
+    compile: bool = True,
+    on_iteration=None,
+    model_step: str = "system",
+) -> dict:
     """One tuning run; ``on_iteration(summary)`` gets the summary so far after every iteration.
 
     ``model_step="plant"``: the sensitivities use the RK4 step the plant integrates
@@ -86,16 +97,35 @@ def run(trajectory: str, method: str, trials: int, iterations: int, noisy: bool,
     simulate = None
     if noisy:
         ekf = ExtendedKalmanFilter(model, QuadrotorSensor(mass=model.mass), PROCESS_STD, 1e-3, QuadrotorManifold())
-        simulate = EstimatedClosedLoop(plant, ekf, reference, times, x0, NoiseStream(seed, batch),
-                                       jacobian_every=jacobian_every, compile=compile)
+        simulate = EstimatedClosedLoop(
+            plant, ekf, reference, times, x0, NoiseStream(seed, batch), jacobian_every=jacobian_every, compile=compile
+        )
     sensitivity_model = IntegratedSystem(model, "rk4", 1) if model_step == "plant" else model
-    tuner = Tuner(sensitivity_model, controller, reference, times, x0, loss, optimizer,
-                  plant=None if noisy else plant, simulate=simulate, compile=compile)
+    tuner = Tuner(
+        sensitivity_model,
+        controller,
+        reference,
+        times,
+        x0,
+        loss,
+        optimizer,
+        plant=None if noisy else plant,
+        simulate=simulate,
+        compile=compile,
+    )
     started = time.perf_counter()
     recorder = TrueRMSERecorder(loss)
-    settings = {"trajectory": trajectory, "method": method, "noisy": noisy, "trials": batch, "duration": duration,
-                "jacobian_every": jacobian_every, "mass_factor": mass_factor, "compile": compile,
-                "model_step": model_step}
+    settings = {
+        "trajectory": trajectory,
+        "method": method,
+        "noisy": noisy,
+        "trials": batch,
+        "duration": duration,
+        "jacobian_every": jacobian_every,
+        "mass_factor": mass_factor,
+        "compile": compile,
+        "model_step": model_step,
+    }
 
     def callback(t: Tuner, iteration: int) -> None:
         recorder(t, iteration)
@@ -111,9 +141,12 @@ def summarise(tuner: Tuner, recorder: TrueRMSERecorder, settings: dict, wall: fl
     batch, noisy = settings["trials"], settings["noisy"]
     loss_h = result.loss_history.double()
     out = dict(settings) | {
-        "iterations": result.iterations, "status": "running" if partial else result.status,
-        "message": result.message, "partial": partial,
-        "wall_time_s": wall, "gain_names": result.gain_names,
+        "iterations": result.iterations,
+        "status": "running" if partial else result.status,
+        "message": result.message,
+        "partial": partial,
+        "wall_time_s": wall,
+        "gain_names": result.gain_names,
         "loss_history_mean": loss_h.mean(-1).tolist(),
         "loss_history_std": (loss_h.std(-1) if batch > 1 else torch.zeros(loss_h.shape[0])).tolist(),
         "rmse_history_mean": result.rmse_history.double().mean(-1).tolist(),
@@ -129,8 +162,10 @@ def summarise(tuner: Tuner, recorder: TrueRMSERecorder, settings: dict, wall: fl
         out["true_rmse_history_std"] = true_h.std(-1).tolist() if batch > 1 else [0.0] * true_h.shape[0]
         est = estimation_rmse(tuner.evaluate().trajectory, QuadrotorManifold()).double().mean(0)
         out["ekf_rmse_final"] = {
-            "position_m": float(est[0:3].norm()), "velocity_m_s": float(est[3:6].norm()),
-            "angular_velocity_rad_s": float(est[6:9].norm()), "attitude_rad": float(est[9:12].norm()),
+            "position_m": float(est[0:3].norm()),
+            "velocity_m_s": float(est[3:6].norm()),
+            "angular_velocity_rad_s": float(est[6:9].norm()),
+            "attitude_rad": float(est[9:12].norm()),
         }
     else:
         out["true_rmse_history_mean"] = out["rmse_history_mean"]
@@ -149,10 +184,18 @@ def main() -> None:
     parser.add_argument("--mass-factor", type=float, default=1.0, help="plant mass / model mass (model mismatch)")
     parser.add_argument("--only", choices=["both", "noisy", "clean"], default="both")
     parser.add_argument("--out", type=Path, default=Path("outputs/noisy_monte_carlo"))
-    parser.add_argument("--model-step", choices=["system", "plant"], default="system",
-                        help="the sensitivities' model: the system's own step (the paper's) or the plant's RK4 step")
-    parser.add_argument("--no-compile", dest="compile", action="store_false",
-                        help="eager loops (no one-time compilation; ~10x slower per EKF sample)")
+    parser.add_argument(
+        "--model-step",
+        choices=["system", "plant"],
+        default="system",
+        help="the sensitivities' model: the system's own step (the paper's) or the plant's RK4 step",
+    )
+    parser.add_argument(
+        "--no-compile",
+        dest="compile",
+        action="store_false",
+        help="eager loops (no one-time compilation; ~10x slower per EKF sample)",
+    )
     args = parser.parse_args()
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
@@ -170,13 +213,26 @@ def main() -> None:
                     record[key] = summary
                     path.write_text(json.dumps(record, indent=1))
 
-                record[key] = run(trajectory, method, args.trials, args.iterations, noisy, args.seed,
-                                  args.duration, args.jacobian_every, args.mass_factor, args.compile, save_partial,
-                                  args.model_step)
-                print(f"{trajectory} {method} {key}: loss {record[key]['loss_history_mean'][0]:.4g} -> "
-                      f"{record[key]['loss_history_mean'][-1]:.4g}, true RMSE "
-                      f"{record[key]['true_rmse_history_mean'][-1]:.4f}, {record[key]['wall_time_s']:.0f} s",
-                      flush=True)
+                record[key] = run(
+                    trajectory,
+                    method,
+                    args.trials,
+                    args.iterations,
+                    noisy,
+                    args.seed,
+                    args.duration,
+                    args.jacobian_every,
+                    args.mass_factor,
+                    args.compile,
+                    save_partial,
+                    args.model_step,
+                )
+                print(
+                    f"{trajectory} {method} {key}: loss {record[key]['loss_history_mean'][0]:.4g} -> "
+                    f"{record[key]['loss_history_mean'][-1]:.4g}, true RMSE "
+                    f"{record[key]['true_rmse_history_mean'][-1]:.4f}, {record[key]['wall_time_s']:.0f} s",
+                    flush=True,
+                )
                 (args.out / f"{trajectory}_{method}.json").write_text(json.dumps(record, indent=1))
 
 

@@ -30,12 +30,19 @@ FIGURE = REPO / "docs" / "paper_reproduction" / "loss_reduction.png"
 
 CASES = ("dubins_circle", "quad_circle", "quad_figure8")
 CASE_TITLES = {
-    "dubins_circle": "Dubins car", "quad_circle": "quadrotor 3D circle", "quad_figure8": "quadrotor 3D figure 8",
+    "dubins_circle": "Dubins car",
+    "quad_circle": "quadrotor 3D circle",
+    "quad_figure8": "quadrotor 3D figure 8",
 }
 METHODS = ("gd", "gdm", "lm_paper", "ls_paper", "gn_paper", "bfgs_paper", "alm", "dbfgs")
 LABELS = {
-    "gd": "GD (`gd`)", "gdm": "GDM (`gdm`)", "lm_paper": "LM (`lm_paper`)", "ls_paper": "LS (`ls_paper`)",
-    "gn_paper": "GN (`gn_paper`)", "bfgs_paper": "BFGS (`bfgs_paper`)", "alm": "adaptive LM (`alm`, new)",
+    "gd": "GD (`gd`)",
+    "gdm": "GDM (`gdm`)",
+    "lm_paper": "LM (`lm_paper`)",
+    "ls_paper": "LS (`ls_paper`)",
+    "gn_paper": "GN (`gn_paper`)",
+    "bfgs_paper": "BFGS (`bfgs_paper`)",
+    "alm": "adaptive LM (`alm`, new)",
     "dbfgs": "damped BFGS (`dbfgs`, new)",
 }
 #: Table 1 of the paper: final RMSE [m].
@@ -89,8 +96,9 @@ def pfmt(value: float) -> str:
 
 def _ordered(runs: dict) -> list[tuple[str, dict]]:
     """The runs of a case in the tables' method order, then any other preset."""
-    return sorted(runs.items(), key=lambda item: (METHODS.index(item[0]) if item[0] in METHODS else len(METHODS),
-                                                  item[0]))
+    return sorted(
+        runs.items(), key=lambda item: (METHODS.index(item[0]) if item[0] in METHODS else len(METHODS), item[0])
+    )
 
 
 def rel(ours: float, paper: float) -> str:
@@ -120,8 +128,10 @@ def _run_note(r: dict) -> str:
 
 
 def readme_block(results: dict) -> str:
-    lines = ["| method | " + " | ".join(f"{CASE_TITLES[c]} (paper)" for c in CASES) + " |",
-             "|---|" + "---|" * len(CASES)]
+    lines = [
+        "| method | " + " | ".join(f"{CASE_TITLES[c]} (paper)" for c in CASES) + " |",
+        "|---|" + "---|" * len(CASES),
+    ]
     for method in METHODS:
         cells = [LABELS[method]]
         for case in CASES:
@@ -139,8 +149,10 @@ def readme_block(results: dict) -> str:
 
 
 def table1_block(results: dict) -> str:
-    lines = ["| method | " + " | ".join(f"{CASE_TITLES[c]}: paper | ours | Δ" for c in CASES) + " |",
-             "|---|" + "---|---|---|" * len(CASES)]
+    lines = [
+        "| method | " + " | ".join(f"{CASE_TITLES[c]}: paper | ours | Δ" for c in CASES) + " |",
+        "|---|" + "---|---|---|" * len(CASES),
+    ]
     for method in PAPER_RMSE:
         cells = [LABELS[method]]
         for case in CASES:
@@ -157,8 +169,10 @@ def table1_block(results: dict) -> str:
 def gains_block(results: dict, case: str) -> str:
     paper = _paper_gains()[case]
     methods = list(APPENDIX_METHODS.values())
-    lines = ["| gain | " + " | ".join(f"{LABELS[m]}: paper / ours (Δ)" for m in methods) + " |",
-             "|---|" + "---|" * len(methods)]
+    lines = [
+        "| gain | " + " | ".join(f"{LABELS[m]}: paper / ours (Δ)" for m in methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
     ours = {m: _flat_gains(results[case][m]["gains"]) for m in methods if m in results[case]}
     for i, (name, axis) in enumerate(QUAD_GAIN_ROWS):
         cells = [f"{GAIN_SYMBOLS[name]},{axis}"]
@@ -173,8 +187,13 @@ def gains_block(results: dict, case: str) -> str:
 
 
 def runs_block(results: dict, case: str) -> str:
-    lines = [("| method | final RMSE | best (at it.) | iterations, status | stop | model step, projection, G from "
-             "| max θ/θ₀ | tuning s |"), "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        (
+            "| method | final RMSE | best (at it.) | iterations, status | stop | model step, projection, G from "
+            "| max θ/θ₀ | tuning s |"
+        ),
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for method, r in _ordered(results[case]):
         hist = r["rmse_history"]
         best = min(range(len(hist)), key=lambda k: hist[k])
@@ -197,19 +216,31 @@ def dubins_gains_block(results: dict) -> str:
     names = list(next(iter(runs.values()))["gains"])
     lines = ["| method | " + " | ".join(names) + " | final RMSE |", "|---|" + "---|" * (len(names) + 1)]
     first = next(iter(runs.values()))
-    lines.append("| initial | " + " | ".join(fmt(v) for v in _flat_gains(first["initial_gains"]))
-                 + f" | {fmt(first['initial_rmse'])} |")
+    lines.append(
+        "| initial | "
+        + " | ".join(fmt(v) for v in _flat_gains(first["initial_gains"]))
+        + f" | {fmt(first['initial_rmse'])} |"
+    )
     for method, r in _ordered(runs):
-        lines.append(f"| {LABELS.get(method, method)} | " + " | ".join(fmt(v) for v in _flat_gains(r["gains"]))
-                     + f" | {fmt(r['final_rmse'])} |")
+        lines.append(
+            f"| {LABELS.get(method, method)} | "
+            + " | ".join(fmt(v) for v in _flat_gains(r["gains"]))
+            + f" | {fmt(r['final_rmse'])} |"
+        )
     return "\n".join(lines)
 
 
 def stability_block(results: dict) -> str:
     limits = [2.0 * j / QUAD_DT for j in QUAD_INERTIA]
-    lines = [(f"Limits: quadrotor k_Ω < 2J/dt = {', '.join(f'{v:.1f}' for v in limits)} (x, y, z); "
-             f"Dubins car k_v, k_ω < 2/dt = {2.0 / DUBINS_DT:.0f}. Each cell: the tuned gains over their limit."), "",
-             "| method | Dubins k_v, k_ω | 3D circle k_Ω (x, y, z) | 3D figure 8 k_Ω (x, y, z) |", "|---|---|---|---|"]
+    lines = [
+        (
+            f"Limits: quadrotor k_Ω < 2J/dt = {', '.join(f'{v:.1f}' for v in limits)} (x, y, z); "
+            f"Dubins car k_v, k_ω < 2/dt = {2.0 / DUBINS_DT:.0f}. Each cell: the tuned gains over their limit."
+        ),
+        "",
+        "| method | Dubins k_v, k_ω | 3D circle k_Ω (x, y, z) | 3D figure 8 k_Ω (x, y, z) |",
+        "|---|---|---|---|",
+    ]
     for method in METHODS:
         cells = [LABELS[method]]
         r = results["dubins_circle"].get(method)
@@ -229,8 +260,10 @@ def stability_block(results: dict) -> str:
 
 
 def bfgs_block(results: dict) -> str:
-    lines = [("| case | iterations, status | steps accepted / rejected / converged | first step that did not move "
-             "| stop |"), "|---|---|---|---|---|"]
+    lines = [
+        ("| case | iterations, status | steps accepted / rejected / converged | first step that did not move | stop |"),
+        "|---|---|---|---|---|",
+    ]
     for case in CASES:
         r = results[case].get("bfgs_paper")
         if r is None:
@@ -238,8 +271,14 @@ def bfgs_block(results: dict) -> str:
             continue
         steps = r.get("steps", {})
         still = next((s.get("iteration") for s in r.get("step_records", []) if s.get("decision") != "accepted"), None)
-        reason = next((s.get("message") or s.get("stop_test") for s in r.get("step_records", [])
-                       if s.get("decision") != "accepted"), None)
+        reason = next(
+            (
+                s.get("message") or s.get("stop_test")
+                for s in r.get("step_records", [])
+                if s.get("decision") != "accepted"
+            ),
+            None,
+        )
         lines.append(
             f"| {CASE_TITLES[case]} | {r['iterations']}, {r['status']} | {steps.get('accepted', 0)} / "
             f"{steps.get('rejected', 0)} / {steps.get('converged', 0)} | "
@@ -254,9 +293,11 @@ def sweep_block(folder: Path = SWEEP) -> str:
     runs = [json.loads(p.read_text()) for p in sorted(folder.glob("*.json"))]
     if not runs:
         return "not run"
-    lines = ["| case | method | G from | RMSE after 20 it. | final RMSE (iterations, status) | k_p | k_R (Dubins: k_ψ) "
-             "| k_Ω (Dubins: k_ω) |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| case | method | G from | RMSE after 20 it. | final RMSE (iterations, status) | k_p | k_R (Dubins: k_ψ) "
+        "| k_Ω (Dubins: k_ω) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in sorted(runs, key=lambda r: (r["case"], r["method"], r["setting"])):
         hist = r["rmse_history"]
         at20 = fmt(hist[20]) if len(hist) > 20 else "–"
@@ -265,9 +306,16 @@ def sweep_block(folder: Path = SWEEP) -> str:
         def vec(v):
             return "(" + ", ".join(fmt(x) for x in v) + ")" if isinstance(v, list) else fmt(v)
 
-        cells = [r["case"], f"`{r['method']}`", f"`{r['setting']}`", at20,
-                 f"{fmt(r['final_rmse'])} ({r['iterations']}, {r['status']})",
-                 vec(g[0]), vec(g[2]) if len(g) > 3 else "", vec(g[3]) if len(g) > 3 else ""]
+        cells = [
+            r["case"],
+            f"`{r['method']}`",
+            f"`{r['setting']}`",
+            at20,
+            f"{fmt(r['final_rmse'])} ({r['iterations']}, {r['status']})",
+            vec(g[0]),
+            vec(g[2]) if len(g) > 3 else "",
+            vec(g[3]) if len(g) > 3 else "",
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -64,16 +64,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--methods", nargs="+", default=list(METHODS), help=f"presets (default: {' '.join(METHODS)})")
     parser.add_argument("--iterations", type=int, default=None, help="iteration budget (default: the experiment's)")
     parser.add_argument("--results", type=Path, default=RESULTS, help=f"results folder (default {RESULTS})")
-    parser.add_argument("--runs", type=Path, default=REPO / "outputs" / "paper_runs",
-                        help="run directories with the checkpoints (default outputs/paper_runs)")
-    parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE",
-                        help="extra Hydra override for every run (repeatable)")
+    parser.add_argument(
+        "--runs",
+        type=Path,
+        default=REPO / "outputs" / "paper_runs",
+        help="run directories with the checkpoints (default outputs/paper_runs)",
+    )
+    parser.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra Hydra override for every run (repeatable)",
+    )
     parser.add_argument("--no-compile", action="store_true", help="run the quadrotor eagerly")
     parser.add_argument("--noisy", action="store_true", help="the <case>_noisy presets with --trials trials")
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--render", action="store_true", help="only render the tables from the results files")
-    parser.add_argument("--no-render", action="store_true",
-                        help="write the results files only (an ablation into another --results folder, say)")
+    parser.add_argument(
+        "--no-render",
+        action="store_true",
+        help="write the results files only (an ablation into another --results folder, say)",
+    )
     return parser.parse_args(argv)
 
 
@@ -100,8 +112,15 @@ def run_case(case: str, method: str, args: argparse.Namespace) -> dict:
     from difftune_torch.experiment import run_experiment
 
     preset = f"{case}_noisy" if args.noisy else case
-    overrides = [f"experiment={preset}", f"optimizer={method}", *METHODS.get(method, []), "seed=0", "resume=true",
-                 "logging.tensorboard=false", "logging.progress=false"]
+    overrides = [
+        f"experiment={preset}",
+        f"optimizer={method}",
+        *METHODS.get(method, []),
+        "seed=0",
+        "resume=true",
+        "logging.tensorboard=false",
+        "logging.progress=false",
+    ]
     if case.startswith("quad") and not args.no_compile:
         overrides.append("compile=true")
     if args.iterations is not None:
@@ -173,12 +192,14 @@ def main(argv=None) -> int:
                 except ValueError as error:  # a config error or a loop unstable at the start: report, go on
                     print(f"  failed: {error}", flush=True)
                     continue
-                print(f"  {r['iterations']} iterations, {r['status']}: RMSE {r['initial_rmse']:.4g} -> "
-                      f"{r['final_rmse']:.4g} m ({time.perf_counter() - t0:.0f} s)", flush=True)
+                print(
+                    f"  {r['iterations']} iterations, {r['status']}: RMSE {r['initial_rmse']:.4g} -> "
+                    f"{r['final_rmse']:.4g} m ({time.perf_counter() - t0:.0f} s)",
+                    flush=True,
+                )
     if args.noisy or args.no_render:
         return 0
     import render_paper_tables  # beside this script: its folder is sys.path[0]
-
 
     for path in render_paper_tables.render_all(args.results, write=True):
         print(f"rendered {path}")

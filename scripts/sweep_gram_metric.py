@@ -78,13 +78,18 @@ def compose_run(case: str, method: str, weights: list[float] | None, overrides: 
         return compose("config", overrides=items)
 
 
-def run_one(case: str, method: str, setting: str, iterations: int, runs: Path, out: Path,
-            extra: list[str]) -> dict:
+def run_one(case: str, method: str, setting: str, iterations: int, runs: Path, out: Path, extra: list[str]) -> dict:
     from difftune_torch.experiment import run_experiment
 
     weights = settings_for(case)[setting]
-    overrides = [f"iterations={iterations}", "resume=true", "logging.tensorboard=false",
-                 "logging.figures=false", "logging.progress=false", *extra]
+    overrides = [
+        f"iterations={iterations}",
+        "resume=true",
+        "logging.tensorboard=false",
+        "logging.figures=false",
+        "logging.progress=false",
+        *extra,
+    ]
     cfg = compose_run(case, method, weights, overrides)
     run_dir = runs / case / method / setting
     decisions: list = []
@@ -92,8 +97,13 @@ def run_one(case: str, method: str, setting: str, iterations: int, runs: Path, o
     def record_steps(tuner, iteration):
         if iteration > 0 and tuner.step_info:
             info = tuner.step_info[-1]
-            decisions.append({k: info.get(k) for k in ("iteration", "decision", "status", "stop_test", "message")
-                              if info.get(k) is not None})
+            decisions.append(
+                {
+                    k: info.get(k)
+                    for k in ("iteration", "decision", "status", "stop_test", "message")
+                    if info.get(k) is not None
+                }
+            )
 
     started = time.perf_counter()
     summary = run_experiment(cfg, run_dir, callback=record_steps)
@@ -117,8 +127,10 @@ def run_one(case: str, method: str, setting: str, iterations: int, runs: Path, o
 
 
 def summary_table(out: Path) -> str:
-    rows = ["| case | method | G from | iterations | status | RMSE at 20 | final RMSE | k_x | k_R | k_Ω |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [
+        "| case | method | G from | iterations | status | RMSE at 20 | final RMSE | k_x | k_R | k_Ω |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for path in sorted(out.glob("*.json")):
         r = json.loads(path.read_text())
         hist = r["rmse_history"]
@@ -129,8 +141,15 @@ def summary_table(out: Path) -> str:
             return "(" + ", ".join(f"{v:.3g}" for v in value) + ")" if isinstance(value, list) else f"{value:.3g}"
 
         keys = list(g)
-        cells = [r["case"], r["method"], r["setting"], str(r["iterations"]), r["status"],
-                 f"{hist[min(20, len(hist) - 1)]:.4f}", f"{r['final_rmse']:.4f}"]
+        cells = [
+            r["case"],
+            r["method"],
+            r["setting"],
+            str(r["iterations"]),
+            r["status"],
+            f"{hist[min(20, len(hist) - 1)]:.4f}",
+            f"{r['final_rmse']:.4f}",
+        ]
         cells += [fmt(keys[0]), fmt(keys[2]) if len(keys) > 2 else "", fmt(keys[3]) if len(keys) > 3 else ""]
         rows.append("| " + " | ".join(cells) + " |")
     return "\n".join(rows)
@@ -143,8 +162,12 @@ def main(argv=None) -> int:
     parser.add_argument("--settings", nargs="+", default=None, help="names of the settings (default: all)")
     parser.add_argument("--iterations", type=int, default=20)
     parser.add_argument("--out", type=Path, default=REPO / "results" / "gram_sweep")
-    parser.add_argument("--runs", type=Path, default=REPO / "outputs" / "gram_sweep",
-                        help="run directories (checkpoints; resumed by a later call)")
+    parser.add_argument(
+        "--runs",
+        type=Path,
+        default=REPO / "outputs" / "gram_sweep",
+        help="run directories (checkpoints; resumed by a later call)",
+    )
     parser.add_argument("--override", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--summary", action="store_true", help="print the table of the JSONs in --out and stop")
     args = parser.parse_args(argv)
@@ -165,8 +188,11 @@ def main(argv=None) -> int:
             except ValueError as error:
                 print(f"{args.case} {method} {setting}: failed: {error}", flush=True)
                 continue
-            print(f"{args.case} {method} {setting}: {r['iterations']} it., {r['status']}, RMSE "
-                  f"{r['initial_rmse']:.4f} -> {r['final_rmse']:.4f} ({time.perf_counter() - t0:.0f} s)", flush=True)
+            print(
+                f"{args.case} {method} {setting}: {r['iterations']} it., {r['status']}, RMSE "
+                f"{r['initial_rmse']:.4f} -> {r['final_rmse']:.4f} ({time.perf_counter() - t0:.0f} s)",
+                flush=True,
+            )
     return 0
 
 

@@ -80,17 +80,28 @@ def _run(args: argparse.Namespace) -> int:
     controller = experiment.controller
     optimizer = build_optimizer(cfg, controller)
     check_log_optimizer(optimizer, controller)
-    recordings = read_recordings(args.log, experiment.model.state_dim, experiment.model.control_dim,
-                                 controller.gain_names())
-    result = tune_from_recordings(recordings, experiment.model, controller, experiment.loss, optimizer,
-                                  path_name=args.log.name)
+    recordings = read_recordings(
+        args.log, experiment.model.state_dim, experiment.model.control_dim, controller.gain_names()
+    )
+    result = tune_from_recordings(
+        recordings, experiment.model, controller, experiment.loss, optimizer, path_name=args.log.name
+    )
     options = {k: v for k, v in OmegaConf.to_container(cfg.optimizer, resolve=True).items() if k != "_target_"}
-    write_gains(args.out, result, controller, extra={
-        "source": str(args.log), "experiment": args.experiment, "optimizer": options,
-    })
+    write_gains(
+        args.out,
+        result,
+        controller,
+        extra={
+            "source": str(args.log),
+            "experiment": args.experiment,
+            "optimizer": options,
+        },
+    )
     for step in result.steps:
-        print(f"experiment {step['experiment']}: loss {step['loss']:.6g}, RMSE {step['rmse']:.6g}, "
-              f"|g| {step['grad_norm']:.3g}, |step| {step['step_norm']:.3g}")
+        print(
+            f"experiment {step['experiment']}: loss {step['loss']:.6g}, RMSE {step['rmse']:.6g}, "
+            f"|g| {step['grad_norm']:.3g}, |step| {step['step_norm']:.3g}"
+        )
     print(f"new gains written to {args.out}: {controller.gains_dict()}")
     return 0
 
@@ -103,8 +114,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("log", type=Path, help="recorded experiments (.csv or .npz)")
     parser.add_argument("--experiment", default="quad_circle", help="preset giving model, controller and loss")
-    parser.add_argument("--optimizer", "--method", dest="optimizer", default="gd",
-                        help="optimizer config from configs/optimizer/ (gd, gdm, gn, lm, bfgs, *_paper)")
+    parser.add_argument(
+        "--optimizer",
+        "--method",
+        dest="optimizer",
+        default="gd",
+        help="optimizer config from configs/optimizer/ (gd, gdm, gn, lm, bfgs, *_paper)",
+    )
     parser.add_argument("--lr", type=_number, default=None, help="sets optimizer.lr (gd/gdm; default: the preset's)")
     parser.add_argument("--momentum", type=_number, default=None, help="sets optimizer.momentum (gdm)")
     parser.add_argument("--damping", type=_number, default=None, help="sets optimizer.damping (lm)")

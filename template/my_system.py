@@ -124,8 +124,10 @@ def main(iterations: int = 20, duration: float = 6.0, dt: float = 0.01) -> None:
     optimizer = AdaptiveLevenbergMarquardt(controller.gain_param_groups())  # one group per gain, with bounds
     tuner = Tuner(model, controller, reference, times, x0, loss, optimizer, plant=ODEPlant(model, method="rk4"))
     result = tuner.run(iterations, rtol=1e-6)
-    print(f"{result.status}: RMSE {result.initial_rmse.item():.4g} -> {result.final_rmse.item():.4g} "
-          f"after {result.iterations} iterations; gains {controller.gains_dict()}")
+    print(
+        f"{result.status}: RMSE {result.initial_rmse.item():.4g} -> {result.final_rmse.item():.4g} "
+        f"after {result.iterations} iterations; gains {controller.gains_dict()}"
+    )
 
 
 if __name__ == "__main__":

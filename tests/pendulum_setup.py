@@ -33,8 +33,9 @@ class Pendulum(System):
     control_dim = 1
     state_names = ("phi", "omega")
 
-    def __init__(self, gravity: float = 10.0, mass: float = 1.0, length: float = 1.0,
-                 semi_implicit: bool = False) -> None:
+    def __init__(
+        self, gravity: float = 10.0, mass: float = 1.0, length: float = 1.0, semi_implicit: bool = False
+    ) -> None:
         super().__init__()
         self.gravity, self.mass, self.length = float(gravity), float(mass), float(length)
         self.semi_implicit = bool(semi_implicit)
@@ -74,8 +75,15 @@ class Swing(Reference):
         return {"state": self.amplitude * torch.stack([torch.sin(t), torch.cos(t)], dim=-1)}
 
 
-def pendulum_problem(duration: float = 10.0, dt: float = 0.05, control_weight: float = 1e-3,
-                     semi_implicit: bool = False, k_p: float = 5.0, k_d: float = 1.0, k_d_max: float = 2.0):
+def pendulum_problem(
+    duration: float = 10.0,
+    dt: float = 0.05,
+    control_weight: float = 1e-3,
+    semi_implicit: bool = False,
+    k_p: float = 5.0,
+    k_d: float = 1.0,
+    k_d_max: float = 2.0,
+):
     model = Pendulum(semi_implicit=semi_implicit)
     controller = PDController(k_p, k_d, k_d_max)
     times = sample_times(duration, dt)

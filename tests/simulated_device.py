@@ -22,8 +22,13 @@ SIMULATED = torch.device("meta")
 
 _aten = torch.ops.aten
 #: Operations that may take CPU tensors beside device tensors, as they may on CUDA.
-_MIXING_ALLOWED = {_aten.copy_.default, _aten._to_copy.default, _aten.index.Tensor, _aten.index_put_.default,
-                   _aten.index_put.default}
+_MIXING_ALLOWED = {
+    _aten.copy_.default,
+    _aten._to_copy.default,
+    _aten.index.Tensor,
+    _aten.index_put_.default,
+    _aten.index_put.default,
+}
 
 
 class DeviceMismatch(RuntimeError):
@@ -36,8 +41,13 @@ class OnSimulatedDevice(torch.Tensor):
     @staticmethod
     def __new__(cls, cpu_data: torch.Tensor):
         wrapper = torch.Tensor._make_wrapper_subclass(
-            cls, cpu_data.shape, strides=cpu_data.stride(), storage_offset=cpu_data.storage_offset(),
-            dtype=cpu_data.dtype, device=SIMULATED, requires_grad=cpu_data.requires_grad,
+            cls,
+            cpu_data.shape,
+            strides=cpu_data.stride(),
+            storage_offset=cpu_data.storage_offset(),
+            dtype=cpu_data.dtype,
+            device=SIMULATED,
+            requires_grad=cpu_data.requires_grad,
         )
         wrapper.cpu_data = cpu_data
         return wrapper

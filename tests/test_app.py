@@ -30,16 +30,29 @@ def _scalars(run_dir: Path):
     return events
 
 
-@pytest.mark.skipif(shutil.which("difftune", path=str(Path(sys.executable).parent)) is None,
-                    reason="the difftune console script is not installed")
+@pytest.mark.skipif(
+    shutil.which("difftune", path=str(Path(sys.executable).parent)) is None,
+    reason="the difftune console script is not installed",
+)
 def test_a_run_through_the_console_script_writes_results_events_and_figures(tmp_path):
     run_dir = tmp_path / "run"
     done = _run(["optimizer=lm", "iterations=3", *SHORT, f"hydra.run.dir={run_dir}"], tmp_path, console_script=True)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "dubins_circle / lm: 3 iterations" in done.stdout
     results = json.loads((run_dir / "results.json").read_text())
-    for key in ("experiment", "optimizer", "iterations", "initial_rmse", "final_rmse", "rmse_history", "loss_history",
-                "initial_gains", "gains", "wall_time_s", "status"):
+    for key in (
+        "experiment",
+        "optimizer",
+        "iterations",
+        "initial_rmse",
+        "final_rmse",
+        "rmse_history",
+        "loss_history",
+        "initial_gains",
+        "gains",
+        "wall_time_s",
+        "status",
+    ):
         assert key in results
     assert results["optimizer"] == "lm" and results["iterations"] == 3
     assert set(results["gains"]) == {"k_p", "k_v", "k_psi", "k_omega"}
@@ -48,9 +61,20 @@ def test_a_run_through_the_console_script_writes_results_events_and_figures(tmp_
     assert not list(tmp_path.glob("outputs"))  # nothing in the working directory
     events = _scalars(run_dir)
     tags = set(events.Tags()["scalars"])
-    expected = {"tracking/loss", "tracking/rmse", "gains/k_p", "gains/k_v", "gains/k_psi", "gains/k_omega",
-                "optimizer/damping", "reduction/predicted", "reduction/actual", "steps/accepted",
-                "steps/accepted_total", "steps/rejected_total"}
+    expected = {
+        "tracking/loss",
+        "tracking/rmse",
+        "gains/k_p",
+        "gains/k_v",
+        "gains/k_psi",
+        "gains/k_omega",
+        "optimizer/damping",
+        "reduction/predicted",
+        "reduction/actual",
+        "steps/accepted",
+        "steps/accepted_total",
+        "steps/rejected_total",
+    }
     assert expected <= tags, expected - tags
     rmse = events.Scalars("tracking/rmse")
     assert [e.step for e in rmse] == [0, 1, 2, 3]
@@ -62,8 +86,14 @@ def test_monte_carlo_run_logs_spread_and_draws_the_band(tmp_path):
     from difftune_torch import compose as make_cfg
     from difftune_torch.experiment import run_experiment
 
-    cfg = make_cfg("optimizer=gd", "iterations=2", "trials=3", *SHORT, "+experiment.estimator.sigma=1e-3",
-                   "+experiment.estimator._target_=tests.test_resume.noisy_states")
+    cfg = make_cfg(
+        "optimizer=gd",
+        "iterations=2",
+        "trials=3",
+        *SHORT,
+        "+experiment.estimator.sigma=1e-3",
+        "+experiment.estimator._target_=tests.test_resume.noisy_states",
+    )
     results = run_experiment(cfg, tmp_path)
     for key in ("loss_history_mean", "loss_history_std", "gains_mean", "gains_std"):
         assert key in results
@@ -83,8 +113,10 @@ def test_a_wrong_value_on_the_command_line_fails_naming_the_key(tmp_path):
 
 def _sweep(tmp_path: Path, launcher: list[str]) -> list[dict]:
     sweep_dir = tmp_path / "sweep"
-    done = _run(["-m", "optimizer=gd,ls", "iterations=1", *SHORT, "logging=minimal", *launcher,
-                 f"hydra.sweep.dir={sweep_dir}"], tmp_path)
+    done = _run(
+        ["-m", "optimizer=gd,ls", "iterations=1", *SHORT, "logging=minimal", *launcher, f"hydra.sweep.dir={sweep_dir}"],
+        tmp_path,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     found = sorted(sweep_dir.glob("*/results.json"))
     assert [p.parent.name for p in found] == ["0_dubins_circle_gd", "1_dubins_circle_ls"]
@@ -131,8 +163,17 @@ def test_a_run_without_a_terminal_logs_every_iteration_and_the_unit(tmp_path):
     """stdout and stderr are pipes here: one log line per iteration, the RMSE in the system's unit,
     and a gain given on the command line kept in the run's dtype."""
     run_dir = tmp_path / "run"
-    done = _run(["optimizer=lm", "iterations=2", "experiment.duration=1.0", "logging=minimal",
-                 "experiment.controller.k_p=0.3", f"hydra.run.dir={run_dir}"], tmp_path)
+    done = _run(
+        [
+            "optimizer=lm",
+            "iterations=2",
+            "experiment.duration=1.0",
+            "logging=minimal",
+            "experiment.controller.k_p=0.3",
+            f"hydra.run.dir={run_dir}",
+        ],
+        tmp_path,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     output = done.stdout + done.stderr
     for iteration in range(3):
@@ -162,13 +203,19 @@ def test_a_failed_figure_says_results_json_is_complete(tmp_path, monkeypatch):
 
     monkeypatch.setattr(runner, "write_figures", full_disk)
     cfg = compose("experiment.duration=1.0", "iterations=0", "logging.tensorboard=false", "logging.checkpoint=false")
-    with pytest.raises(runner.RunOutputError, match=r"could not write .*loss.png, tracking.png: No space left on "
-                                                    r"device; .*results.json is complete"):
+    with pytest.raises(
+        runner.RunOutputError,
+        match=r"could not write .*loss.png, tracking.png: No space left on "
+        r"device; .*results.json is complete",
+    ):
         runner.run_experiment(cfg, tmp_path)
     assert json.loads((tmp_path / "results.json").read_text())["iterations"] == 0
     monkeypatch.setattr(runner, "write_results", full_disk)
-    with pytest.raises(runner.RunOutputError, match=r"results.json: No space left on device; results.json was not "
-                                                    r"written"):
+    with pytest.raises(
+        runner.RunOutputError,
+        match=r"results.json: No space left on device; results.json was not "
+        r"written",
+    ):
         runner.run_experiment(cfg, tmp_path / "second")
     assert not (tmp_path / "second" / "results.json").exists()
 
@@ -183,6 +230,8 @@ def test_the_tracking_plot_labels_its_axes_with_units(tmp_path, monkeypatch):
         return path
 
     monkeypatch.setattr(figures, "tracking_plot", capture)
-    runner.run_experiment(compose("experiment.duration=1.0", "iterations=0", "logging.tensorboard=false",
-                                  "logging.checkpoint=false"), tmp_path)
+    runner.run_experiment(
+        compose("experiment.duration=1.0", "iterations=0", "logging.tensorboard=false", "logging.checkpoint=false"),
+        tmp_path,
+    )
     assert seen["names"] == ["x [m]", "y [m]"]

@@ -27,23 +27,41 @@ with SimulatedDevice():
 """
 
 
-@pytest.mark.parametrize("systems", [
-    pytest.param(("dubins",), id="dubins"),
-    pytest.param(("dubins", "quadrotor"), id="both", marks=pytest.mark.slow),  # minutes on the simulated device
-])
+@pytest.mark.parametrize(
+    "systems",
+    [
+        pytest.param(("dubins",), id="dubins"),
+        pytest.param(("dubins", "quadrotor"), id="both", marks=pytest.mark.slow),  # minutes on the simulated device
+    ],
+)
 def test_the_benchmarks_self_check_passes_on_another_device(systems):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    done = subprocess.run([sys.executable, "-c", ON_SIMULATED_DEVICE, *systems], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=900)
+    done = subprocess.run(
+        [sys.executable, "-c", ON_SIMULATED_DEVICE, *systems],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     log = done.stderr
     assert done.returncode == 0, log[-4000:]
     assert log.rstrip().endswith("check passed")
     for system in systems:
         assert f"{system} per_step_jacobians: relative difference from ours" in log
         assert f"{system} jacfwd: relative difference from ours (model_step=plant)" in log
-        for method in ("rollout", "tuning_iteration", "per_step_jacobians", "backprop", "jacfwd", "adjoint",
-                       "sensitivities_only"):
+        for method in (
+            "rollout",
+            "tuning_iteration",
+            "per_step_jacobians",
+            "backprop",
+            "jacfwd",
+            "adjoint",
+            "sensitivities_only",
+        ):
             assert f"{system} {method} on meta: outputs on ['meta']" in log
-        assert f"{system} meta against the CPU: {{'device': 'meta', 'max_abs_state': 0.0, 'rel_loss': 0.0, " \
-               "'rel_grad': 0.0, 'rel_gram': 0.0}" in log
+        assert (
+            f"{system} meta against the CPU: {{'device': 'meta', 'max_abs_state': 0.0, 'rel_loss': 0.0, "
+            "'rel_grad': 0.0, 'rel_gram': 0.0}" in log
+        )
     assert log.count("**met**") == len(systems)

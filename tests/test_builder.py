@@ -32,8 +32,9 @@ def test_compose_gives_the_command_lines_configuration():
 
 
 def test_build_tuner_builds_the_configured_problem():
-    experiment, tuner = build_tuner(compose("experiment=quad_circle", "optimizer=lm", "trials=2",
-                                            "experiment.duration=0.5"))
+    experiment, tuner = build_tuner(
+        compose("experiment=quad_circle", "optimizer=lm", "trials=2", "experiment.duration=0.5")
+    )
     assert isinstance(experiment, Experiment) and isinstance(tuner, Tuner)
     assert tuner.controller is experiment.controller and tuner.model is experiment.model
     assert tuner.plant is experiment.plant and isinstance(tuner.plant, ODEPlant)
@@ -43,9 +44,13 @@ def test_build_tuner_builds_the_configured_problem():
     assert experiment.times.dtype == torch.float64 and experiment.times[-1] <= 0.5
 
 
-@pytest.mark.parametrize("overrides", [SHORT_DUBINS,
-                                       ("experiment=dubins_circle_noisy", "experiment.duration=1.0", "iterations=1",
-                                        "trials=2", "logging=minimal")])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        SHORT_DUBINS,
+        ("experiment=dubins_circle_noisy", "experiment.duration=1.0", "iterations=1", "trials=2", "logging=minimal"),
+    ],
+)
 def test_build_tuner_gives_the_runners_problem(overrides):
     cfg = compose(*overrides)
     summary = run_experiment(cfg)
@@ -83,11 +88,14 @@ def test_compose_rejects_a_non_string_override():
         compose(["trials=2"])  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize(("override", "message"), [
-    ("experiment.dt=-1", r"config error at 'experiment.dt': dt must be positive"),
-    ("experiment.plant.method=rk5", r"config error at 'experiment.plant.method': .*Invalid method \"rk5\""),
-    ("experiment.plant.substeps=0", r"config error at 'experiment.plant': ODEPlant: substeps must be >= 1"),
-])
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("experiment.dt=-1", r"config error at 'experiment.dt': dt must be positive"),
+        ("experiment.plant.method=rk5", r"config error at 'experiment.plant.method': .*Invalid method \"rk5\""),
+        ("experiment.plant.substeps=0", r"config error at 'experiment.plant': ODEPlant: substeps must be >= 1"),
+    ],
+)
 def test_what_a_constructor_checks_is_named_by_the_builder(override, message):
     cfg = compose(*SHORT_DUBINS, override)  # composes: the constructor is the one place that checks it
     with pytest.raises(ValueError, match=message):

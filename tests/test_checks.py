@@ -242,8 +242,9 @@ def test_sensitivity_check_passes_with_control_penalty_and_per_trial_gains(trial
 
 def test_sensitivity_check_fails_when_a_jacobian_is_wrong():
     reference, x0, times = _problem()
-    check = check_sensitivities(DetachPendulum(), PendulumPD(), reference, times, x0, TrackingLoss([1.0, 0.0]),
-                                directions=torch.eye(2))
+    check = check_sensitivities(
+        DetachPendulum(), PendulumPD(), reference, times, x0, TrackingLoss([1.0, 0.0]), directions=torch.eye(2)
+    )
     assert not check.passed and "FAILED" in str(check)
     with pytest.raises(AssertionError):
         check.raise_if_failed()
@@ -303,7 +304,7 @@ class FirstRefPD(PendulumPD):
 
 def test_first_index_of_a_reference_entry_points_at_the_users_line():
     error = _raises("FirstRefPD.forward", "x[..., i]", controller=FirstRefPD())
-    assert error.location is not None and "ref[\"state\"][0]" in error.location, error.location
+    assert error.location is not None and 'ref["state"][0]' in error.location, error.location
 
 
 def test_check_model_is_split_into_short_functions():
@@ -314,8 +315,11 @@ def test_check_model_is_split_into_short_functions():
     from difftune_torch import checks
 
     tree = ast.parse(inspect.getsource(checks))
-    lengths = {node.name: node.end_lineno - node.lineno + 1 for node in ast.walk(tree)
-               if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    lengths = {
+        node.name: node.end_lineno - node.lineno + 1
+        for node in ast.walk(tree)
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+    }
     assert max(lengths.values()) <= 120, sorted(lengths.items(), key=lambda item: -item[1])[:3]
     assert lengths["check_model"] <= 80
 

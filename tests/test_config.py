@@ -17,8 +17,11 @@ from difftune_torch.experiment import build_experiment, build_optimizer, run_exp
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 EXPERIMENTS = sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml"))
 OPTIMIZERS = sorted(p.stem for p in (CONFIG_DIR / "optimizer").glob("*.yaml") if p.stem != "custom")
-PAPER = {"dubins_circle": (2.0, 2.0, 0.99, 0.01), "quad_circle": (1e-3, 1e-3, 0.5, 20.0),
-         "quad_figure8": (1e-3, 1e-3, 0.5, 20.0)}
+PAPER = {
+    "dubins_circle": (2.0, 2.0, 0.99, 0.01),
+    "quad_circle": (1e-3, 1e-3, 0.5, 20.0),
+    "quad_figure8": (1e-3, 1e-3, 0.5, 20.0),
+}
 
 
 def make_cfg(*overrides: str):
@@ -161,24 +164,41 @@ def test_custom_optimizer_without_target_is_rejected():
 
 
 def test_a_users_optimizer_plugs_in_from_the_command_line():
-    cfg = make_cfg("optimizer=custom", "optimizer._target_=torch.optim.Adam", "+optimizer.lr=0.05",
-                   "experiment.duration=1.0", "iterations=2", "logging=minimal")
+    cfg = make_cfg(
+        "optimizer=custom",
+        "optimizer._target_=torch.optim.Adam",
+        "+optimizer.lr=0.05",
+        "experiment.duration=1.0",
+        "iterations=2",
+        "logging=minimal",
+    )
     summary = run_experiment(cfg)
     assert summary["optimizer"] == "custom" and summary["iterations"] == 2
     assert summary["final_rmse"] < summary["initial_rmse"]
 
 
 def test_a_users_controller_plugs_in_by_target():
-    cfg = make_cfg("experiment.controller._target_=tests.test_config.HalfGainDubins", "experiment.duration=1.0",
-                   "iterations=1", "logging=minimal")
+    cfg = make_cfg(
+        "experiment.controller._target_=tests.test_config.HalfGainDubins",
+        "experiment.duration=1.0",
+        "iterations=1",
+        "logging=minimal",
+    )
     summary = run_experiment(cfg)
     assert summary["initial_gains"]["k_p"] == 2.5
 
 
 def test_a_target_that_is_no_controller_is_rejected():
-    cfg = make_cfg("experiment.controller._target_=torch.nn.Identity", "~experiment.controller.k_p",
-                   "~experiment.controller.k_v", "~experiment.controller.k_psi", "~experiment.controller.k_omega",
-                   "~experiment.controller.lower", "~experiment.controller.mass", "~experiment.controller.inertia")
+    cfg = make_cfg(
+        "experiment.controller._target_=torch.nn.Identity",
+        "~experiment.controller.k_p",
+        "~experiment.controller.k_v",
+        "~experiment.controller.k_psi",
+        "~experiment.controller.k_omega",
+        "~experiment.controller.lower",
+        "~experiment.controller.mass",
+        "~experiment.controller.inertia",
+    )
     with pytest.raises(ValueError, match="config error at 'experiment.controller'"):
         run_experiment(cfg)
 
@@ -212,8 +232,9 @@ def test_the_so3_plant_keeps_the_attitude_orthonormal_at_large_gains():
 
 def test_a_plant_wrapper_that_builds_no_plant_is_rejected():
     with pytest.raises(ValueError, match="config error at 'experiment.plant.wrapper'"):
-        build_experiment(make_cfg("+experiment.plant.wrapper._target_=builtins.dict",
-                                  "+experiment.plant.wrapper._partial_=true"))
+        build_experiment(
+            make_cfg("+experiment.plant.wrapper._target_=builtins.dict", "+experiment.plant.wrapper._partial_=true")
+        )
 
 
 def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
@@ -231,8 +252,9 @@ def test_compile_flag_reaches_plant_estimator_and_tuner_and_names_bad_methods():
 def test_model_step_plant_gives_the_sensitivities_the_plants_integrator():
     from difftune_torch.systems import IntegratedSystem, Quadrotor
 
-    exp = build_experiment(make_cfg("experiment=quad_circle", "experiment.model_step=plant",
-                                    "experiment.plant.substeps=2"))
+    exp = build_experiment(
+        make_cfg("experiment=quad_circle", "experiment.model_step=plant", "experiment.plant.substeps=2")
+    )
     assert isinstance(exp.model, IntegratedSystem) and isinstance(exp.model.system, Quadrotor)
     assert (exp.model.method, exp.model.substeps) == ("rk4", 2)
     assert isinstance(exp.plant.system, Quadrotor)  # the plant still integrates the system itself
@@ -288,8 +310,10 @@ def test_a_huge_duration_is_refused_before_any_allocation_with_the_memory_it_nee
     cfg = make_cfg("experiment.duration=1e9")
     samples, needed = required_memory(cfg)
     assert samples == 100_000_000_001 and needed > 1e12  # times, reference and states: more than any machine here
-    message = (r"config error at 'experiment.duration': .* 100000000001 samples: the run "
-               r"would need at least [0-9.e+]+ GiB, and [0-9.e+]+ GiB of memory is available")
+    message = (
+        r"config error at 'experiment.duration': .* 100000000001 samples: the run "
+        r"would need at least [0-9.e+]+ GiB, and [0-9.e+]+ GiB of memory is available"
+    )
     with pytest.raises(ValueError, match=message):
         validate(cfg)
 
@@ -307,8 +331,10 @@ def test_gains_are_built_in_the_runs_dtype(tmp_path):
     try:
         experiment = build_experiment(make_cfg("experiment.controller.k_p=0.3"))
         assert torch.get_default_dtype() == torch.float32  # restored
-        results = run_experiment(make_cfg("experiment.controller.k_p=0.3", "iterations=0", "experiment.duration=1.0",
-                                          "logging=minimal"), tmp_path)
+        results = run_experiment(
+            make_cfg("experiment.controller.k_p=0.3", "iterations=0", "experiment.duration=1.0", "logging=minimal"),
+            tmp_path,
+        )
     finally:
         torch.set_default_dtype(saved)
     assert experiment.controller.k_p.dtype == torch.float64 and experiment.controller.k_p.item() == 0.3
@@ -321,8 +347,11 @@ def test_gains_are_built_in_the_runs_dtype(tmp_path):
 
 
 def test_choosing_a_schema_as_a_preset_is_a_named_error():
-    with pytest.raises(ValueError, match=r"config error at 'experiment\.\w+': has no value .*'experiment_schema' "
-                                         r"and other schemas are the types the presets fill in, not presets"):
+    with pytest.raises(
+        ValueError,
+        match=r"config error at 'experiment\.\w+': has no value .*'experiment_schema' "
+        r"and other schemas are the types the presets fill in, not presets",
+    ):
         validate(make_cfg("experiment=experiment_schema"))
 
 

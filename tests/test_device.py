@@ -44,15 +44,24 @@ def test_the_simulated_device_refuses_what_cuda_refuses():
         assert jac.device == SIMULATED and torch.equal(jac.cpu(), 0.5 * torch.eye(3)[None])
 
 
-@pytest.mark.parametrize("overrides", [
-    pytest.param(["experiment=dubins_circle", "optimizer=lm", "experiment.duration=0.3"], id="dubins-lm"),
-    pytest.param(["experiment=quad_circle", "optimizer=ls", "experiment.duration=0.3"], id="quad-ls",
-                 marks=pytest.mark.slow),  # the quadrotor's thousands of small ops, each dispatched in Python
-    pytest.param(["experiment=dubins_circle_noisy", "optimizer=gd", "trials=3", "experiment.duration=0.3"],
-                 id="dubins-ekf-3-trials"),
-    pytest.param(["experiment=quad_circle_noisy", "optimizer=lm", "trials=2", "experiment.duration=0.1"],
-                 id="quad-ekf-2-trials", marks=pytest.mark.slow),
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        pytest.param(["experiment=dubins_circle", "optimizer=lm", "experiment.duration=0.3"], id="dubins-lm"),
+        pytest.param(
+            ["experiment=quad_circle", "optimizer=ls", "experiment.duration=0.3"], id="quad-ls", marks=pytest.mark.slow
+        ),  # the quadrotor's thousands of small ops, each dispatched in Python
+        pytest.param(
+            ["experiment=dubins_circle_noisy", "optimizer=gd", "trials=3", "experiment.duration=0.3"],
+            id="dubins-ekf-3-trials",
+        ),
+        pytest.param(
+            ["experiment=quad_circle_noisy", "optimizer=lm", "trials=2", "experiment.duration=0.1"],
+            id="quad-ekf-2-trials",
+            marks=pytest.mark.slow,
+        ),
+    ],
+)
 def test_the_runner_gives_the_cpu_results_on_another_device(overrides):
     """The whole runner (model check, rollout, EKF, sensitivities, optimizer step) with device=<simulated>."""
     common = [*overrides, "iterations=2", "logging.progress=false"]
@@ -70,8 +79,9 @@ def test_logged_data_and_the_gradient_check_run_on_the_gains_device(tmp_path, su
     model, controller, times, reference, x0, loss = dubins_problem(duration=0.5)
     theta0 = controller.gains_vector()
     logs = [Recording.from_trajectory(rollout(ODEPlant(model), controller, reference, x0, times), theta0)]
-    on_cpu = tune_from_recordings(logs, model, controller, loss,
-                                  LevenbergMarquardt(controller.gain_param_groups(), damping=0.01))
+    on_cpu = tune_from_recordings(
+        logs, model, controller, loss, LevenbergMarquardt(controller.gain_param_groups(), damping=0.01)
+    )
     controller.set_gains_vector(theta0)
     path = tmp_path / f"log{suffix}"
     with SimulatedDevice():
@@ -79,10 +89,16 @@ def test_logged_data_and_the_gradient_check_run_on_the_gains_device(tmp_path, su
         reference_d = {k: v.to(SIMULATED) for k, v in reference.items()}
         times_d, x0_d = times.to(SIMULATED), x0.to(SIMULATED)
         trajectory = rollout(ODEPlant(model), controller, reference_d, x0_d, times_d)
-        write_recordings(path, [Recording.from_trajectory(trajectory, controller.gains_vector())],
-                         controller.gain_names())
-        from_log = tune_from_recordings(read_recordings(path, 5, 2, controller.gain_names()), model, controller,
-                                        loss, LevenbergMarquardt(controller.gain_param_groups(), damping=0.01))
+        write_recordings(
+            path, [Recording.from_trajectory(trajectory, controller.gains_vector())], controller.gain_names()
+        )
+        from_log = tune_from_recordings(
+            read_recordings(path, 5, 2, controller.gain_names()),
+            model,
+            controller,
+            loss,
+            LevenbergMarquardt(controller.gain_param_groups(), damping=0.01),
+        )
         assert from_log.gains.device == SIMULATED
         gains = from_log.gains.cpu()
         controller.set_gains_vector(theta0.to(SIMULATED))
@@ -91,9 +107,11 @@ def test_logged_data_and_the_gradient_check_run_on_the_gains_device(tmp_path, su
     assert report.passed
 
 
-@pytest.mark.parametrize("overrides", [["experiment=dubins_circle", "optimizer=lm"],
-                                       ["experiment=dubins_circle_noisy", "optimizer=gd", "trials=2"]],
-                         ids=["lm", "ekf-2-trials"])
+@pytest.mark.parametrize(
+    "overrides",
+    [["experiment=dubins_circle", "optimizer=lm"], ["experiment=dubins_circle_noisy", "optimizer=gd", "trials=2"]],
+    ids=["lm", "ekf-2-trials"],
+)
 def test_outputs_and_resume_work_on_another_device(tmp_path, overrides):
     """Checkpoint, TensorBoard events and figures are written from the device, and a run resumed there (its
     checkpoint read onto the CPU, as ``map_location="cpu"`` does) ends where an uninterrupted CPU run ends."""

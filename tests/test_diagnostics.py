@@ -45,10 +45,12 @@ def test_long_runs_evaluate_the_radius_on_strided_steps_and_switching_it_off_cha
     sens = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, chunk_size=97)
     want = _euler_closed_loop_radii(run.states[0], 60.0, 2.0, dt=0.05)[::2]
     assert sens.spectral_radius_max.item() == pytest.approx(want.max().item(), rel=1e-12)
-    assert sens.unstable_growth.item() == pytest.approx(2 * want[want > 1 + RADIUS_TOLERANCE].log().sum().item(),
-                                                        rel=1e-10)
-    plain = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, chunk_size=97,
-                                    spectral_radius=False)
+    assert sens.unstable_growth.item() == pytest.approx(
+        2 * want[want > 1 + RADIUS_TOLERANCE].log().sum().item(), rel=1e-10
+    )
+    plain = propagate_sensitivities(
+        model, controller, run.states, run.reference, times, loss, chunk_size=97, spectral_radius=False
+    )
     assert plain.spectral_radius_max is None and check_model_trust(plain) is None
     assert torch.equal(plain.grad, sens.grad) and torch.equal(plain.gram, sens.gram)
 
@@ -91,8 +93,16 @@ def test_check_model_trust_flags_sustained_instability_along_bounded_states_and_
 def _pendulum_tuner(model_step: str):
     model, controller, times, reference, x0, loss = pendulum_problem(semi_implicit=model_step == "semi_implicit")
     sensitivities_model = IntegratedSystem(model) if model_step == "plant" else model
-    return Tuner(sensitivities_model, controller, reference, times, x0, loss,
-                 LineSearch(controller.gain_param_groups()), plant=ODEPlant(model))
+    return Tuner(
+        sensitivities_model,
+        controller,
+        reference,
+        times,
+        x0,
+        loss,
+        LineSearch(controller.gain_param_groups()),
+        plant=ODEPlant(model),
+    )
 
 
 def test_the_gymnasium_pendulum_with_an_euler_model_stalls_with_the_diagnostic():
@@ -136,8 +146,16 @@ def test_a_step_that_raises_the_loss_across_the_stability_margin_is_halved():
     # growing exponentially within the horizon (states bounded, loss up 300x); its half does not.
     def uphill(margin):
         model, controller, times, reference, x0, loss = pendulum_problem(k_p=40.0, k_d=2.0)
-        tuner = Tuner(IntegratedSystem(model), controller, reference, times, x0, loss,
-                      torch.optim.SGD(controller.parameters(), lr=10.0, maximize=True), plant=ODEPlant(model))
+        tuner = Tuner(
+            IntegratedSystem(model),
+            controller,
+            reference,
+            times,
+            x0,
+            loss,
+            torch.optim.SGD(controller.parameters(), lr=10.0, maximize=True),
+            plant=ODEPlant(model),
+        )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ModelTrustWarning)
             return tuner.run(1, stability_margin=margin)
@@ -158,8 +176,9 @@ def _long_pendulum(gains):
 
 def test_sensitivities_that_overflow_along_a_bounded_loop_at_the_start_raise_a_clear_error():
     model, controller, times, reference, x0, loss = _long_pendulum([40.0, 2.0])
-    tuner = Tuner(model, controller, reference, times, x0, loss, LineSearch(controller.gain_param_groups()),
-                  plant=ODEPlant(model))
+    tuner = Tuner(
+        model, controller, reference, times, x0, loss, LineSearch(controller.gain_param_groups()), plant=ODEPlant(model)
+    )
     with pytest.raises(ValueError, match="stays bounded .* sensitivities are not finite.*model_step=plant"):
         tuner.run(3)
 

@@ -23,25 +23,43 @@ def _run(*overrides: str) -> dict:
 
 def test_quadrotor_gd_two_iterations_on_one_second_of_the_circle():
     summary = _run("experiment=quad_circle", "optimizer=gd", "iterations=2", "experiment.duration=1.0")
-    assert summary["rmse_history"] == pytest.approx([0.7163910733412283, 0.7155161225248726, 0.714631532625264],
-                                                    rel=REL)
-    assert summary["loss_history"] == pytest.approx([205.79968415516188, 205.2972919588044, 204.78998919635586],
-                                                    rel=REL)
-    assert summary["gains"]["k_x"] == pytest.approx([16.00038321203301, 16.013897143806528, 16.000149085453867],
-                                                    rel=REL)
-    assert summary["gains"]["k_Omega"] == pytest.approx([2.5027247888883504, 2.53494935542491, 2.5400593688553865],
-                                                        rel=REL)
+    assert summary["rmse_history"] == pytest.approx(
+        [0.7163910733412283, 0.7155161225248726, 0.714631532625264], rel=REL
+    )
+    assert summary["loss_history"] == pytest.approx(
+        [205.79968415516188, 205.2972919588044, 204.78998919635586], rel=REL
+    )
+    assert summary["gains"]["k_x"] == pytest.approx(
+        [16.00038321203301, 16.013897143806528, 16.000149085453867], rel=REL
+    )
+    assert summary["gains"]["k_Omega"] == pytest.approx(
+        [2.5027247888883504, 2.53494935542491, 2.5400593688553865], rel=REL
+    )
     assert (summary["status"], summary["steps"]["accepted"]) == ("max_iterations", 2)
 
 
 def test_dubins_ls_first_five_iterations():
     summary = _run("experiment=dubins_circle", "optimizer=ls", "iterations=5")
     assert summary["rmse_history"] == pytest.approx(
-        [0.06154611247869562, 0.04665908336451628, 0.0353834071452527, 0.02663475609241043, 0.02101919936308811,
-         0.0156670608654412], rel=REL)
+        [
+            0.06154611247869562,
+            0.04665908336451628,
+            0.0353834071452527,
+            0.02663475609241043,
+            0.02101919936308811,
+            0.0156670608654412,
+        ],
+        rel=REL,
+    )
     assert summary["gains"] == pytest.approx(
-        {"k_p": 19.621428227086046, "k_v": 18.843761686925525, "k_psi": 14.486076871552802,
-         "k_omega": 15.903901681739079}, rel=REL)
+        {
+            "k_p": 19.621428227086046,
+            "k_v": 18.843761686925525,
+            "k_psi": 14.486076871552802,
+            "k_omega": 15.903901681739079,
+        },
+        rel=REL,
+    )
     assert summary["steps"] == {"accepted": 5, "rejected": 0, "converged": 0}
 
 
@@ -56,7 +74,7 @@ def test_dubins_ls_preset_run_stalls_after_45_iterations_at_the_papers_level():
 @pytest.mark.slow
 def test_quadrotor_gd_preset_two_iterations():
     summary = _run("experiment=quad_circle", "optimizer=gd", "iterations=2")
-    assert summary["rmse_history"] == pytest.approx([0.28191976876852287, 0.28057267163089256, 0.27921500222982965],
-                                                    rel=REL)
-    assert summary["gains"]["k_v"] == pytest.approx([5.604176844271977, 5.652297795875995, 5.600866554388798],
-                                                    rel=REL)
+    assert summary["rmse_history"] == pytest.approx(
+        [0.28191976876852287, 0.28057267163089256, 0.27921500222982965], rel=REL
+    )
+    assert summary["gains"]["k_v"] == pytest.approx([5.604176844271977, 5.652297795875995, 5.600866554388798], rel=REL)

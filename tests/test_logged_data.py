@@ -111,7 +111,7 @@ def _rewrite(path, rows):
 def test_missing_column_is_named(tmp_path, logged):
     path, rows = _csv(tmp_path, logged)
     col = rows[0].index("x[3]")
-    _rewrite(path, [r[:col] + r[col + 1:] for r in rows])
+    _rewrite(path, [r[:col] + r[col + 1 :] for r in rows])
     with pytest.raises(RecordingError, match=r"missing column 'x\[3\]'"):
         read_recordings(path, 5, 2, logged[1].gain_names())
 
@@ -216,8 +216,9 @@ def test_gn_and_lm_steps_are_the_optimizers_formulas(logged):
     controller.set_gains_vector(theta0)
     lm = tune_from_recordings(recs[:1], model, controller, loss, _lm(controller, damping=5.0))
     step = -0.5 * torch.linalg.solve(G + 5.0 * torch.eye(G.shape[0], dtype=G.dtype), g)
-    torch.testing.assert_close(lm.gains, torch.minimum(torch.maximum(theta0 + step, lower), upper),
-                               rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(
+        lm.gains, torch.minimum(torch.maximum(theta0 + step, lower), upper), rtol=1e-9, atol=1e-12
+    )
     assert lm.steps[0]["step_norm"] == pytest.approx(float((lm.gains - theta0).norm()))
     controller.set_gains_vector(theta0)
 
@@ -237,8 +238,10 @@ def test_momentum_carries_over_between_experiments(logged):
 
 def test_an_optimizer_that_simulates_its_trials_is_refused(logged):
     model, controller, loss, traj, recs = logged
-    for optimizer in (LineSearch(controller.gain_param_groups(), safeguard=True),
-                      AdaptiveLevenbergMarquardt(controller.gain_param_groups())):
+    for optimizer in (
+        LineSearch(controller.gain_param_groups(), safeguard=True),
+        AdaptiveLevenbergMarquardt(controller.gain_param_groups()),
+    ):
         with pytest.raises(ValueError, match=f"{type(optimizer).__name__} tests each step by simulating"):
             tune_from_recordings(recs, model, controller, loss, optimizer)
     other = torch.nn.Parameter(torch.zeros(2))
@@ -398,8 +401,15 @@ def _script(*args, cwd):
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}  # this checkout's package
-    return subprocess.run([sys.executable, str(ROOT / "scripts" / "tune_from_log.py"), *map(str, args)],
-                          cwd=cwd, env=env, capture_output=True, text=True, timeout=300, check=False)
+    return subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "tune_from_log.py"), *map(str, args)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
 
 
 def _one_line_error(returncode, stderr, *fragments):
@@ -427,8 +437,10 @@ def test_script_exit_codes_as_a_subprocess(tmp_path, logged):
     header_only.write_text("experiment,t,x[0]\n")
     folder = tmp_path / "folder"
     folder.mkdir()
-    for args, fragment in [(["--lr", "nan"], "--lr: nan is not a finite number"),
-                           (["--out", folder], "is a directory")]:
+    for args, fragment in [
+        (["--lr", "nan"], "--lr: nan is not a finite number"),
+        (["--out", folder], "is a directory"),
+    ]:
         run = _script(log, "--out", out, *args, *BASE, cwd=tmp_path)
         _one_line_error(run.returncode, run.stderr, fragment)
     run = _script(header_only, "--out", out, *BASE, cwd=tmp_path)

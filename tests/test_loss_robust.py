@@ -38,8 +38,9 @@ def test_robust_gradient_matches_central_differences(name):
         return _sensitivities(model, controller, times, reference, x0, loss, th)[1].loss.sum()
 
     step = 1e-5
-    fd = torch.stack([(value(theta + step * e) - value(theta - step * e)) / (2 * step)
-                      for e in torch.eye(4, dtype=theta.dtype)])
+    fd = torch.stack(
+        [(value(theta + step * e) - value(theta - step * e)) / (2 * step) for e in torch.eye(4, dtype=theta.dtype)]
+    )
     rel = ((sens.grad[0] - fd).norm() / fd.norm()).item()
     assert rel <= 1e-6, (sens.grad, fd)
     # the loss of the trajectory (what a line search evaluates) is the sensitivities' loss
@@ -52,8 +53,17 @@ def test_robust_model_is_the_irls_model_of_the_kept_sensitivities():
     model, controller, times, reference, x0, _ = dubins_problem(control_weight=1e-3, duration=2.0)
     hub = HuberLoss(0.02)
     loss = TrackingLoss(WEIGHTS, 1e-3, robust=hub)
-    run, sens = _sensitivities(model, controller, times, reference, x0, loss, torch.tensor([8.0, 3.0, 6.0, 2.0]),
-                               keep_sensitivities=True, chunk_size=37)
+    run, sens = _sensitivities(
+        model,
+        controller,
+        times,
+        reference,
+        x0,
+        loss,
+        torch.tensor([8.0, 3.0, 6.0, 2.0]),
+        keep_sensitivities=True,
+        chunk_size=37,
+    )
     S, D = sens.state_sensitivities[0][:, :2], sens.control_sensitivities[0]
     e = run.states[0, :, :2] - run.reference["state"][0, :, :2]
     u = run.controls[0]
@@ -61,8 +71,7 @@ def test_robust_model_is_the_irls_model_of_the_kept_sensitivities():
     w = hub.rho_prime(z)
     assert (w < 1).sum() >= 10 and (w == 1).sum() >= 10  # samples inside and outside the scale
     lam = 1e-3
-    torch.testing.assert_close(sens.loss[0], hub.scale**2 * hub.rho(z).sum() + lam * (u * u).sum(), rtol=1e-13,
-                               atol=0)
+    torch.testing.assert_close(sens.loss[0], hub.scale**2 * hub.rho(z).sum() + lam * (u * u).sum(), rtol=1e-13, atol=0)
     grad = 2 * torch.einsum("k,ki,kip->p", w, e, S) + 2 * lam * torch.einsum("ki,kip->p", u, D)
     gram = torch.einsum("k,kip,kiq->pq", w, S, S) + lam * torch.einsum("kip,kiq->pq", D, D)
     torch.testing.assert_close(sens.grad[0], grad, rtol=1e-11, atol=1e-14)
@@ -131,8 +140,13 @@ def _tune_against_log(loss: TrackingLoss, outliers: bool) -> torch.Tensor:
     times = torch.arange(0.0, 4.0, 0.01, dtype=torch.float64)
     command = torch.stack([torch.sin(2 * times), 2 * torch.cos(2 * times), -4 * torch.sin(2 * times)], dim=-1)
     x0 = torch.tensor([0.5, 0.0], dtype=torch.float64)
-    truth = rollout(DiscretePlant(model), _PD(*TRUE_GAINS).double(), {"state": torch.zeros(times.numel(), 2,
-                    dtype=torch.float64), "command": command}, x0, times).states[0]
+    truth = rollout(
+        DiscretePlant(model),
+        _PD(*TRUE_GAINS).double(),
+        {"state": torch.zeros(times.numel(), 2, dtype=torch.float64), "command": command},
+        x0,
+        times,
+    ).states[0]
     log = truth.clone()
     if outliers:
         log[5::20, 0] += 0.5
@@ -162,8 +176,9 @@ def test_the_robust_loss_comes_from_the_experiment_config():
     from difftune_torch.experiment import build_experiment
 
     assert build_experiment(compose("experiment.duration=0.5")).loss.robust is None
-    loss = build_experiment(compose("experiment.duration=0.5", "experiment.loss.robust=huber",
-                                    "experiment.loss.robust_scale=0.1")).loss
+    loss = build_experiment(
+        compose("experiment.duration=0.5", "experiment.loss.robust=huber", "experiment.loss.robust_scale=0.1")
+    ).loss
     assert loss.robust == "huber" and loss.sample_weights(torch.tensor([[[0.0, 0.4]]])).item() == pytest.approx(0.25)
     with pytest.raises(ValueError, match="experiment.loss.*unknown robust loss 'tukey'"):
         build_experiment(compose("experiment.duration=0.5", "experiment.loss.robust=tukey"))

@@ -12,10 +12,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def test_pyproject_lists_every_subpackage_and_ships_the_configs():
     setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     listed = set(setuptools["packages"])
-    found = {
-        ".".join(path.parent.relative_to(ROOT).parts)
-        for path in (ROOT / "difftune_torch").rglob("__init__.py")
-    }
+    found = {".".join(path.parent.relative_to(ROOT).parts) for path in (ROOT / "difftune_torch").rglob("__init__.py")}
     assert found <= listed, f"add to [tool.setuptools] packages: {sorted(found - listed)}"
     assert setuptools["package-dir"]["difftune_torch.configs"] == "configs"
     patterns = setuptools["package-data"]["difftune_torch.configs"]

@@ -42,8 +42,14 @@ def test_a_missing_run_is_marked_not_run(tmp_path):
     renderer = _renderer()
     folder = tmp_path / "dubins_circle"
     folder.mkdir()
-    run = {"final_rmse": 7.85e-5, "initial_rmse": 0.0615, "iterations": 45, "status": "stalled",
-           "setup": {"iteration_budget": 100}, "gains": {"k_p": 1.0, "k_v": 2.0, "k_psi": 3.0, "k_omega": 4.0}}
+    run = {
+        "final_rmse": 7.85e-5,
+        "initial_rmse": 0.0615,
+        "iterations": 45,
+        "status": "stalled",
+        "setup": {"iteration_budget": 100},
+        "gains": {"k_p": 1.0, "k_v": 2.0, "k_psi": 3.0, "k_omega": 4.0},
+    }
     (folder / "ls_paper.json").write_text(json.dumps(run))
     results = renderer.load_results(tmp_path)
     table = renderer.table1_block(results)

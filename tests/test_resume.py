@@ -85,8 +85,14 @@ def test_killed_and_resumed_run_matches_the_uninterrupted_one(tmp_path, optimize
 
 def test_the_ekf_preset_resumes_exactly_with_its_own_noise_stream(tmp_path):
     # dubins_circle_noisy: an EKF in the loop whose NoiseStream has its own generators (not torch's RNG).
-    overrides = ["experiment=dubins_circle_noisy", "optimizer=lm", "iterations=3", "experiment.duration=1.0",
-                 "logging.figures=false", "logging.progress=false"]
+    overrides = [
+        "experiment=dubins_circle_noisy",
+        "optimizer=lm",
+        "iterations=3",
+        "experiment.duration=1.0",
+        "logging.figures=false",
+        "logging.progress=false",
+    ]
     reference = run_experiment(make_cfg(*overrides), tmp_path / "straight")
     assert "final_true_rmse" in reference and len(reference["true_rmse_history"]) == 4
     with pytest.raises(Interrupt):

@@ -123,16 +123,18 @@ def test_compiled_local_jacobians_match_eager_with_padded_blocks():
     run = rollout(ODEPlant(model), controller, reference, torch.zeros(2, 5), times)
     eager = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
     compiled_jacobians = LocalJacobians(model, controller, compile=True, block_rows=16)
-    got = propagate_sensitivities(model, controller, run.states, run.reference, times, loss,
-                                  jacobians=compiled_jacobians, chunk_size=30)
+    got = propagate_sensitivities(
+        model, controller, run.states, run.reference, times, loss, jacobians=compiled_jacobians, chunk_size=30
+    )
     torch.testing.assert_close(got.grad, eager.grad, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(got.gram, eager.gram, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(got.loss, eager.loss, rtol=1e-14, atol=0)
     assert len(compiled_jacobians._compiled) == 1  # the padded block reused the compiled shape
     # new gains are inputs of the graph, not constants
     controller.set_gains_vector(torch.tensor([[6.0, 4.0, 5.0, 3.0], [7.0, 7.0, 2.0, 5.0]]))
-    again = propagate_sensitivities(model, controller, run.states, run.reference, times, loss,
-                                    jacobians=compiled_jacobians)
+    again = propagate_sensitivities(
+        model, controller, run.states, run.reference, times, loss, jacobians=compiled_jacobians
+    )
     want = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
     torch.testing.assert_close(again.grad, want.grad, rtol=1e-12, atol=1e-14)
 
@@ -141,10 +143,20 @@ def test_compiled_recursion_matches_eager_for_one_trial_over_several_chunks():
     # batch 1 (size-1 strides) and a short padded last chunk: 49 steps in chunks of 20
     model, controller, times, reference, x0, loss = dubins_problem(duration=0.5, control_weight=1e-3)
     run = rollout(ODEPlant(model), controller, reference, x0, times)
-    eager = propagate_sensitivities(model, controller, run.states, run.reference, times, loss,
-                                    chunk_size=20, keep_sensitivities=True)
-    got = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, chunk_size=20,
-                                  keep_sensitivities=True, jacobians=LocalJacobians(model, controller, compile=True))
+    eager = propagate_sensitivities(
+        model, controller, run.states, run.reference, times, loss, chunk_size=20, keep_sensitivities=True
+    )
+    got = propagate_sensitivities(
+        model,
+        controller,
+        run.states,
+        run.reference,
+        times,
+        loss,
+        chunk_size=20,
+        keep_sensitivities=True,
+        jacobians=LocalJacobians(model, controller, compile=True),
+    )
     torch.testing.assert_close(got.state_sensitivities, eager.state_sensitivities, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(got.grad, eager.grad, rtol=1e-12, atol=1e-14)
     torch.testing.assert_close(got.gram, eager.gram, rtol=1e-12, atol=1e-14)
@@ -184,8 +196,9 @@ def test_gram_in_its_own_metric_is_the_weighted_sum_of_the_kept_sensitivities():
     run = rollout(DiscretePlant(model), controller, reference, x0, times)
     w_gram = torch.tensor([1.0, 2.0, 0.5, 0.3, 0.1], dtype=torch.float64)
     metric = TrackingLoss([1.0, 1.0, 0.0, 0.0, 0.0], 1e-3, gram_state_weights=w_gram.tolist(), gram_control_weight=0.2)
-    base = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, keep_sensitivities=True,
-                                  chunk_size=50)
+    base = propagate_sensitivities(
+        model, controller, run.states, run.reference, times, loss, keep_sensitivities=True, chunk_size=50
+    )
     other = propagate_sensitivities(model, controller, run.states, run.reference, times, metric, chunk_size=50)
     S, D = base.state_sensitivities[0], base.control_sensitivities[0]
     want = torch.einsum("kip,i,kiq->pq", S, w_gram, S) + 0.2 * torch.einsum("kip,kiq->pq", D, D)
@@ -199,8 +212,9 @@ def test_gram_metric_equal_to_the_loss_weights_gives_the_default_gram_bit_for_bi
 
     model, controller, times, reference, x0, loss = dubins_problem(control_weight=1e-3, duration=2.0)
     run = rollout(ODEPlant(model), controller, reference, x0, times)
-    same = TrackingLoss([1.0, 1.0, 0.0, 0.0, 0.0], 1e-3, gram_state_weights=[1.0, 1.0, 0.0, 0.0, 0.0],
-                        gram_control_weight=1e-3)
+    same = TrackingLoss(
+        [1.0, 1.0, 0.0, 0.0, 0.0], 1e-3, gram_state_weights=[1.0, 1.0, 0.0, 0.0, 0.0], gram_control_weight=1e-3
+    )
     assert not loss.separate_gram and same.separate_gram
     default = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
     explicit = propagate_sensitivities(model, controller, run.states, run.reference, times, same)
@@ -228,8 +242,11 @@ def test_the_gram_metric_comes_from_the_experiment_config():
     default = build_experiment(make_cfg("experiment.duration=0.5"))
     assert default.loss.gram_state_weights is None and default.loss.gram_control_weight is None
     assert not default.loss.separate_gram
-    cfg = make_cfg("experiment.duration=0.5", "experiment.loss.gram_state_weights=[1,1,0.1,0.1,0.1]",
-                   "experiment.loss.gram_control_weight=0.01")
+    cfg = make_cfg(
+        "experiment.duration=0.5",
+        "experiment.loss.gram_state_weights=[1,1,0.1,0.1,0.1]",
+        "experiment.loss.gram_control_weight=0.01",
+    )
     loss = build_experiment(cfg).loss
     assert loss.gram_state_weights == [1.0, 1.0, 0.1, 0.1, 0.1] and loss.gram_control_weight == 0.01
     index, root = loss.gram_indices(5)
@@ -250,20 +267,27 @@ def test_the_square_root_form_gives_the_gram_and_the_gradient_to_round_off(contr
     assert torch.equal(R, R.triu())
     scale = sens.gram.abs().amax(dim=(1, 2), keepdim=True)
     torch.testing.assert_close(R.transpose(1, 2) @ R, sens.gram, rtol=0, atol=1e-13 * scale.max().item())
-    torch.testing.assert_close(2 * (R.transpose(1, 2) @ qtr.unsqueeze(-1)).squeeze(-1), sens.grad,
-                               rtol=1e-10, atol=1e-13 * sens.grad.abs().max().item())
+    torch.testing.assert_close(
+        2 * (R.transpose(1, 2) @ qtr.unsqueeze(-1)).squeeze(-1),
+        sens.grad,
+        rtol=1e-10,
+        atol=1e-13 * sens.grad.abs().max().item(),
+    )
     # the factor does not depend on the chunking (up to the signs of R's rows)
     whole = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
     torch.testing.assert_close(whole.factor.abs(), R.abs(), rtol=1e-9, atol=1e-12 * R.abs().max().item())
     # the per-trial model carries the factor; the summed one is the QR of the stacked trials' R
     assert sens.quadratic_model(per_trial=True).factor is R
     total = sens.quadratic_model(per_trial=False)
-    torch.testing.assert_close(total.factor.T @ total.factor, sens.gram.sum(0), rtol=0,
-                               atol=1e-13 * sens.gram.sum(0).abs().max().item())
-    torch.testing.assert_close(2 * total.factor.T @ total.qtr, sens.grad.sum(0), rtol=1e-10,
-                               atol=1e-13 * sens.grad.abs().max().item())
-    plain = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, chunk_size=37,
-                                    square_root=False)
+    torch.testing.assert_close(
+        total.factor.T @ total.factor, sens.gram.sum(0), rtol=0, atol=1e-13 * sens.gram.sum(0).abs().max().item()
+    )
+    torch.testing.assert_close(
+        2 * total.factor.T @ total.qtr, sens.grad.sum(0), rtol=1e-10, atol=1e-13 * sens.grad.abs().max().item()
+    )
+    plain = propagate_sensitivities(
+        model, controller, run.states, run.reference, times, loss, chunk_size=37, square_root=False
+    )
     assert plain.factor is None and torch.equal(plain.gram, sens.gram) and torch.equal(plain.grad, sens.grad)
 
 
@@ -271,10 +295,12 @@ def test_a_gram_metric_apart_from_the_loss_has_its_own_factor_and_no_qtr():
     from difftune_torch.loss import TrackingLoss
 
     model, controller, times, reference, x0, loss = dubins_problem(duration=1.0)
-    metric = TrackingLoss([1.0, 1.0, 0.0, 0.0, 0.0], gram_state_weights=[1.0, 1.0, 0.5, 0.5, 0.5],
-                          gram_control_weight=0.1)
+    metric = TrackingLoss(
+        [1.0, 1.0, 0.0, 0.0, 0.0], gram_state_weights=[1.0, 1.0, 0.5, 0.5, 0.5], gram_control_weight=0.1
+    )
     run = rollout(DiscretePlant(model), controller, reference, x0, times)
     sens = propagate_sensitivities(model, controller, run.states, run.reference, times, metric)
     assert sens.qtr is None
-    torch.testing.assert_close(sens.factor[0].T @ sens.factor[0], sens.gram[0], rtol=0,
-                               atol=1e-13 * sens.gram.abs().max().item())
+    torch.testing.assert_close(
+        sens.factor[0].T @ sens.factor[0], sens.gram[0], rtol=0, atol=1e-13 * sens.gram.abs().max().item()
+    )

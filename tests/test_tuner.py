@@ -64,12 +64,14 @@ def test_a_step_into_instability_is_halved_until_the_loop_is_stable():
     assert torch.isfinite(result.loss_history).all() and result.final_rmse < result.initial_rmse
     # the step taken is half the optimizer's: its predicted reduction is recomputed, the actual one measured
     assert result.step_info[0]["actual_reduction"] == pytest.approx(
-        float(result.loss_history[0].sum() - result.loss_history[1].sum()))
+        float(result.loss_history[0].sum() - result.loss_history[1].sum())
+    )
 
 
 def test_when_even_tiny_steps_diverge_the_run_stalls_at_a_stability_limit():
-    tuner, controller = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e6), plant_factory=DiscretePlant,
-                               duration=2.0)
+    tuner, controller = _tuner(
+        lambda c: torch.optim.SGD(c.parameters(), lr=1e6), plant_factory=DiscretePlant, duration=2.0
+    )
     result = tuner.run(3)
     assert result.status == "stalled" and result.stop_test == "stability_limit"
     assert "halved 10 times" in result.message and "stability limit" in result.message
@@ -80,8 +82,16 @@ def test_a_trial_that_diverges_is_frozen_and_the_others_go_on():
     model, controller, times, reference, x0, loss = dubins_problem(duration=2.0)
     controller.batch_gains(2)
     controller.set_gains_vector(torch.tensor([[5.0, 5.0, 5.0, 5.0], [5.0, 5.0, 5.0, 199.0]]))
-    tuner = Tuner(model, controller, reference, times, x0.expand(2, -1).clone(), loss,
-                  torch.optim.SGD(controller.parameters(), lr=300.0), plant=DiscretePlant(model))
+    tuner = Tuner(
+        model,
+        controller,
+        reference,
+        times,
+        x0.expand(2, -1).clone(),
+        loss,
+        torch.optim.SGD(controller.parameters(), lr=300.0),
+        plant=DiscretePlant(model),
+    )
     result = tuner.run(3, max_backtracks=0)  # trial 1 at k_omega = 199 is pushed past the limit 2/dt
     assert result.status == "max_iterations" and result.frozen_trials == 1
     assert result.trial_status == ["running", "stalled"] and result.trial_stop_test[1] == "stability_limit"
@@ -225,8 +235,7 @@ def test_gauss_newton_converges_by_the_step_test():
 
 
 def test_steps_that_collapse_stall_the_run():
-    tuner, _ = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e-20), plant_factory=DiscretePlant,
-                      duration=1.0)
+    tuner, _ = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e-20), plant_factory=DiscretePlant, duration=1.0)
     result = tuner.run(20, stall_iterations=3)
     assert result.status == "stalled" and result.stop_test == "step_collapse" and result.iterations == 3
     assert "the optimizer's steps are too short" in result.message
@@ -282,8 +291,16 @@ def test_mispredicted_reductions_stall_the_run_with_the_likely_cause():
     from .pendulum_setup import pendulum_problem
 
     model, controller, times, reference, x0, loss = pendulum_problem(semi_implicit=True)
-    tuner = Tuner(model, controller, reference, times, x0, loss, GaussNewton(controller.gain_param_groups()),
-                  plant=ODEPlant(model))
+    tuner = Tuner(
+        model,
+        controller,
+        reference,
+        times,
+        x0,
+        loss,
+        GaussNewton(controller.gain_param_groups()),
+        plant=ODEPlant(model),
+    )
     result = tuner.run(30, rtol=1e-4)
     assert result.status == "stalled" and result.stop_test == "model_mismatch", result.message
     assert "model_step=plant" in result.message
@@ -325,10 +342,14 @@ def test_a_converged_run_continues_when_asked_for_more():
 
 def test_run_rejects_bad_options():
     tuner, _ = _exact(lambda c: torch.optim.SGD(c.parameters(), lr=1.0), duration=0.2)
-    for kwargs, match in [({"iterations": -1}, "iterations"), ({"iterations": 1, "xtol": -1.0}, "xtol"),
-                          ({"iterations": 1, "gtol": math.inf}, "gtol"), ({"iterations": 1, "time_limit": -1}, "time"),
-                          ({"iterations": 1, "stall_iterations": 0}, "stall_iterations"),
-                          ({"iterations": 1, "max_backtracks": 1.5}, "max_backtracks")]:
+    for kwargs, match in [
+        ({"iterations": -1}, "iterations"),
+        ({"iterations": 1, "xtol": -1.0}, "xtol"),
+        ({"iterations": 1, "gtol": math.inf}, "gtol"),
+        ({"iterations": 1, "time_limit": -1}, "time"),
+        ({"iterations": 1, "stall_iterations": 0}, "stall_iterations"),
+        ({"iterations": 1, "max_backtracks": 1.5}, "max_backtracks"),
+    ]:
         with pytest.raises(ValueError, match=match):
             tuner.run(**kwargs)
 
@@ -343,8 +364,11 @@ def test_the_status_survives_a_checkpoint():
     other, _ = _exact(lambda c: GaussNewton(c.gain_param_groups()))
     other.load_state_dict(state)
     resumed = other.run(30)
-    assert (resumed.status, resumed.stop_test, resumed.iterations) == (straight.status, straight.stop_test,
-                                                                       straight.iterations)
+    assert (resumed.status, resumed.stop_test, resumed.iterations) == (
+        straight.status,
+        straight.stop_test,
+        straight.iterations,
+    )
     assert torch.equal(resumed.gains_history, straight.gains_history)
 
 
@@ -354,8 +378,14 @@ def test_results_json_names_the_test_and_counts_frozen_trials(tmp_path):
     from difftune_torch import compose as make_cfg
     from difftune_torch.experiment import run_experiment
 
-    cfg = make_cfg("experiment.duration=1.0", "iterations=2", "optimizer=gn", "logging.figures=false",
-                   "logging.progress=false", "experiment.model_step=plant")
+    cfg = make_cfg(
+        "experiment.duration=1.0",
+        "iterations=2",
+        "optimizer=gn",
+        "logging.figures=false",
+        "logging.progress=false",
+        "experiment.model_step=plant",
+    )
     summary = run_experiment(cfg, tmp_path)
     written = json.loads((tmp_path / "results.json").read_text())
     assert written["status"] == summary["status"] and "stop_test" in written and written["frozen_trials"] == 0
@@ -369,8 +399,16 @@ def test_exact_gradients_converge_at_the_sampled_data_optimum_of_the_dubins_car(
     from difftune_torch.optim import GaussNewton
 
     model, controller, times, reference, x0, loss = dubins_problem()
-    tuner = Tuner(IntegratedSystem(model), controller, reference, times, x0, loss,
-                  GaussNewton(controller.gain_param_groups()), plant=ODEPlant(model))
+    tuner = Tuner(
+        IntegratedSystem(model),
+        controller,
+        reference,
+        times,
+        x0,
+        loss,
+        GaussNewton(controller.gain_param_groups()),
+        plant=ODEPlant(model),
+    )
     result = tuner.run(30, rtol=1e-4)
     assert result.status == "converged" and result.stop_test == "ftol", result.message
     assert result.final_rmse.item() < 1e-8

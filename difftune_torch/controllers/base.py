@@ -70,9 +70,7 @@ class Controller(nn.Module, abc.ABC):
         if not torch.isfinite(tensor).all():
             raise ValueError(f"gain {name!r}: initial value {tensor.tolist()} is not finite")
         if (tensor < lower).any() or (tensor > upper).any():
-            raise ValueError(
-                f"gain {name!r}: initial value {tensor.tolist()} lies outside [{lower}, {upper}]"
-            )
+            raise ValueError(f"gain {name!r}: initial value {tensor.tolist()} lies outside [{lower}, {upper}]")
         self._gain_specs[name] = GainSpec(name, tuple(tensor.shape), float(lower), float(upper))
         self.register_parameter(name, nn.Parameter(tensor))
 

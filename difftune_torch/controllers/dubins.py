@@ -64,6 +64,8 @@ def _per_gain(bound: float | Mapping[str, float], default: float, what: str) -> 
         return dict.fromkeys(DubinsTrackingController.GAINS, float(bound))
     unknown = sorted(set(bound) - set(DubinsTrackingController.GAINS))
     if unknown:
-        raise ValueError(f"DubinsTrackingController: {what} names unknown gains {unknown} "
-                         f"(the gains are {list(DubinsTrackingController.GAINS)})")
+        raise ValueError(
+            f"DubinsTrackingController: {what} names unknown gains {unknown} "
+            f"(the gains are {list(DubinsTrackingController.GAINS)})"
+        )
     return {name: float(bound.get(name, default)) for name in DubinsTrackingController.GAINS}

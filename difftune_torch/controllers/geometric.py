@@ -134,6 +134,16 @@ class GeometricController(Controller):
             - J * (cross(omega, omega_c_body) - _matvec(R_T_Rc, domega_c))
         )
         return {
-            "f": f, "M": moment, "A": A, "dA": dA, "ddA": ddA, "Rc": Rc, "dRc": dRc, "ddRc": ddRc,
-            "Omega_c": omega_c, "dOmega_c": domega_c, "e_R": e_R, "e_Omega": e_Omega,
+            "f": f,
+            "M": moment,
+            "A": A,
+            "dA": dA,
+            "ddA": ddA,
+            "Rc": Rc,
+            "dRc": dRc,
+            "ddRc": ddRc,
+            "Omega_c": omega_c,
+            "dOmega_c": domega_c,
+            "e_R": e_R,
+            "e_Omega": e_Omega,
         }

@@ -244,8 +244,14 @@ def ekf_in_the_loop(
         options = experiment.options
         ekf = ExtendedKalmanFilter(experiment.model, sensor, process_std, initial_std, manifold)
         return EstimatedClosedLoop(
-            experiment.plant, ekf, experiment.reference, experiment.times, experiment.x0,
-            NoiseStream(seed, options.trials), jacobian_every=jacobian_every, compile=options.compile,
+            experiment.plant,
+            ekf,
+            experiment.reference,
+            experiment.times,
+            experiment.x0,
+            NoiseStream(seed, options.trials),
+            jacobian_every=jacobian_every,
+            compile=options.compile,
         )
 
     return factory

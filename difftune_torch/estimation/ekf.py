@@ -80,8 +80,9 @@ class QuadrotorManifold(Manifold):
 
     def retract(self, x: Tensor, delta: Tensor) -> Tensor:
         p, v, omega, R = split_state(x)
-        return join_state(p + delta[..., 0:3], v + delta[..., 3:6], omega + delta[..., 6:9],
-                          R @ exp_so3(delta[..., 9:12]))
+        return join_state(
+            p + delta[..., 0:3], v + delta[..., 3:6], omega + delta[..., 6:9], R @ exp_so3(delta[..., 9:12])
+        )
 
     def local(self, x0: Tensor, x1: Tensor) -> Tensor:
         p0, v0, w0, R0 = split_state(x0)
@@ -104,8 +105,10 @@ class QuadrotorManifold(Manifold):
 def _as_covariance(value: Sequence[float] | float | Tensor, dim: int, name: str) -> Tensor:
     """A ``(d, d)`` covariance from standard deviations (scalar or ``(d,)``) or a full matrix."""
     if not isinstance(value, (Tensor, int, float)):
-        value = [[float(v) for v in row] if isinstance(row, Sequence) or hasattr(row, "__iter__") else float(row)
-                 for row in value]  # lists, tuples, OmegaConf ListConfig
+        value = [
+            [float(v) for v in row] if isinstance(row, Sequence) or hasattr(row, "__iter__") else float(row)
+            for row in value
+        ]  # lists, tuples, OmegaConf ListConfig
     t = torch.as_tensor(value, dtype=torch.float64)
     if t.ndim == 0:
         t = t.expand(dim)

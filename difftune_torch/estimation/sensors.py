@@ -197,8 +197,12 @@ class NoiseStream:
         return out.to(device) if device is not None else out
 
     def state_dict(self) -> dict:
-        return {"seed": self.seed, "num_trials": self.num_trials, "trial_offset": self.trial_offset,
-                "draws": self.draws}
+        return {
+            "seed": self.seed,
+            "num_trials": self.num_trials,
+            "trial_offset": self.trial_offset,
+            "draws": self.draws,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         if int(state["seed"]) != self.seed or int(state["num_trials"]) != self.num_trials:

@@ -110,11 +110,13 @@ def _check_lr(value: Any) -> float:
     try:
         v = float(value)
     except (TypeError, ValueError):
-        raise ValueError(f"'lr' (the factor the step of a group is scaled by) must be a number, got {value!r}") \
-            from None
+        raise ValueError(
+            f"'lr' (the factor the step of a group is scaled by) must be a number, got {value!r}"
+        ) from None
     if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"'lr' (the factor the step of a group is scaled by) must be positive and finite, "
-                         f"got {value!r}")
+        raise ValueError(
+            f"'lr' (the factor the step of a group is scaled by) must be positive and finite, got {value!r}"
+        )
     return v
 
 
@@ -264,8 +266,18 @@ class LeastSquaresOptimizer(Optimizer):
     #: consecutive steps with every trial rejected after which the optimizer reports "stalled"
     stall_after: int = 3
 
-    def __init__(self, params: Iterable, defaults: dict[str, Any], *, ftol: float = 1e-8, xtol: float = 1e-8,
-                 gtol: float = 1e-8, robust: Any = None, weights: Any = None, projection: str = "pinned"):
+    def __init__(
+        self,
+        params: Iterable,
+        defaults: dict[str, Any],
+        *,
+        ftol: float = 1e-8,
+        xtol: float = 1e-8,
+        gtol: float = 1e-8,
+        robust: Any = None,
+        weights: Any = None,
+        projection: str = "pinned",
+    ):
         if type(self).compute_step is LeastSquaresOptimizer.compute_step:
             raise TypeError(f"{type(self).__name__} must override compute_step(model, state) with its update rule")
         defaults = dict(defaults)
@@ -524,8 +536,7 @@ class LeastSquaresOptimizer(Optimizer):
             jac = scale[:, None] * jac
             rt = scale * rt
         grad = 2.0 * (rt @ jac)
-        return _Evaluation(QuadraticModel(loss, grad.unsqueeze(0), factor=jac.unsqueeze(0), qtr=rt.unsqueeze(0)),
-                           False)
+        return _Evaluation(QuadraticModel(loss, grad.unsqueeze(0), factor=jac.unsqueeze(0), qtr=rt.unsqueeze(0)), False)
 
     # ---------------------------------------------------------------- state
     def _state(self, batch: int, p: int, ref: Tensor) -> dict:
@@ -544,8 +555,15 @@ class LeastSquaresOptimizer(Optimizer):
 
     #: state keys holding integer / boolean tensors (``load_state_dict`` casts
     #: every state tensor to the parameter dtype; these are cast back)
-    _integer_state = ("n_accepted", "n_rejected", "last_decision", "n_updates", "stop_code", "n_failed",
-                      "last_stop_code")
+    _integer_state = (
+        "n_accepted",
+        "n_rejected",
+        "last_decision",
+        "n_updates",
+        "stop_code",
+        "n_failed",
+        "last_stop_code",
+    )
     _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small")
 
     def load_state_dict(self, state_dict: dict) -> None:
@@ -564,8 +582,9 @@ class LeastSquaresOptimizer(Optimizer):
         code = STOP_TESTS.index(cause)
         if code in _CONVERGED_CODES or code == 0:
             raise ValueError(f"'{cause}' is not a stall cause; use one of {STOP_TESTS[4:]}")
-        state["stop_code"] = torch.where(mask & (state["stop_code"] == 0), torch.full_like(state["stop_code"], code),
-                                         state["stop_code"])
+        state["stop_code"] = torch.where(
+            mask & (state["stop_code"] == 0), torch.full_like(state["stop_code"], code), state["stop_code"]
+        )
 
     def resume(self) -> None:
         """Clear every problem's converged/stalled flag, so that :meth:`step` moves θ again."""
@@ -573,8 +592,14 @@ class LeastSquaresOptimizer(Optimizer):
             if "stop_code" in st:
                 st["stop_code"] = torch.zeros_like(st["stop_code"])
                 st["n_failed"] = torch.zeros_like(st["n_failed"])
-                for key in ("check_previous", "previous_loss", "previous_predicted", "previous_short",
-                            "previous_step", "previous_model_small"):
+                for key in (
+                    "check_previous",
+                    "previous_loss",
+                    "previous_predicted",
+                    "previous_short",
+                    "previous_step",
+                    "previous_model_small",
+                ):
                     st.pop(key, None)
             if "terminated" in st:
                 st["terminated"] = torch.zeros_like(st["terminated"])
@@ -646,8 +671,18 @@ class LeastSquaresOptimizer(Optimizer):
         decision[converged_before] = CONVERGED
         predicted = torch.where(stopped_before, torch.zeros_like(trials.predicted), trials.predicted)
         self.finish(st, decision)
-        self._record(st, model.loss, step_norm, trials.length, trials.damping, predicted, trials.actual, decision,
-                     trials.n_evals, batched)
+        self._record(
+            st,
+            model.loss,
+            step_norm,
+            trials.length,
+            trials.damping,
+            predicted,
+            trials.actual,
+            decision,
+            trials.n_evals,
+            batched,
+        )
         return model.loss.clone() if batched else model.loss[0].clone()
 
     def _judge_previous_step(self, st: dict, model: QuadraticModel) -> Tensor:
@@ -665,8 +700,11 @@ class LeastSquaresOptimizer(Optimizer):
             act = prev_loss - model.loss
             hit = prev & model_small & _ftol_hit(act, prev_pred, prev_loss, o["ftol"])
             code = torch.where(hit, torch.full_like(code, 1), code)
-            st["stop_value"] = torch.where(hit, act / prev_loss.clamp_min(torch.finfo(g.dtype).tiny),
-                                           st.get("stop_value", torch.zeros_like(g[:, 0])).to(g.dtype))
+            st["stop_value"] = torch.where(
+                hit,
+                act / prev_loss.clamp_min(torch.finfo(g.dtype).tiny),
+                st.get("stop_value", torch.zeros_like(g[:, 0])).to(g.dtype),
+            )
             if short is not None:  # xtol: a short step (and Gauss-Newton step) that did not raise the loss
                 xhit = prev & (code == 0) & short & (act >= 0)
                 code = torch.where(xhit, torch.full_like(code, 2), code)
@@ -683,8 +721,12 @@ class LeastSquaresOptimizer(Optimizer):
         if "stop_value" not in st:
             st["stop_value"] = torch.zeros(g.shape[0], dtype=g.dtype, device=g.device)
         if not isinstance(model.factor, JacobianOperator):  # J = 0 on the free components: a plateau, no minimum
-            flat = ((code == 0) & (model.loss > 0) & (gproj == 0).all(-1)
-                    & (model.gram_diagonal().masked_fill(pinned, 0.0) == 0).all(-1))
+            flat = (
+                (code == 0)
+                & (model.loss > 0)
+                & (gproj == 0).all(-1)
+                & (model.gram_diagonal().masked_fill(pinned, 0.0) == 0).all(-1)
+            )
             code = torch.where(flat, torch.full_like(code, STOP_TESTS.index("flat")), code)
         gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
         code = torch.where(gtol_hit, torch.full_like(code, 3), code)
@@ -692,8 +734,17 @@ class LeastSquaresOptimizer(Optimizer):
         return code
 
     def _run_trials(
-        self, closure: Closure, model: QuadraticModel, st: dict, theta0: Tensor, lower: Tensor, upper: Tensor,
-        pinned: Tensor, lr: Tensor, batched: bool, stopped_before: Tensor,
+        self,
+        closure: Closure,
+        model: QuadraticModel,
+        st: dict,
+        theta0: Tensor,
+        lower: Tensor,
+        upper: Tensor,
+        pinned: Tensor,
+        lr: Tensor,
+        batched: bool,
+        stopped_before: Tensor,
     ) -> _Trials:
         """Compute, evaluate and judge trial steps for the problems not stopped before the step, at most
         ``max_trials`` of them (one unless the method evaluates its trials); leaves the parameters at the
@@ -717,8 +768,7 @@ class LeastSquaresOptimizer(Optimizer):
         for _ in range(n_trials):
             if not pending.any():
                 break
-            s, pinned = self._projected_trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr,
-                                                   batched)
+            s, pinned = self._projected_trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr, batched)
             pred = _reduction(model, s)
             predicted = torch.where(pending, pred, predicted)
             if "step_length" in st:
@@ -747,12 +797,21 @@ class LeastSquaresOptimizer(Optimizer):
             pending = pending & ~ok
         st.pop("step", None)
         self._scatter(theta, batched, batch)
-        return _Trials(theta, accepted, zero_step, predicted, actual, length, damping, last_step, n_evals, pinned,
-                       masked_models)
+        return _Trials(
+            theta, accepted, zero_step, predicted, actual, length, damping, last_step, n_evals, pinned, masked_models
+        )
 
     def _projected_trial_step(
-        self, model: QuadraticModel, masked_models: dict, st: dict, theta0: Tensor, lower: Tensor, upper: Tensor,
-        pinned: Tensor, lr: Tensor, batched: bool,
+        self,
+        model: QuadraticModel,
+        masked_models: dict,
+        st: dict,
+        theta0: Tensor,
+        lower: Tensor,
+        upper: Tensor,
+        pinned: Tensor,
+        lr: Tensor,
+        batched: bool,
     ) -> tuple[Tensor, Tensor]:
         """The step of one trial, kept in the box as the ``projection`` option says; returns the step
         and the pinned mask."""
@@ -767,8 +826,9 @@ class LeastSquaresOptimizer(Optimizer):
             s = self._project(theta0, raw, lower, upper, model)
         return s, pinned
 
-    def _evaluate_trial(self, closure: Closure, model: QuadraticModel, theta0: Tensor, cand: Tensor,
-                        batched: bool) -> Tensor:
+    def _evaluate_trial(
+        self, closure: Closure, model: QuadraticModel, theta0: Tensor, cand: Tensor, batched: bool
+    ) -> Tensor:
         """The loss ``(B,)`` at the trial point ``cand``; the parameters are left there (restored to
         ``theta0`` if the closure gives another number of losses, which raises)."""
         batch = model.loss.shape[0]
@@ -782,8 +842,9 @@ class LeastSquaresOptimizer(Optimizer):
             )
         return trial
 
-    def _stop_tests_after_step(self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials,
-                               active: Tensor, batched: bool) -> Tensor:
+    def _stop_tests_after_step(
+        self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials, active: Tensor, batched: bool
+    ) -> Tensor:
         """Apply the ftol and xtol tests to the step taken (or keep them for the next step when the
         trials were not evaluated) and the stall tests to the problems whose step failed; writes the
         stop codes to the state and returns them ``(B,)``."""
@@ -819,8 +880,9 @@ class LeastSquaresOptimizer(Optimizer):
             st["check_previous"] = st["check_previous"] & (code == 0)
         return code
 
-    def _gauss_newton_small(self, model: QuadraticModel, theta0: Tensor, t: _Trials, d: Tensor, radius: Tensor,
-                            small: Tensor, batched: bool) -> tuple[Tensor, Tensor]:
+    def _gauss_newton_small(
+        self, model: QuadraticModel, theta0: Tensor, t: _Trials, d: Tensor, radius: Tensor, small: Tensor, batched: bool
+    ) -> tuple[Tensor, Tensor]:
         """Whether the model's Gauss-Newton step (pinned components removed) is short as well, and
         whether its predicted reduction is small; returns the narrowed ``small`` and ``model_small``."""
         # a step can be short, or reduce the loss little, because it is damped or cut, not because θ
@@ -837,16 +899,16 @@ class LeastSquaresOptimizer(Optimizer):
         self._scatter(t.theta, batched, batch)
         return small, model_small
 
-    def _stall_tests(self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials,
-                     active: Tensor) -> Tensor:
+    def _stall_tests(
+        self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials, active: Tensor
+    ) -> Tensor:
         """Count the failed steps and apply the step_collapse, zero_step and no_progress tests to the
         problems whose step failed; returns the stop codes ``(B,)``."""
         failed = active & ~t.accepted
         st["n_failed"] = torch.where(failed, st["n_failed"] + 1, torch.zeros_like(st["n_failed"]))
         theta_norm = theta0.norm(dim=-1)
         floor = max(self.defaults["xtol"], torch.finfo(model.grad.dtype).eps)
-        collapsed = (failed & (code == 0) & ~t.zero_step
-                     & (t.last_step.norm(dim=-1) <= floor * (floor + theta_norm)))
+        collapsed = failed & (code == 0) & ~t.zero_step & (t.last_step.norm(dim=-1) <= floor * (floor + theta_norm))
         code = torch.where(collapsed, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
         zero_hit = failed & (code == 0) & t.zero_step
         code = torch.where(zero_hit, torch.full_like(code, STOP_TESTS.index("zero_step")), code)
@@ -870,8 +932,19 @@ class LeastSquaresOptimizer(Optimizer):
         self._record(st, loss, zeros, length, damping, zeros, nan, decision, 1, st.get("last_batched", True))
         return loss.clone() if st.get("last_batched", True) else loss[0].clone()
 
-    def _record(self, st: dict, loss: Tensor, step_norm: Tensor, length: Tensor | None, damping: Tensor | None,
-                predicted: Tensor, actual: Tensor, decision: Tensor, n_evals: int, batched: bool) -> None:
+    def _record(
+        self,
+        st: dict,
+        loss: Tensor,
+        step_norm: Tensor,
+        length: Tensor | None,
+        damping: Tensor | None,
+        predicted: Tensor,
+        actual: Tensor,
+        decision: Tensor,
+        n_evals: int,
+        batched: bool,
+    ) -> None:
         st["n_steps"] += 1
         st["n_accepted"] += (decision == ACCEPTED).long()
         st["n_rejected"] += (decision == REJECTED).long()
@@ -890,8 +963,15 @@ class LeastSquaresOptimizer(Optimizer):
         st["last_stop_code"] = st["stop_code"].clone()
 
     def _trial_step(
-        self, model: QuadraticModel, cache: dict, st: dict, theta0: Tensor, lower: Tensor, upper: Tensor,
-        pinned: Tensor, lr: Tensor,
+        self,
+        model: QuadraticModel,
+        cache: dict,
+        st: dict,
+        theta0: Tensor,
+        lower: Tensor,
+        upper: Tensor,
+        pinned: Tensor,
+        lr: Tensor,
     ) -> tuple[Tensor, Tensor]:
         """The leaf's step for one trial with every component that sits on a bound and would be
         pushed outward pinned (removed from the model), scaled by the groups' ``lr``.
@@ -944,8 +1024,9 @@ class LeastSquaresOptimizer(Optimizer):
         bent = _reduction(model, s) < 0
         if bent.any():
             # largest t in [0, 1] keeping theta + t*step in the box
-            room = torch.where(step > 0, upper - theta,
-                               torch.where(step < 0, lower - theta, torch.full_like(step, math.inf)))
+            room = torch.where(
+                step > 0, upper - theta, torch.where(step < 0, lower - theta, torch.full_like(step, math.inf))
+            )
             ratio = torch.where(step != 0, room / step, torch.full_like(step, math.inf)).clamp_min(0.0)
             t = ratio.amin(-1).clamp(max=1.0)
             t = torch.where(torch.isfinite(t), t, torch.ones_like(t))
@@ -1010,34 +1091,52 @@ class LeastSquaresOptimizer(Optimizer):
         if test is None:
             if decision == ACCEPTED:
                 return f"{name}: step accepted"
-            return (f"{name}: step rejected, every trial failed to lower the loss ({n_failed} step(s) in a row; "
-                    f"stalled after {self.stall_after}); θ kept")
+            return (
+                f"{name}: step rejected, every trial failed to lower the loss ({n_failed} step(s) in a row; "
+                f"stalled after {self.stall_after}); θ kept"
+            )
         if test == "ftol":
-            return (f"converged (ftol): the last step lowered the loss by {value:.2e} of itself and the model "
-                    f"predicted no more than ftol={o['ftol']:g} either")
+            return (
+                f"converged (ftol): the last step lowered the loss by {value:.2e} of itself and the model "
+                f"predicted no more than ftol={o['ftol']:g} either"
+            )
         if test == "xtol":
-            return (f"converged (xtol): the last step changed θ by {value:.2e} of ‖θ‖ (scaled by J's column "
-                    f"norms), within xtol={o['xtol']:g}, and so would the model's Gauss-Newton step")
+            return (
+                f"converged (xtol): the last step changed θ by {value:.2e} of ‖θ‖ (scaled by J's column "
+                f"norms), within xtol={o['xtol']:g}, and so would the model's Gauss-Newton step"
+            )
         if test == "gtol":
-            return (f"converged (gtol): the projected gradient is orthogonal to the residual to within "
-                    f"gtol={o['gtol']:g} (largest cosine {value:.2e}, or a zero loss/gradient)")
+            return (
+                f"converged (gtol): the projected gradient is orthogonal to the residual to within "
+                f"gtol={o['gtol']:g} (largest cosine {value:.2e}, or a zero loss/gradient)"
+            )
         if test == "step_collapse":
-            return ("stalled (step_collapse): the trial steps shrank to nothing without lowering the loss; the "
-                    "gradient or Jacobian is probably inaccurate (check it against central finite differences) "
-                    "or the loss is too noisy at this scale")
+            return (
+                "stalled (step_collapse): the trial steps shrank to nothing without lowering the loss; the "
+                "gradient or Jacobian is probably inaccurate (check it against central finite differences) "
+                "or the loss is too noisy at this scale"
+            )
         if test == "curvature":
-            return ("stalled (curvature): sᵀy ≤ 0 along the last step, the BFGS update is undefined (the loss is "
-                    "not convex there); DampedBFGS goes on in such cases")
+            return (
+                "stalled (curvature): sᵀy ≤ 0 along the last step, the BFGS update is undefined (the loss is "
+                "not convex there); DampedBFGS goes on in such cases"
+            )
         if test == "no_progress":
-            return (f"stalled (no_progress): {self.stall_after} steps in a row had every trial rejected; the "
-                    "local model does not describe the loss (inaccurate derivatives, noise, or a non-smooth loss)")
+            return (
+                f"stalled (no_progress): {self.stall_after} steps in a row had every trial rejected; the "
+                "local model does not describe the loss (inaccurate derivatives, noise, or a non-smooth loss)"
+            )
         if test == "flat":
-            return ("stalled (flat): the Jacobian is zero here, the residuals do not depend on θ (a plateau, e.g. "
-                    "an exponential that underflowed, or a closure that ignores the parameters): no derivative "
-                    "can point anywhere; start elsewhere")
-        return ("stalled (zero_step): the update rule gives no step, or the bounds cut it to nothing, although "
-                "the projected gradient is not zero (no positive curvature along the direction, every singular "
-                "value below the cut-off, or a step pointing out of the box)")
+            return (
+                "stalled (flat): the Jacobian is zero here, the residuals do not depend on θ (a plateau, e.g. "
+                "an exponential that underflowed, or a closure that ignores the parameters): no derivative "
+                "can point anywhere; start elsewhere"
+            )
+        return (
+            "stalled (zero_step): the update rule gives no step, or the bounds cut it to nothing, although "
+            "the projected gradient is not zero (no positive curvature along the direction, every singular "
+            "value below the cut-off, or a step pointing out of the box)"
+        )
 
 
 def _is_converged(code: Tensor) -> Tensor:
@@ -1071,8 +1170,11 @@ def _gradient_cosine(model: QuadraticModel, gproj: Tensor) -> Tensor:
     else:
         cols = model.gram_diagonal().clamp_min(0.0).sqrt()
         denom = 2.0 * model.loss.clamp_min(0.0).sqrt()[:, None] * cols
-        ratio = torch.where(denom > 0, gproj.abs() / torch.where(denom > 0, denom, torch.ones_like(denom)),
-                            torch.where(gproj == 0, torch.zeros_like(gproj), torch.full_like(gproj, math.inf)))
+        ratio = torch.where(
+            denom > 0,
+            gproj.abs() / torch.where(denom > 0, denom, torch.ones_like(denom)),
+            torch.where(gproj == 0, torch.zeros_like(gproj), torch.full_like(gproj, math.inf)),
+        )
         cos = ratio.amax(-1)
     return torch.where(zero, torch.zeros_like(cos), cos)
 
@@ -1097,8 +1199,10 @@ def _check_robust(robust: Any) -> Any:
     from .robust import RobustLoss, TrivialLoss, robust_loss
 
     if not isinstance(robust, (str, RobustLoss)):
-        raise ValueError(f"'robust' must be a name ('huber', 'soft_l1', 'cauchy', 'linear'), a RobustLoss or None, "  # noqa: TRY004
-                         f"got {type(robust).__name__}")
+        raise ValueError(
+            f"'robust' must be a name ('huber', 'soft_l1', 'cauchy', 'linear'), a RobustLoss or None, "  # noqa: TRY004
+            f"got {type(robust).__name__}"
+        )
     loss = robust_loss(robust)
     return None if type(loss) is TrivialLoss and loss.scale == 1.0 else loss
 

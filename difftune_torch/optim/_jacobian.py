@@ -51,9 +51,7 @@ def _cols(r: Tensor, params: Sequence[Tensor]) -> Tensor:
     try:
         (cols,) = torch.autograd.grad(a, u, grad_outputs=eye, is_grads_batched=True, allow_unused=True)
     except RuntimeError:
-        cols = torch.stack(
-            [torch.autograd.grad(a[i], u, retain_graph=True, allow_unused=True)[0] for i in range(p)]
-        )
+        cols = torch.stack([torch.autograd.grad(a[i], u, retain_graph=True, allow_unused=True)[0] for i in range(p)])
     if cols is None:
         return torch.zeros(r.numel(), p, dtype=r.dtype, device=r.device)
     return cols.reshape(p, -1).transpose(0, 1)
@@ -82,8 +80,15 @@ class JacobianOperator:
     the parameters must hold the values the residual was computed at.
     """
 
-    def __init__(self, r: Tensor, params: Sequence[Tensor], row_scale: Tensor | None = None,
-                 free: Tensor | None = None, _dual: Tensor | None = None, _dummy: Tensor | None = None):
+    def __init__(
+        self,
+        r: Tensor,
+        params: Sequence[Tensor],
+        row_scale: Tensor | None = None,
+        free: Tensor | None = None,
+        _dual: Tensor | None = None,
+        _dummy: Tensor | None = None,
+    ):
         self.r = r
         self.params = list(params)
         self.row_scale = None if row_scale is None else row_scale.detach().to(r.dtype)
@@ -104,8 +109,9 @@ class JacobianOperator:
         if self._dual is None:
             with torch.enable_grad():
                 self._dummy = torch.zeros_like(self.r, requires_grad=True)
-                grads = torch.autograd.grad(self.r, self.params, grad_outputs=self._dummy, create_graph=True,
-                                            allow_unused=True)
+                grads = torch.autograd.grad(
+                    self.r, self.params, grad_outputs=self._dummy, create_graph=True, allow_unused=True
+                )
                 self._dual = _flat(grads, self.params, 1).reshape(-1)
 
     def rmv(self, u: Tensor) -> Tensor:
@@ -114,8 +120,9 @@ class JacobianOperator:
         if self.row_scale is not None:
             w = w * self.row_scale
         with torch.enable_grad():
-            grads = torch.autograd.grad(self.r, self.params, grad_outputs=w.reshape(self.r.shape),
-                                        retain_graph=True, allow_unused=True)
+            grads = torch.autograd.grad(
+                self.r, self.params, grad_outputs=w.reshape(self.r.shape), retain_graph=True, allow_unused=True
+            )
         out = _flat(grads, self.params, 1).detach()
         return out if self.free is None else out * self.free
 
@@ -128,8 +135,9 @@ class JacobianOperator:
         if not self._dual.requires_grad:
             return torch.zeros(1, self.shape[1], dtype=self.dtype, device=self.r.device)
         with torch.enable_grad():
-            (jv,) = torch.autograd.grad(self._dual, self._dummy, grad_outputs=v.reshape(-1), retain_graph=True,
-                                        allow_unused=True)
+            (jv,) = torch.autograd.grad(
+                self._dual, self._dummy, grad_outputs=v.reshape(-1), retain_graph=True, allow_unused=True
+            )
         if jv is None:
             return torch.zeros(1, self.shape[1], dtype=self.dtype, device=self.r.device)
         jv = jv.detach().reshape(1, -1)

@@ -85,8 +85,9 @@ def _is_operator(factor) -> bool:
     return factor is not None and not isinstance(factor, Tensor)
 
 
-def cgls(op, b: Tensor, damping: Tensor | float = 0.0, max_iterations: int | None = None,
-         rtol: float | None = None) -> Tensor:
+def cgls(
+    op, b: Tensor, damping: Tensor | float = 0.0, max_iterations: int | None = None, rtol: float | None = None
+) -> Tensor:
     """``argmin ‖A x − b‖² + μ ‖x‖²`` by conjugate gradients on the normal equations (CGLS), with the
     products ``A v`` and ``Aᵀ u`` of a matrix-free operator (``op.mv``, ``op.rmv``); ``x₀ = 0``, so for
     ``μ = 0`` it tends to the minimum-norm solution.  Stops when ``‖Aᵀ(b − Ax) − μx‖ ≤ rtol‖Aᵀb‖``
@@ -102,7 +103,7 @@ def cgls(op, b: Tensor, damping: Tensor | float = 0.0, max_iterations: int | Non
     s = op.rmv(res)
     d = s.clone()
     gamma = bdot(s, s)
-    stop = (rtol ** 2) * gamma
+    stop = (rtol**2) * gamma
     for _ in range(max_iterations):
         if not bool((gamma > stop).any()):
             break
@@ -134,8 +135,7 @@ def solve_least_squares(model, rcond: float | None = None) -> Tensor:
         return cgls(factor, -model.qtr)
     if factor is None:
         p = model.grad.shape[-1]
-        return -0.5 * pinv_solve(model.gram, model.grad, default_rcond(p, model.grad.dtype) if rcond is None
-                                 else rcond)
+        return -0.5 * pinv_solve(model.gram, model.grad, default_rcond(p, model.grad.dtype) if rcond is None else rcond)
     k, p = factor.shape[-2:]
     if rcond is None:
         rcond = default_rcond_svd(k, p, factor.dtype)
@@ -143,8 +143,9 @@ def solve_least_squares(model, rcond: float | None = None) -> Tensor:
     keep = (sv > rcond * sv.amax(-1, keepdim=True)) & (sv > 0)
     safe = torch.where(keep, sv, torch.ones_like(sv))
     if model.qtr is not None:
-        coeff = torch.where(keep, (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1) / safe,
-                            torch.zeros_like(sv))
+        coeff = torch.where(
+            keep, (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1) / safe, torch.zeros_like(sv)
+        )
         return -bmv(vh.transpose(-1, -2), coeff)
     coeff = torch.where(keep, bmv(vh, model.grad) / (safe * safe), torch.zeros_like(sv))
     return -0.5 * bmv(vh.transpose(-1, -2), coeff)

@@ -45,8 +45,10 @@ def _ls_length(model: QuadraticModel, d: Tensor) -> Tensor:
 def _update_scale(model: QuadraticModel, state: dict) -> None:
     """Moré's scaling: ``D ← max(D, diag(G))`` componentwise (1 where a column is zero), kept in the state."""
     if model.factor is not None and not isinstance(model.factor, Tensor):
-        raise ValueError("scaling=True needs diag(JᵀJ), which a matrix-free model does not form; raise "
-                         "jacobian_limit or use scaling=False")
+        raise ValueError(
+            "scaling=True needs diag(JᵀJ), which a matrix-free model does not form; raise "
+            "jacobian_limit or use scaling=False"
+        )
     diag = model.gram_diagonal()
     diag = torch.where(diag > 0, diag, torch.ones_like(diag))
     state["scale_diag"] = diag if "scale_diag" not in state else torch.maximum(state["scale_diag"].to(diag), diag)
@@ -75,10 +77,11 @@ def dogleg_step(model: QuadraticModel, radius: Tensor) -> Tensor:
     cauchy = _ls_length(model, -model.grad)[:, None] * -model.grad
     gn_norm, c_norm = gn.norm(dim=-1), cauchy.norm(dim=-1)
     d = gn - cauchy
-    a, b, c = la.bdot(d, d), 2.0 * la.bdot(cauchy, d), c_norm ** 2 - radius ** 2
+    a, b, c = la.bdot(d, d), 2.0 * la.bdot(cauchy, d), c_norm**2 - radius**2
     disc = (b * b - 4.0 * a * c).clamp_min(0.0)
-    tau = torch.where(a > 0, (-b + disc.sqrt()) / (2.0 * torch.where(a > 0, a, torch.ones_like(a))),
-                      torch.zeros_like(a))
+    tau = torch.where(
+        a > 0, (-b + disc.sqrt()) / (2.0 * torch.where(a > 0, a, torch.ones_like(a))), torch.zeros_like(a)
+    )
     between = cauchy + tau.clamp(0.0, 1.0)[:, None] * d
     cut = cauchy * (radius / torch.where(c_norm > 0, c_norm, torch.ones_like(c_norm)))[:, None]
     step = torch.where((c_norm >= radius)[:, None], cut, between)
@@ -133,14 +136,32 @@ class LineSearch(LeastSquaresOptimizer):
     #: the interpolated shrink factor is kept in ``[MIN_SHRINK, MAX_SHRINK]`` (N&W §3.5)
     MIN_SHRINK, MAX_SHRINK = 0.1, 0.5
 
-    def __init__(self, params: Iterable, *, safeguard: bool = True, max_backtracks: int = 10,
-                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
+    def __init__(
+        self,
+        params: Iterable,
+        *,
+        safeguard: bool = True,
+        max_backtracks: int = 10,
+        warm_start: bool = True,
+        lower: Any = -math.inf,
+        upper: Any = math.inf,
+        **options: Any,
+    ):
         for name, flag in (("safeguard", safeguard), ("warm_start", warm_start)):
             if not isinstance(flag, bool):
                 raise ValueError(f"'{name}' must be a bool, got {flag!r}")  # noqa: TRY004
         _positive_int(max_backtracks, "max_backtracks")
-        super().__init__(params, {"safeguard": safeguard, "max_backtracks": max_backtracks,
-                                  "warm_start": warm_start, "lower": lower, "upper": upper}, **options)
+        super().__init__(
+            params,
+            {
+                "safeguard": safeguard,
+                "max_backtracks": max_backtracks,
+                "warm_start": warm_start,
+                "lower": lower,
+                "upper": upper,
+            },
+            **options,
+        )
 
     @property
     def evaluates_trials(self) -> bool:  # type: ignore[override]
@@ -218,8 +239,15 @@ class GaussNewton(LeastSquaresOptimizer):
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
-    def __init__(self, params: Iterable, *, rcond: float | None = None,
-                 lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
+    def __init__(
+        self,
+        params: Iterable,
+        *,
+        rcond: float | None = None,
+        lower: Any = -math.inf,
+        upper: Any = math.inf,
+        **options: Any,
+    ):
         if rcond is not None:
             rcond = _positive_float(rcond, "rcond", allow_zero=True)
         super().__init__(params, {"rcond": rcond, "lower": lower, "upper": upper}, **options)
@@ -251,13 +279,20 @@ class LevenbergMarquardt(LeastSquaresOptimizer):
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
-    def __init__(self, params: Iterable, *, damping: float = 0.01, scaling: bool = False,
-                 lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
+    def __init__(
+        self,
+        params: Iterable,
+        *,
+        damping: float = 0.01,
+        scaling: bool = False,
+        lower: Any = -math.inf,
+        upper: Any = math.inf,
+        **options: Any,
+    ):
         damping = _positive_float(damping, "damping")
         if not isinstance(scaling, bool):
             raise ValueError(f"'scaling' must be a bool, got {scaling!r}")  # noqa: TRY004
-        super().__init__(params, {"damping": damping, "scaling": scaling, "lower": lower, "upper": upper},
-                         **options)
+        super().__init__(params, {"damping": damping, "scaling": scaling, "lower": lower, "upper": upper}, **options)
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         if self.defaults["scaling"]:
@@ -315,9 +350,19 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
 
     evaluates_trials = True
 
-    def __init__(self, params: Iterable, *, tau: float = 1e-3, eta: float = 1e-3, max_trials: int = 10,
-                 scaling: bool = False, dogleg: bool = False,
-                 lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
+    def __init__(
+        self,
+        params: Iterable,
+        *,
+        tau: float = 1e-3,
+        eta: float = 1e-3,
+        max_trials: int = 10,
+        scaling: bool = False,
+        dogleg: bool = False,
+        lower: Any = -math.inf,
+        upper: Any = math.inf,
+        **options: Any,
+    ):
         tau = _positive_float(tau, "tau")
         eta = _positive_float(eta, "eta", allow_zero=True)
         if eta >= 1:
@@ -327,8 +372,19 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         for name, flag in (("scaling", scaling), ("dogleg", dogleg)):
             if not isinstance(flag, bool):
                 raise ValueError(f"'{name}' must be a bool, got {flag!r}")  # noqa: TRY004
-        super().__init__(params, {"tau": tau, "eta": eta, "max_trials": max_trials, "scaling": scaling,
-                                  "dogleg": dogleg, "lower": lower, "upper": upper}, **options)
+        super().__init__(
+            params,
+            {
+                "tau": tau,
+                "eta": eta,
+                "max_trials": max_trials,
+                "scaling": scaling,
+                "dogleg": dogleg,
+                "lower": lower,
+                "upper": upper,
+            },
+            **options,
+        )
 
     @property
     def max_trials(self) -> int:  # type: ignore[override]
@@ -350,7 +406,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
             else:
                 diag = scaled.gram_diagonal().amax(-1)
             tiny = torch.finfo(model.loss.dtype).tiny
-            state["damping"] = (self.defaults["tau"] * diag).clamp_min(tiny ** 0.5)
+            state["damping"] = (self.defaults["tau"] * diag).clamp_min(tiny**0.5)
             state["nu"] = torch.full_like(model.loss, 2.0)
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
@@ -383,8 +439,11 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
 
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
         good = (predicted > 0) & torch.isfinite(actual)
-        rho = torch.where(good, actual / torch.where(good, predicted, torch.ones_like(predicted)),
-                          torch.full_like(predicted, -math.inf))
+        rho = torch.where(
+            good,
+            actual / torch.where(good, predicted, torch.ones_like(predicted)),
+            torch.full_like(predicted, -math.inf),
+        )
         ok = pending & good & (rho > self.defaults["eta"]) & (actual >= 0)
         if self.defaults["dogleg"]:
             self._judge_dogleg(state, rho, ok, pending)
@@ -428,10 +487,26 @@ class BFGS(LineSearch):
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
-    def __init__(self, params: Iterable, *, safeguard: bool = False, max_backtracks: int = 10,
-                 warm_start: bool = True, lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
-        super().__init__(params, safeguard=safeguard, max_backtracks=max_backtracks, warm_start=warm_start,
-                         lower=lower, upper=upper, **options)
+    def __init__(
+        self,
+        params: Iterable,
+        *,
+        safeguard: bool = False,
+        max_backtracks: int = 10,
+        warm_start: bool = True,
+        lower: Any = -math.inf,
+        upper: Any = math.inf,
+        **options: Any,
+    ):
+        super().__init__(
+            params,
+            safeguard=safeguard,
+            max_backtracks=max_backtracks,
+            warm_start=warm_start,
+            lower=lower,
+            upper=upper,
+            **options,
+        )
 
     def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
         """Return the mask of problems to update and the ``y`` to use; terminate on ``sᵀy ≤ 0``."""
@@ -461,8 +536,9 @@ class BFGS(LineSearch):
                 first = update & (state["n_updates"] == 0)
                 if first.any():
                     yy = la.bdot(y, y)
-                    gamma = torch.where(first & (yy > 0), safe_sy / torch.where(yy > 0, yy, torch.ones_like(yy)),
-                                        torch.ones_like(yy))
+                    gamma = torch.where(
+                        first & (yy > 0), safe_sy / torch.where(yy > 0, yy, torch.ones_like(yy)), torch.ones_like(yy)
+                    )
                     eye = torch.eye(p, dtype=H.dtype, device=H.device)
                     H = torch.where(first[:, None, None], gamma[:, None, None] * eye, H)
                 rho = 1.0 / safe_sy
@@ -513,10 +589,26 @@ class DampedBFGS(BFGS):
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
-    def __init__(self, params: Iterable, *, max_backtracks: int = 10, warm_start: bool = True,
-                 lower: Any = -math.inf, upper: Any = math.inf, **options: Any):
-        LineSearch.__init__(self, params, safeguard=True, max_backtracks=max_backtracks, warm_start=warm_start,
-                            lower=lower, upper=upper, **options)
+    def __init__(
+        self,
+        params: Iterable,
+        *,
+        max_backtracks: int = 10,
+        warm_start: bool = True,
+        lower: Any = -math.inf,
+        upper: Any = math.inf,
+        **options: Any,
+    ):
+        LineSearch.__init__(
+            self,
+            params,
+            safeguard=True,
+            max_backtracks=max_backtracks,
+            warm_start=warm_start,
+            lower=lower,
+            upper=upper,
+            **options,
+        )
 
     def _curvature_pair(self, state: dict, s: Tensor, y: Tensor, sy: Tensor, update: Tensor) -> tuple[Tensor, Tensor]:
         H = state["inv_hessian"]

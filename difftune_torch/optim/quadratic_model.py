@@ -49,23 +49,17 @@ class QuadraticModel:
             raise ValueError(f"QuadraticModel.loss must be a scalar or (B,), got shape {tuple(loss.shape)}")
         batch = tuple(loss.shape)
         if grad.ndim != loss.ndim + 1 or tuple(grad.shape[:-1]) != batch:
-            raise ValueError(
-                f"QuadraticModel.grad must have shape {batch + ('p',)}, got {tuple(grad.shape)}"
-            )
+            raise ValueError(f"QuadraticModel.grad must have shape {batch + ('p',)}, got {tuple(grad.shape)}")
         p = grad.shape[-1]
         if gram is None and factor is None:
             raise ValueError("QuadraticModel needs 'gram' (G = JᵀJ) or 'factor' (R with RᵀR = G)")
         if gram is not None and tuple(gram.shape) != batch + (p, p):
-            raise ValueError(
-                f"QuadraticModel.gram must have shape {batch + (p, p)}, got {tuple(gram.shape)}"
-            )
+            raise ValueError(f"QuadraticModel.gram must have shape {batch + (p, p)}, got {tuple(gram.shape)}")
         if factor is not None:
             if not hasattr(factor, "shape") or not hasattr(factor, "ndim"):
                 raise ValueError(f"QuadraticModel.factor must be a tensor, got {type(factor).__name__}")
             if factor.ndim != grad.ndim + 1 or tuple(factor.shape[:-2]) != batch or factor.shape[-1] != p:
-                raise ValueError(
-                    f"QuadraticModel.factor must have shape {batch + ('k', p)}, got {tuple(factor.shape)}"
-                )
+                raise ValueError(f"QuadraticModel.factor must have shape {batch + ('k', p)}, got {tuple(factor.shape)}")
         if qtr is not None:
             if factor is None:
                 raise ValueError("QuadraticModel.qtr (Qᵀr) needs 'factor' (the R it goes with)")

@@ -176,16 +176,20 @@ def robust_loss(spec: str | RobustLoss | None, *, scale: float = 1.0) -> RobustL
     """
     if isinstance(spec, RobustLoss):
         if scale != 1.0:
-            raise ValueError(f"robust_loss: scale={scale!r} given together with the instance {spec!r}; "
-                             "set the scale on the instance instead")
+            raise ValueError(
+                f"robust_loss: scale={scale!r} given together with the instance {spec!r}; "
+                "set the scale on the instance instead"
+            )
         return spec
     if spec is None:
         return TrivialLoss(scale)
     if isinstance(spec, str):
         cls = _BY_NAME.get(spec.lower())
         if cls is None:
-            raise ValueError(f"robust_loss: unknown robust loss {spec!r}; expected one of {sorted(_BY_NAME)}, "
-                             "None, or a RobustLoss instance")
+            raise ValueError(
+                f"robust_loss: unknown robust loss {spec!r}; expected one of {sorted(_BY_NAME)}, "
+                "None, or a RobustLoss instance"
+            )
         return cls(scale)
     raise ValueError(f"robust_loss: expected a name, None or a RobustLoss instance, got {type(spec).__name__}")
 

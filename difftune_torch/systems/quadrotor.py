@@ -20,6 +20,7 @@ def rigid_body_inertia(mass: float, inertia: Sequence[float]) -> Tensor:
         raise ValueError(f"mass and inertia must be positive, got mass={mass}, inertia={diagonal.tolist()}")
     return diagonal
 
+
 #: Slices of the 18-number state ``(p, v, Ω, R)``; ``R`` is stored row-major.
 POSITION = slice(0, 3)
 VELOCITY = slice(3, 6)
@@ -56,9 +57,8 @@ class Quadrotor(System):
 
     state_dim = 18
     control_dim = 4
-    state_names = (
-        ("x", "y", "z", "vx", "vy", "vz", "Omega_x", "Omega_y", "Omega_z")
-        + tuple(f"R{i}{j}" for i in range(1, 4) for j in range(1, 4))
+    state_names = ("x", "y", "z", "vx", "vy", "vz", "Omega_x", "Omega_y", "Omega_z") + tuple(
+        f"R{i}{j}" for i in range(1, 4) for j in range(1, 4)
     )
     state_units = ("m",) * 3 + ("m/s",) * 3 + ("rad/s",) * 3 + ("",) * 9
 
@@ -125,19 +125,25 @@ class Quadrotor(System):
         dR_dw = dt_m * torch.stack([(R_next @ hat(Jr[..., :, l])).flatten(-2) for l in range(3)], dim=-1)
         none_R = x.new_zeros(*lead, 3, 9)
         none_9 = x.new_zeros(*lead, 9, 3)
-        df_dx = torch.cat([
-            torch.cat([eye, dt_m * eye, zero, none_R], dim=-1),
-            torch.cat([zero, eye, zero, dv_dR], dim=-1),
-            torch.cat([zero, zero, dw_dw, none_R], dim=-1),
-            torch.cat([none_9, none_9, dR_dw, dR_dR], dim=-1),
-        ], dim=-2)
+        df_dx = torch.cat(
+            [
+                torch.cat([eye, dt_m * eye, zero, none_R], dim=-1),
+                torch.cat([zero, eye, zero, dv_dR], dim=-1),
+                torch.cat([zero, zero, dw_dw, none_R], dim=-1),
+                torch.cat([none_9, none_9, dR_dw, dR_dR], dim=-1),
+            ],
+            dim=-2,
+        )
         thrust = x.new_zeros(*lead, 3, 1)
-        df_du = torch.cat([
-            torch.cat([thrust, zero], dim=-1),
-            torch.cat([(-(dt_v / self.mass) * R[..., :, 2])[..., None], zero], dim=-1),
-            torch.cat([thrust, dt_m * torch.diag_embed(1.0 / J).expand(*lead, 3, 3)], dim=-1),
-            x.new_zeros(*lead, 9, 4),
-        ], dim=-2)
+        df_du = torch.cat(
+            [
+                torch.cat([thrust, zero], dim=-1),
+                torch.cat([(-(dt_v / self.mass) * R[..., :, 2])[..., None], zero], dim=-1),
+                torch.cat([thrust, dt_m * torch.diag_embed(1.0 / J).expand(*lead, 3, 3)], dim=-1),
+                x.new_zeros(*lead, 9, 4),
+            ],
+            dim=-2,
+        )
         return df_dx, df_du
 
     @staticmethod

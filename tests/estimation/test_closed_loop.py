@@ -86,8 +86,9 @@ def test_model_mismatch_plant_uses_nominal_jacobians():
 def test_presets_build_the_estimator():
     register_configs()
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
-        cfg = compose("config", overrides=["experiment=dubins_circle_noisy", "trials=2", "seed=3",
-                                           "experiment.duration=0.2"])
+        cfg = compose(
+            "config", overrides=["experiment=dubins_circle_noisy", "trials=2", "seed=3", "experiment.duration=0.2"]
+        )
         experiment = build_experiment(cfg)
         assert isinstance(experiment.simulate, EstimatedClosedLoop)
         assert experiment.simulate.noise.seed == 3 and experiment.simulate.noise.num_trials == 2
@@ -108,8 +109,16 @@ def test_compiled_loop_matches_eager_and_follows_gain_changes(jacobian_every):
     def loop(compile):
         sensor = StateSensor([0, 1, 2, 3, 4], [0.02] * 5, angle_indices=(2,))
         ekf = ExtendedKalmanFilter(model, sensor, [1e-4, 1e-4, 1e-4, 1e-3, 1e-3], 1e-3)
-        return EstimatedClosedLoop(ODEPlant(model), ekf, reference, times, x0.expand(2, 5), NoiseStream(7, 2),
-                                   jacobian_every=jacobian_every, compile=compile)
+        return EstimatedClosedLoop(
+            ODEPlant(model),
+            ekf,
+            reference,
+            times,
+            x0.expand(2, 5),
+            NoiseStream(7, 2),
+            jacobian_every=jacobian_every,
+            compile=compile,
+        )
 
     eager, compiled = loop(False), loop(True)
     for gains in ([[5.0, 5.0, 5.0, 5.0], [8.0, 2.0, 4.0, 6.0]], [[6.0, 4.0, 5.0, 3.0], [7.0, 7.0, 2.0, 5.0]]):

@@ -17,8 +17,9 @@ def test_quadrotor_sensor_appendix_values_and_measurement():
     assert std[9].item() == 1.7e-3
     yaw = 0.3
     R = exp_so3(torch.tensor([0.0, 0.0, yaw], dtype=torch.float64))
-    x = join_state(torch.tensor([1.0, 2.0, 3.0]).double(), torch.zeros(3).double(),
-                   torch.tensor([0.1, 0.2, 0.3]).double(), R)
+    x = join_state(
+        torch.tensor([1.0, 2.0, 3.0]).double(), torch.zeros(3).double(), torch.tensor([0.1, 0.2, 0.3]).double(), R
+    )
     u = torch.tensor([4.34 * 9.81, 0.0, 0.0, 0.0], dtype=torch.float64)
     y = sensor.measure(x, u)
     assert y.shape == (10,)

@@ -65,8 +65,9 @@ def test_a_scalar_loss_closure_is_told_to_return_the_residuals(name):
 def test_qtr_that_does_not_match_grad_is_rejected():
     J = torch.eye(2, dtype=DT)
     x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
-    model = QuadraticModel(torch.tensor(1.0, dtype=DT), torch.ones(2, dtype=DT), factor=J,
-                           qtr=torch.tensor([5.0, 0.0], dtype=DT))
+    model = QuadraticModel(
+        torch.tensor(1.0, dtype=DT), torch.ones(2, dtype=DT), factor=J, qtr=torch.tensor([5.0, 0.0], dtype=DT)
+    )
     with pytest.raises(ValueError, match=r"qtr does not match its grad"):
         GN([x]).step(lambda: model)
 
@@ -190,6 +191,7 @@ def test_huber_fit_matches_scipy_and_resists_the_outliers():
         vt = torch.tensor(v, dtype=DT)
         return exp_residuals(vt[:2], vt[2:], t, y).numpy()
 
-    ref = scipy_opt.least_squares(fun, [1.0, 0.5, 0.0], loss="huber", method="trf", xtol=1e-15, ftol=1e-15,
-                                  gtol=1e-15).x
+    ref = scipy_opt.least_squares(
+        fun, [1.0, 0.5, 0.0], loss="huber", method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15
+    ).x
     torch.testing.assert_close(torch.cat([ab.detach(), c.detach()]), torch.tensor(ref, dtype=DT), rtol=1e-6, atol=1e-8)

@@ -97,8 +97,9 @@ def test_bounds_hold_after_every_step(name):
     t, y = exp_fit_data()
     ab, c = _fit_params()
     lower_ab, upper_ab = torch.tensor([0.5, 0.2], dtype=DT), torch.tensor([2.0, 1.2], dtype=DT)
-    opt = OPTIMIZERS[name]([{"params": [ab], "lower": lower_ab, "upper": upper_ab},
-                            {"params": [c], "lower": -1.0, "upper": 0.3}])
+    opt = OPTIMIZERS[name](
+        [{"params": [ab], "lower": lower_ab, "upper": upper_ab}, {"params": [c], "lower": -1.0, "upper": 0.3}]
+    )
     for _ in range(15):
         opt.step(lambda: exp_residuals(ab, c, t, y))
         assert (ab >= lower_ab).all() and (ab <= upper_ab).all()
@@ -170,10 +171,18 @@ def test_batched_model_equals_separate_optimizers(name):
         abs_, cs = _fit_params()
         single = OPTIMIZERS[name]([{"params": [abs_], "lower": 0.3}, {"params": [cs]}])
         for _ in range(6):
-            single.step(lambda: exp_model(abs_.detach()[None], cs.detach()[None], t, y[b : b + 1]).__class__(
-                *(v[0] for v in (exp_model(abs_.detach()[None], cs.detach()[None], t, y[b : b + 1]).loss,
-                                 exp_model(abs_.detach()[None], cs.detach()[None], t, y[b : b + 1]).grad,
-                                 exp_model(abs_.detach()[None], cs.detach()[None], t, y[b : b + 1]).gram))))
+            single.step(
+                lambda: exp_model(abs_.detach()[None], cs.detach()[None], t, y[b : b + 1]).__class__(
+                    *(
+                        v[0]
+                        for v in (
+                            exp_model(abs_.detach()[None], cs.detach()[None], t, y[b : b + 1]).loss,
+                            exp_model(abs_.detach()[None], cs.detach()[None], t, y[b : b + 1]).grad,
+                            exp_model(abs_.detach()[None], cs.detach()[None], t, y[b : b + 1]).gram,
+                        )
+                    )
+                )
+            )
         torch.testing.assert_close(ab[b].detach(), abs_.detach(), rtol=0, atol=1e-12)
         torch.testing.assert_close(c[b].detach(), cs.detach(), rtol=0, atol=1e-12)
         assert single.last_step_info().decision == info.decision[b]

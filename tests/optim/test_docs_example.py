@@ -58,10 +58,13 @@ def test_the_documented_dogleg_works_batched_and_on_bounds():
     opt = Dogleg([{"params": [x], "lower": torch.tensor([0.0, -10.0], dtype=DT)}], radius=0.5)
     target = torch.tensor([[1.0, 1.0], [-1.0, 2.0], [0.5, -0.5]], dtype=DT)
     for _ in range(30):
+
         def model():
             e = x.detach() - target
-            return optim.QuadraticModel((e[:, None, :] @ G @ e[:, :, None]).reshape(3),
-                                        2.0 * (G @ e[:, :, None]).squeeze(-1), G)
+            return optim.QuadraticModel(
+                (e[:, None, :] @ G @ e[:, :, None]).reshape(3), 2.0 * (G @ e[:, :, None]).squeeze(-1), G
+            )
+
         opt.step(model)
     solution = target.clone()
     solution[1, 0] = 0.0  # problem 1: the bound on the first component is active

@@ -26,8 +26,11 @@ def _solve(problem, **kw):
     return float((problem.residuals(x.detach()) ** 2).sum()), opt
 
 
-@pytest.mark.parametrize("kw", [{"scaling": True}, {"dogleg": True}, {"dogleg": True, "scaling": True}],
-                         ids=["more", "dogleg", "dogleg-more"])
+@pytest.mark.parametrize(
+    "kw",
+    [{"scaling": True}, {"dogleg": True}, {"dogleg": True, "scaling": True}],
+    ids=["more", "dogleg", "dogleg-more"],
+)
 @pytest.mark.parametrize("problem", PROBLEMS, ids=[p.name for p in PROBLEMS])
 def test_options_reach_the_published_minima(problem, kw):
     f, opt = _solve(problem, **kw)

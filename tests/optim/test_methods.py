@@ -97,8 +97,9 @@ def test_line_search_all_trials_fail_keeps_params():
 
     def closure():
         loss = 1.0 if x.item() == 0.0 else 2.0  # every move makes it worse
-        return QuadraticModel(torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT),
-                              torch.tensor([[1.0]], dtype=DT))
+        return QuadraticModel(
+            torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT), torch.tensor([[1.0]], dtype=DT)
+        )
 
     opt.step(closure)
     info = opt.last_step_info()
@@ -136,8 +137,9 @@ _X_STAR = {
 
 # GN (no acceptance test) leaves for another stationary region on Kowalik-Osborne from the
 # standard start, so it is not held to that problem; paper BFGS terminates on Rosenbrock (below).
-_CASES = [(p.name, cls) for p in PROBLEMS for cls in (GN, ALM, DampedBFGS)
-          if not (cls is GN and p.name == "kowalik_osborne")]
+_CASES = [
+    (p.name, cls) for p in PROBLEMS for cls in (GN, ALM, DampedBFGS) if not (cls is GN and p.name == "kowalik_osborne")
+]
 _CASES += [("box3d", BFGS), ("kowalik_osborne", BFGS)]
 
 
@@ -199,8 +201,9 @@ def test_adaptive_lm_rejects_infinite_trial_and_raises_damping():
 
     def closure():
         loss = math.inf if x.abs().item() > 0.01 else 1.0 - x.item()
-        return QuadraticModel(torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT),
-                              torch.tensor([[1.0]], dtype=DT))
+        return QuadraticModel(
+            torch.tensor(loss, dtype=DT), torch.tensor([-1.0], dtype=DT), torch.tensor([[1.0]], dtype=DT)
+        )
 
     opt.step(closure)
     info = opt.last_step_info()
@@ -326,8 +329,9 @@ def _one_dimensional(loss_of, grad, gram, calls=None):
     def closure():
         if calls is not None:
             calls.append(x.item())
-        return QuadraticModel(torch.tensor(loss_of(x.item()), dtype=DT), torch.tensor([grad], dtype=DT),
-                              torch.tensor([[gram]], dtype=DT))
+        return QuadraticModel(
+            torch.tensor(loss_of(x.item()), dtype=DT), torch.tensor([grad], dtype=DT), torch.tensor([[gram]], dtype=DT)
+        )
 
     x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
     return x, closure

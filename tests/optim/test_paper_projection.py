@@ -33,10 +33,13 @@ def test_line_search_clip_uses_alpha_from_the_full_gradient_then_clips():
     assert not torch.allclose(alpha, alpha_pinned)
 
 
-@pytest.mark.parametrize("cls, options, solve", [
-    (GN, {}, lambda: torch.linalg.solve(G, g)),
-    (LM, {"damping": 0.7}, lambda: torch.linalg.solve(G + 0.7 * torch.eye(3, dtype=DT), g)),
-])
+@pytest.mark.parametrize(
+    "cls, options, solve",
+    [
+        (GN, {}, lambda: torch.linalg.solve(G, g)),
+        (LM, {"damping": 0.7}, lambda: torch.linalg.solve(G + 0.7 * torch.eye(3, dtype=DT), g)),
+    ],
+)
 def test_second_order_clip_is_the_clipped_unconstrained_step(cls, options, solve):
     theta0 = torch.tensor([0.0, 1.0, 1.0], dtype=DT)
     expected = torch.clamp(theta0 - 0.5 * solve(), min=0.0)
@@ -45,8 +48,9 @@ def test_second_order_clip_is_the_clipped_unconstrained_step(cls, options, solve
 
 def test_bfgs_first_clip_step_is_the_line_search_clip_step():
     theta0 = torch.tensor([0.0, 1.0, 1.0], dtype=DT)
-    torch.testing.assert_close(_step(BFGS, theta0, projection="clip"),
-                               _step(LS, theta0, safeguard=False, projection="clip"))
+    torch.testing.assert_close(
+        _step(BFGS, theta0, projection="clip"), _step(LS, theta0, safeguard=False, projection="clip")
+    )
 
 
 def test_clip_without_active_bounds_equals_the_default():

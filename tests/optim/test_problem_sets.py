@@ -45,8 +45,17 @@ def _scipy_fit(problem_residual, x0, method: str = "trf"):
     def jac(v):
         return torch.func.jacrev(problem_residual)(torch.from_numpy(v)).numpy()
 
-    return least_squares(fun, np.asarray(x0, dtype=float), jac=jac, method=method, x_scale="jac",
-                         xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=20000)
+    return least_squares(
+        fun,
+        np.asarray(x0, dtype=float),
+        jac=jac,
+        method=method,
+        x_scale="jac",
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
+        max_nfev=20000,
+    )
 
 
 def test_the_nist_set_is_complete():
@@ -114,8 +123,18 @@ def test_mgh_linear_minima_in_closed_form(name):
 
 #: a zero of the trigonometric function (n = 10) found by scipy from random starts; the standard start
 #: leads to the local minimum 2.79506e-5 instead
-TRIG_ZERO = (0.04649519, 0.04768968, 0.04902127, 0.05052336, 0.05224337, 0.05425202, 0.22713198, 0.05967182,
-             0.06368644, 0.12952161)
+TRIG_ZERO = (
+    0.04649519,
+    0.04768968,
+    0.04902127,
+    0.05052336,
+    0.05224337,
+    0.05425202,
+    0.22713198,
+    0.05967182,
+    0.06368644,
+    0.12952161,
+)
 
 
 @pytest.mark.parametrize("name", [n for n, p in MGH.items() if p.f_min == 0 and p.x_min is None])

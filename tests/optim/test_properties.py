@@ -49,8 +49,14 @@ def _check(opt, x, lower, upper, closure, steps, closure_at):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 10_000), m=st.integers(1, 8), p=st.integers(1, 5), log_cond=st.sampled_from([0, 4, 9, 14]),
-       name=st.sampled_from(sorted(OPTIMIZERS)), bounded=st.booleans())
+@given(
+    seed=st.integers(0, 10_000),
+    m=st.integers(1, 8),
+    p=st.integers(1, 5),
+    log_cond=st.sampled_from([0, 4, 9, 14]),
+    name=st.sampled_from(sorted(OPTIMIZERS)),
+    bounded=st.booleans(),
+)
 def test_linear_problems(seed, m, p, log_cond, name, bounded):
     A, b, x0, lower, upper = _problem(seed, m, p, log_cond)
     x = torch.nn.Parameter(x0.clone())
@@ -60,8 +66,14 @@ def test_linear_problems(seed, m, p, log_cond, name, bounded):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 10_000), m=st.integers(2, 8), p=st.integers(1, 4), log_cond=st.sampled_from([0, 6, 12]),
-       name=st.sampled_from(sorted(OPTIMIZERS)), bounded=st.booleans())
+@given(
+    seed=st.integers(0, 10_000),
+    m=st.integers(2, 8),
+    p=st.integers(1, 4),
+    log_cond=st.sampled_from([0, 6, 12]),
+    name=st.sampled_from(sorted(OPTIMIZERS)),
+    bounded=st.booleans(),
+)
 def test_nonlinear_problems(seed, m, p, log_cond, name, bounded):
     A, b, x0, lower, upper = _problem(seed, m, p, log_cond)
     x = torch.nn.Parameter(x0.clone())
@@ -72,9 +84,13 @@ def test_nonlinear_problems(seed, m, p, log_cond, name, bounded):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 10_000), p=st.integers(1, 4), batch=st.integers(1, 4),
-       name=st.sampled_from(sorted(OPTIMIZERS)),
-       singular=st.booleans())
+@given(
+    seed=st.integers(0, 10_000),
+    p=st.integers(1, 4),
+    batch=st.integers(1, 4),
+    name=st.sampled_from(sorted(OPTIMIZERS)),
+    singular=st.booleans(),
+)
 def test_random_models_batched(seed, p, batch, name, singular):
     """Random PSD (possibly singular) models, inconsistent with any residual: still no NaN, bounds hold."""
     g = torch.Generator().manual_seed(seed)
@@ -82,9 +98,11 @@ def test_random_models_batched(seed, p, batch, name, singular):
     opt = OPTIMIZERS[name]([{"params": [x], "lower": 0.0, "upper": 1.0}])
     for _ in range(4):
         J = torch.randn(batch, 1 if singular else p + 1, p, generator=g, dtype=DT)
-        model = QuadraticModel(torch.rand(batch, generator=g, dtype=DT) * 5,
-                               torch.randn(batch, p, generator=g, dtype=DT),
-                               J.transpose(-1, -2) @ J)
+        model = QuadraticModel(
+            torch.rand(batch, generator=g, dtype=DT) * 5,
+            torch.randn(batch, p, generator=g, dtype=DT),
+            J.transpose(-1, -2) @ J,
+        )
         opt.step(lambda: model)
         info = opt.last_step_info()
         assert torch.isfinite(x).all() and (x >= 0).all() and (x <= 1).all()

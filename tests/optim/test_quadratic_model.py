@@ -21,8 +21,7 @@ def test_from_residuals_square_root_fills_factor_and_qtr(m, p, batch):
     k = min(m, p)
     assert model.factor.shape == batch + (k, p) and model.qtr.shape == batch + (k,)
     torch.testing.assert_close(model.factor.transpose(-1, -2) @ model.factor, J.transpose(-1, -2) @ J)
-    torch.testing.assert_close(2.0 * (model.factor.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1),
-                               model.grad)
+    torch.testing.assert_close(2.0 * (model.factor.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1), model.grad)
 
 
 def test_gram_is_formed_from_the_factor_only_when_read():
@@ -59,8 +58,13 @@ def test_factor_model_gives_the_gram_model_step(name):
     for kw in ({"gram": J.T @ J}, {"factor": J, "qtr": r}, {"factor": J}):
         x = torch.nn.Parameter(torch.zeros(3, dtype=DT))
         opt = OPTIMIZERS[name]([x])
-        opt.step(lambda kw=kw, opt=opt: QuadraticModel((r * r).sum(), 2.0 * J.T @ r, **kw) if not opt.state else
-                 QuadraticModel(torch.tensor(0.0, dtype=DT), torch.zeros(3, dtype=DT), torch.eye(3, dtype=DT)))
+        opt.step(
+            lambda kw=kw, opt=opt: (
+                QuadraticModel((r * r).sum(), 2.0 * J.T @ r, **kw)
+                if not opt.state
+                else QuadraticModel(torch.tensor(0.0, dtype=DT), torch.zeros(3, dtype=DT), torch.eye(3, dtype=DT))
+            )
+        )
         steps.append(x.detach().clone())
         info = opt.last_step_info()
         assert info.status == "running" and info.stop_test is None and isinstance(info.message, str)

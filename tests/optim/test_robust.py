@@ -133,9 +133,9 @@ def test_irls_reweighting_gives_the_exact_gradient(name):
     torch.testing.assert_close(grad_irls, grad_auto, rtol=1e-12, atol=1e-14)
 
     h = 1e-6
-    fd = torch.stack([
-        (loss.loss(resid(x + h * e)) - loss.loss(resid(x - h * e))) / (2 * h) for e in torch.eye(3, dtype=DT)
-    ])
+    fd = torch.stack(
+        [(loss.loss(resid(x + h * e)) - loss.loss(resid(x - h * e))) / (2 * h) for e in torch.eye(3, dtype=DT)]
+    )
     torch.testing.assert_close(grad_irls, fd, rtol=1e-6, atol=1e-8)
 
     # the reweighted residual, with the weights held fixed, differentiates to √w·J
@@ -175,8 +175,16 @@ def test_robust_fit_matches_scipy():
     y = 0.8 * t - 0.3 + 0.02 * rng.standard_normal(t.size)
     y[[5, 17, 30]] += [1.0, -2.0, 1.5]
     scale = 0.05
-    ref = least_squares(lambda x: x[0] * t + x[1] - y, [0.0, 0.0], loss="huber", f_scale=scale,
-                        method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    ref = least_squares(
+        lambda x: x[0] * t + x[1] - y,
+        [0.0, 0.0],
+        loss="huber",
+        f_scale=scale,
+        method="trf",
+        xtol=1e-15,
+        ftol=1e-15,
+        gtol=1e-15,
+    )
     tt, yy = torch.as_tensor(t), torch.as_tensor(y)
     jac = torch.stack([tt, torch.ones_like(tt)], dim=-1)
     hub = HuberLoss(scale)
@@ -230,7 +238,6 @@ def test_a_subclass_overrides_two_methods():
     loss = Arctan(scale=2.0)
     expected = 4.0 * np.arctan((r.numpy() / 2.0) ** 2)
     np.testing.assert_allclose(loss.loss(r).item(), expected.sum(), rtol=1e-14)
-    np.testing.assert_allclose(irls_weights(r, loss).numpy(), _scipy_rho("arctan", (r.numpy() / 2) ** 2)[1],
-                               rtol=1e-14)
+    np.testing.assert_allclose(irls_weights(r, loss).numpy(), _scipy_rho("arctan", (r.numpy() / 2) ** 2)[1], rtol=1e-14)
     with pytest.raises(NotImplementedError, match="must implement rho"):
         RobustLoss().loss(r)

@@ -193,8 +193,10 @@ def test_tolerances_are_validated(key, bad):
 def test_a_step_kept_short_by_the_damping_is_not_convergence():
     # Meyer's problem (MGH #10; NIST MGH10, start 1): from (2, 4e5, 2.5e4) the damped steps are ~1e-8 of ‖θ‖
     # while the Gauss-Newton step is 1e4 of it; xtol and ftol must not fire there (they once did, at F = 1.4e9)
-    y = torch.tensor([34780, 28610, 23650, 19630, 16370, 13720, 11540, 9744, 8261, 7030, 6005, 5147, 4427, 3820,
-                      3307, 2872], dtype=DT)
+    y = torch.tensor(
+        [34780, 28610, 23650, 19630, 16370, 13720, 11540, 9744, 8261, 7030, 6005, 5147, 4427, 3820, 3307, 2872],
+        dtype=DT,
+    )
     t = 45.0 + 5.0 * torch.arange(1, 17, dtype=DT)
     b = torch.nn.Parameter(torch.tensor([2.0, 4e5, 2.5e4], dtype=DT))
     opt = ALM([b])

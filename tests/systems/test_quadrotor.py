@@ -79,8 +79,9 @@ def test_rhs_is_the_rigid_body_model():
 def test_step_is_euler_with_the_exponential_map_and_stays_on_so3():
     quad = Quadrotor()
     gen = torch.Generator().manual_seed(2)
-    x = join_state(torch.randn(3, generator=gen), torch.randn(3, generator=gen), 3 * torch.randn(3, generator=gen),
-                   torch.eye(3))
+    x = join_state(
+        torch.randn(3, generator=gen), torch.randn(3, generator=gen), 3 * torch.randn(3, generator=gen), torch.eye(3)
+    )
     u = torch.tensor([40.0, 0.3, -0.1, 0.2])
     dt = 0.0025
     nxt = quad.step(x, u, dt)
