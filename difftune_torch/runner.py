@@ -175,6 +175,7 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
     summary = results_summary(cfg, experiment, result)
     if true_rmse is not None:
         summary.update(true_rmse.summary())
+        summary.update(_estimation_summary(experiment, tuner))
     if output_dir is not None:
         results = output_dir / "results.json"
         with _writing(results, "results.json was not written (it is written whole or not at all)"):
@@ -183,6 +184,18 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
             with _writing(output_dir / "loss.png, tracking.png", f"{results} is complete"):
                 write_figures(cfg, experiment, result, initial_gains, output_dir)
     return summary
+
+
+def _estimation_summary(experiment: Experiment, tuner: Tuner) -> dict[str, Any]:
+    """``estimation_rmse_final``: the estimator's RMSE against the truth at the last iterate, per error
+    coordinate of its filter's manifold (the mean over trials), when the loop has a filter."""
+    manifold = getattr(getattr(experiment.simulate, "filter", None), "manifold", None)
+    trajectory = tuner.evaluate().trajectory  # memoised: the last iterate's experiment, no new rollout
+    if manifold is None or trajectory.true_states is None:
+        return {}
+    from .estimation import estimation_rmse
+
+    return {"estimation_rmse_final": estimation_rmse(trajectory, manifold).double().mean(0).tolist()}
 
 
 def _stateful_parts(experiment: Experiment) -> tuple[dict[str, Any], Any]:

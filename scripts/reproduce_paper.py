@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import subprocess
 import sys
 import time
@@ -180,6 +181,10 @@ def run_case(case: str, method: str, args: argparse.Namespace) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    handler = logging.StreamHandler(sys.stdout)  # the runner's one line per iteration, with the time
+    handler.setFormatter(logging.Formatter("[%(asctime)s] %(message)s", "%H:%M:%S"))
+    logging.getLogger("difftune_torch").addHandler(handler)
+    logging.getLogger("difftune_torch").setLevel(logging.INFO)
     args.results = args.results.resolve()
     args.runs = args.runs.resolve()
     if not args.render:
