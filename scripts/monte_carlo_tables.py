@@ -1,20 +1,45 @@
-"""Tables in the format of the paper's appendix A.1/A.2 from scripts/noisy_monte_carlo.py's JSON files.
+"""Tables in the format of the paper's appendix A.1/A.2 from the noisy Monte Carlo's results files.
 
-    python scripts/monte_carlo_tables.py outputs/noisy_mc_reduced > tables.md
-    python scripts/monte_carlo_tables.py results/noisy_mc_100x20 --figure docs/figures/noisy_vs_clean.png
+The noisy runs are the files of ``scripts/reproduce_paper.py --noisy`` (the ``<case>_noisy``
+presets through the runner), ``results/paper_noisy/<case>/<method>.json``, each beside the
+noise-free run of the same case and method, ``results/paper/<case>/<method>.json``, compared over
+the iterations both have. An appendix column with no such run is read from the earlier runs in
+``results/noisy_mc_100x20/`` (``<trajectory>_<method>.json`` with a ``noise_free`` and a ``noisy``
+part, made before the paper presets existed, with the library methods of that time); the
+column's header says which.
 
-Per trajectory: tuned gains, mean ± std over the noisy trials, per method, beside
-the paper's values; then the largest relative gap between the mean noisy loss
-and the noise-free loss per method, the true RMSE, and the EKF's estimation RMSE.
+    python scripts/monte_carlo_tables.py            # rewrite the generated blocks of the docs
+    python scripts/monte_carlo_tables.py --check    # exit 1 if a committed block differs from the data
+    python scripts/monte_carlo_tables.py --figure   # also draw docs/figures/noisy_vs_clean.png
+
+Per trajectory: the tuned gains, mean ± std over the noisy trials, per method, beside the
+paper's; then per method the largest relative gap between the mean noisy loss and the
+noise-free loss, the true RMSE, and the EKF's estimation RMSE. The blocks, each between
+``<!-- paper-tables:NAME begin -->`` and ``<!-- paper-tables:NAME end -->``, are in
+``docs/monte_carlo_tables.md`` and (the gaps) ``docs/paper_reproduction.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import math
+import sys
 from pathlib import Path
 
-METHODS = ["gd", "gdm", "ls", "gn", "lm"]
+REPO = Path(__file__).resolve().parent.parent
+NOISY = REPO / "results" / "paper_noisy"
+CLEAN = REPO / "results" / "paper"
+EARLIER = REPO / "results" / "noisy_mc_100x20"
+DOC = REPO / "docs" / "monte_carlo_tables.md"
+PAPER_DOC = REPO / "docs" / "paper_reproduction.md"
+FIGURE = REPO / "docs" / "figures" / "noisy_vs_clean.png"
+
+#: appendix columns -> the preset that is the paper's method
+PRESETS = {"gd": "gd", "gdm": "gdm", "ls": "ls_paper", "gn": "gn_paper", "lm": "lm_paper"}
+METHODS = list(PRESETS)
+TRAJECTORIES = {"circle": "quad_circle", "figure8": "quad_figure8"}
 AXES = ["x", "y", "z"]
 GROUPS = [("k_x", "k_p", 16), ("k_v", "k_v", 5.6), ("k_R", "k_R", 8.8), ("k_Omega", "k_ω", 2.54)]
 # Paper appendix tables A.1 (3D circle) and A.2 (3D figure 8): (mean, std) per gain, x/y/z, per method.
@@ -165,39 +190,233 @@ PAPER = {
     },
 }
 TITLES = {"circle": "A.1 — 3D circle", "figure8": "A.2 — 3D figure 8"}
+PLACES = {"circle": "3D circle", "figure8": "3D figure 8"}
+#: the estimator's error coordinates (QuadrotorManifold: δp, δv, δΩ, δθ), three each
+EKF_GROUPS = ("position_m", "velocity_m_s", "angular_velocity_rad_s", "attitude_rad")
 
 
-def load(folder: Path) -> dict:
+def _flat_gains(gains: dict) -> list[float]:
+    return [float(v) for name, _, _ in GROUPS for v in gains[name]]
+
+
+def _from_runner(noisy: dict, clean: dict | None, method: str) -> dict:
+    """A ``reproduce_paper.py --noisy`` run (and its noise-free counterpart) in the tables' terms."""
+    est = noisy["estimation_rmse_final"]
+    return {
+        "label": f"{method.upper()} (`{PRESETS[method]}`)",
+        "earlier": False,
+        "trials": noisy["trials"],
+        "iterations": noisy["iterations"],
+        "status": noisy["status"],
+        "wall_s": noisy["wall_time_s"],
+        "gains_mean": _flat_gains(noisy["gains_mean"]),
+        "gains_std": _flat_gains(noisy["gains_std"]),
+        "loss_mean": noisy["loss_history_mean"],
+        "loss_std": noisy["loss_history_std"],
+        "true_rmse_mean": noisy["true_rmse_history"],
+        "true_rmse_std": noisy["true_rmse_history_std"],
+        "ekf": {key: math.sqrt(sum(e * e for e in est[3 * i : 3 * i + 3])) for i, key in enumerate(EKF_GROUPS)},
+        "clean": None
+        if clean is None
+        else {
+            "iterations": clean["iterations"],
+            "status": clean["status"],
+            "loss": clean["loss_history"],
+            "rmse": clean["rmse_history"],
+        },
+    }
+
+
+def _from_earlier(record: dict, method: str) -> dict:
+    """A file of the earlier Monte Carlo (``noise_free`` and ``noisy`` parts) in the tables' terms."""
+    noisy, clean = record["noisy"], record.get("noise_free")
+    return {
+        "label": f"{method.upper()} (earlier `{method}`)",
+        "earlier": True,
+        "trials": noisy["trials"],
+        "iterations": noisy["iterations"],
+        "status": noisy["status"],
+        "wall_s": noisy["wall_time_s"],
+        "gains_mean": noisy["gains_mean"],
+        "gains_std": noisy["gains_std"],
+        "loss_mean": noisy["loss_history_mean"],
+        "loss_std": noisy["loss_history_std"],
+        "true_rmse_mean": noisy["true_rmse_history_mean"],
+        "true_rmse_std": noisy["true_rmse_history_std"],
+        "ekf": noisy["ekf_rmse_final"],
+        "clean": None
+        if clean is None
+        else {
+            "iterations": clean["iterations"],
+            "status": clean["status"],
+            "loss": clean["loss_history_mean"],
+            "rmse": clean["rmse_history_mean"],
+        },
+    }
+
+
+def load(noisy: Path = NOISY, clean: Path = CLEAN, earlier: Path | None = EARLIER) -> dict:
+    """``{(trajectory, method): run}``: the runner's noisy files first, else the earlier ones."""
     runs = {}
-    for path in sorted(folder.glob("*.json")):
-        record = json.loads(path.read_text())
-        if "noisy" in record:
-            runs[(record["noisy"]["trajectory"], record["noisy"]["method"])] = record
+    for trajectory, case in TRAJECTORIES.items():
+        for method, preset in PRESETS.items():
+            path = noisy / case / f"{preset}.json"
+            if path.exists():
+                clean_path = clean / case / f"{preset}.json"
+                clean_run = json.loads(clean_path.read_text()) if clean_path.exists() else None
+                runs[(trajectory, method)] = _from_runner(json.loads(path.read_text()), clean_run, method)
+                continue
+            path = None if earlier is None else earlier / f"{trajectory}_{method}.json"
+            if path is not None and path.exists():
+                runs[(trajectory, method)] = _from_earlier(json.loads(path.read_text()), method)
     return runs
 
 
-def figure(runs: dict, path: Path) -> None:
+def largest_gap(run: dict) -> tuple[float, int, int] | None:
+    """``max_k |mean noisy loss_k − noise-free loss_k| / noise-free loss_k`` over the iterations both
+    runs have, the k where it is largest, and the last k compared; None without a noise-free run."""
+    if run["clean"] is None:
+        return None
+    clean, noisy = run["clean"]["loss"], run["loss_mean"]
+    n = min(len(clean), len(noisy))
+    gaps = [abs(noisy[k] - clean[k]) / clean[k] for k in range(n)]
+    worst = max(range(n), key=gaps.__getitem__)
+    return gaps[worst], worst, n - 1
+
+
+def gains_block(runs: dict, trajectory: str) -> str:
+    methods = [m for m in METHODS if (trajectory, m) in runs]
+    if not methods:
+        return f"(no noisy runs of the {trajectory} yet)"
+    first = runs[(trajectory, methods[0])]
+    lines = [
+        f"Table {TITLES[trajectory]} (ours: {first['trials']} trials, {first['iterations']} iterations; "
+        "paper: 100 trials, 100 iterations)",
+        "",
+    ]
+
+    def header(m: str) -> str:  # a run that stopped early: the gains of its last iteration
+        run = runs[(trajectory, m)]
+        stopped = "" if run["iterations"] == first["iterations"] else f", iteration {run['iterations']}: stopped"
+        return f"{run['label']} ours{stopped} | {m.upper()} paper"
+
+    lines.append("| parameter | axis | " + " | ".join(header(m) for m in methods) + " |")
+    lines.append("|---|---|" + "---|---|" * len(methods))
+    for g, (_name, label, init) in enumerate(GROUPS):
+        for a, axis in enumerate(AXES):
+            i = 3 * g + a
+            cells = []
+            for m in methods:
+                run = runs[(trajectory, m)]
+                pm, ps = PAPER[trajectory][m][i]
+                cells.append(f"{run['gains_mean'][i]:.2f} ± {run['gains_std'][i]:.3f} | {pm:.2f} ± {ps:.3f}")
+            head = f"{label} (init. {init})" if a == 0 else ""
+            lines.append(f"| {head} | {axis} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def comparison_block(runs: dict, trajectory: str) -> str:
+    methods = [m for m in METHODS if (trajectory, m) in runs]
+    lines = [
+        "| method | iterations noisy (status) | noise-free run (status) | compared at iteration "
+        "| loss noise-free (first → there) | mean noisy loss (first → there) | largest relative gap (at it.) "
+        "| true RMSE noisy (m, there) | RMSE noise-free (m, there) | EKF RMSE p / v / Ω / θ | wall s noisy |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for m in methods:
+        run = runs[(trajectory, m)]
+        clean, e = run["clean"], run["ekf"]
+        ekf = (
+            f"{e['position_m']:.4f} m / {e['velocity_m_s']:.4f} m/s / {e['angular_velocity_rad_s']:.5f} rad/s "
+            f"/ {e['attitude_rad']:.5f} rad"
+        )
+        noisy_cells = f"{run['iterations']} ({run['status']})"
+        if clean is None:
+            lines.append(
+                f"| {run['label']} | {noisy_cells} | not run | – | – | – | – | – | – | {ekf} | {run['wall_s']:.0f} |"
+            )
+            continue
+        gap, worst, n = largest_gap(run)
+        lc, ln = clean["loss"], run["loss_mean"]
+        lines.append(
+            f"| {run['label']} | {noisy_cells} | {clean['iterations']} ({clean['status']}) | {n} "
+            f"| {lc[0]:.2f} → {lc[n]:.2f} | {ln[0]:.2f} → {ln[n]:.2f} (std {run['loss_std'][n]:.2f}) "
+            f"| {100 * gap:.2f} % ({worst}) "
+            f"| {run['true_rmse_mean'][n]:.4f} ± {run['true_rmse_std'][n]:.4f} | {clean['rmse'][n]:.4f} "
+            f"| {ekf} | {run['wall_s']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def gaps_block(runs: dict) -> str:
+    """Per method and trajectory: the largest noisy-vs-noise-free gap, and the true RMSE of both runs."""
+    lines = [
+        "| method | "
+        + " | ".join(f"{t}: largest gap (at it. / of) | true RMSE noisy / noise-free (m)" for t in PLACES.values())
+        + " |",
+        "|---|" + "---|---|" * len(PLACES),
+    ]
+    for m in METHODS:
+        cells, label = [], None
+        for t in PLACES:
+            run = runs.get((t, m))
+            found = None if run is None else largest_gap(run)
+            label = label or (None if run is None else run["label"])
+            if found is None:
+                cells.append("not run | –")
+                continue
+            gap, worst, n = found
+            cells.append(
+                f"{100 * gap:.2f} % ({worst} / {n}) | {run['true_rmse_mean'][n]:.4f} ± "
+                f"{run['true_rmse_std'][n]:.4f} / {run['clean']['rmse'][n]:.4f}"
+            )
+        if label is not None:
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def blocks(runs: dict) -> dict[Path, dict[str, str]]:
+    return {
+        DOC: {
+            "mc_gains_circle": gains_block(runs, "circle"),
+            "mc_noisy_vs_clean_circle": comparison_block(runs, "circle"),
+            "mc_gains_figure8": gains_block(runs, "figure8"),
+            "mc_noisy_vs_clean_figure8": comparison_block(runs, "figure8"),
+            "mc_gaps": gaps_block(runs),
+        },
+        PAPER_DOC: {"mc_gaps": gaps_block(runs)},
+    }
+
+
+def render_all(runs: dict | None = None, write: bool = True) -> list[Path]:
+    """Rewrite (``write``) or compare the generated blocks; returns the files that differ(ed)."""
+    spec = importlib.util.spec_from_file_location("render_paper_tables", REPO / "scripts" / "render_paper_tables.py")
+    renderer = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(renderer)
+    return renderer.rewrite_blocks(blocks(load() if runs is None else runs), write=write)
+
+
+def figure(runs: dict, path: Path = FIGURE) -> Path:
     """Per trajectory and method: the noise-free loss and the mean noisy loss ± 3 std over the trials."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    trajectories = [t for t in ("circle", "figure8") if any(key[0] == t for key in runs)]
+    trajectories = [t for t in TRAJECTORIES if any(key[0] == t for key in runs)]
     fig, axes = plt.subplots(
         len(trajectories), len(METHODS), figsize=(3.2 * len(METHODS), 2.8 * len(trajectories)), squeeze=False
     )
     for row, trajectory in enumerate(trajectories):
         for col, method in enumerate(METHODS):
             ax = axes[row][col]
-            ax.set_title(f"{trajectory}, {method.upper()}", fontsize=9)
             if (trajectory, method) not in runs:
+                ax.set_title(f"{trajectory}, {method.upper()}", fontsize=9)
                 ax.set_axis_off()
                 continue
-            record = runs[(trajectory, method)]
-            noisy = record["noisy"]
-            mean = noisy["loss_history_mean"]
-            std = noisy["loss_history_std"]
+            run = runs[(trajectory, method)]
+            ax.set_title(f"{trajectory}, {run['label'].replace('`', '')}", fontsize=8)
+            mean, std = run["loss_mean"], run["loss_std"]
             k = range(len(mean))
             ax.fill_between(
                 k,
@@ -206,9 +425,10 @@ def figure(runs: dict, path: Path) -> None:
                 alpha=0.3,
                 label="noisy mean ± 3 std",
             )
-            ax.plot(k, mean, marker="o", markersize=2, label=f"noisy mean ({noisy['trials']} trials)")
-            if "noise_free" in record:
-                ax.plot(record["noise_free"]["loss_history_mean"], "k--", marker="x", markersize=3, label="noise-free")
+            ax.plot(k, mean, marker="o", markersize=2, label=f"noisy mean ({run['trials']} trials)")
+            if run["clean"] is not None:
+                clean = run["clean"]["loss"][: len(mean)]
+                ax.plot(clean, "k--", marker="x", markersize=3, label="noise-free")
             ax.set_xlabel("iteration", fontsize=8)
             ax.set_ylabel("loss", fontsize=8)
             ax.tick_params(labelsize=7)
@@ -217,67 +437,30 @@ def figure(runs: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return path
 
 
-def main(folder: Path) -> None:
-    runs = load(folder)
-    for trajectory in ("circle", "figure8"):
-        methods = [m for m in METHODS if (trajectory, m) in runs]
-        if not methods:
-            continue
-        first = runs[(trajectory, methods[0])]["noisy"]
-        print(
-            f"\n### Table {TITLES[trajectory]} (ours: {first['trials']} trials, {first['iterations']} iterations; "
-            f"paper: 100 trials, 100 iterations)\n"
-        )
-
-        def ours(m, trajectory=trajectory, first=first):  # a run that stopped early: gains of its last iteration
-            done = runs[(trajectory, m)]["noisy"]["iterations"]
-            return f"{m.upper()} ours" + ("" if done == first["iterations"] else f" (iteration {done}: stopped)")
-
-        print("| parameter | axis | " + " | ".join(f"{ours(m)} | {m.upper()} paper" for m in methods) + " |")
-        print("|---|---|" + "---|---|" * len(methods))
-        for g, (_name, label, init) in enumerate(GROUPS):
-            for a, axis in enumerate(AXES):
-                i = 3 * g + a
-                cells = []
-                for m in methods:
-                    noisy = runs[(trajectory, m)]["noisy"]
-                    pm, ps = PAPER[trajectory][m][i]
-                    cells.append(f"{noisy['gains_mean'][i]:.2f} ± {noisy['gains_std'][i]:.3f} | {pm:.2f} ± {ps:.3f}")
-                head = f"{label} (init. {init})" if a == 0 else ""
-                print(f"| {head} | {axis} | " + " | ".join(cells) + " |")
-        print(f"\n#### Noisy vs noise-free, {trajectory}\n")
-        print(
-            "| method | iterations noise-free / noisy (status) | compared at iteration "
-            "| loss noise-free (first → there) | mean noisy loss (first → there) | largest relative gap "
-            "| true RMSE noisy (m, there) "
-            "| RMSE noise-free (m, there) | EKF RMSE p / v / Ω / θ | wall s (clean / noisy) |"
-        )
-        print("|---|---|---|---|---|---|---|---|---|---|")
-        for m in methods:
-            clean, noisy = runs[(trajectory, m)].get("noise_free"), runs[(trajectory, m)]["noisy"]
-            lc, ln = clean["loss_history_mean"], noisy["loss_history_mean"]
-            n = min(len(lc), len(ln))
-            gap = max(abs(ln[k] - lc[k]) / lc[k] for k in range(n))
-            e = noisy["ekf_rmse_final"]
-            print(
-                f"| {m.upper()} | {clean['iterations']} / {noisy['iterations']} "
-                f"({clean['status']} / {noisy['status']}) "
-                f"| {n - 1} | {lc[0]:.2f} → {lc[n - 1]:.2f} | {ln[0]:.2f} → {ln[n - 1]:.2f} "
-                f"(std {noisy['loss_history_std'][n - 1]:.2f}) | {100 * gap:.2f} % "
-                f"| {noisy['true_rmse_history_mean'][n - 1]:.4f} ± {noisy['true_rmse_history_std'][n - 1]:.4f} "
-                f"| {clean['rmse_history_mean'][n - 1]:.4f} "
-                f"| {e['position_m']:.4f} m / {e['velocity_m_s']:.4f} m/s / {e['angular_velocity_rad_s']:.5f} rad/s "
-                f"/ {e['attitude_rad']:.5f} rad | {clean['wall_time_s']:.0f} / {noisy['wall_time_s']:.0f} |"
-            )
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--noisy", type=Path, default=NOISY, help=f"the noisy runs (default {NOISY})")
+    parser.add_argument("--clean", type=Path, default=CLEAN, help=f"the noise-free runs (default {CLEAN})")
+    parser.add_argument("--check", action="store_true", help="compare only; exit 1 if a block differs")
+    parser.add_argument("--figure", action="store_true", help=f"also draw {FIGURE.relative_to(REPO)}")
+    parser.add_argument("--print", action="store_true", help="print the blocks instead of writing them")
+    args = parser.parse_args(argv)
+    runs = load(args.noisy, args.clean)
+    if args.print:
+        for named in blocks(runs).values():
+            for name, body in named.items():
+                print(f"\n<!-- {name} -->\n{body}")
+        return 0
+    if args.figure and not args.check:
+        print(f"drew {figure(runs).relative_to(REPO)}")
+    changed = render_all(runs, write=not args.check)
+    for path in changed:
+        print(f"{'differs' if args.check else 'rendered'}: {path.relative_to(REPO)}")
+    return 1 if args.check and changed else 0
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("folder", type=Path, nargs="?", default=Path("results/noisy_mc_100x20"))
-    parser.add_argument("--figure", type=Path, default=None, help="also write the loss curves as a PNG")
-    args = parser.parse_args()
-    main(args.folder)
-    if args.figure is not None:
-        figure(load(args.folder), args.figure)
+    sys.exit(main())

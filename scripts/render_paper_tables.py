@@ -349,8 +349,14 @@ def committed_block(text: str, name: str) -> str | None:
 
 def render_all(folder: Path = RESULTS, write: bool = True) -> list[Path]:
     """Rewrite (``write``) or compare the generated blocks; returns the files that differ(ed)."""
+    return rewrite_blocks(blocks(load_results(folder)), write)
+
+
+def rewrite_blocks(named_blocks: dict[Path, dict[str, str]], write: bool = True) -> list[Path]:
+    """Put each ``{file: {block name: body}}`` between its markers (``write``) or compare; the files
+    that differ(ed). A block name missing from its file is an error."""
     changed = []
-    for path, named in blocks(load_results(folder)).items():
+    for path, named in named_blocks.items():
         text = path.read_text()
         new = text
         for name, body in named.items():

@@ -9,11 +9,15 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 
 
-def _renderer():
-    spec = importlib.util.spec_from_file_location("render_paper_tables", REPO / "scripts" / "render_paper_tables.py")
+def _script(name: str):
+    spec = importlib.util.spec_from_file_location(name, REPO / "scripts" / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def _renderer():
+    return _script("render_paper_tables")
 
 
 def test_the_committed_tables_are_the_rendered_results():
@@ -56,3 +60,62 @@ def test_a_missing_run_is_marked_not_run(tmp_path):
     row = next(line for line in table.splitlines() if line.startswith("| LS"))
     assert "7.85e-05, 45 it., stalled | -7.6 %" in row
     assert row.count("not run") == 2  # the two quadrotor cases
+
+
+def test_the_committed_monte_carlo_tables_are_the_rendered_results():
+    tables = _script("monte_carlo_tables")
+    differs = tables.render_all(write=False)
+    assert not differs, (
+        f"{[str(p.relative_to(REPO)) for p in differs]} differ from results/paper_noisy and results/paper: "
+        f"run python scripts/monte_carlo_tables.py instead of editing the tables"
+    )
+
+
+def _runner_file(loss: list[float], k_x: list[float], **extra) -> dict:
+    gains = {"k_x": k_x, "k_v": [5.6] * 3, "k_R": [8.81] * 3, "k_Omega": [2.54] * 3}
+    return {
+        "trials": 3,
+        "iterations": len(loss) - 1,
+        "status": "max_iterations",
+        "wall_time_s": 12.0,
+        "loss_history": loss,
+        "rmse_history": [0.3] * len(loss),
+        "gains": gains,
+        **extra,
+    }
+
+
+def test_the_monte_carlo_tables_read_the_runner_files(tmp_path):
+    tables = _script("monte_carlo_tables")
+    noisy, clean = tmp_path / "paper_noisy" / "quad_circle", tmp_path / "paper" / "quad_circle"
+    noisy.mkdir(parents=True)
+    clean.mkdir(parents=True)
+    est = [3.0, 4.0, 0.0] + [0.0, 0.0, 1.0] + [2.0, 0.0, 0.0] + [0.0, 0.0, 0.5]
+    noisy_run = _runner_file(
+        [101.0, 52.0, 22.0],
+        [16.0, 17.0, 18.0],
+        loss_history_mean=[101.0, 52.0, 22.0],
+        loss_history_std=[1.0, 2.0, 3.0],
+        gains_mean={"k_x": [16.0, 17.0, 18.0], "k_v": [5.6] * 3, "k_R": [8.81] * 3, "k_Omega": [2.54] * 3},
+        gains_std={"k_x": [0.1, 0.2, 0.3], "k_v": [0.0] * 3, "k_R": [0.0] * 3, "k_Omega": [0.0] * 3},
+        true_rmse_history=[0.3, 0.2, 0.1],
+        true_rmse_history_std=[0.01, 0.02, 0.03],
+        estimation_rmse_final=est,
+    )
+    (noisy / "ls_paper.json").write_text(json.dumps(noisy_run))
+    # the noise-free run is longer: the comparison stops at the noisy run's last iteration (2)
+    (clean / "ls_paper.json").write_text(json.dumps(_runner_file([100.0, 50.0, 20.0, 10.0], [16.0] * 3)))
+    runs = tables.load(tmp_path / "paper_noisy", tmp_path / "paper", earlier=None)
+    assert set(runs) == {("circle", "ls")}
+    run = runs[("circle", "ls")]
+    gap, worst, last = tables.largest_gap(run)
+    assert (worst, last) == (2, 2) and abs(gap - 0.1) < 1e-12  # |22 - 20| / 20
+    assert run["ekf"] == {
+        "position_m": 5.0,
+        "velocity_m_s": 1.0,
+        "angular_velocity_rad_s": 2.0,
+        "attitude_rad": 0.5,
+    }
+    row = next(line for line in tables.gains_block(runs, "circle").splitlines() if line.startswith("| k_p"))
+    assert row.startswith("| k_p (init. 16) | x | 16.00 ± 0.100 | 16.18 ± 0.001 |")
+    assert "| LS (`ls_paper`) | 10.00 % (2 / 2) | 0.1000 ± 0.0300 / 0.3000 | not run | – |" in tables.gaps_block(runs)

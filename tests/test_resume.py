@@ -95,6 +95,9 @@ def test_the_ekf_preset_resumes_exactly_with_its_own_noise_stream(tmp_path):
     ]
     reference = run_experiment(make_cfg(*overrides), tmp_path / "straight")
     assert "final_true_rmse" in reference and len(reference["true_rmse_history"]) == 4
+    # the filter's error against the truth, per state (x, y, ψ, v, ω): below the sensors' σ of 0.01
+    estimated = reference["estimation_rmse_final"]
+    assert len(estimated) == 5 and all(0.0 < e < 0.01 for e in estimated), estimated
     with pytest.raises(Interrupt):
         run_experiment(make_cfg(*overrides), tmp_path / "killed", callback=_kill_after(1))
     _same(run_experiment(make_cfg(*overrides, "resume=true"), tmp_path / "killed"), reference)
