@@ -13,13 +13,15 @@ problems are reached.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 from scipy.optimize import least_squares
 
-from benchmarks import least_squares as lsq
+import difftune_torch.optim as dto
+from difftune_torch.optim import problem_sets as lsq
 
 NIST = sorted(lsq.NIST_MODELS)
 MGH = {p.name: p for p in lsq.mgh_problems()}
@@ -61,6 +63,7 @@ def _scipy_fit(problem_residual, x0, method: str = "trf"):
 def test_the_nist_set_is_complete():
     assert set(lsq.NIST_HIGHER) <= set(NIST)
     assert len(NIST) == 16
+    assert lsq.nist_names() == tuple(NIST)  # a data file for every model, and a model for every data file
     for name in NIST:
         rec = lsq.load_nist(name)
         assert rec["name"] == name
@@ -163,12 +166,29 @@ def test_solved_means_within_a_relative_1e6_of_the_minimum():
     assert not lsq.is_solved(math.nan, 1.0) and not lsq.is_solved(math.inf, 0.0)
 
 
-def test_the_counting_closure_counts_every_call():
-    """ALM on Rosenbrock: solved, with nfev = closure calls ≥ njev, and the first solving evaluation counted."""
+def test_unknown_nist_names_are_refused_by_name():
+    with pytest.raises(ValueError, match="Rat99"):
+        lsq.load_nist("Rat99")
+
+
+def test_the_nist_data_ship_in_the_wheel():
+    """pyproject's package data names the NIST files, so an installed package can load them."""
+    tomllib = pytest.importorskip("tomllib")
+    root = Path(__file__).resolve().parents[2]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    package = root / "difftune_torch" / "optim"
+    shipped = {p for pattern in patterns["difftune_torch.optim"] for p in package.glob(pattern)}
+    assert {package / "data" / "nist" / f"{n}.json" for n in NIST} <= shipped
+
+
+def test_alm_solves_rosenbrock_from_the_problem_set():
     p = MGH["Rosenbrock"]
-    f, count, _ = lsq.run_method("AdaptiveLevenbergMarquardt", p, budget=300)
-    assert lsq.is_solved(f, p.f_min)
-    assert 1 <= count.to_solve <= count.nfev <= 300
-    assert 1 <= count.njev <= count.nfev
-    f_lm, count_lm, _ = lsq.run_method("scipy lm", p, budget=300)
-    assert lsq.is_solved(f_lm, p.f_min) and count_lm.njev <= count_lm.nfev
+    x = torch.tensor(p.x0, dtype=DT, requires_grad=True)
+    opt = dto.AdaptiveLevenbergMarquardt([x])
+    for _ in range(100):
+        opt.step(lambda: p.residual(x))
+        if opt.last_step_info().status in ("converged", "stalled"):
+            break
+    assert opt.last_step_info().status == "converged"
+    assert lsq.is_solved(float((p.residual(x.detach()) ** 2).sum()), p.f_min)
+    torch.testing.assert_close(x.detach(), torch.tensor(p.x_min, dtype=DT), rtol=0, atol=1e-6)
