@@ -232,9 +232,12 @@ class LeastSquaresOptimizer(Optimizer):
     gradient pushes outward (``θᵢ ≤ lowerᵢ`` and ``gᵢ > 0``, or ``θᵢ ≥ upperᵢ``
     and ``gᵢ < 0``) are *pinned*: they are removed from the model (their entry
     of ``g``, row and column of ``G`` and column of the factor are zeroed)
-    before the step is computed, and their step entry is zeroed after.  If the
-    step of a trial pushes further components outward, those are pinned too
-    for the next trial of the step (and the step is projected); the step is
+    before the step is computed, and their step entry is zeroed after.  So are
+    the free components on a bound that the model's Gauss-Newton step (solved by
+    the base) would push outward, so that :meth:`compute_step` runs once per
+    trial.  If the leaf's step of a trial pushes further components outward,
+    those are pinned too for the next trial of the step (and the step is
+    projected); the step is
     then projected, ``θ ← clamp(θ + ε, lower, upper)``; if projecting bends
     the step so much that the model predicts a *rise*, the largest feasible
     fraction of ``ε`` is taken instead.
@@ -764,7 +767,7 @@ class LeastSquaresOptimizer(Optimizer):
         last_step = torch.zeros_like(theta0)
         n_evals = 1
         n_trials = self.max_trials if self.evaluates_trials else 1
-        masked_models: dict[bytes, QuadraticModel] = {}
+        masked_models: dict = {}  # pinned mask (bytes) -> masked model; plus the Gauss-Newton pins
         for _ in range(n_trials):
             if not pending.any():
                 break
@@ -973,32 +976,66 @@ class LeastSquaresOptimizer(Optimizer):
         pinned: Tensor,
         lr: Tensor,
     ) -> tuple[Tensor, Tensor]:
-        """The leaf's step for one trial with every component that sits on a bound and would be
-        pushed outward pinned (removed from the model), scaled by the groups' ``lr``.
+        """The leaf's step for one trial, scaled by the groups' ``lr``, with the components that sit on
+        a bound and would be pushed outward pinned (removed from the model); :meth:`compute_step` runs
+        exactly once.
 
         A second-order step can push a component outward even where the gradient points inward;
         clamping it would then bend the step, and the fraction of it that stays feasible is zero, so
-        without this the method stalls on the bound.  Such a step is discarded: the state is rolled
-        back to what it was before the call (a shallow copy of the state dict, so hooks must replace
-        their state tensors rather than modify them in place), the component pinned and the step
-        solved again; the pins found carry over to the later trials of this step, so the state sees
-        one :meth:`compute_step` per trial.  Returns the step and the pinned mask.
+        without pinning the method stalls on the bound.  Before the leaf is asked, the base solves the
+        masked model's Gauss-Newton step itself (:func:`solve_least_squares`, with the leaf's
+        ``rcond`` option if it has one) and pins every free component on a bound that this step pushes
+        outward, repeating until none is (at most ``p`` solves, only while a free component sits on a
+        bound).  Should the leaf's own step still push a component outward (a damped or line-search
+        step can differ in sign from the Gauss-Newton one), that component is pinned for the later
+        trials of this step and this trial's step is projected by the caller.  Returns the step and
+        the pinned mask.
         """
-        snapshot = dict(st)
-        for _ in range(theta0.shape[-1] + 1):
-            key = pinned.cpu().numpy().tobytes()
+        pinned = self._pin_outward_gauss_newton(model, cache, theta0, lower, upper, pinned, lr)
+        key = pinned.cpu().numpy().tobytes()
+        free = (~pinned).to(model.grad.dtype)
+        if key not in cache:
+            cache[key] = _masked(model, free)
+        raw = self.compute_step(cache[key], st) * free * lr
+        raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
+        outward = ((theta0 <= lower) & (raw < 0)) | ((theta0 >= upper) & (raw > 0))
+        return raw, pinned | outward
+
+    def _pin_outward_gauss_newton(
+        self,
+        model: QuadraticModel,
+        cache: dict,
+        theta0: Tensor,
+        lower: Tensor,
+        upper: Tensor,
+        pinned: Tensor,
+        lr: Tensor,
+    ) -> Tensor:
+        """``pinned`` grown by the components on a bound that the masked model's Gauss-Newton step
+        pushes outward, until it pushes none (see :meth:`_trial_step`)."""
+        on_bound = (theta0 <= lower) | (theta0 >= upper)
+        rcond = self.defaults.get("rcond")
+        found = cache.setdefault(("gauss_newton_pins",), {})  # pinned mask -> its fixed point, per step
+        start = pinned.cpu().numpy().tobytes()
+        if start in found:
+            return found[start]
+        visited = [start]
+        for _ in range(theta0.shape[-1]):
+            if not (on_bound & ~pinned).any():
+                break
+            key = visited[-1]
             free = (~pinned).to(model.grad.dtype)
             if key not in cache:
                 cache[key] = _masked(model, free)
-            raw = self.compute_step(cache[key], st) * free * lr
-            raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
-            outward = ((theta0 <= lower) & (raw < 0)) | ((theta0 >= upper) & (raw > 0))
+            gn = la.solve_least_squares(cache[key], rcond) * free * lr
+            outward = ~pinned & (((theta0 <= lower) & (gn < 0)) | ((theta0 >= upper) & (gn > 0)))
             if not outward.any():
                 break
             pinned = pinned | outward
-            st.clear()
-            st.update(snapshot)
-        return raw, pinned
+            visited.append(pinned.cpu().numpy().tobytes())
+        for key in visited:
+            found[key] = pinned
+        return pinned
 
     def _check_current(self, model: QuadraticModel, batched: bool) -> None:
         ok = torch.isfinite(model.loss) & torch.isfinite(model.grad).all(-1)

@@ -95,9 +95,9 @@ def test_scaling_is_refused_matrix_free():
         opt.step(lambda: torch.sin(x) - 0.5)
 
 
-def test_a_re_solve_on_a_bound_leaves_the_state_of_one_compute_step_per_trial():
+def test_compute_step_runs_once_per_trial_when_a_bound_pins_a_component():
     # G couples the components so that the GN step pushes component 0 (on its bound, gradient
-    # inward) outward: the base pins it and solves again, rolling the state back in between
+    # inward) outward: the base pins it before asking the leaf, which is called once
     from difftune_torch.optim import GN
 
     class Counting(GN):
@@ -105,7 +105,6 @@ def test_a_re_solve_on_a_bound_leaves_the_state_of_one_compute_step_per_trial():
 
         def compute_step(self, model, state):
             Counting.calls += 1
-            state["trials"] = state.get("trials", 0) + 1
             return super().compute_step(model, state)
 
     G = torch.tensor([[1.0, 0.9], [0.9, 1.0]], dtype=DT)
@@ -113,6 +112,35 @@ def test_a_re_solve_on_a_bound_leaves_the_state_of_one_compute_step_per_trial():
     x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
     opt = Counting([{"params": [x], "lower": torch.tensor([0.0, -10.0], dtype=DT)}])
     opt.step(lambda: QuadraticModel(torch.tensor(5.0, dtype=DT), g, G))
-    assert Counting.calls == 2  # solved twice ...
-    assert opt.state[x]["trials"] == 1  # ... but the state saw one trial
+    assert Counting.calls == 1
     assert x[0].item() == 0.0 and x[1].item() == pytest.approx(1.0)  # the free component's GN step: −½ g₁/G₁₁
+
+
+def test_alm_calls_compute_step_once_per_evaluated_trial_on_a_bound():
+    """ALM with several trials per step, a component on its bound pushed outward by the Gauss-Newton step
+    although its gradient is inward: one compute_step per trial (closure calls minus the start-point
+    evaluation), every step, and the component stays on its bound."""
+
+    class Counting(ALM):
+        def compute_step(self, model, state):
+            self.calls += 1
+            return super().compute_step(model, state)
+
+    x = torch.nn.Parameter(torch.tensor([0.0, -3.0], dtype=DT))
+    opt = Counting([{"params": [x], "lower": torch.tensor([0.0, -10.0], dtype=DT)}], tau=1e-8)
+
+    def residual():  # the linear part couples the components as G = [[1, .9], [.9, 1]] does above
+        return torch.stack(
+            [x[0] + 0.9 * x[1] - 0.05, 0.43589 * x[1] - 2.19093, 5.0 * (torch.exp(x[1]) - 3.0) + x[0] ** 2]
+        )
+
+    evals = []
+    for _ in range(10):
+        opt.calls = 0
+        opt.step(residual)
+        info = opt.last_step_info()
+        evals.append(info.n_evals)
+        assert opt.calls == info.n_evals - 1, info
+        assert x[0].item() == 0.0
+    assert evals[0] >= 5  # the first step needed several trials
+    assert info.status == "converged"
