@@ -152,6 +152,8 @@ class LineSearchConfig(OptimizerConfig):
 class GaussNewtonConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.GaussNewton"
     rcond: float | None = _D(_GN, "rcond")
+    safeguard: bool = _D(_GN, "safeguard")
+    max_backtracks: int = _D(_GN, "max_backtracks")
     projection: str = _D(_GN, "projection")
 
 

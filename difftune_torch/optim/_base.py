@@ -232,12 +232,13 @@ class LeastSquaresOptimizer(Optimizer):
     gradient pushes outward (``θᵢ ≤ lowerᵢ`` and ``gᵢ > 0``, or ``θᵢ ≥ upperᵢ``
     and ``gᵢ < 0``) are *pinned*: they are removed from the model (their entry
     of ``g``, row and column of ``G`` and column of the factor are zeroed)
-    before the step is computed, and their step entry is zeroed after.  So are
-    the free components on a bound that the model's Gauss-Newton step (solved by
-    the base) would push outward, so that :meth:`compute_step` runs once per
-    trial.  If the leaf's step of a trial pushes further components outward,
-    those are pinned too for the next trial of the step (and the step is
-    projected); the step is
+    before the step is computed, and their step entry is zeroed after.
+    :meth:`compute_step` runs once per trial: if its step pushes further
+    components on a bound outward, those are zeroed in it, the rest of the step
+    is rescaled to the model's minimiser along it (at most its own length), and
+    they are pinned for the later trials of the step and, while they stay on
+    that bound and the model's gradient at the new point pushes them outward,
+    for the later steps; the step is
     then projected, ``θ ← clamp(θ + ε, lower, upper)``; if projecting bends
     the step so much that the model predicts a *rise*, the largest feasible
     fraction of ``ε`` is taken instead.
@@ -567,7 +568,7 @@ class LeastSquaresOptimizer(Optimizer):
         "n_failed",
         "last_stop_code",
     )
-    _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small")
+    _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small", "bound_pins")
 
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
@@ -767,7 +768,7 @@ class LeastSquaresOptimizer(Optimizer):
         last_step = torch.zeros_like(theta0)
         n_evals = 1
         n_trials = self.max_trials if self.evaluates_trials else 1
-        masked_models: dict = {}  # pinned mask (bytes) -> masked model; plus the Gauss-Newton pins
+        masked_models: dict[bytes, QuadraticModel] = {}
         for _ in range(n_trials):
             if not pending.any():
                 break
@@ -976,66 +977,42 @@ class LeastSquaresOptimizer(Optimizer):
         pinned: Tensor,
         lr: Tensor,
     ) -> tuple[Tensor, Tensor]:
-        """The leaf's step for one trial, scaled by the groups' ``lr``, with the components that sit on
-        a bound and would be pushed outward pinned (removed from the model); :meth:`compute_step` runs
-        exactly once.
+        """The leaf's step for one trial, scaled by the groups' ``lr``; :meth:`compute_step` runs once.
 
-        A second-order step can push a component outward even where the gradient points inward;
-        clamping it would then bend the step, and the fraction of it that stays feasible is zero, so
-        without pinning the method stalls on the bound.  Before the leaf is asked, the base solves the
-        masked model's Gauss-Newton step itself (:func:`solve_least_squares`, with the leaf's
-        ``rcond`` option if it has one) and pins every free component on a bound that this step pushes
-        outward, repeating until none is (at most ``p`` solves, only while a free component sits on a
-        bound).  Should the leaf's own step still push a component outward (a damped or line-search
-        step can differ in sign from the Gauss-Newton one), that component is pinned for the later
-        trials of this step and this trial's step is projected by the caller.  Returns the step and
-        the pinned mask.
+        A second-order step can push a component on a bound outward even where the gradient points
+        inward; clamping it would bend the step (often into a predicted rise, whose feasible fraction
+        is zero).  Such components are pinned (removed from the model) for the later trials of this
+        step and, while they stay on that bound, for the next steps (``state["bound_pins"]``); this
+        trial's step has them zeroed and is rescaled along what is left to the model's minimiser
+        (at most its own length; zero if what is left is no descent direction).  A pin held over from
+        an earlier step is released when the model's gradient at the new point, ``g + 2Gε``, no longer
+        pushes the component outward.  Returns the step and the pinned mask.
         """
-        pinned = self._pin_outward_gauss_newton(model, cache, theta0, lower, upper, pinned, lr)
+        on_lower, on_upper = theta0 <= lower, theta0 >= upper
+        held = torch.zeros_like(pinned)
+        carried = st.get("bound_pins")
+        if carried is not None and carried.shape == pinned.shape:
+            held = carried.to(pinned.device) & (on_lower | on_upper) & ~pinned
+        pinned = pinned | held
         key = pinned.cpu().numpy().tobytes()
         free = (~pinned).to(model.grad.dtype)
         if key not in cache:
             cache[key] = _masked(model, free)
         raw = self.compute_step(cache[key], st) * free * lr
         raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
-        outward = ((theta0 <= lower) & (raw < 0)) | ((theta0 >= upper) & (raw > 0))
+        outward = (on_lower & (raw < 0)) | (on_upper & (raw > 0))
+        bent = outward.any(-1)
+        if bent.any():
+            d = raw.masked_fill(outward, 0.0)
+            slope, curv = la.bdot(model.grad, d), model.curvature(d)
+            descent = (slope < 0) & (curv > 0)
+            alpha = torch.where(descent, -slope / (2.0 * torch.where(descent, curv, torch.ones_like(curv))), 0.0)
+            raw = torch.where(bent[:, None], alpha.clamp(max=1.0)[:, None] * d, raw)
+        if held.any():  # a held pin is released once the model at the new point pulls the component inward
+            pull = model.grad + 2.0 * _gram_times(model, raw)
+            held = held & ((on_lower & (pull > 0)) | (on_upper & (pull < 0)))
+        st["bound_pins"] = held | outward
         return raw, pinned | outward
-
-    def _pin_outward_gauss_newton(
-        self,
-        model: QuadraticModel,
-        cache: dict,
-        theta0: Tensor,
-        lower: Tensor,
-        upper: Tensor,
-        pinned: Tensor,
-        lr: Tensor,
-    ) -> Tensor:
-        """``pinned`` grown by the components on a bound that the masked model's Gauss-Newton step
-        pushes outward, until it pushes none (see :meth:`_trial_step`)."""
-        on_bound = (theta0 <= lower) | (theta0 >= upper)
-        rcond = self.defaults.get("rcond")
-        found = cache.setdefault(("gauss_newton_pins",), {})  # pinned mask -> its fixed point, per step
-        start = pinned.cpu().numpy().tobytes()
-        if start in found:
-            return found[start]
-        visited = [start]
-        for _ in range(theta0.shape[-1]):
-            if not (on_bound & ~pinned).any():
-                break
-            key = visited[-1]
-            free = (~pinned).to(model.grad.dtype)
-            if key not in cache:
-                cache[key] = _masked(model, free)
-            gn = la.solve_least_squares(cache[key], rcond) * free * lr
-            outward = ~pinned & (((theta0 <= lower) & (gn < 0)) | ((theta0 >= upper) & (gn > 0)))
-            if not outward.any():
-                break
-            pinned = pinned | outward
-            visited.append(pinned.cpu().numpy().tobytes())
-        for key in visited:
-            found[key] = pinned
-        return pinned
 
     def _check_current(self, model: QuadraticModel, batched: bool) -> None:
         ok = torch.isfinite(model.loss) & torch.isfinite(model.grad).all(-1)
@@ -1274,6 +1251,15 @@ def _kw(ref: Tensor) -> dict:
 def _reduction(model: QuadraticModel, s: Tensor) -> Tensor:
     """Predicted reduction ``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` (without adding and removing ``L``)."""
     return -(la.bdot(model.grad, s) + model.curvature(s))
+
+
+def _gram_times(model: QuadraticModel, v: Tensor) -> Tensor:
+    """``G v`` ``(B, p)``, through the factor (``Rᵀ(R v)``) where the model carries one."""
+    if model.factor is not None and model._gram is None:
+        if isinstance(model.factor, JacobianOperator):
+            return model.factor.rmv(model.factor.mv(v))
+        return (model.factor.transpose(-1, -2) @ (model.factor @ v.unsqueeze(-1))).squeeze(-1)
+    return (model.gram @ v.unsqueeze(-1)).squeeze(-1)
 
 
 def _masked(model: QuadraticModel, free: Tensor) -> QuadraticModel:

@@ -216,10 +216,10 @@ class LineSearch(LeastSquaresOptimizer):
 
 
 class GaussNewton(LeastSquaresOptimizer):
-    r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13), the paper's variant.
+    r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13).
 
     .. math::
-        \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + \varepsilon^*),
+        \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + t\,\varepsilon^*),
 
     the minimum-norm minimiser of ``L̃`` (:func:`solve_least_squares`).  When the
     model has a factor ``R`` (``G = RᵀR``: ``J`` itself for a residual closure)
@@ -228,13 +228,24 @@ class GaussNewton(LeastSquaresOptimizer):
     number is that of ``J``, not its square; with ``gram`` only, ``G⁺`` is the
     eigen pseudo-inverse, eigenvalues at or below ``rcond · λ_max`` dropped
     (default ``p·eps``).  A singular or ill-conditioned model never crashes or
-    yields NaN.  No acceptance test: where the model is poor a step can raise
-    the loss.
+    yields NaN.
+
+    ``safeguard=False`` (default) is the paper's variant: ``t = 1``, no
+    acceptance test, one closure call per step; where the model is poor a step
+    can raise the loss, or land where it is not finite (the next step then
+    raises :class:`NonFiniteLossError`).  ``safeguard=True`` evaluates the trial
+    point and halves ``t`` (``t = 1, ½, ¼, …``) while the loss there rises or is
+    inf/NaN, at most ``max_backtracks`` times; if every trial fails θ is kept and
+    the step is marked rejected (the next step starts again from ``t = 1``).  The
+    Gauss-Newton direction is solved once per step and only rescaled per trial.
 
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         rcond: relative cut-off, on singular values of the factor or on eigenvalues
             of ``gram`` (default ``None``: the defaults above).
+        safeguard: test the step and halve it while the loss rises (default ``False``).
+        max_backtracks: halvings after the first trial (default 30: ``t`` down to ``2⁻³⁰ ≈ 1e-9``,
+            the range LineSearch's 10 interpolated shrinks of at least 0.1 span; used with ``safeguard``).
         **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
@@ -244,16 +255,54 @@ class GaussNewton(LeastSquaresOptimizer):
         params: Iterable,
         *,
         rcond: float | None = None,
+        safeguard: bool = False,
+        max_backtracks: int = 30,
         lower: Any = -math.inf,
         upper: Any = math.inf,
         **options: Any,
     ):
         if rcond is not None:
             rcond = _positive_float(rcond, "rcond", allow_zero=True)
-        super().__init__(params, {"rcond": rcond, "lower": lower, "upper": upper}, **options)
+        if not isinstance(safeguard, bool):
+            raise ValueError(f"'safeguard' must be a bool, got {safeguard!r}")  # noqa: TRY004
+        _positive_int(max_backtracks, "max_backtracks")
+        super().__init__(
+            params,
+            {
+                "rcond": rcond,
+                "safeguard": safeguard,
+                "max_backtracks": max_backtracks,
+                "lower": lower,
+                "upper": upper,
+            },
+            **options,
+        )
+
+    @property
+    def evaluates_trials(self) -> bool:  # type: ignore[override]
+        return self.defaults["safeguard"]
+
+    @property
+    def max_trials(self) -> int:  # type: ignore[override]
+        return self.defaults["max_backtracks"] + 1
+
+    def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        if self.defaults["safeguard"]:
+            state["fraction"] = torch.ones_like(model.loss)
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
-        return la.solve_least_squares(model, self.defaults["rcond"])
+        if not self.defaults["safeguard"]:
+            return la.solve_least_squares(model, self.defaults["rcond"])
+        step = getattr(model, "_gauss_newton_step", None)  # the masked model lives for one step
+        if step is None:
+            step = la.solve_least_squares(model, self.defaults["rcond"])
+            model._gauss_newton_step = step
+        return state["fraction"][:, None] * step
+
+    def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
+        ok = pending & torch.isfinite(actual) & (actual >= 0)
+        state["fraction"] = torch.where(pending & ~ok, 0.5 * state["fraction"], state["fraction"])
+        return ok
 
 
 class LevenbergMarquardt(LeastSquaresOptimizer):
