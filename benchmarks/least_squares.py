@@ -605,7 +605,7 @@ def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool 
     def rows(method: str, family: str) -> dict[str, RunResult]:
         return {r.case: r for r in results if r.method == method and r.family == family}
 
-    hi_alm, hi_trf, hi_lm, hi_gn = (rows(m, "nist-higher") for m in (alm, "scipy trf", "scipy lm", gn))
+    hi_alm, hi_trf, hi_lm = (rows(m, "nist-higher") for m in (alm, "scipy trf", "scipy lm"))
     if hi_alm and hi_trf:
         missed = [c for c, r in hi_trf.items() if r.solved and not (c in hi_alm and hi_alm[c].solved)]
         out.append(
@@ -626,12 +626,16 @@ def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool 
                 a <= 1.5 * b,
             )
         )
-    if hi_gn:
-        solved = sum(r.solved for r in hi_gn.values())
+    for method in (gn, "GaussNewton (safeguard)"):
+        hi = rows(method, "nist-higher")
+        if not hi:
+            continue
+        solved = sum(r.solved for r in hi.values())
+        every = [r for r in results if r.method == method and r.family.startswith("nist-")]
         out.append(
             (
-                "NIST higher difficulty: GaussNewton solves ≥ 14 of its 16 cases",
-                f"{solved} / {len(hi_gn)}",
+                f"NIST higher difficulty: {method} solves ≥ 14 of its 16 cases",
+                f"{solved} / {len(hi)} (all NIST: {sum(r.solved for r in every)} / {len(every)})",
                 solved >= 14,
             )
         )
@@ -698,18 +702,22 @@ def _git() -> str:
 
 
 def _extra_methods() -> dict[str, Callable]:
-    """Options of our optimizers that newer versions have: Moré's scaling (LM, ALM) and a dogleg trust region."""
+    """Options of our optimizers beside their defaults: Moré's scaling for LM (at the paper's μ and at a
+    relative μ), ALM without it, the dogleg trust region, and GaussNewton's safeguard."""
     extra = {}
-    for cls, short in ((dto.LevenbergMarquardt, "LM"), (dto.AdaptiveLevenbergMarquardt, "ALM")):
-        params = inspect.signature(cls.__init__).parameters
-        if "scaling" in params:
-            extra[f"{short} (Moré scaling)"] = _ours(cls, scaling=True)
-        if "dogleg" in params:
-            extra[f"{short} (dogleg)"] = _ours(cls, dogleg=True)
-            if "scaling" in params:
-                extra[f"{short} (dogleg, Moré scaling)"] = _ours(cls, dogleg=True, scaling=True)
-    if hasattr(dto, "Dogleg"):
-        extra["Dogleg"] = _ours(dto.Dogleg)
+    lm = inspect.signature(dto.LevenbergMarquardt.__init__).parameters
+    alm = inspect.signature(dto.AdaptiveLevenbergMarquardt.__init__).parameters
+    gn = inspect.signature(dto.GaussNewton.__init__).parameters
+    if "scaling" in lm:
+        extra["LM (Moré scaling)"] = _ours(dto.LevenbergMarquardt, scaling=True)
+        extra["LM (Moré scaling, μ = 1e-6)"] = _ours(dto.LevenbergMarquardt, scaling=True, damping=1e-6)
+    if "scaling" in alm:
+        extra["ALM (no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, scaling=False)
+    if "dogleg" in alm:
+        extra["ALM (dogleg)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True)
+        extra["ALM (dogleg, no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True, scaling=False)
+    if "safeguard" in gn:
+        extra["GaussNewton (safeguard)"] = _ours(dto.GaussNewton, safeguard=True)
     return extra
 
 

@@ -172,6 +172,8 @@ class AdaptiveLevenbergMarquardtConfig(OptimizerConfig):
     tau: float = _D(_ALM, "tau")
     eta: float = _D(_ALM, "eta")
     max_trials: int = _D(_ALM, "max_trials")
+    scaling: Any = _D(_ALM, "scaling")  # "auto", true or false
+    dogleg: bool = _D(_ALM, "dogleg")
 
 
 @dataclass

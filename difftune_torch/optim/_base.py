@@ -732,6 +732,7 @@ class LeastSquaresOptimizer(Optimizer):
                 & (model.gram_diagonal().masked_fill(pinned, 0.0) == 0).all(-1)
             )
             code = torch.where(flat, torch.full_like(code, STOP_TESTS.index("flat")), code)
+        st["start_cosine"] = cosine
         gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
         code = torch.where(gtol_hit, torch.full_like(code, 3), code)
         st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
@@ -769,7 +770,7 @@ class LeastSquaresOptimizer(Optimizer):
         n_evals = 1
         n_trials = self.max_trials if self.evaluates_trials else 1
         masked_models: dict[bytes, QuadraticModel] = {}
-        for _ in range(n_trials):
+        for k in range(n_trials):
             if not pending.any():
                 break
             s, pinned = self._projected_trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr, batched)
@@ -780,7 +781,8 @@ class LeastSquaresOptimizer(Optimizer):
             if "damping" in st:
                 damping = torch.where(pending, st["damping"].to(g.dtype), damping)
             zero = (s == 0).all(-1)
-            zero_step |= pending & zero
+            # a zero first step: the rule gives none; a zero step after rejected trials: it shrank to nothing
+            zero_step |= pending & zero & (k == 0)
             last_step = torch.where(pending[:, None], s, last_step)
             pending = pending & ~zero  # a vanishing step cannot improve: rejected
             # clamp again: (clamp(θ + ε) − θ) + θ may leave the box by an ulp
@@ -914,6 +916,8 @@ class LeastSquaresOptimizer(Optimizer):
         floor = max(self.defaults["xtol"], torch.finfo(model.grad.dtype).eps)
         collapsed = failed & (code == 0) & ~t.zero_step & (t.last_step.norm(dim=-1) <= floor * (floor + theta_norm))
         code = torch.where(collapsed, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
+        if "start_cosine" in st:
+            st["stop_value"] = torch.where(collapsed, st["start_cosine"].to(st["stop_value"]), st["stop_value"])
         zero_hit = failed & (code == 0) & t.zero_step
         code = torch.where(zero_hit, torch.full_like(code, STOP_TESTS.index("zero_step")), code)
         stuck = failed & (code == 0) & (st["n_failed"] >= self.stall_after)
@@ -1128,7 +1132,8 @@ class LeastSquaresOptimizer(Optimizer):
             return (
                 "stalled (step_collapse): the trial steps shrank to nothing without lowering the loss; the "
                 "gradient or Jacobian is probably inaccurate (check it against central finite differences) "
-                "or the loss is too noisy at this scale"
+                "or the loss is too noisy at this scale (e.g. round-off near a minimum); the largest gradient "
+                f"cosine at the start point was {value:.2e}, gtol={o['gtol']:g}"
             )
         if test == "curvature":
             return (

@@ -42,9 +42,14 @@ def _ls_length(model: QuadraticModel, d: Tensor) -> Tensor:
     return torch.where(ok, -slope / (2.0 * torch.where(ok, curv, torch.ones_like(curv))), torch.zeros_like(curv))
 
 
-def _update_scale(model: QuadraticModel, state: dict) -> None:
-    """Moré's scaling: ``D ← max(D, diag(G))`` componentwise (1 where a column is zero), kept in the state."""
+def _update_scale(model: QuadraticModel, state: dict, auto: bool = False) -> None:
+    """Moré's scaling: ``D ← max(D, diag(G))`` componentwise (1 where a column is zero), kept in the state.
+
+    ``auto``: a matrix-free model (no ``diag(G)``) is left unscaled instead of refused."""
     if model.factor is not None and not isinstance(model.factor, Tensor):
+        if auto:
+            state.pop("scale_diag", None)
+            return
         raise ValueError(
             "scaling=True needs diag(JᵀJ), which a matrix-free model does not form; raise "
             "jacobian_limit or use scaling=False"
@@ -376,8 +381,13 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
 
     To change the damping rule, subclass and override :meth:`update_damping`.
 
-    ``scaling=True``: Moré's damping ``μ D`` with ``D = diag(G)`` (running
-    maximum), as in :class:`LevenbergMarquardt`; ``μ₀ = τ · max diag(D^{-½} G D^{-½})``.
+    Scaling (default ``"auto"``): Moré's damping ``μ D`` with ``D = diag(G)``
+    (running maximum), as in :class:`LevenbergMarquardt`, so that the steps are
+    invariant to a rescaling of the parameters, as MINPACK's ``lmder`` and scipy's
+    ``least_squares`` (``x_scale="jac"``) scale them; ``μ₀ = τ · max diag(D^{-½} G D^{-½})
+    = τ``.  ``"auto"`` scales wherever ``diag(G)`` is at hand (a dense ``J``,
+    ``R`` or ``G``) and leaves a matrix-free model unscaled; ``True`` refuses a
+    matrix-free model; ``False`` damps by ``μ I``, ``μ₀ = τ · max diag(G)``.
 
     ``dogleg=True``: a trust region instead of the damping.  The step is
     Powell's dogleg (:func:`dogleg_step`) in ``‖D^{½} ε‖ ≤ Δ`` (``D = I``
@@ -391,7 +401,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         tau: ``μ₀ = τ · max diag(G)`` (default 1e-3).
         eta: acceptance threshold on ρ (default 1e-3).
         max_trials: trial evaluations per step (default 10).
-        scaling: Moré's scaling by ``diag(G)`` (default ``False``).
+        scaling: Moré's scaling by ``diag(G)``: ``"auto"`` (default), ``True`` or ``False``.
         dogleg: a dogleg trust-region step instead of the damped one (default ``False``).
         **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
@@ -406,7 +416,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         tau: float = 1e-3,
         eta: float = 1e-3,
         max_trials: int = 10,
-        scaling: bool = False,
+        scaling: bool | str = "auto",
         dogleg: bool = False,
         lower: Any = -math.inf,
         upper: Any = math.inf,
@@ -418,9 +428,10 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
             raise ValueError(f"'eta' must be in [0, 1), got {eta!r}")
         if _positive_int(max_trials, "max_trials") < 1:
             raise ValueError("'max_trials' must be at least 1")
-        for name, flag in (("scaling", scaling), ("dogleg", dogleg)):
-            if not isinstance(flag, bool):
-                raise ValueError(f"'{name}' must be a bool, got {flag!r}")  # noqa: TRY004
+        if not isinstance(scaling, bool) and scaling != "auto":
+            raise ValueError(f"'scaling' must be True, False or 'auto', got {scaling!r}")
+        if not isinstance(dogleg, bool):
+            raise ValueError(f"'dogleg' must be a bool, got {dogleg!r}")  # noqa: TRY004
         super().__init__(
             params,
             {
@@ -440,8 +451,8 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         return self.defaults["max_trials"]
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
-        if self.defaults["scaling"]:
-            _update_scale(model, state)
+        if self.defaults["scaling"]:  # "auto" or True
+            _update_scale(model, state, auto=self.defaults["scaling"] == "auto")
         if self.defaults["dogleg"]:
             if "radius" not in state:
                 scaled, _ = _scaled_model(model, state)

@@ -144,3 +144,31 @@ def test_alm_calls_compute_step_once_per_evaluated_trial_on_a_bound():
         assert x[0].item() == 0.0
     assert evals[0] >= 5  # the first step needed several trials
     assert info.status == "converged"
+
+
+def _alm_run(steps=5, jacobian_limit=None, **options):
+    x = torch.nn.Parameter(torch.tensor([0.5, 30.0, -2.0], dtype=DT))
+    opt = ALM([x], **options)
+    if jacobian_limit is not None:
+        opt.jacobian_limit = jacobian_limit
+    t = torch.linspace(0.0, 1.0, 7, dtype=DT)
+    for _ in range(steps):
+        opt.step(lambda: x[0] * torch.exp(-x[1] * t / 40.0) + x[2] * t**2 - torch.cos(t))
+    return x.detach().clone(), opt
+
+
+def test_alm_scales_by_default_where_diag_g_is_at_hand_and_not_matrix_free():
+    auto, opt = _alm_run()
+    assert opt.defaults["scaling"] == "auto"
+    torch.testing.assert_close(auto, _alm_run(scaling=True)[0], rtol=0, atol=0)
+    assert not torch.equal(auto, _alm_run(scaling=False)[0])
+    # matrix-free there is no diag(G): "auto" leaves the model unscaled (True refuses it, tested above)
+    free, opt = _alm_run(jacobian_limit=0)
+    assert "scale_diag" not in opt.state[opt.param_groups[0]["params"][0]]
+    torch.testing.assert_close(free, _alm_run(jacobian_limit=0, scaling=False)[0], rtol=1e-9, atol=1e-12)
+
+
+def test_alm_scaling_option_is_validated():
+    x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
+    with pytest.raises(ValueError, match="'scaling' must be True, False or 'auto'"):
+        ALM([x], scaling="jac")

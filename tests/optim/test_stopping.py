@@ -16,6 +16,7 @@ from difftune_torch.optim import (
     LevenbergMarquardt,
     QuadraticModel,
 )
+from difftune_torch.optim.problem_sets import mgh_problems
 from tests.optim.helpers import DT, OPTIMIZERS, exp_fit_data, exp_residuals
 
 
@@ -203,3 +204,21 @@ def test_a_step_kept_short_by_the_damping_is_not_convergence():
     for _ in range(10):
         opt.step(lambda: b[0] * torch.exp(b[1] / (t + b[2])) - y)
         assert opt.last_step_info().status == "running", opt.last_step_info().message
+
+
+def test_alm_at_a_local_minimum_lost_in_round_off_reports_a_collapse_with_the_cosine():
+    """Moré–Garbow–Hillstrom's trigonometric function from its standard start: ALM reaches the local minimum
+    2.79506e-5 (scipy stops there too), where the gradient cosine stalls just above gtol; the damping then
+    grows until the step vanishes. That is a collapse of the trial steps, not a rule that gives no step."""
+
+    p = next(q for q in mgh_problems() if q.name.startswith("Trigonometric"))
+    x = torch.tensor(p.x0, dtype=DT, requires_grad=True)
+    opt = ALM([x])
+    for _ in range(100):
+        opt.step(lambda: p.residual(x))
+        info = opt.last_step_info()
+        if info.status != "running":
+            break
+    assert float((p.residual(x.detach()) ** 2).sum()) == pytest.approx(2.79506e-5, rel=1e-5)
+    assert (info.status, info.stop_test) == ("stalled", "step_collapse"), info.message
+    assert "gradient cosine at the start point was" in info.message
