@@ -522,10 +522,12 @@ def markdown(
         "Notes:",
         "",
         "- Our optimizers get a memoising residual closure (a residual computed at an accepted trial point "
-        "serves the next step's Jacobian, as MINPACK reuses it); the baseline of the before/after table "
-        "predates the memoisation fix and used a closure that evaluated the residual afresh at every call.",
-        "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8) and the same "
-        "budget (`max_nfev`); our optimizers run with their default options and stopping tolerances (1e-8).",
+        "serves the next step's Jacobian, as MINPACK reuses it).",
+        "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8), its default "
+        "scaling (`x_scale='jac'` since scipy 1.16, MINPACK's for `lm`) and the same budget (`max_nfev`); our "
+        "optimizers run with their default options and stopping tolerances (1e-8). A method named by its "
+        "class alone runs with its defaults (AdaptiveLevenbergMarquardt: Moré's scaling, `scaling='auto'`); "
+        "the other rows name the options that differ.",
         "- The machine is shared: wall times carry the noise of other processes; counts do not.",
         "",
     ]

@@ -8,3 +8,6 @@ _target_: difftune_torch.optim.AdaptiveLevenbergMarquardt
 tau: 1.0e-3
 eta: 1.0e-3
 max_trials: 10
+# damping mu*I, not the library's default Moré scaling (mu*diag(G)): on the quadrotor circle the unscaled
+# damping tunes faster (docs/optimizers.md, "AdaptiveLevenbergMarquardt"), and the results/ files use it
+scaling: false
