@@ -28,8 +28,8 @@ Counting
 --------
 ``nfev`` is the number of residual evaluations and ``njev`` the number of
 Jacobian evaluations until the method stopped.  For our optimizers both are
-counted by the closure (a call with ``loss_only=True`` evaluates the residual
-only; any other call lets the optimizer differentiate it); for scipy they are
+counted by the closure (a ``ModelClosure``: its ``loss()`` evaluates the residual
+only, its ``model()`` lets the optimizer differentiate it); for scipy they are
 scipy's own ``nfev``/``njev``; for LBFGS every closure call is one residual
 and one gradient (a vector-Jacobian product, counted under ``njev``).
 ``nfev_to_solve`` is the count at which the RSS first met the solved test.
@@ -711,7 +711,7 @@ def run_ours(problem: Problem, make: Callable, budget: int) -> tuple[float, _Cou
     The closure evaluates the residual (with its graph) only when the parameters have new values, so the
     residual of an accepted trial point serves the next step's Jacobian, as in MINPACK; ``nfev`` counts
     the residual evaluations actually made, ``njev`` the calls that let the optimizer differentiate
-    (every call without ``loss_only=True``).
+    (``model()``; ``loss()`` at a trial point does not).
     """
     x = torch.tensor(problem.x0, dtype=DT, requires_grad=True)
     opt = make([x])
@@ -719,15 +719,24 @@ def run_ours(problem: Problem, make: Callable, budget: int) -> tuple[float, _Cou
     res = problem.residual
     cache: dict[str, Tensor] = {}
 
-    def closure(loss_only: bool = False) -> Tensor:
+    def residual() -> Tensor:
         if "x" not in cache or not torch.equal(cache["x"], x.detach()):
             count.nfev += 1
             r = res(x)
             cache["x"], cache["r"] = x.detach().clone(), r
             count.saw(float((r.detach() ** 2).sum()))
-        if not loss_only:
-            count.njev += 1
         return cache["r"]
+
+    class Memoised(dto.ModelClosure):
+        def model(self) -> Tensor:
+            count.njev += 1
+            return residual()
+
+        def loss(self) -> Tensor:
+            r = residual().detach()
+            return (r * r).sum()
+
+    closure = Memoised()
 
     stop = "budget"
     for _ in range(budget):
@@ -900,13 +909,19 @@ def large_p_step(hidden: int) -> dict:
     opt = dto.AdaptiveLevenbergMarquardt(params)
     nfev = 0
 
-    def closure(loss_only: bool = False):
-        nonlocal nfev
-        nfev += 1
-        if loss_only:
+    class MLPFit(dto.ModelClosure):
+        def model(self) -> Tensor:
+            nonlocal nfev
+            nfev += 1
+            return (net(x) - y).reshape(-1)
+
+        def loss(self) -> Tensor:
+            nonlocal nfev
+            nfev += 1
             with torch.no_grad():
                 return ((net(x) - y) ** 2).sum()
-        return (net(x) - y).reshape(-1)
+
+    closure = MLPFit()
 
     with torch.no_grad():
         f0 = float(((net(x) - y) ** 2).sum())
@@ -980,11 +995,15 @@ def _fit_one(method: str, hidden: int, steps: int) -> dict:
     if method in OURS:
         opt = OURS[method](params)
 
-        def closure(loss_only: bool = False):
-            if loss_only:
+        class Fit(dto.ModelClosure):
+            def model(self) -> Tensor:
+                return residual()
+
+            def loss(self) -> Tensor:
                 with torch.no_grad():
                     return (residual() ** 2).sum()
-            return residual()
+
+        closure = Fit()
 
         try:
             for _ in range(steps):

@@ -8,7 +8,7 @@ import time
 import warnings
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -18,16 +18,18 @@ from .checks import check_model, check_tuner_inputs
 from .controllers.base import Controller
 from .diagnostics import ModelTrust, ModelTrustWarning, check_model_trust
 from .loss import TrackingLoss
-from .optim.quadratic_model import QuadraticModel
+from .optim import (
+    LeastSquaresOptimizer,
+    ModelClosure,
+    QuadraticModel,
+    StepInfo,
+    flatten_parameters,
+    unflatten_parameters,
+)
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
 from .systems.base import IntegratedSystem, System
 from .trajectories.base import ReferenceSamples
-
-try:  # the hyperparameter-free optimizers take the quadratic model instead of .grad
-    from .optim import LeastSquaresOptimizer
-except ImportError:  # pragma: no cover - only while the optim package is incomplete
-    LeastSquaresOptimizer = ()  # type: ignore[assignment]
 
 
 @dataclass
@@ -149,9 +151,12 @@ class Tuner:
     Each iteration rolls the loop out (``simulate``), propagates the
     sensitivities of ``loss`` along the seen states with the ``model``'s
     Jacobians, hands the optimizer either ``.grad`` (stock optimizers: SGD gives
-    GD and GDM) or a :class:`~difftune_torch.optim.QuadraticModel` closure
-    (:class:`~difftune_torch.optim.LeastSquaresOptimizer`), and projects the
-    gains onto their bounds.
+    GD and GDM) or a :class:`~difftune_torch.optim.ModelClosure`
+    (:class:`~difftune_torch.optim.LeastSquaresOptimizer`: its ``model()`` is
+    :meth:`quadratic_model`, its ``loss()`` :meth:`rollout_loss`), and projects
+    the gains onto their bounds.  A least-squares optimizer must hold every gain
+    (in any order of its param groups: the model is handed over in the
+    optimizer's order of θ, :meth:`~difftune_torch.optim.LeastSquaresOptimizer.flat_parameters`).
 
     By default the loop is simulated with ``plant`` (the discrete model when
     none is given); pass ``simulate`` to take states from anywhere else (an
@@ -205,6 +210,9 @@ class Tuner:
         self.check = check
         self.jacobians = LocalJacobians(model, controller, compile=compile)
         self.per_trial = controller.num_trials is not None
+        #: How the optimizer steps: on the closure (a LeastSquaresOptimizer) or on ``.grad`` (any other).
+        self._least_squares = isinstance(optimizer, LeastSquaresOptimizer)
+        self._closure = _TunerClosure(self, _theta_order(controller, optimizer)) if self._least_squares else None
         self._cache: Evaluation | None = None
         #: Closed-loop runs and sensitivity propagations done so far (the two costs of tuning).
         self.num_rollouts = 0
@@ -267,32 +275,39 @@ class Tuner:
             self.num_propagations += 1
         return evaluation
 
-    def quadratic_model(self, loss_only: bool = False) -> QuadraticModel | Tensor:
-        """The closure handed to a :class:`LeastSquaresOptimizer`.
+    def quadratic_model(self) -> QuadraticModel:
+        """The local model at the current gains, in the controller's order of θ (:meth:`Controller.gains_vector`).
 
-        At a trial point the optimizer asks for the loss alone
-        (``loss_only=True``): the rollout, without the sensitivities, which
-        are computed only if the trial is accepted. With per-trial gains, the
-        trials that have stopped (converged, stalled or frozen) are handed a
-        flat model (their last loss, zero gradient and curvature), so the
-        optimizer leaves them where they are.
+        What a :class:`LeastSquaresOptimizer` gets at the start point of its step
+        (``ModelClosure.model()``): the rollout and its sensitivities, summed over
+        the trials with shared gains, batched over them with per-trial gains. The
+        trials that have stopped (converged, stalled or frozen) are handed a flat
+        model (their last loss, zero gradient and curvature), so the optimizer
+        leaves them where they are.
         """
-        if loss_only:
-            evaluation = self.evaluate(sensitivities=False)
-            if evaluation.trajectory is None:  # restored from a checkpoint: only its sensitivities are kept
-                loss = evaluation.sensitivities.loss
-            else:
-                loss = self.loss(evaluation.trajectory)
-            if not self.per_trial:
-                return loss.sum()
-            settled = self._settled_mask(loss)
-            return torch.where(settled, self.history[-1].loss.to(loss), loss) if settled.any() else loss
         model = self.evaluate().sensitivities.quadratic_model(self.per_trial)
         if self.per_trial:
             settled = self._settled_mask(model.loss)
             if settled.any():
                 model = _flatten_settled(model, settled, self.history[-1].loss)
         return model
+
+    def rollout_loss(self) -> Tensor:
+        """The loss at the current gains from the rollout alone: ``()`` with shared gains (the trials'
+        sum), ``(B,)`` with per-trial gains (the stopped trials at their last loss).
+
+        What a :class:`LeastSquaresOptimizer` gets at a trial point (``ModelClosure.loss()``): the
+        sensitivities are propagated only if the trial is accepted and becomes the next start point.
+        """
+        evaluation = self.evaluate(sensitivities=False)
+        if evaluation.trajectory is None:  # restored from a checkpoint: only its sensitivities are kept
+            loss = evaluation.sensitivities.loss
+        else:
+            loss = self.loss(evaluation.trajectory)
+        if not self.per_trial:
+            return loss.sum()
+        settled = self._settled_mask(loss)
+        return torch.where(settled, self.history[-1].loss.to(loss), loss) if settled.any() else loss
 
     def _settled_mask(self, like: Tensor) -> Tensor:
         """``(B,)``: the trials that no longer move (per-trial gains only)."""
@@ -305,18 +320,18 @@ class Tuner:
     def _apply_step(self, evaluation: Evaluation) -> dict:
         """Step the optimizer from ``evaluation``; returns the step record for :attr:`step_info`.
 
-        A :class:`LeastSquaresOptimizer` reports its own record
-        (``last_step_info()``); for a stock optimizer the Tuner writes one with
-        the learning rate and the reduction the local quadratic model predicts
-        for the step actually taken.
+        A :class:`LeastSquaresOptimizer` steps on the Tuner's closure and reports its own
+        record (its :class:`~difftune_torch.optim.StepInfo`); any other optimizer steps on
+        ``.grad`` (:meth:`_gradient_step`).
         """
-        if isinstance(self.optimizer, LeastSquaresOptimizer):
-            self.optimizer.step(self.quadratic_model)
-            info = getattr(self.optimizer, "last_step_info", None)
-            record = info() if callable(info) else None
-            if record is None:
-                return {}
-            return dict(record) if isinstance(record, dict) else _as_dict(record)
+        if self._least_squares:
+            self.optimizer.step(self._closure)
+            return _step_record(self.optimizer.last_step_info())
+        return self._gradient_step(evaluation)
+
+    def _gradient_step(self, evaluation: Evaluation) -> dict:
+        """Write g into the gains' ``.grad`` and step a stock optimizer; the record has the learning
+        rate (and momentum) and the decision "accepted" (a stock optimizer tests nothing)."""
         sens = evaluation.sensitivities
         grad = sens.grad if self.per_trial else sens.grad.sum(0)
         if self.per_trial:
@@ -896,7 +911,7 @@ class Tuner:
         statuses = _per_problem_strings(record.get("status"), len(self._trial_status))
         tests = _per_problem_strings(record.get("stop_test"), len(self._trial_status))
         messages = _per_problem_strings(record.get("message"), len(self._trial_status))
-        least_squares = isinstance(self.optimizer, LeastSquaresOptimizer)
+        least_squares = self._least_squares
         floor = max(xtol, _COLLAPSE_FLOOR)
         iteration = record["iteration"]
         unexplained: list[int] = []
@@ -1266,10 +1281,62 @@ def _check_run_arguments(iterations, rtol, xtol, gtol, time_limit, stall_iterati
         raise ValueError(f"max_backtracks must be an integer >= 0, got {max_backtracks!r}")
 
 
-def _as_dict(record) -> dict:
-    if hasattr(record, "__dataclass_fields__"):
-        return {name: getattr(record, name) for name in record.__dataclass_fields__}
-    return dict(vars(record))
+def _step_record(info: StepInfo) -> dict:
+    """A :class:`StepInfo` as the Tuner's step record (its fields by name, values not copied)."""
+    return {f.name: getattr(info, f.name) for f in fields(info)}
+
+
+class _TunerClosure(ModelClosure):
+    """What a :class:`Tuner` hands its :class:`LeastSquaresOptimizer`: ``model()`` is
+    :meth:`Tuner.quadratic_model` and ``loss()`` :meth:`Tuner.rollout_loss`.
+
+    ``order`` (from :func:`_theta_order`) puts the model's entries into the optimizer's order of θ
+    when its param groups list the gains in another order than the controller declares them."""
+
+    def __init__(self, tuner: Tuner, order: Tensor | None) -> None:
+        self._tuner = tuner
+        self._order = order
+
+    def model(self) -> QuadraticModel:
+        model = self._tuner.quadratic_model()
+        return model if self._order is None else _reorder(model, self._order)
+
+    def loss(self) -> Tensor:
+        return self._tuner.rollout_loss()
+
+
+def _theta_order(controller: Controller, optimizer: LeastSquaresOptimizer) -> Tensor | None:
+    """The index ``i`` with ``θ_optimizer = θ_controller[..., i]``; ``None`` where the two orders agree.
+
+    Both θs come from :func:`~difftune_torch.optim.flatten_parameters`, the controller's over its
+    gains in declaration order, the optimizer's over its parameters in ``param_groups`` order; the
+    index follows each entry of one to its place in the other.  Every gain must be in the optimizer
+    (a ``ValueError`` names the missing ones): its step is on the whole gain vector.
+    """
+    held = optimizer.flat_parameters()
+    held_ids = {id(p) for p in held}
+    missing = [
+        spec.name for spec, p in zip(controller.gain_specs, controller.gain_parameters()) if id(p) not in held_ids
+    ]
+    if missing:
+        raise ValueError(
+            f"Tuner: {type(optimizer).__name__} does not step the gain(s) {missing} (not in its param groups, "
+            "or requires_grad=False); a least-squares optimizer steps the whole gain vector: build it over "
+            "controller.gain_param_groups()"
+        )
+    specs = controller.gain_specs
+    positions = unflatten_parameters(torch.arange(controller.num_gains), [spec.shape for spec in specs])
+    by_param = {id(p): pos for p, pos in zip(controller.gain_parameters(), positions)}
+    order = flatten_parameters([by_param[id(p)] for p in held])
+    return None if torch.equal(order, torch.arange(order.numel())) else order
+
+
+def _reorder(model: QuadraticModel, order: Tensor) -> QuadraticModel:
+    """``model`` with θ's entries taken in ``order``: ``g[i]``, ``G[i][:, i]``, the factor's columns ``i``."""
+    index = order.to(model.grad.device)
+    gram = None if model._gram is None else model._gram[..., index, :][..., index]
+    factor = None if model.factor is None else model.factor[..., index]
+    return QuadraticModel(model.loss, model.grad[..., index], gram, factor, model.qtr)
 
 
 def _rng_state() -> dict:

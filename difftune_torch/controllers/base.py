@@ -11,6 +11,8 @@ import torch
 from torch import Tensor, nn
 from torch.func import functional_call
 
+from ..optim import flatten_parameters, unflatten_parameters
+
 
 @dataclass(frozen=True)
 class GainSpec:
@@ -42,8 +44,9 @@ class Controller(nn.Module, abc.ABC):
     dimensions as ``x`` when every trial has gains of its own (see
     :meth:`batch_gains`), and none otherwise.
 
-    The flat gain vector θ concatenates the gains in declaration order; its
-    entries are named by :meth:`gain_names` (``k_p``, ``k_x[0]``, ...).
+    The flat gain vector θ concatenates the gains in declaration order
+    (:func:`~difftune_torch.optim.flatten_parameters`, the layout the optimizers
+    use); its entries are named by :meth:`gain_names` (``k_p``, ``k_x[0]``, ...).
     """
 
     def __init__(self) -> None:
@@ -95,7 +98,8 @@ class Controller(nn.Module, abc.ABC):
         return [getattr(self, name) for name in self._gain_specs]
 
     def gain_param_groups(self) -> list[dict]:
-        """One optimizer parameter group per gain, carrying its ``lower``/``upper`` bounds."""
+        """One optimizer parameter group per gain, in declaration order, carrying its ``lower``/``upper``
+        bounds (an optimizer built over them flattens θ as :meth:`gains_vector` does)."""
         return [
             {"params": [getattr(self, spec.name)], "lower": spec.lower, "upper": spec.upper, "name": spec.name}
             for spec in self._gain_specs.values()
@@ -106,24 +110,21 @@ class Controller(nn.Module, abc.ABC):
 
     def gains_vector(self) -> Tensor:
         """θ as ``(p,)``, or ``(B, p)`` when every trial has its own gains (a detached copy)."""
-        batch = self._batch_shape()
-        parts = [getattr(self, name).detach().reshape(*batch, -1) for name in self._gain_specs]
-        return torch.cat(parts, dim=-1).clone()
+        return flatten_parameters([p.detach() for p in self.gain_parameters()], self._batch_shape())
 
     def bounds(self) -> tuple[Tensor, Tensor]:
         """Lower and upper bounds of θ as ``(p,)`` tensors."""
         ref = next(iter(self.gain_parameters()))
-        lower = [torch.full((s.numel,), s.lower) for s in self._gain_specs.values()]
-        upper = [torch.full((s.numel,), s.upper) for s in self._gain_specs.values()]
-        return (torch.cat(lower).to(ref), torch.cat(upper).to(ref))
+        lower = flatten_parameters([torch.full(s.shape, s.lower) for s in self.gain_specs])
+        upper = flatten_parameters([torch.full(s.shape, s.upper) for s in self.gain_specs])
+        return lower.to(ref), upper.to(ref)
 
     def unflatten_gains(self, theta: Tensor) -> dict[str, Tensor]:
         """Split a θ of shape ``(..., p)`` into the named gains, each ``(..., *shape)``."""
         if theta.shape[-1] != self.num_gains:
             raise ValueError(f"θ has {theta.shape[-1]} entries, the controller has {self.num_gains} gains")
-        lead = theta.shape[:-1]
-        pieces = torch.split(theta, [s.numel for s in self._gain_specs.values()], dim=-1)
-        return {s.name: piece.reshape((*lead, *s.shape)) for s, piece in zip(self._gain_specs.values(), pieces)}
+        specs = self.gain_specs
+        return dict(zip(self._gain_specs, unflatten_parameters(theta, [s.shape for s in specs])))
 
     @torch.no_grad()
     def set_gains_vector(self, theta: Tensor) -> None:

@@ -3,8 +3,9 @@
 Every optimizer minimises ``L(θ) = ‖r(θ)‖²`` through the local model
 ``L̃(θ+ε) = L + gᵀε + εᵀGε`` (:class:`QuadraticModel`), solved on the square-root
 factor (``J`` or ``R``) where there is one.  ``step(closure)`` accepts a closure returning a
-1-D residual tensor, a tuple of residual blocks or a :class:`QuadraticModel`.  See
-``docs/optimizers.md``.
+1-D residual tensor, a tuple of residual blocks or a :class:`QuadraticModel`, or a
+:class:`ModelClosure` (the full evaluation and the loss alone as two methods).  θ is laid out
+by :func:`flatten_parameters`.  See ``docs/optimizers.md``.
 """
 
 from ._base import (
@@ -17,6 +18,8 @@ from ._base import (
     NonFiniteLossError,
     StepInfo,
 )
+from ._closure import ModelClosure
+from ._flat import flatten_parameters, unflatten_parameters
 from ._linalg import cgls, solve_damped, solve_least_squares
 from ._methods import (
     BFGS,
@@ -62,6 +65,7 @@ __all__ = [
     "LeastSquaresOptimizer",
     "LevenbergMarquardt",
     "LineSearch",
+    "ModelClosure",
     "NonFiniteLossError",
     "QuadraticModel",
     "RobustLoss",
@@ -70,8 +74,10 @@ __all__ = [
     "TrivialLoss",
     "cgls",
     "dogleg_step",
+    "flatten_parameters",
     "irls_weights",
     "robust_loss",
     "solve_damped",
     "solve_least_squares",
+    "unflatten_parameters",
 ]

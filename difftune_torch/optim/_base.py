@@ -5,7 +5,6 @@ Public names are re-exported from :mod:`difftune_torch.optim`.
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -16,6 +15,8 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import _linalg as la
+from ._closure import ModelClosure
+from ._flat import flatten_parameters, unflatten_parameters
 from ._jacobian import JacobianOperator, jacobian
 from .quadratic_model import QuadraticModel
 
@@ -30,7 +31,9 @@ _GLOBAL_EXEMPT = ("lower", "upper", "lr")
 #: how a step meets the bounds (the ``projection`` option of every leaf)
 PROJECTIONS = ("pinned", "clip")
 
-Closure = Callable[[], "Tensor | QuadraticModel | tuple[Tensor, ...]"]
+#: what :meth:`LeastSquaresOptimizer.step` accepts: a plain callable (the full evaluation everywhere)
+#: or a :class:`ModelClosure` (the full evaluation and the loss alone as two methods)
+Closure = Callable[[], "Tensor | QuadraticModel | tuple[Tensor, ...]"] | ModelClosure
 
 
 class NonFiniteLossError(ValueError):
@@ -174,13 +177,16 @@ class LeastSquaresOptimizer(Optimizer):
       the square-root ``factor``/``qtr``.  ``loss = +inf`` marks a point that
       could not be evaluated.
 
-    At a trial point only the loss is read.  A closure with a keyword argument
-    ``loss_only`` is called there as ``closure(loss_only=True)`` and may return
-    just the loss, a tensor of shape ``()`` or ``(B,)`` (or what it returns
-    otherwise).  The optimizer writes the parameters through ``.data`` and only
-    when their values change, so a closure may memoise: a residual it computed
-    at a trial point may be returned, graph and all, at the next step's first
-    evaluation.
+    At a trial point, and in a step taken after every problem has stopped, only
+    the loss is read.  A plain callable is called there as everywhere else and
+    the loss is taken from what it returns.  A :class:`ModelClosure` names the two
+    evaluations: :meth:`ModelClosure.model` is called at the start point of a step
+    (it returns one of the above) and :meth:`ModelClosure.loss` wherever only the
+    loss is read (a tensor of shape ``()``, or ``(B,)`` for a batched model; any
+    other shape is a ``ValueError`` naming the method).  The optimizer writes the
+    parameters through ``.data`` and only when their values change, so a closure
+    may memoise: a residual it computed at a trial point may be returned, graph
+    and all, at the next step's first evaluation.
 
     **Residual options** (residual closures only): ``weights`` (a tensor of
     per-residual weights ``w ≥ 0``, or a tuple of them, one per block; the loss
@@ -295,7 +301,6 @@ class LeastSquaresOptimizer(Optimizer):
         defaults["gtol"] = _check_tolerance(gtol, "gtol")
         self._method_options = tuple(k for k in defaults if k not in _GLOBAL_EXEMPT)
         self._written: Tensor | None = None
-        self._residual_closure = False  # whether the last start-point evaluation returned residuals
         self.robust = _check_robust(robust)
         self.weights = _check_weights(weights)
         super().__init__(params, defaults)
@@ -350,6 +355,14 @@ class LeastSquaresOptimizer(Optimizer):
         """The parameters that make up θ: those of every group that require a gradient."""
         return [p for g in self.param_groups for p in g["params"] if p.requires_grad]
 
+    def flat_parameters(self) -> list[Tensor]:
+        """The parameters θ is made of, in the order :func:`flatten_parameters` concatenates them:
+        every group's, in ``param_groups`` order, skipping those with ``requires_grad=False``.
+
+        A closure returning a :class:`QuadraticModel` must give ``grad`` (and ``gram``, ``factor``)
+        in this order."""
+        return self._params()
+
     def _active_params(self) -> list[Tensor]:
         params = self._params()
         if not params:
@@ -374,9 +387,10 @@ class LeastSquaresOptimizer(Optimizer):
                 )
 
     def _flatten(self, tensors: list[Tensor], batched: bool, batch: int) -> Tensor:
+        """θ-shaped ``(B, p)`` (``B = 1`` unbatched) from one tensor per parameter."""
         if batched:
-            return torch.cat([t.reshape(batch, -1) for t in tensors], dim=1)
-        return torch.cat([t.reshape(-1) for t in tensors]).unsqueeze(0)
+            return flatten_parameters(tensors, (batch,))
+        return flatten_parameters(tensors).unsqueeze(0)
 
     def _gather(self, batched: bool, batch: int) -> Tensor:
         return self._flatten([p.detach() for p in self._params()], batched, batch).clone()
@@ -398,17 +412,28 @@ class LeastSquaresOptimizer(Optimizer):
         these values stays usable), skipping the write when the values are already there."""
         if self._written is not None and self._written.shape == theta.shape and torch.equal(self._written, theta):
             return
-        i = 0
-        for p in self._params():
-            n = p.numel() // batch if batched else p.numel()
-            p.data.copy_(theta[:, i : i + n].reshape(p.shape))
-            i += n
+        params = self._params()
+        if batched:
+            pieces = unflatten_parameters(theta, [p.shape[1:] for p in params])
+        else:
+            pieces = unflatten_parameters(theta[0], [p.shape for p in params])
+        for p, piece in zip(params, pieces):
+            p.data.copy_(piece)
         self._written = theta.clone()
 
     # -------------------------------------------------------------- evaluation
-    def _call(self, closure: Closure, loss_only: bool) -> Any:
+    def _call_model(self, closure: Closure) -> Any:
+        """The full evaluation at the current point: ``closure.model()`` or ``closure()``."""
         with torch.enable_grad():
-            return closure(loss_only=True) if loss_only else closure()
+            out = closure.model() if isinstance(closure, ModelClosure) else closure()
+        if isinstance(closure, ModelClosure) and not isinstance(out, QuadraticModel):
+            if self.weights is not None or self.robust is not None:
+                raise ValueError(
+                    f"{type(self).__name__}: the options 'weights' and 'robust' act on residuals, and "
+                    f"{type(closure).__name__}.loss() returns the loss without them; pass a plain callable "
+                    "returning the residual, or weight the residual inside model() and drop the options"
+                )
+        return out
 
     def _residuals(self, out: Any) -> Tensor | None:
         """The weighted residual vector from a closure's return value, or ``None`` if it is no residual."""
@@ -454,33 +479,66 @@ class LeastSquaresOptimizer(Optimizer):
             return (r * r).sum()
         return self.robust.loss(r)
 
-    def _evaluate_loss(self, closure: Closure) -> Tensor:
-        """The loss ``(B,)`` at the current parameters (inf where NaN); builds no model."""
-        loss_only = _takes_loss_only(closure)
-        out = self._call(closure, loss_only)
+    def _evaluate_loss(self, closure: Closure, batch: int, batched: bool, where: str) -> Tensor:
+        """The loss ``(B,)`` at the current parameters (inf where NaN); builds no model.
+
+        ``closure.loss()`` for a :class:`ModelClosure`, else the loss of what ``closure()`` returns;
+        ``batch``/``batched`` describe the start point's model, ``where`` the point (for errors)."""
         ref = self._params()[0]
-        if isinstance(out, QuadraticModel):
-            loss = out.loss
-        elif isinstance(out, Tensor) and (out.ndim == 0 or (loss_only and not self._residual_closure)):
-            loss = out
+        if isinstance(closure, ModelClosure):
+            loss = self._model_closure_loss(closure, batch, batched, where)
         else:
-            r = self._residuals(out)
-            if r is None:
-                raise TypeError(
-                    f"the closure must return a residual tensor or a QuadraticModel, got {type(out).__name__}"
+            with torch.enable_grad():
+                out = closure()
+            if isinstance(out, QuadraticModel):
+                loss = out.loss
+            else:
+                r = self._residuals(out)
+                if r is None:
+                    raise TypeError(
+                        "the closure must return a residual tensor, a tuple of residual blocks or a "
+                        f"QuadraticModel, got {type(out).__name__}"
+                    )
+                loss = self._robust_loss(r.detach())
+            if loss.numel() != batch:
+                raise ValueError(
+                    f"{type(self).__name__}: the closure gave {loss.numel()} loss value(s) {where} and {batch} at "
+                    "the start point"
                 )
-            loss = self._robust_loss(r.detach())
         loss = loss.detach().to(ref.dtype).reshape(-1)
         return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
+
+    def _model_closure_loss(self, closure: ModelClosure, batch: int, batched: bool, where: str) -> Tensor:
+        """``closure.loss()``, checked: a real tensor of shape ``()`` (unbatched) or ``(B,)`` (batched)."""
+        with torch.enable_grad():
+            loss = closure.loss()
+        method = f"{type(closure).__name__}.loss()"
+        expected = f"({batch},)" if batched else "()"
+        if not isinstance(loss, Tensor):
+            raise ValueError(
+                f"{type(self).__name__}: {method} {where} must return the loss as a tensor of shape {expected}, "
+                f"got {type(loss).__name__}"
+            )
+        shape = tuple(loss.shape)
+        if (batched and shape != (batch,)) or (not batched and shape not in ((), (1,))):
+            raise ValueError(
+                f"{type(self).__name__}: {method} {where} must return the loss as a tensor of shape {expected} "
+                f"(like the model at the start point), got shape {shape}"
+            )
+        if loss.is_complex() or not loss.is_floating_point():
+            raise ValueError(
+                f"{type(self).__name__}: {method} {where} must return a real floating-point loss, got dtype "
+                f"{loss.dtype}"
+            )
+        return loss
 
     def _evaluate(self, closure: Closure) -> _Evaluation:
         """Call the closure at the current point; return the model in batched form
         (loss (B,), grad (B,p), gram (B,p,p) and/or factor (B,k,p), qtr (B,k))."""
-        out = self._call(closure, False)
+        out = self._call_model(closure)
         params = self._params()
         ref = params[0]
         kw = _kw(ref)
-        self._residual_closure = False
         if isinstance(out, QuadraticModel):
             batched = out.batched
             batch = out.loss.shape[0] if batched else 1
@@ -499,7 +557,6 @@ class LeastSquaresOptimizer(Optimizer):
                     qtr = out.qtr.detach().to(**kw).reshape(batch, -1)
                     _check_qtr(factor, qtr, grad, type(self).__name__)
             return _Evaluation(QuadraticModel(loss, grad, gram, factor, qtr), batched)
-        self._residual_closure = True
         r = self._residuals(out)
         if r is None:
             raise TypeError(
@@ -833,14 +890,11 @@ class LeastSquaresOptimizer(Optimizer):
         ``theta0`` if the closure gives another number of losses, which raises)."""
         batch = model.loss.shape[0]
         self._scatter(cand, batched, batch)
-        trial = self._evaluate_loss(closure)
-        if trial.shape != model.loss.shape:
-            self._scatter(theta0, batched, batch)
-            raise ValueError(
-                f"{type(self).__name__}: the closure gave {trial.numel()} loss value(s) at the trial point "
-                f"and {batch} at the start point; the parameters were restored"
-            )
-        return trial
+        try:
+            return self._evaluate_loss(closure, batch, batched, "at the trial point")
+        except (ValueError, TypeError):
+            self._scatter(theta0, batched, batch)  # a bad loss leaves the parameters at the start point
+            raise
 
     def _stop_tests_after_step(
         self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials, active: Tensor, batched: bool
@@ -918,10 +972,8 @@ class LeastSquaresOptimizer(Optimizer):
 
     def _stopped_step(self, closure: Closure, st: dict) -> Tensor:
         """Every problem has stopped: one loss-only evaluation, no step."""
-        loss = self._evaluate_loss(closure)
         batch = st["batch"]
-        if loss.shape[0] != batch:
-            raise ValueError(f"the optimizer state is for B={batch} problems, the closure returned B={loss.shape[0]}")
+        loss = self._evaluate_loss(closure, batch, st.get("last_batched", True), "after every problem stopped")
         code = st["stop_code"]
         decision = torch.where(_is_converged(code), torch.full_like(code, CONVERGED), torch.full_like(code, REJECTED))
         zeros = torch.zeros_like(loss)
@@ -1220,14 +1272,6 @@ def _check_weights(weights: Any) -> Any:
             raise ValueError("'weights' must be finite and non-negative")
         out.append(w.to(torch.get_default_dtype()) if not w.is_floating_point() else w)
     return tuple(out) if isinstance(weights, (tuple, list)) else out[0]
-
-
-def _takes_loss_only(closure: Closure) -> bool:
-    try:
-        parameters = inspect.signature(closure).parameters
-    except (TypeError, ValueError):  # a builtin or C callable: no signature to read
-        return False
-    return "loss_only" in parameters
 
 
 def _kw(ref: Tensor) -> dict:

@@ -15,6 +15,7 @@ from difftune_torch.optim import (
     LS,
     AdaptiveLevenbergMarquardt,
     DampedBFGS,
+    ModelClosure,
     QuadraticModel,
 )
 from difftune_torch.optim._jacobian import jacobian
@@ -398,22 +399,33 @@ def test_line_search_after_a_failed_step_starts_below_its_last_trial():
     assert 0 < calls[1] < min(tried)  # not the same failing points again
 
 
-def test_trial_points_are_evaluated_loss_only_when_the_closure_can():
+def test_trial_points_are_evaluated_loss_only_through_a_model_closure():
     x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
     asked = []
 
-    def closure(loss_only=False):
-        asked.append(loss_only)
-        loss = torch.tensor(1 - x.item() + x.item() ** 2, dtype=DT)
-        if loss_only:
-            return loss
-        return QuadraticModel(loss, torch.tensor([-1.0 + 2 * x.item()], dtype=DT), torch.tensor([[1.0]], dtype=DT))
+    def loss():
+        return torch.tensor(1 - x.item() + x.item() ** 2, dtype=DT)
+
+    class Parabola(ModelClosure):
+        def model(self):
+            asked.append("model")
+            return QuadraticModel(
+                loss(), torch.tensor([-1.0 + 2 * x.item()], dtype=DT), torch.tensor([[1.0]], dtype=DT)
+            )
+
+        def loss(self):
+            asked.append("loss")
+            return loss()
 
     opt = LS([x])
-    opt.step(closure)
-    assert asked == [False, True] and opt.last_step_info().accepted
+    opt.step(Parabola())
+    assert asked == ["model", "loss"] and opt.last_step_info().accepted
+
+    class ThreeLosses(Parabola):
+        def loss(self):
+            return torch.zeros(3, dtype=DT)
+
     x.data.zero_()
-    bad = LS([x])
-    with pytest.raises(ValueError, match="trial point"):
-        bad.step(lambda loss_only=False: torch.zeros(3, dtype=DT) if loss_only else closure())
+    with pytest.raises(ValueError, match=r"ThreeLosses\.loss\(\) at the trial point .* shape \(\)"):
+        LS([x]).step(ThreeLosses())
     assert x.item() == 0.0  # restored

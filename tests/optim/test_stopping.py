@@ -14,6 +14,7 @@ from difftune_torch.optim import (
     LS,
     DampedBFGS,
     LevenbergMarquardt,
+    ModelClosure,
     QuadraticModel,
 )
 from tests.optim.helpers import DT, OPTIMIZERS, exp_fit_data, exp_residuals
@@ -138,17 +139,23 @@ def test_a_stopped_optimizer_does_not_move_and_costs_one_loss_only_evaluation(na
     before = x.detach().clone()
     calls = []
 
-    def closure(loss_only=False):
-        calls.append(loss_only)
-        return A @ x - b
+    class Linear(ModelClosure):
+        def model(self):
+            calls.append("model")
+            return A @ x - b
 
+        def loss(self):
+            calls.append("loss")
+            return ((A @ x.detach() - b) ** 2).sum()
+
+    closure = Linear()
     loss = opt.step(closure)
-    assert calls == [True] and torch.equal(x.detach(), before)
+    assert calls == ["loss"] and torch.equal(x.detach(), before)
     assert float(loss) == pytest.approx(float(((A @ before - b) ** 2).sum()))
     assert opt.last_step_info().status == status and opt.last_step_info().n_evals == 1
     opt.resume()
     opt.step(closure)
-    assert len(calls) >= 2 and calls[1] is False  # a full evaluation again
+    assert len(calls) >= 2 and calls[1] == "model"  # a full evaluation again
 
 
 def test_stop_state_round_trips_through_state_dict():
