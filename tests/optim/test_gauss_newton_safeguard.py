@@ -59,10 +59,8 @@ def test_every_trial_failing_keeps_theta_and_reports_rejected():
     x = torch.nn.Parameter(torch.tensor([1.0], dtype=DT))
     opt = GN([x], safeguard=True, max_backtracks=3)
 
-    def closure(loss_only: bool = False):
+    def closure():  # the loss at a trial point is read from the model's own loss
         loss = (x.detach() ** 2).sum()
-        if loss_only:
-            return loss
         return QuadraticModel(loss, torch.tensor([-2.0], dtype=DT), torch.tensor([[1.0]], dtype=DT))
 
     opt.step(closure)
