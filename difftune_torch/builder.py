@@ -29,32 +29,12 @@ from .config import DTYPES, register_configs, validate
 from .controllers.base import Controller
 from .loss import TrackingLoss
 from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant
+from .run_options import RunOptions
 from .systems.base import IntegratedSystem, System
 from .trajectories.base import ReferenceSamples, sample_times
 from .tuner import Tuner
 
 __all__ = ["Experiment", "RunOptions", "build_experiment", "build_optimizer", "build_tuner", "compose", "config_dir"]
-
-
-@dataclass(frozen=True)
-class RunOptions:
-    """How the problem is run: read from the config once, and read from here by the parts that need it.
-
-    ``trials`` closed loops are simulated together (the batch B); with ``per_trial`` each has
-    its own gains (B tuning problems, ``Controller.batch_gains``), else they share the gains
-    and their losses add up. ``compile`` compiles the closed loop (plant or EKF loop) and the
-    sensitivities' Jacobians. The builder hands them to the plant, the Tuner and the estimator.
-    """
-
-    trials: int = 1
-    per_trial: bool = False
-    compile: bool = False
-
-    @classmethod
-    def from_config(cls, cfg: DictConfig) -> RunOptions:
-        """``trials`` and ``compile`` of ``cfg``; gains are per trial whenever there are several trials."""
-        trials = int(cfg.trials)
-        return cls(trials=trials, per_trial=trials > 1, compile=bool(cfg.compile))
 
 
 @dataclass
@@ -331,6 +311,6 @@ def build_tuner(cfg: DictConfig) -> tuple[Experiment, Tuner]:
         plant=None if experiment.simulate is not None else experiment.plant,
         simulate=experiment.simulate,
         chunk_size=cfg.chunk_size,
-        compile=experiment.options.compile,
+        options=experiment.options,
     )
     return experiment, tuner

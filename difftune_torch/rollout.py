@@ -13,6 +13,7 @@ from torchdiffeq import odeint
 from . import _scan_loops
 from .controllers.base import Controller
 from .integrators import INCREMENTS, fixed_grid_step
+from .run_options import RunOptions
 from .systems.base import System
 from .trajectories.base import ReferenceSamples
 
@@ -326,26 +327,6 @@ def diverged_trials(states: Tensor) -> Tensor:
     return ~(finite & bounded)
 
 
-def batch_size_of(x0: Tensor, reference: ReferenceSamples, controller: Controller, state_dim: int) -> int:
-    """The common trial count implied by ``x0``, the reference and the controller's gains."""
-    candidates = {1}
-    if x0.ndim == 2:
-        candidates.add(x0.shape[0])
-    ref_state = reference["state"]
-    if ref_state.ndim == 3:
-        candidates.add(ref_state.shape[0])
-    if controller.num_trials is not None:
-        candidates.add(controller.num_trials)
-    if len(candidates - {1}) > 1:
-        raise ValueError(
-            f"inconsistent trial counts: x0 {tuple(x0.shape)}, reference {tuple(ref_state.shape)}, "
-            f"controller gains for {controller.num_trials} trials"
-        )
-    if x0.shape[-1] != state_dim:
-        raise ValueError(f"x0 has {x0.shape[-1]} entries, the system has {state_dim} states")
-    return max(candidates)
-
-
 def expand_reference(reference: ReferenceSamples, batch: int) -> ReferenceSamples:
     """View every reference entry as ``(B, N, ...)``.
 
@@ -370,11 +351,14 @@ def rollout(
     reference: ReferenceSamples,
     x0: Tensor,
     times: Tensor,
+    options: RunOptions | None = None,
 ) -> ClosedLoopTrajectory:
     """Run the closed loop ``u_k = h(x_k, ref_k, θ)``, ``x_{k+1} = plant(x_k, u_k)``.
 
     ``x0`` is ``(n,)`` or ``(B, n)``; the reference is ``(N, ...)`` per entry or
-    ``(B, N, ...)``; the controller's gains are shared or per trial. Runs without
+    ``(B, N, ...)``; the controller's gains are shared or per trial. The number of
+    trials ``B`` is ``options.trials`` (checked against the tensors), or, without
+    ``options``, :meth:`RunOptions.infer`'s from the tensors. Runs without
     autograd. Divergence is reported through :attr:`ClosedLoopTrajectory.diverged`,
     not raised, so that one unstable trial doesn't stop a batch.
     """
@@ -382,7 +366,11 @@ def rollout(
     if reference["state"].shape[-2] != num_samples:
         raise ValueError(f"the reference has {reference['state'].shape[-2]} samples, the time grid has {num_samples}")
     state_dim = x0.shape[-1]
-    batch = batch_size_of(x0, reference, controller, state_dim)
+    if options is None:
+        options = RunOptions.infer(controller, x0, reference)
+    else:
+        options.checked(controller, x0, reference)
+    batch = options.trials
     reference = expand_reference(reference, batch)
     x = x0.expand(batch, state_dim).clone() if x0.ndim == 1 or x0.shape[0] != batch else x0.clone()
     with torch.no_grad():

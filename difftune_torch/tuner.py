@@ -27,6 +27,7 @@ from .optim import (
     unflatten_parameters,
 )
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
+from .run_options import RunOptions
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
 from .systems.base import IntegratedSystem, System
 from .trajectories.base import ReferenceSamples
@@ -169,6 +170,10 @@ class Tuner:
 
     With per-trial gains (``controller.batch_gains(B)``) every trial is its own
     tuning problem; otherwise all trials share the gains and their losses add up.
+    ``options`` (a :class:`~difftune_torch.run_options.RunOptions`: trials, per-trial
+    gains, compile) says which, checked against the controller and ``x0``; without it
+    they are :meth:`RunOptions.infer <difftune_torch.run_options.RunOptions.infer>`'s from
+    them, with ``compile`` from the argument (default ``False``).
     """
 
     def __init__(
@@ -184,7 +189,8 @@ class Tuner:
         simulate: Callable[[Controller], ClosedLoopTrajectory] | None = None,
         chunk_size: int | None = None,
         check: bool = True,
-        compile: bool = False,
+        compile: bool | None = None,
+        options: RunOptions | None = None,
     ) -> None:
         if plant is not None and simulate is not None:
             raise ValueError("Tuner: pass either plant or simulate, not both")
@@ -208,8 +214,9 @@ class Tuner:
         self._simulate = simulate
         self.chunk_size = chunk_size
         self.check = check
-        self.jacobians = LocalJacobians(model, controller, compile=compile)
-        self.per_trial = controller.num_trials is not None
+        #: Trials, per-trial gains and compilation: the one source the Tuner and its rollout read.
+        self.options = _run_options(options, compile, controller, x0, reference)
+        self.jacobians = LocalJacobians(model, controller, compile=self.options.compile)
         #: How the optimizer steps: on the closure (a LeastSquaresOptimizer) or on ``.grad`` (any other).
         self._least_squares = isinstance(optimizer, LeastSquaresOptimizer)
         self._closure = _TunerClosure(self, _theta_order(controller, optimizer)) if self._least_squares else None
@@ -238,12 +245,22 @@ class Tuner:
         self._collapsed: list[int] = []
         self._mispredicted: list[int] = []
 
+    @property
+    def per_trial(self) -> bool:
+        """Whether every trial has gains of its own (``options.per_trial``)."""
+        return self.options.per_trial
+
+    @property
+    def _num_problems(self) -> int:
+        """Tuning problems: one per trial with per-trial gains, else one."""
+        return self.options.trials if self.options.per_trial else 1
+
     # -- evaluation --------------------------------------------------------------------
 
     def simulate(self) -> ClosedLoopTrajectory:
         if self._simulate is not None:
             return self._simulate(self.controller)
-        return rollout(self.plant, self.controller, self.reference, self.x0, self.times)
+        return rollout(self.plant, self.controller, self.reference, self.x0, self.times, options=self.options)
 
     def evaluate(self, sensitivities: bool = True) -> Evaluation:
         """Roll out and (unless ``sensitivities=False``) propagate at the current gains.
@@ -598,12 +615,12 @@ class Tuner:
             self.history.append(Iterate.of(first))
             self._current = first
             self.status = "running"
-            self._reopen(first.sensitivities.loss.shape[0] if self.per_trial else 1)
+            self._reopen(self._num_problems)
             warned = self._record_trust(self.initial_info, first, warned)
             if callback is not None:
                 callback(self, 0)
         elif self.iteration < iterations or self.status == "running":
-            num_problems = self.history[-1].loss.shape[0] if self.per_trial else 1
+            num_problems = self._num_problems
             if self.status != "running" or len(self._trial_status) != num_problems:
                 self._reopen(num_problems)
             self.status, self.message, self.stop_test = "running", "", None
@@ -1234,7 +1251,7 @@ class Tuner:
             self._trial_status, self._trial_test, self._trial_message, self._frozen = [], [], [], []
             self._collapsed, self._mispredicted = [], []
             if self.history:
-                count = self.history[-1].loss.shape[0] if self.per_trial else 1
+                count = self._num_problems
                 self._reopen(count)
                 if self.status != "running":
                     self._trial_status = [self.status] * count
@@ -1279,6 +1296,20 @@ def _check_run_arguments(iterations, rtol, xtol, gtol, time_limit, stall_iterati
         raise ValueError(f"stall_iterations must be an integer >= 1, got {stall_iterations!r}")
     if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int) or max_backtracks < 0:
         raise ValueError(f"max_backtracks must be an integer >= 0, got {max_backtracks!r}")
+
+
+def _run_options(
+    options: RunOptions | None, compile: bool | None, controller: Controller, x0: Tensor, reference: ReferenceSamples
+) -> RunOptions:
+    """``options`` checked against the problem, or, without it, the options the problem implies."""
+    if options is None:
+        return RunOptions.infer(controller, x0, reference, compile=bool(compile))
+    if compile is not None and bool(compile) != options.compile:
+        raise ValueError(f"Tuner: compile={compile} disagrees with options={options}; set it in the options only")
+    try:
+        return options.checked(controller, x0, reference)
+    except ValueError as error:
+        raise ValueError(f"Tuner: {error}") from None
 
 
 def _step_record(info: StepInfo) -> dict:

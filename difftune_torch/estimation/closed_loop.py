@@ -24,7 +24,8 @@ from torch import Tensor
 
 from ..controllers.base import Controller
 from ..loss import TrackingLoss
-from ..rollout import ClosedLoopTrajectory, Plant, batch_size_of, expand_reference, per_sample_reference
+from ..rollout import ClosedLoopTrajectory, Plant, expand_reference, per_sample_reference
+from ..run_options import RunOptions, batch_size_of
 from ..trajectories.base import ReferenceSamples
 from .ekf import ExtendedKalmanFilter, Manifold, QuadrotorManifold
 from .sensors import NoiseStream, Sensor
@@ -39,6 +40,10 @@ class EstimatedClosedLoop:
     per trial; checkpoint ``noise.state_dict()`` to resume reproducibly).
     ``jacobian_every`` > 1 reuses the filter's ``F`` and ``H`` for that many steps
     (a cheaper, approximate EKF; 1, the default, is the exact EKF).
+
+    The number of trials ``B`` and ``compile`` are ``options``'s (a :class:`RunOptions`; the
+    controller and ``x0`` are checked against it at every call); without ``options``, ``B`` is
+    the noise stream's ``num_trials`` and ``compile`` the argument.
 
     ``compile=True`` runs each sample through one :func:`torch.compile`-d function
     (controller, the plant's :meth:`~difftune_torch.rollout.Plant.step_function`,
@@ -61,11 +66,20 @@ class EstimatedClosedLoop:
         noise: NoiseStream,
         initial_estimate: Tensor | None = None,
         jacobian_every: int = 1,
-        compile: bool = False,
+        compile: bool | None = None,
+        options: RunOptions | None = None,
     ) -> None:
         if jacobian_every < 1:
             raise ValueError(f"EstimatedClosedLoop: jacobian_every must be >= 1, got {jacobian_every}")
-        self.compile = bool(compile)
+        if options is not None:
+            if compile is not None and bool(compile) != options.compile:
+                raise ValueError(
+                    f"EstimatedClosedLoop: compile={compile} disagrees with {options}; set it in the options only"
+                )
+            if noise.num_trials != options.trials:
+                raise ValueError(f"EstimatedClosedLoop: a noise stream for {noise.num_trials} trial(s), but {options}")
+        self.options = options
+        self.compile = options.compile if options is not None else bool(compile)
         self._plant_step = plant.step_function() if self.compile else None
         if self.compile and self._plant_step is None:
             raise ValueError(
@@ -88,11 +102,7 @@ class EstimatedClosedLoop:
         times = self.times
         num_samples = times.shape[0]
         state_dim = self.x0.shape[-1]
-        batch = batch_size_of(self.x0, self.reference, controller, state_dim)
-        if batch == 1:  # shared gains, one x0: the noise stream sets the trial count
-            batch = self.noise.num_trials
-        if batch != self.noise.num_trials:
-            raise ValueError(f"EstimatedClosedLoop: {batch} trials but a noise stream for {self.noise.num_trials}")
+        batch = self._trials(controller)
         reference = expand_reference(self.reference, batch)
         per_step = per_sample_reference(reference)
         x = self.x0.expand(batch, state_dim).clone()
@@ -129,6 +139,16 @@ class EstimatedClosedLoop:
             reference=reference,
             true_states=torch.stack(truth, dim=1),
         )
+
+    def _trials(self, controller: Controller) -> int:
+        """``B``: the options' trials (the controller and the tensors checked against them), else the
+        noise stream's (where the tensors imply a count, it must be the same)."""
+        if self.options is not None:
+            return self.options.checked(controller, self.x0, self.reference).trials
+        batch = batch_size_of(self.x0, self.reference, controller, self.x0.shape[-1])
+        if batch not in (1, self.noise.num_trials):  # 1: shared gains, one x0: the noise stream sets the count
+            raise ValueError(f"EstimatedClosedLoop: {batch} trials but a noise stream for {self.noise.num_trials}")
+        return self.noise.num_trials
 
     def _compiled_step(self, controller: Controller) -> Callable:
         """One sample of the loop as a compiled function (gains read from the controller at call time)."""
@@ -233,7 +253,7 @@ def ekf_in_the_loop(
     is reachable as ``experiment.simulate`` and its stream as
     ``experiment.simulate.noise`` (to checkpoint). The number of trials and
     whether to compile the loop are the experiment's run options
-    (:class:`~difftune_torch.builder.RunOptions`).
+    (:class:`~difftune_torch.run_options.RunOptions`).
     """
     if isinstance(manifold, str):
         if manifold != "quadrotor":
@@ -251,7 +271,7 @@ def ekf_in_the_loop(
             experiment.x0,
             NoiseStream(seed, options.trials),
             jacobian_every=jacobian_every,
-            compile=options.compile,
+            options=options,
         )
 
     return factory
