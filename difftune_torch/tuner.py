@@ -1365,7 +1365,7 @@ def _theta_order(controller: Controller, optimizer: LeastSquaresOptimizer) -> Te
 def _reorder(model: QuadraticModel, order: Tensor) -> QuadraticModel:
     """``model`` with θ's entries taken in ``order``: ``g[i]``, ``G[i][:, i]``, the factor's columns ``i``."""
     index = order.to(model.grad.device)
-    gram = None if model._gram is None else model._gram[..., index, :][..., index]
+    gram = model.gram[..., index, :][..., index]
     factor = None if model.factor is None else model.factor[..., index]
     return QuadraticModel(model.loss, model.grad[..., index], gram, factor, model.qtr)
 

@@ -153,7 +153,8 @@ class LeastSquaresOptimizer(Optimizer):
 
     All parameters of all ``param_groups`` that require a gradient are
     flattened, in order, into one vector θ (one per problem when the closure
-    returns a batched :class:`QuadraticModel`); parameters with
+    returns a batched :class:`QuadraticModel`) by :func:`flatten_parameters`
+    (:meth:`flat_parameters` lists them in that order); parameters with
     ``requires_grad=False`` are skipped, as :class:`torch.optim.LBFGS` does.
     :meth:`step` evaluates the closure at the current θ, builds the local model
     ``L̃(θ+ε) = L + gᵀε + εᵀGε``, asks the leaf's :meth:`compute_step` for a
@@ -194,7 +195,9 @@ class LeastSquaresOptimizer(Optimizer):
     ``"cauchy"``, ``"linear"`` or a :class:`~difftune_torch.optim.robust.RobustLoss`):
     the loss becomes ``Σ s² ρ((r̂ᵢ/s)²)`` of the weighted residuals ``r̂ = √w r``,
     and the model its iteratively reweighted one (``r̃ = √ρ' r̂``, ``J̃ = √ρ' Ĵ``,
-    exact gradient ``2J̃ᵀr̃``, Gram ``J̃ᵀJ̃``).
+    exact gradient ``2J̃ᵀr̃``, Gram ``J̃ᵀJ̃``).  A :class:`ModelClosure` whose
+    ``model()`` returns residuals is refused with either option (its ``loss()``
+    returns the loss, to which they cannot be applied).
 
     **Stopping tests** (MINPACK / scipy ``least_squares`` style; 0 switches a test off):
 
