@@ -48,11 +48,11 @@ class Quadrotor(System):
     ``p, v, Ω`` and ``R_{k+1} = R_k exp(dt Ω_k^)``, which keeps ``R`` on SO(3).
 
     :meth:`rhs` is the continuous model the plant integrates (``Ṙ = R Ω^`` as
-    is). With ``ODEPlant(quad, "rk4")`` at the paper's ``dt = 0.0025`` the drift
-    ``‖RᵀR − I‖`` stays below 1e-9 over 10 s; ``substeps=2`` brings it to ~3e-11.
-    (A Baumgarte term ``−(k/2) R (RᵀR − I)`` in ``Ṙ`` was tried and made the
-    drift *worse* at this step size: the RK4 stage points leave SO(3) by
-    ``O(dt²)``, where that term is not zero.)
+    is), so an explicit integrator lets ``R`` drift off SO(3) by its local
+    error per step; ``substeps`` or :class:`SO3ProjectedPlant` bound the drift
+    (measured drifts: docs/quadrotor_reproduction.md). No stabilising term is
+    added to ``Ṙ``: the RK4 stage points leave SO(3) by ``O(dt²)``, where a
+    Baumgarte term ``−(k/2) R (RᵀR − I)`` is not zero.
     """
 
     state_dim = 18
@@ -180,10 +180,10 @@ def orthonormalize_rotation(x: Tensor, iterations: int = 1) -> Tensor:
 class SO3ProjectedPlant:
     """Wraps a quadrotor plant (an ``ODEPlant`` say) and re-orthonormalises ``R`` after every sample.
 
-    ``ODEPlant(quad, "rk4")`` keeps ``‖RᵀR − I‖`` below 1e-9 over 10 s at the
-    initial gains but not at large tuned gains (fast attitude loops: 5e-7 on the
-    figure 8 at the LS-tuned gains); the projection keeps it at round-off at the
-    cost of two 3×3 products per sample. A :class:`~difftune_torch.rollout.Plant`.
+    The drift ``‖RᵀR − I‖`` of an explicit integrator grows with the attitude
+    loop's speed, so at large tuned gains it can exceed what the tracking error
+    tolerates; one Newton–Schulz step per sample, two 3×3 products, keeps it at
+    round-off. A :class:`~difftune_torch.rollout.Plant`.
     """
 
     def __init__(self, plant, iterations: int = 1) -> None:
