@@ -134,10 +134,11 @@ def _budget(problem: Problem, factor: int) -> int:
 def run_ours(problem: Problem, make: Callable, budget: int) -> tuple[float, _Counter, str]:
     """Our optimizer on ``problem`` with a memoising residual closure.
 
-    The closure evaluates the residual (with its graph) only when the parameters have new values, so the
-    residual of an accepted trial point serves the next step's Jacobian, as in MINPACK; ``nfev`` counts
-    the residual evaluations actually made, ``njev`` the calls that let the optimizer differentiate
-    (``model()``; ``loss()`` at a trial point does not).
+    The closure (a :class:`~difftune_torch.optim.ModelClosure`) evaluates the residual (with its graph)
+    only when the parameters have new values, so the residual of an accepted trial point serves the next
+    step's Jacobian, as in MINPACK; ``nfev`` counts the residual evaluations actually made, ``njev`` the
+    ``model()`` calls (where the optimizer differentiates the residual); ``loss()`` (trial points) reads
+    the loss only.
     """
     x = torch.tensor(problem.x0, dtype=DT, requires_grad=True)
     opt = make([x])
@@ -159,11 +160,9 @@ def run_ours(problem: Problem, make: Callable, budget: int) -> tuple[float, _Cou
             return residual()
 
         def loss(self) -> Tensor:
-            r = residual().detach()
-            return (r * r).sum()
+            return (residual().detach() ** 2).sum()
 
     closure = Memoised()
-
     stop = "budget"
     for _ in range(budget):
         try:
