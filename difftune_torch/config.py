@@ -152,6 +152,8 @@ class LineSearchConfig(OptimizerConfig):
 class GaussNewtonConfig(OptimizerConfig):
     _target_: str = "difftune_torch.optim.GaussNewton"
     rcond: float | None = _D(_GN, "rcond")
+    safeguard: bool = _D(_GN, "safeguard")
+    max_backtracks: int = _D(_GN, "max_backtracks")
     projection: str = _D(_GN, "projection")
 
 
@@ -170,6 +172,8 @@ class AdaptiveLevenbergMarquardtConfig(OptimizerConfig):
     tau: float = _D(_ALM, "tau")
     eta: float = _D(_ALM, "eta")
     max_trials: int = _D(_ALM, "max_trials")
+    scaling: Any = _D(_ALM, "scaling")  # "auto", true or false
+    dogleg: bool = _D(_ALM, "dogleg")
 
 
 @dataclass

@@ -5,7 +5,6 @@ Public names are re-exported from :mod:`difftune_torch.optim`.
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -16,6 +15,8 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import _linalg as la
+from ._closure import ModelClosure
+from ._flat import flatten_parameters, unflatten_parameters
 from ._jacobian import JacobianOperator, jacobian
 from .quadratic_model import QuadraticModel
 
@@ -30,7 +31,9 @@ _GLOBAL_EXEMPT = ("lower", "upper", "lr")
 #: how a step meets the bounds (the ``projection`` option of every leaf)
 PROJECTIONS = ("pinned", "clip")
 
-Closure = Callable[[], "Tensor | QuadraticModel | tuple[Tensor, ...]"]
+#: what :meth:`LeastSquaresOptimizer.step` accepts: a plain callable (the full evaluation everywhere)
+#: or a :class:`ModelClosure` (the full evaluation and the loss alone as two methods)
+Closure = Callable[[], "Tensor | QuadraticModel | tuple[Tensor, ...]"] | ModelClosure
 
 
 class NonFiniteLossError(ValueError):
@@ -150,7 +153,8 @@ class LeastSquaresOptimizer(Optimizer):
 
     All parameters of all ``param_groups`` that require a gradient are
     flattened, in order, into one vector θ (one per problem when the closure
-    returns a batched :class:`QuadraticModel`); parameters with
+    returns a batched :class:`QuadraticModel`) by :func:`flatten_parameters`
+    (:meth:`flat_parameters` lists them in that order); parameters with
     ``requires_grad=False`` are skipped, as :class:`torch.optim.LBFGS` does.
     :meth:`step` evaluates the closure at the current θ, builds the local model
     ``L̃(θ+ε) = L + gᵀε + εᵀGε``, asks the leaf's :meth:`compute_step` for a
@@ -174,13 +178,16 @@ class LeastSquaresOptimizer(Optimizer):
       the square-root ``factor``/``qtr``.  ``loss = +inf`` marks a point that
       could not be evaluated.
 
-    At a trial point only the loss is read.  A closure with a keyword argument
-    ``loss_only`` is called there as ``closure(loss_only=True)`` and may return
-    just the loss, a tensor of shape ``()`` or ``(B,)`` (or what it returns
-    otherwise).  The optimizer writes the parameters through ``.data`` and only
-    when their values change, so a closure may memoise: a residual it computed
-    at a trial point may be returned, graph and all, at the next step's first
-    evaluation.
+    At a trial point, and in a step taken after every problem has stopped, only
+    the loss is read.  A plain callable is called there as everywhere else and
+    the loss is taken from what it returns.  A :class:`ModelClosure` names the two
+    evaluations: :meth:`ModelClosure.model` is called at the start point of a step
+    (it returns one of the above) and :meth:`ModelClosure.loss` wherever only the
+    loss is read (a tensor of shape ``()``, or ``(B,)`` for a batched model; any
+    other shape is a ``ValueError`` naming the method).  The optimizer writes the
+    parameters through ``.data`` and only when their values change, so a closure
+    may memoise: a residual it computed at a trial point may be returned, graph
+    and all, at the next step's first evaluation.
 
     **Residual options** (residual closures only): ``weights`` (a tensor of
     per-residual weights ``w ≥ 0``, or a tuple of them, one per block; the loss
@@ -188,7 +195,9 @@ class LeastSquaresOptimizer(Optimizer):
     ``"cauchy"``, ``"linear"`` or a :class:`~difftune_torch.optim.robust.RobustLoss`):
     the loss becomes ``Σ s² ρ((r̂ᵢ/s)²)`` of the weighted residuals ``r̂ = √w r``,
     and the model its iteratively reweighted one (``r̃ = √ρ' r̂``, ``J̃ = √ρ' Ĵ``,
-    exact gradient ``2J̃ᵀr̃``, Gram ``J̃ᵀJ̃``).
+    exact gradient ``2J̃ᵀr̃``, Gram ``J̃ᵀJ̃``).  A :class:`ModelClosure` whose
+    ``model()`` returns residuals is refused with either option (its ``loss()``
+    returns the loss, to which they cannot be applied).
 
     **Stopping tests** (MINPACK / scipy ``least_squares`` style; 0 switches a test off):
 
@@ -232,9 +241,13 @@ class LeastSquaresOptimizer(Optimizer):
     gradient pushes outward (``θᵢ ≤ lowerᵢ`` and ``gᵢ > 0``, or ``θᵢ ≥ upperᵢ``
     and ``gᵢ < 0``) are *pinned*: they are removed from the model (their entry
     of ``g``, row and column of ``G`` and column of the factor are zeroed)
-    before the step is computed, and their step entry is zeroed after.  If the
-    step of a trial pushes further components outward, those are pinned too
-    for the next trial of the step (and the step is projected); the step is
+    before the step is computed, and their step entry is zeroed after.
+    :meth:`compute_step` runs once per trial: if its step pushes further
+    components on a bound outward, those are zeroed in it, the rest of the step
+    is rescaled to the model's minimiser along it (at most its own length), and
+    they are pinned for the later trials of the step and, while they stay on
+    that bound and the model's gradient at the new point pushes them outward,
+    for the later steps; the step is
     then projected, ``θ ← clamp(θ + ε, lower, upper)``; if projecting bends
     the step so much that the model predicts a *rise*, the largest feasible
     fraction of ``ε`` is taken instead.
@@ -295,7 +308,6 @@ class LeastSquaresOptimizer(Optimizer):
         defaults["gtol"] = _check_tolerance(gtol, "gtol")
         self._method_options = tuple(k for k in defaults if k not in _GLOBAL_EXEMPT)
         self._written: Tensor | None = None
-        self._residual_closure = False  # whether the last start-point evaluation returned residuals
         self.robust = _check_robust(robust)
         self.weights = _check_weights(weights)
         super().__init__(params, defaults)
@@ -350,6 +362,14 @@ class LeastSquaresOptimizer(Optimizer):
         """The parameters that make up θ: those of every group that require a gradient."""
         return [p for g in self.param_groups for p in g["params"] if p.requires_grad]
 
+    def flat_parameters(self) -> list[Tensor]:
+        """The parameters θ is made of, in the order :func:`flatten_parameters` concatenates them:
+        every group's, in ``param_groups`` order, skipping those with ``requires_grad=False``.
+
+        A closure returning a :class:`QuadraticModel` must give ``grad`` (and ``gram``, ``factor``)
+        in this order."""
+        return self._params()
+
     def _active_params(self) -> list[Tensor]:
         params = self._params()
         if not params:
@@ -374,9 +394,10 @@ class LeastSquaresOptimizer(Optimizer):
                 )
 
     def _flatten(self, tensors: list[Tensor], batched: bool, batch: int) -> Tensor:
+        """θ-shaped ``(B, p)`` (``B = 1`` unbatched) from one tensor per parameter."""
         if batched:
-            return torch.cat([t.reshape(batch, -1) for t in tensors], dim=1)
-        return torch.cat([t.reshape(-1) for t in tensors]).unsqueeze(0)
+            return flatten_parameters(tensors, (batch,))
+        return flatten_parameters(tensors).unsqueeze(0)
 
     def _gather(self, batched: bool, batch: int) -> Tensor:
         return self._flatten([p.detach() for p in self._params()], batched, batch).clone()
@@ -398,17 +419,28 @@ class LeastSquaresOptimizer(Optimizer):
         these values stays usable), skipping the write when the values are already there."""
         if self._written is not None and self._written.shape == theta.shape and torch.equal(self._written, theta):
             return
-        i = 0
-        for p in self._params():
-            n = p.numel() // batch if batched else p.numel()
-            p.data.copy_(theta[:, i : i + n].reshape(p.shape))
-            i += n
+        params = self._params()
+        if batched:
+            pieces = unflatten_parameters(theta, [p.shape[1:] for p in params])
+        else:
+            pieces = unflatten_parameters(theta[0], [p.shape for p in params])
+        for p, piece in zip(params, pieces):
+            p.data.copy_(piece)
         self._written = theta.clone()
 
     # -------------------------------------------------------------- evaluation
-    def _call(self, closure: Closure, loss_only: bool) -> Any:
+    def _call_model(self, closure: Closure) -> Any:
+        """The full evaluation at the current point: ``closure.model()`` or ``closure()``."""
         with torch.enable_grad():
-            return closure(loss_only=True) if loss_only else closure()
+            out = closure.model() if isinstance(closure, ModelClosure) else closure()
+        if isinstance(closure, ModelClosure) and not isinstance(out, QuadraticModel):
+            if self.weights is not None or self.robust is not None:
+                raise ValueError(
+                    f"{type(self).__name__}: the options 'weights' and 'robust' act on residuals, and "
+                    f"{type(closure).__name__}.loss() returns the loss without them; pass a plain callable "
+                    "returning the residual, or weight the residual inside model() and drop the options"
+                )
+        return out
 
     def _residuals(self, out: Any) -> Tensor | None:
         """The weighted residual vector from a closure's return value, or ``None`` if it is no residual."""
@@ -454,33 +486,66 @@ class LeastSquaresOptimizer(Optimizer):
             return (r * r).sum()
         return self.robust.loss(r)
 
-    def _evaluate_loss(self, closure: Closure) -> Tensor:
-        """The loss ``(B,)`` at the current parameters (inf where NaN); builds no model."""
-        loss_only = _takes_loss_only(closure)
-        out = self._call(closure, loss_only)
+    def _evaluate_loss(self, closure: Closure, batch: int, batched: bool, where: str) -> Tensor:
+        """The loss ``(B,)`` at the current parameters (inf where NaN); builds no model.
+
+        ``closure.loss()`` for a :class:`ModelClosure`, else the loss of what ``closure()`` returns;
+        ``batch``/``batched`` describe the start point's model, ``where`` the point (for errors)."""
         ref = self._params()[0]
-        if isinstance(out, QuadraticModel):
-            loss = out.loss
-        elif isinstance(out, Tensor) and (out.ndim == 0 or (loss_only and not self._residual_closure)):
-            loss = out
+        if isinstance(closure, ModelClosure):
+            loss = self._model_closure_loss(closure, batch, batched, where)
         else:
-            r = self._residuals(out)
-            if r is None:
-                raise TypeError(
-                    f"the closure must return a residual tensor or a QuadraticModel, got {type(out).__name__}"
+            with torch.enable_grad():
+                out = closure()
+            if isinstance(out, QuadraticModel):
+                loss = out.loss
+            else:
+                r = self._residuals(out)
+                if r is None:
+                    raise TypeError(
+                        "the closure must return a residual tensor, a tuple of residual blocks or a "
+                        f"QuadraticModel, got {type(out).__name__}"
+                    )
+                loss = self._robust_loss(r.detach())
+            if loss.numel() != batch:
+                raise ValueError(
+                    f"{type(self).__name__}: the closure gave {loss.numel()} loss value(s) {where} and {batch} at "
+                    "the start point"
                 )
-            loss = self._robust_loss(r.detach())
         loss = loss.detach().to(ref.dtype).reshape(-1)
         return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
+
+    def _model_closure_loss(self, closure: ModelClosure, batch: int, batched: bool, where: str) -> Tensor:
+        """``closure.loss()``, checked: a real tensor of shape ``()`` (unbatched) or ``(B,)`` (batched)."""
+        with torch.enable_grad():
+            loss = closure.loss()
+        method = f"{type(closure).__name__}.loss()"
+        expected = f"({batch},)" if batched else "()"
+        if not isinstance(loss, Tensor):
+            raise ValueError(
+                f"{type(self).__name__}: {method} {where} must return the loss as a tensor of shape {expected}, "
+                f"got {type(loss).__name__}"
+            )
+        shape = tuple(loss.shape)
+        if (batched and shape != (batch,)) or (not batched and shape not in ((), (1,))):
+            raise ValueError(
+                f"{type(self).__name__}: {method} {where} must return the loss as a tensor of shape {expected} "
+                f"(like the model at the start point), got shape {shape}"
+            )
+        if loss.is_complex() or not loss.is_floating_point():
+            raise ValueError(
+                f"{type(self).__name__}: {method} {where} must return a real floating-point loss, got dtype "
+                f"{loss.dtype}"
+            )
+        return loss
 
     def _evaluate(self, closure: Closure) -> _Evaluation:
         """Call the closure at the current point; return the model in batched form
         (loss (B,), grad (B,p), gram (B,p,p) and/or factor (B,k,p), qtr (B,k))."""
-        out = self._call(closure, False)
+        out = self._call_model(closure)
         params = self._params()
         ref = params[0]
         kw = _kw(ref)
-        self._residual_closure = False
         if isinstance(out, QuadraticModel):
             batched = out.batched
             batch = out.loss.shape[0] if batched else 1
@@ -499,7 +564,6 @@ class LeastSquaresOptimizer(Optimizer):
                     qtr = out.qtr.detach().to(**kw).reshape(batch, -1)
                     _check_qtr(factor, qtr, grad, type(self).__name__)
             return _Evaluation(QuadraticModel(loss, grad, gram, factor, qtr), batched)
-        self._residual_closure = True
         r = self._residuals(out)
         if r is None:
             raise TypeError(
@@ -564,7 +628,7 @@ class LeastSquaresOptimizer(Optimizer):
         "n_failed",
         "last_stop_code",
     )
-    _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small")
+    _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small", "bound_pins")
 
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
@@ -728,6 +792,7 @@ class LeastSquaresOptimizer(Optimizer):
                 & (model.gram_diagonal().masked_fill(pinned, 0.0) == 0).all(-1)
             )
             code = torch.where(flat, torch.full_like(code, STOP_TESTS.index("flat")), code)
+        st["start_cosine"] = cosine
         gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
         code = torch.where(gtol_hit, torch.full_like(code, 3), code)
         st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
@@ -765,7 +830,7 @@ class LeastSquaresOptimizer(Optimizer):
         n_evals = 1
         n_trials = self.max_trials if self.evaluates_trials else 1
         masked_models: dict[bytes, QuadraticModel] = {}
-        for _ in range(n_trials):
+        for k in range(n_trials):
             if not pending.any():
                 break
             s, pinned = self._projected_trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr, batched)
@@ -776,7 +841,8 @@ class LeastSquaresOptimizer(Optimizer):
             if "damping" in st:
                 damping = torch.where(pending, st["damping"].to(g.dtype), damping)
             zero = (s == 0).all(-1)
-            zero_step |= pending & zero
+            # a zero first step: the rule gives none; a zero step after rejected trials: it shrank to nothing
+            zero_step |= pending & zero & (k == 0)
             last_step = torch.where(pending[:, None], s, last_step)
             pending = pending & ~zero  # a vanishing step cannot improve: rejected
             # clamp again: (clamp(θ + ε) − θ) + θ may leave the box by an ulp
@@ -833,14 +899,11 @@ class LeastSquaresOptimizer(Optimizer):
         ``theta0`` if the closure gives another number of losses, which raises)."""
         batch = model.loss.shape[0]
         self._scatter(cand, batched, batch)
-        trial = self._evaluate_loss(closure)
-        if trial.shape != model.loss.shape:
-            self._scatter(theta0, batched, batch)
-            raise ValueError(
-                f"{type(self).__name__}: the closure gave {trial.numel()} loss value(s) at the trial point "
-                f"and {batch} at the start point; the parameters were restored"
-            )
-        return trial
+        try:
+            return self._evaluate_loss(closure, batch, batched, "at the trial point")
+        except (ValueError, TypeError):
+            self._scatter(theta0, batched, batch)  # a bad loss leaves the parameters at the start point
+            raise
 
     def _stop_tests_after_step(
         self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials, active: Tensor, batched: bool
@@ -910,6 +973,8 @@ class LeastSquaresOptimizer(Optimizer):
         floor = max(self.defaults["xtol"], torch.finfo(model.grad.dtype).eps)
         collapsed = failed & (code == 0) & ~t.zero_step & (t.last_step.norm(dim=-1) <= floor * (floor + theta_norm))
         code = torch.where(collapsed, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
+        if "start_cosine" in st:
+            st["stop_value"] = torch.where(collapsed, st["start_cosine"].to(st["stop_value"]), st["stop_value"])
         zero_hit = failed & (code == 0) & t.zero_step
         code = torch.where(zero_hit, torch.full_like(code, STOP_TESTS.index("zero_step")), code)
         stuck = failed & (code == 0) & (st["n_failed"] >= self.stall_after)
@@ -918,10 +983,8 @@ class LeastSquaresOptimizer(Optimizer):
 
     def _stopped_step(self, closure: Closure, st: dict) -> Tensor:
         """Every problem has stopped: one loss-only evaluation, no step."""
-        loss = self._evaluate_loss(closure)
         batch = st["batch"]
-        if loss.shape[0] != batch:
-            raise ValueError(f"the optimizer state is for B={batch} problems, the closure returned B={loss.shape[0]}")
+        loss = self._evaluate_loss(closure, batch, st.get("last_batched", True), "after every problem stopped")
         code = st["stop_code"]
         decision = torch.where(_is_converged(code), torch.full_like(code, CONVERGED), torch.full_like(code, REJECTED))
         zeros = torch.zeros_like(loss)
@@ -973,32 +1036,42 @@ class LeastSquaresOptimizer(Optimizer):
         pinned: Tensor,
         lr: Tensor,
     ) -> tuple[Tensor, Tensor]:
-        """The leaf's step for one trial with every component that sits on a bound and would be
-        pushed outward pinned (removed from the model), scaled by the groups' ``lr``.
+        """The leaf's step for one trial, scaled by the groups' ``lr``; :meth:`compute_step` runs once.
 
-        A second-order step can push a component outward even where the gradient points inward;
-        clamping it would then bend the step, and the fraction of it that stays feasible is zero, so
-        without this the method stalls on the bound.  Such a step is discarded: the state is rolled
-        back to what it was before the call (a shallow copy of the state dict, so hooks must replace
-        their state tensors rather than modify them in place), the component pinned and the step
-        solved again; the pins found carry over to the later trials of this step, so the state sees
-        one :meth:`compute_step` per trial.  Returns the step and the pinned mask.
+        A second-order step can push a component on a bound outward even where the gradient points
+        inward; clamping it would bend the step (often into a predicted rise, whose feasible fraction
+        is zero).  Such components are pinned (removed from the model) for the later trials of this
+        step and, while they stay on that bound, for the next steps (``state["bound_pins"]``); this
+        trial's step has them zeroed and is rescaled along what is left to the model's minimiser
+        (at most its own length; zero if what is left is no descent direction).  A pin held over from
+        an earlier step is released when the model's gradient at the new point, ``g + 2Gε``, no longer
+        pushes the component outward.  Returns the step and the pinned mask.
         """
-        snapshot = dict(st)
-        for _ in range(theta0.shape[-1] + 1):
-            key = pinned.cpu().numpy().tobytes()
-            free = (~pinned).to(model.grad.dtype)
-            if key not in cache:
-                cache[key] = _masked(model, free)
-            raw = self.compute_step(cache[key], st) * free * lr
-            raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
-            outward = ((theta0 <= lower) & (raw < 0)) | ((theta0 >= upper) & (raw > 0))
-            if not outward.any():
-                break
-            pinned = pinned | outward
-            st.clear()
-            st.update(snapshot)
-        return raw, pinned
+        on_lower, on_upper = theta0 <= lower, theta0 >= upper
+        held = torch.zeros_like(pinned)
+        carried = st.get("bound_pins")
+        if carried is not None and carried.shape == pinned.shape:
+            held = carried.to(pinned.device) & (on_lower | on_upper) & ~pinned
+        pinned = pinned | held
+        key = pinned.cpu().numpy().tobytes()
+        free = (~pinned).to(model.grad.dtype)
+        if key not in cache:
+            cache[key] = _masked(model, free)
+        raw = self.compute_step(cache[key], st) * free * lr
+        raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
+        outward = (on_lower & (raw < 0)) | (on_upper & (raw > 0))
+        bent = outward.any(-1)
+        if bent.any():
+            d = raw.masked_fill(outward, 0.0)
+            slope, curv = la.bdot(model.grad, d), model.curvature(d)
+            descent = (slope < 0) & (curv > 0)
+            alpha = torch.where(descent, -slope / (2.0 * torch.where(descent, curv, torch.ones_like(curv))), 0.0)
+            raw = torch.where(bent[:, None], alpha.clamp(max=1.0)[:, None] * d, raw)
+        if held.any():  # a held pin is released once the model at the new point pulls the component inward
+            pull = model.grad + 2.0 * _gram_times(model, raw)
+            held = held & ((on_lower & (pull > 0)) | (on_upper & (pull < 0)))
+        st["bound_pins"] = held | outward
+        return raw, pinned | outward
 
     def _check_current(self, model: QuadraticModel, batched: bool) -> None:
         ok = torch.isfinite(model.loss) & torch.isfinite(model.grad).all(-1)
@@ -1114,7 +1187,8 @@ class LeastSquaresOptimizer(Optimizer):
             return (
                 "stalled (step_collapse): the trial steps shrank to nothing without lowering the loss; the "
                 "gradient or Jacobian is probably inaccurate (check it against central finite differences) "
-                "or the loss is too noisy at this scale"
+                "or the loss is too noisy at this scale (e.g. round-off near a minimum); the largest gradient "
+                f"cosine at the start point was {value:.2e}, gtol={o['gtol']:g}"
             )
         if test == "curvature":
             return (
@@ -1222,14 +1296,6 @@ def _check_weights(weights: Any) -> Any:
     return tuple(out) if isinstance(weights, (tuple, list)) else out[0]
 
 
-def _takes_loss_only(closure: Closure) -> bool:
-    try:
-        parameters = inspect.signature(closure).parameters
-    except (TypeError, ValueError):  # a builtin or C callable: no signature to read
-        return False
-    return "loss_only" in parameters
-
-
 def _kw(ref: Tensor) -> dict:
     return {"dtype": ref.dtype, "device": ref.device}
 
@@ -1237,6 +1303,15 @@ def _kw(ref: Tensor) -> dict:
 def _reduction(model: QuadraticModel, s: Tensor) -> Tensor:
     """Predicted reduction ``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` (without adding and removing ``L``)."""
     return -(la.bdot(model.grad, s) + model.curvature(s))
+
+
+def _gram_times(model: QuadraticModel, v: Tensor) -> Tensor:
+    """``G v`` ``(B, p)``, through the factor (``Rᵀ(R v)``) where the model carries one."""
+    if model.factor is not None and model._gram is None:
+        if isinstance(model.factor, JacobianOperator):
+            return model.factor.rmv(model.factor.mv(v))
+        return (model.factor.transpose(-1, -2) @ (model.factor @ v.unsqueeze(-1))).squeeze(-1)
+    return (model.gram @ v.unsqueeze(-1)).squeeze(-1)
 
 
 def _masked(model: QuadraticModel, free: Tensor) -> QuadraticModel:

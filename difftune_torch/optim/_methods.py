@@ -42,9 +42,14 @@ def _ls_length(model: QuadraticModel, d: Tensor) -> Tensor:
     return torch.where(ok, -slope / (2.0 * torch.where(ok, curv, torch.ones_like(curv))), torch.zeros_like(curv))
 
 
-def _update_scale(model: QuadraticModel, state: dict) -> None:
-    """Moré's scaling: ``D ← max(D, diag(G))`` componentwise (1 where a column is zero), kept in the state."""
+def _update_scale(model: QuadraticModel, state: dict, auto: bool = False) -> None:
+    """Moré's scaling: ``D ← max(D, diag(G))`` componentwise (1 where a column is zero), kept in the state.
+
+    ``auto``: a matrix-free model (no ``diag(G)``) is left unscaled instead of refused."""
     if model.factor is not None and not isinstance(model.factor, Tensor):
+        if auto:
+            state.pop("scale_diag", None)
+            return
         raise ValueError(
             "scaling=True needs diag(JᵀJ), which a matrix-free model does not form; raise "
             "jacobian_limit or use scaling=False"
@@ -216,10 +221,10 @@ class LineSearch(LeastSquaresOptimizer):
 
 
 class GaussNewton(LeastSquaresOptimizer):
-    r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13), the paper's variant.
+    r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13).
 
     .. math::
-        \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + \varepsilon^*),
+        \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + t\,\varepsilon^*),
 
     the minimum-norm minimiser of ``L̃`` (:func:`solve_least_squares`).  When the
     model has a factor ``R`` (``G = RᵀR``: ``J`` itself for a residual closure)
@@ -228,13 +233,24 @@ class GaussNewton(LeastSquaresOptimizer):
     number is that of ``J``, not its square; with ``gram`` only, ``G⁺`` is the
     eigen pseudo-inverse, eigenvalues at or below ``rcond · λ_max`` dropped
     (default ``p·eps``).  A singular or ill-conditioned model never crashes or
-    yields NaN.  No acceptance test: where the model is poor a step can raise
-    the loss.
+    yields NaN.
+
+    ``safeguard=False`` (default) is the paper's variant: ``t = 1``, no
+    acceptance test, one closure call per step; where the model is poor a step
+    can raise the loss, or land where it is not finite (the next step then
+    raises :class:`NonFiniteLossError`).  ``safeguard=True`` evaluates the trial
+    point and halves ``t`` (``t = 1, ½, ¼, …``) while the loss there rises or is
+    inf/NaN, at most ``max_backtracks`` times; if every trial fails θ is kept and
+    the step is marked rejected (the next step starts again from ``t = 1``).  The
+    Gauss-Newton direction is solved once per step and only rescaled per trial.
 
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         rcond: relative cut-off, on singular values of the factor or on eigenvalues
             of ``gram`` (default ``None``: the defaults above).
+        safeguard: test the step and halve it while the loss rises (default ``False``).
+        max_backtracks: halvings after the first trial (default 30: ``t`` down to ``2⁻³⁰ ≈ 1e-9``,
+            the range LineSearch's 10 interpolated shrinks of at least 0.1 span; used with ``safeguard``).
         **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
@@ -244,16 +260,54 @@ class GaussNewton(LeastSquaresOptimizer):
         params: Iterable,
         *,
         rcond: float | None = None,
+        safeguard: bool = False,
+        max_backtracks: int = 30,
         lower: Any = -math.inf,
         upper: Any = math.inf,
         **options: Any,
     ):
         if rcond is not None:
             rcond = _positive_float(rcond, "rcond", allow_zero=True)
-        super().__init__(params, {"rcond": rcond, "lower": lower, "upper": upper}, **options)
+        if not isinstance(safeguard, bool):
+            raise ValueError(f"'safeguard' must be a bool, got {safeguard!r}")  # noqa: TRY004
+        _positive_int(max_backtracks, "max_backtracks")
+        super().__init__(
+            params,
+            {
+                "rcond": rcond,
+                "safeguard": safeguard,
+                "max_backtracks": max_backtracks,
+                "lower": lower,
+                "upper": upper,
+            },
+            **options,
+        )
+
+    @property
+    def evaluates_trials(self) -> bool:  # type: ignore[override]
+        return self.defaults["safeguard"]
+
+    @property
+    def max_trials(self) -> int:  # type: ignore[override]
+        return self.defaults["max_backtracks"] + 1
+
+    def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        if self.defaults["safeguard"]:
+            state["fraction"] = torch.ones_like(model.loss)
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
-        return la.solve_least_squares(model, self.defaults["rcond"])
+        if not self.defaults["safeguard"]:
+            return la.solve_least_squares(model, self.defaults["rcond"])
+        step = getattr(model, "_gauss_newton_step", None)  # the masked model lives for one step
+        if step is None:
+            step = la.solve_least_squares(model, self.defaults["rcond"])
+            model._gauss_newton_step = step
+        return state["fraction"][:, None] * step
+
+    def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
+        ok = pending & torch.isfinite(actual) & (actual >= 0)
+        state["fraction"] = torch.where(pending & ~ok, 0.5 * state["fraction"], state["fraction"])
+        return ok
 
 
 class LevenbergMarquardt(LeastSquaresOptimizer):
@@ -327,8 +381,13 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
 
     To change the damping rule, subclass and override :meth:`update_damping`.
 
-    ``scaling=True``: Moré's damping ``μ D`` with ``D = diag(G)`` (running
-    maximum), as in :class:`LevenbergMarquardt`; ``μ₀ = τ · max diag(D^{-½} G D^{-½})``.
+    Scaling (default ``"auto"``): Moré's damping ``μ D`` with ``D = diag(G)``
+    (running maximum), as in :class:`LevenbergMarquardt`, so that the steps are
+    invariant to a rescaling of the parameters, as MINPACK's ``lmder`` and scipy's
+    ``least_squares`` (``x_scale="jac"``) scale them; ``μ₀ = τ · max diag(D^{-½} G D^{-½})
+    = τ``.  ``"auto"`` scales wherever ``diag(G)`` is at hand (a dense ``J``,
+    ``R`` or ``G``) and leaves a matrix-free model unscaled; ``True`` refuses a
+    matrix-free model; ``False`` damps by ``μ I``, ``μ₀ = τ · max diag(G)``.
 
     ``dogleg=True``: a trust region instead of the damping.  The step is
     Powell's dogleg (:func:`dogleg_step`) in ``‖D^{½} ε‖ ≤ Δ`` (``D = I``
@@ -342,7 +401,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         tau: ``μ₀ = τ · max diag(G)`` (default 1e-3).
         eta: acceptance threshold on ρ (default 1e-3).
         max_trials: trial evaluations per step (default 10).
-        scaling: Moré's scaling by ``diag(G)`` (default ``False``).
+        scaling: Moré's scaling by ``diag(G)``: ``"auto"`` (default), ``True`` or ``False``.
         dogleg: a dogleg trust-region step instead of the damped one (default ``False``).
         **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
@@ -357,7 +416,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         tau: float = 1e-3,
         eta: float = 1e-3,
         max_trials: int = 10,
-        scaling: bool = False,
+        scaling: bool | str = "auto",
         dogleg: bool = False,
         lower: Any = -math.inf,
         upper: Any = math.inf,
@@ -369,9 +428,10 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
             raise ValueError(f"'eta' must be in [0, 1), got {eta!r}")
         if _positive_int(max_trials, "max_trials") < 1:
             raise ValueError("'max_trials' must be at least 1")
-        for name, flag in (("scaling", scaling), ("dogleg", dogleg)):
-            if not isinstance(flag, bool):
-                raise ValueError(f"'{name}' must be a bool, got {flag!r}")  # noqa: TRY004
+        if not isinstance(scaling, bool) and scaling != "auto":
+            raise ValueError(f"'scaling' must be True, False or 'auto', got {scaling!r}")
+        if not isinstance(dogleg, bool):
+            raise ValueError(f"'dogleg' must be a bool, got {dogleg!r}")  # noqa: TRY004
         super().__init__(
             params,
             {
@@ -391,8 +451,8 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         return self.defaults["max_trials"]
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
-        if self.defaults["scaling"]:
-            _update_scale(model, state)
+        if self.defaults["scaling"]:  # "auto" or True
+            _update_scale(model, state, auto=self.defaults["scaling"] == "auto")
         if self.defaults["dogleg"]:
             if "radius" not in state:
                 scaled, _ = _scaled_model(model, state)
