@@ -25,7 +25,8 @@ Examples::
     python scripts/reproduce_paper.py --cases dubins_circle --methods ls_paper --override stop_on_rise=false \
         --results results/paper_ablations/no_stop_on_rise --no-render  # an ablation, beside the tables' data
     python scripts/reproduce_paper.py --noisy --trials 100 --iterations 20 --methods ls_paper gn_paper
-        # the noisy Monte Carlo through the runner (<case>_noisy presets), into <results>_noisy/
+        # the noisy Monte Carlo through the runner (<case>_noisy presets), into <results>_noisy/,
+        # then the appendix-format tables of docs/monte_carlo_tables.md (scripts/monte_carlo_tables.py)
 
 The quadrotor runs use ``compile=true`` (the closed loop, the Jacobians and the
 recursion compiled once per run); ``--no-compile`` runs them eagerly.
@@ -107,6 +108,11 @@ def _scalar(value):
     return value if value is None or isinstance(value, (str, int, float, bool)) else str(value)
 
 
+def noisy_folder(results: Path) -> Path:
+    """Where ``--noisy`` runs go: ``<results>_noisy`` beside the noise-free ``<results>``."""
+    return results.parent / f"{results.name}_noisy"
+
+
 def run_case(case: str, method: str, args: argparse.Namespace) -> dict:
     """Compose, run (or resume) and record one case × method; returns the results payload."""
     import difftune_torch
@@ -167,7 +173,7 @@ def run_case(case: str, method: str, args: argparse.Namespace) -> dict:
         **summary,
         "step_records": [records[k] for k in sorted(records)],
     }
-    folder = (args.results.parent / f"{args.results.name}_noisy" if args.noisy else args.results) / case
+    folder = (noisy_folder(args.results) if args.noisy else args.results) / case
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{method}.json"
     if not records and (run_dir / "checkpoint.pt").exists():  # a finished run read back: its steps are kept there
@@ -181,10 +187,6 @@ def run_case(case: str, method: str, args: argparse.Namespace) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    handler = logging.StreamHandler(sys.stdout)  # the runner's one line per iteration, with the time
-    handler.setFormatter(logging.Formatter("[%(asctime)s] %(message)s", "%H:%M:%S"))
-    logging.getLogger("difftune_torch").addHandler(handler)
-    logging.getLogger("difftune_torch").setLevel(logging.INFO)
     args.results = args.results.resolve()
     args.runs = args.runs.resolve()
     if not args.render:
@@ -197,12 +199,21 @@ def main(argv=None) -> int:
                 except ValueError as error:  # a config error or a loop unstable at the start: report, go on
                     print(f"  failed: {error}", flush=True)
                     continue
+                true = f", true RMSE {r['final_true_rmse']:.4g} m" if "final_true_rmse" in r else ""
                 print(
                     f"  {r['iterations']} iterations, {r['status']}: RMSE {r['initial_rmse']:.4g} -> "
-                    f"{r['final_rmse']:.4g} m ({time.perf_counter() - t0:.0f} s)",
+                    f"{r['final_rmse']:.4g} m{true} ({time.perf_counter() - t0:.0f} s)",
                     flush=True,
                 )
-    if args.noisy or args.no_render:
+    if args.no_render:
+        return 0
+    if args.noisy:
+        import monte_carlo_tables  # beside this script
+
+        runs = monte_carlo_tables.load(noisy_folder(args.results), args.results)
+        for path in monte_carlo_tables.render_all(runs, write=True):
+            print(f"rendered {path}")
+        print(f"drew {monte_carlo_tables.figure(runs)}")
         return 0
     import render_paper_tables  # beside this script: its folder is sys.path[0]
 
@@ -212,5 +223,14 @@ def main(argv=None) -> int:
     return 0
 
 
+def _print_iteration_lines() -> None:
+    """The runner's one log line per iteration, with the time, on stdout (a command-line run only)."""
+    handler = logging.StreamHandler(sys.stdout)
+    handler.setFormatter(logging.Formatter("[%(asctime)s] %(message)s", "%H:%M:%S"))
+    logging.getLogger("difftune_torch").addHandler(handler)
+    logging.getLogger("difftune_torch").setLevel(logging.INFO)
+
+
 if __name__ == "__main__":
+    _print_iteration_lines()
     raise SystemExit(main())

@@ -6,6 +6,8 @@ import importlib.util
 import json
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parent.parent
 
 
@@ -119,3 +121,23 @@ def test_the_monte_carlo_tables_read_the_runner_files(tmp_path):
     row = next(line for line in tables.gains_block(runs, "circle").splitlines() if line.startswith("| k_p"))
     assert row.startswith("| k_p (init. 16) | x | 16.00 ± 0.100 | 16.18 ± 0.001 |")
     assert "| LS (`ls_paper`) | 10.00 % (2 / 2) | 0.1000 ± 0.0300 / 0.3000 | not run | – |" in tables.gaps_block(runs)
+
+
+@pytest.mark.slow
+def test_the_noisy_path_of_the_one_command_writes_what_the_tables_read(tmp_path):
+    # a tiny Monte Carlo through reproduce_paper.py (2 trials, 1 iteration, 0.3 s of the Dubins car)
+    # and a noise-free run beside it; the tables' loader reads both without a key missing
+    script = _script("reproduce_paper")
+    common = ["--cases", "dubins_circle", "--methods", "lm_paper", "--iterations", "1", "--no-render"]
+    common += ["--override", "experiment.duration=0.3", "--override", "logging.figures=false"]
+    common += ["--results", str(tmp_path / "paper"), "--runs", str(tmp_path / "runs")]
+    assert script.main(common) == 0
+    assert script.main([*common, "--noisy", "--trials", "2"]) == 0
+    noisy = json.loads((tmp_path / "paper_noisy" / "dubins_circle" / "lm_paper.json").read_text())
+    assert noisy["preset"] == "dubins_circle_noisy" and noisy["trials"] == 2
+    for key in ("loss_history_mean", "loss_history_std", "true_rmse_history", "true_rmse_history_std"):
+        assert len(noisy[key]) == 2, key
+    assert set(noisy["gains_mean"]) == {"k_p", "k_v", "k_psi", "k_omega"}
+    assert len(noisy["estimation_rmse_final"]) == 5 and all(e > 0 for e in noisy["estimation_rmse_final"])
+    clean = json.loads((tmp_path / "paper" / "dubins_circle" / "lm_paper.json").read_text())
+    assert "estimation_rmse_final" not in clean and clean["trials"] == 1
