@@ -909,11 +909,13 @@ class Tuner:
             untrusted = trust is not None and bool(trust.untrusted[b] if self.per_trial else trust.untrusted.any())
             if statuses[b] == "stalled":
                 test = tests[b] or "no_progress"
+                own = messages[b] or ""
+                own = own.removeprefix(f"stalled ({test}): ")  # the optimizer's message may name its test too
                 self._settle(
                     b,
                     "stalled",
                     test,
-                    f"{where}the optimizer stalled ({test}): {messages[b] or ''}" + (f"; {cause}" if cause else ""),
+                    f"{where}the optimizer stalled ({test}): {own}" + (f"; {cause}" if cause else ""),
                 )
             elif untrusted and (
                 float(measures["cosine"][b]) <= gtol

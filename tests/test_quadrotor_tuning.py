@@ -140,3 +140,38 @@ def test_gradient_descent_reaches_the_paper_rmse_on_the_circle():
     assert result.iterations == 100
     assert result.initial_rmse.item() == pytest.approx(0.282, rel=0.02)
     assert result.final_rmse.item() == pytest.approx(0.197, rel=0.05)
+
+
+def test_gauss_newton_takes_its_metric_from_the_whole_state_on_the_quadrotor_only():
+    # The position loss leaves the attitude-rate gains nearly undetermined: optimizer=gn's Gram metric is
+    # the whole state's on the quadrotor (the loss and its gradient stay the position error's); on the
+    # Dubins car it stays the loss's own (the exact Gauss-Newton matrix); no other plain preset changes
+    # its metric, and the command line still picks another.
+    from difftune_torch import compose
+
+    for name in ("quad_circle", "quad_figure8_noisy"):
+        loss = compose(f"experiment={name}", "optimizer=gn").experiment.loss
+        assert list(loss.gram_state_weights) == [1.0] * 18
+        assert list(loss.state_weights) == [1.0] * 3 + [0.0] * 15
+    assert compose("experiment=quad_circle", "optimizer=lm").experiment.loss.gram_state_weights is None
+    assert compose("experiment=dubins_circle", "optimizer=gn").experiment.loss.gram_state_weights is None
+    chosen = compose("experiment=quad_figure8", "optimizer=gn", "experiment.loss.gram_state_weights=null")
+    assert chosen.experiment.loss.gram_state_weights is None and chosen.optimizer.name == "gn"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("optimizer", ["gn", "lm", "bfgs"])
+def test_second_order_methods_tune_the_circle_without_diverging(optimizer, tmp_path):
+    # optimizer=gn with G from the position alone ended at iteration 2 (every shortened step diverged,
+    # 0.996x); with the presets each method lowers the RMSE to at most 0.7x of the initial 0.2819 m in
+    # 20 iterations (docs/runner.md has the figures).
+    from difftune_torch import compose
+    from difftune_torch.experiment import run_experiment
+
+    cfg = compose(
+        "experiment=quad_circle", f"optimizer={optimizer}", "iterations=20", "logging=minimal", "compile=true"
+    )
+    summary = run_experiment(cfg, tmp_path)
+    assert summary["status"] != "diverged", summary["message"]
+    assert summary["initial_rmse"] == pytest.approx(0.2819, abs=1e-4)
+    assert summary["final_rmse"] <= 0.7 * summary["initial_rmse"], summary["message"]

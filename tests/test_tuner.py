@@ -248,6 +248,7 @@ def test_bfgs_stopped_by_negative_curvature_is_a_stall():
     tuner, _ = _tuner(lambda c: BFGS(c.gain_param_groups()), duration=2.0)
     result = tuner.run(30)
     assert result.status == "stalled" and result.stop_test == "curvature", result.message
+    assert result.message.count("(curvature)") == 1, result.message  # the test named once, not twice
     assert result.iterations < 30
 
 

@@ -48,3 +48,8 @@ hparams:
   # The Gram metric of gn_paper here (docs/paper_reproduction.md, scripts/sweep_gram_metric.py): G from the
   # whole state, as eq. 13 is typeset. The other paper presets use the loss's own (the position error).
   gn_paper_gram_state_weights: [1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
+  # The Gram metric of optimizer=gn (configs/optimizer/gn.yaml, docs/optimizers.md "GN"): the whole state.
+  # The position loss leaves the attitude-rate gains (k_Omega, yaw most) nearly undetermined; G from the
+  # position alone makes GN's step huge along them and every shortening of it diverges. The whole-state G
+  # also charges a gain change for what it does to v, Omega and R, which keeps those gains where they are.
+  gn_gram_state_weights: [1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
