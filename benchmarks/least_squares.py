@@ -27,8 +27,8 @@ Counting
 --------
 ``nfev`` is the number of residual evaluations and ``njev`` the number of
 Jacobian evaluations until the method stopped.  For our optimizers both are
-counted by the closure (a call with ``loss_only=True`` evaluates the residual
-only; any other call lets the optimizer differentiate it); for scipy they are
+counted by the closure (a ``ModelClosure``: its ``loss()`` evaluates the residual
+only, its ``model()`` lets the optimizer differentiate it); for scipy they are
 scipy's own ``nfev``/``njev``; for LBFGS every closure call is one residual
 and one gradient (a vector-Jacobian product, counted under ``njev``).
 ``nfev_to_solve`` is the count at which the RSS first met the solved test.
@@ -134,10 +134,11 @@ def _budget(problem: Problem, factor: int) -> int:
 def run_ours(problem: Problem, make: Callable, budget: int) -> tuple[float, _Counter, str]:
     """Our optimizer on ``problem`` with a memoising residual closure.
 
-    The closure evaluates the residual (with its graph) only when the parameters have new values, so the
-    residual of an accepted trial point serves the next step's Jacobian, as in MINPACK; ``nfev`` counts
-    the residual evaluations actually made, ``njev`` the calls that let the optimizer differentiate
-    (every call without ``loss_only=True``).
+    The closure (a :class:`~difftune_torch.optim.ModelClosure`) evaluates the residual (with its graph)
+    only when the parameters have new values, so the residual of an accepted trial point serves the next
+    step's Jacobian, as in MINPACK; ``nfev`` counts the residual evaluations actually made, ``njev`` the
+    ``model()`` calls (where the optimizer differentiates the residual); ``loss()`` (trial points) reads
+    the loss only.
     """
     x = torch.tensor(problem.x0, dtype=DT, requires_grad=True)
     opt = make([x])
@@ -145,16 +146,23 @@ def run_ours(problem: Problem, make: Callable, budget: int) -> tuple[float, _Cou
     res = problem.residual
     cache: dict[str, Tensor] = {}
 
-    def closure(loss_only: bool = False) -> Tensor:
+    def residual() -> Tensor:
         if "x" not in cache or not torch.equal(cache["x"], x.detach()):
             count.nfev += 1
             r = res(x)
             cache["x"], cache["r"] = x.detach().clone(), r
             count.saw(float((r.detach() ** 2).sum()))
-        if not loss_only:
-            count.njev += 1
         return cache["r"]
 
+    class Memoised(dto.ModelClosure):
+        def model(self) -> Tensor:
+            count.njev += 1
+            return residual()
+
+        def loss(self) -> Tensor:
+            return (residual().detach() ** 2).sum()
+
+    closure = Memoised()
     stop = "budget"
     for _ in range(budget):
         try:
@@ -326,13 +334,19 @@ def large_p_step(hidden: int) -> dict:
     opt = dto.AdaptiveLevenbergMarquardt(params)
     nfev = 0
 
-    def closure(loss_only: bool = False):
-        nonlocal nfev
-        nfev += 1
-        if loss_only:
+    class MLPFit(dto.ModelClosure):
+        def model(self) -> Tensor:
+            nonlocal nfev
+            nfev += 1
+            return (net(x) - y).reshape(-1)
+
+        def loss(self) -> Tensor:
+            nonlocal nfev
+            nfev += 1
             with torch.no_grad():
                 return ((net(x) - y) ** 2).sum()
-        return (net(x) - y).reshape(-1)
+
+    closure = MLPFit()
 
     with torch.no_grad():
         f0 = float(((net(x) - y) ** 2).sum())
@@ -406,11 +420,15 @@ def _fit_one(method: str, hidden: int, steps: int) -> dict:
     if method in OURS:
         opt = OURS[method](params)
 
-        def closure(loss_only: bool = False):
-            if loss_only:
+        class Fit(dto.ModelClosure):
+            def model(self) -> Tensor:
+                return residual()
+
+            def loss(self) -> Tensor:
                 with torch.no_grad():
                     return (residual() ** 2).sum()
-            return residual()
+
+        closure = Fit()
 
         try:
             for _ in range(steps):
@@ -522,10 +540,12 @@ def markdown(
         "Notes:",
         "",
         "- Our optimizers get a memoising residual closure (a residual computed at an accepted trial point "
-        "serves the next step's Jacobian, as MINPACK reuses it); the baseline of the before/after table "
-        "predates the memoisation fix and used a closure that evaluated the residual afresh at every call.",
-        "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8) and the same "
-        "budget (`max_nfev`); our optimizers run with their default options and stopping tolerances (1e-8).",
+        "serves the next step's Jacobian, as MINPACK reuses it).",
+        "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8), its default "
+        "scaling (`x_scale='jac'` since scipy 1.16, MINPACK's for `lm`) and the same budget (`max_nfev`); our "
+        "optimizers run with their default options and stopping tolerances (1e-8). A method named by its "
+        "class alone runs with its defaults (AdaptiveLevenbergMarquardt: Moré's scaling, `scaling='auto'`); "
+        "the other rows name the options that differ.",
         "- The machine is shared: wall times carry the noise of other processes; counts do not.",
         "",
     ]
@@ -605,7 +625,7 @@ def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool 
     def rows(method: str, family: str) -> dict[str, RunResult]:
         return {r.case: r for r in results if r.method == method and r.family == family}
 
-    hi_alm, hi_trf, hi_lm, hi_gn = (rows(m, "nist-higher") for m in (alm, "scipy trf", "scipy lm", gn))
+    hi_alm, hi_trf, hi_lm = (rows(m, "nist-higher") for m in (alm, "scipy trf", "scipy lm"))
     if hi_alm and hi_trf:
         missed = [c for c, r in hi_trf.items() if r.solved and not (c in hi_alm and hi_alm[c].solved)]
         out.append(
@@ -626,12 +646,16 @@ def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool 
                 a <= 1.5 * b,
             )
         )
-    if hi_gn:
-        solved = sum(r.solved for r in hi_gn.values())
+    for method in (gn, "GaussNewton (safeguard)"):
+        hi = rows(method, "nist-higher")
+        if not hi:
+            continue
+        solved = sum(r.solved for r in hi.values())
+        every = [r for r in results if r.method == method and r.family.startswith("nist-")]
         out.append(
             (
-                "NIST higher difficulty: GaussNewton solves ≥ 14 of its 16 cases",
-                f"{solved} / {len(hi_gn)}",
+                f"NIST higher difficulty: {method} solves ≥ 14 of its 16 cases",
+                f"{solved} / {len(hi)} (all NIST: {sum(r.solved for r in every)} / {len(every)})",
                 solved >= 14,
             )
         )
@@ -698,18 +722,22 @@ def _git() -> str:
 
 
 def _extra_methods() -> dict[str, Callable]:
-    """Options of our optimizers that newer versions have: Moré's scaling (LM, ALM) and a dogleg trust region."""
+    """Options of our optimizers beside their defaults: Moré's scaling for LM (at the paper's μ and at a
+    relative μ), ALM without it, the dogleg trust region, and GaussNewton's safeguard."""
     extra = {}
-    for cls, short in ((dto.LevenbergMarquardt, "LM"), (dto.AdaptiveLevenbergMarquardt, "ALM")):
-        params = inspect.signature(cls.__init__).parameters
-        if "scaling" in params:
-            extra[f"{short} (Moré scaling)"] = _ours(cls, scaling=True)
-        if "dogleg" in params:
-            extra[f"{short} (dogleg)"] = _ours(cls, dogleg=True)
-            if "scaling" in params:
-                extra[f"{short} (dogleg, Moré scaling)"] = _ours(cls, dogleg=True, scaling=True)
-    if hasattr(dto, "Dogleg"):
-        extra["Dogleg"] = _ours(dto.Dogleg)
+    lm = inspect.signature(dto.LevenbergMarquardt.__init__).parameters
+    alm = inspect.signature(dto.AdaptiveLevenbergMarquardt.__init__).parameters
+    gn = inspect.signature(dto.GaussNewton.__init__).parameters
+    if "scaling" in lm:
+        extra["LM (Moré scaling)"] = _ours(dto.LevenbergMarquardt, scaling=True)
+        extra["LM (Moré scaling, μ = 1e-6)"] = _ours(dto.LevenbergMarquardt, scaling=True, damping=1e-6)
+    if "scaling" in alm:
+        extra["ALM (no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, scaling=False)
+    if "dogleg" in alm:
+        extra["ALM (dogleg)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True)
+        extra["ALM (dogleg, no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True, scaling=False)
+    if "safeguard" in gn:
+        extra["GaussNewton (safeguard)"] = _ours(dto.GaussNewton, safeguard=True)
     return extra
 
 

@@ -8,7 +8,7 @@ import time
 import warnings
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 import torch
@@ -18,16 +18,19 @@ from .checks import check_model, check_tuner_inputs
 from .controllers.base import Controller
 from .diagnostics import ModelTrust, ModelTrustWarning, check_model_trust
 from .loss import TrackingLoss
-from .optim.quadratic_model import QuadraticModel
+from .optim import (
+    LeastSquaresOptimizer,
+    ModelClosure,
+    QuadraticModel,
+    StepInfo,
+    flatten_parameters,
+    unflatten_parameters,
+)
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
+from .run_options import RunOptions
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
 from .systems.base import IntegratedSystem, System
 from .trajectories.base import ReferenceSamples
-
-try:  # the hyperparameter-free optimizers take the quadratic model instead of .grad
-    from .optim import LeastSquaresOptimizer
-except ImportError:  # pragma: no cover - only while the optim package is incomplete
-    LeastSquaresOptimizer = ()  # type: ignore[assignment]
 
 
 @dataclass
@@ -149,9 +152,12 @@ class Tuner:
     Each iteration rolls the loop out (``simulate``), propagates the
     sensitivities of ``loss`` along the seen states with the ``model``'s
     Jacobians, hands the optimizer either ``.grad`` (stock optimizers: SGD gives
-    GD and GDM) or a :class:`~difftune_torch.optim.QuadraticModel` closure
-    (:class:`~difftune_torch.optim.LeastSquaresOptimizer`), and projects the
-    gains onto their bounds.
+    GD and GDM) or a :class:`~difftune_torch.optim.ModelClosure`
+    (:class:`~difftune_torch.optim.LeastSquaresOptimizer`: its ``model()`` is
+    :meth:`quadratic_model`, its ``loss()`` :meth:`rollout_loss`), and projects
+    the gains onto their bounds.  A least-squares optimizer must hold every gain
+    (in any order of its param groups: the model is handed over in the
+    optimizer's order of θ, :meth:`~difftune_torch.optim.LeastSquaresOptimizer.flat_parameters`).
 
     By default the loop is simulated with ``plant`` (the discrete model when
     none is given); pass ``simulate`` to take states from anywhere else (an
@@ -164,6 +170,10 @@ class Tuner:
 
     With per-trial gains (``controller.batch_gains(B)``) every trial is its own
     tuning problem; otherwise all trials share the gains and their losses add up.
+    ``options`` (a :class:`~difftune_torch.run_options.RunOptions`: trials, per-trial
+    gains, compile) says which, checked against the controller and ``x0``; without it
+    they are :meth:`RunOptions.infer <difftune_torch.run_options.RunOptions.infer>`'s from
+    them, with ``compile`` from the argument (default ``False``).
     """
 
     def __init__(
@@ -179,7 +189,8 @@ class Tuner:
         simulate: Callable[[Controller], ClosedLoopTrajectory] | None = None,
         chunk_size: int | None = None,
         check: bool = True,
-        compile: bool = False,
+        compile: bool | None = None,
+        options: RunOptions | None = None,
     ) -> None:
         if plant is not None and simulate is not None:
             raise ValueError("Tuner: pass either plant or simulate, not both")
@@ -203,8 +214,12 @@ class Tuner:
         self._simulate = simulate
         self.chunk_size = chunk_size
         self.check = check
-        self.jacobians = LocalJacobians(model, controller, compile=compile)
-        self.per_trial = controller.num_trials is not None
+        #: Trials, per-trial gains and compilation: the one source the Tuner and its rollout read.
+        self.options = _run_options(options, compile, controller, x0, reference)
+        self.jacobians = LocalJacobians(model, controller, compile=self.options.compile)
+        #: How the optimizer steps: on the closure (a LeastSquaresOptimizer) or on ``.grad`` (any other).
+        self._least_squares = isinstance(optimizer, LeastSquaresOptimizer)
+        self._closure = _TunerClosure(self, _theta_order(controller, optimizer)) if self._least_squares else None
         self._cache: Evaluation | None = None
         #: Closed-loop runs and sensitivity propagations done so far (the two costs of tuning).
         self.num_rollouts = 0
@@ -230,12 +245,22 @@ class Tuner:
         self._collapsed: list[int] = []
         self._mispredicted: list[int] = []
 
+    @property
+    def per_trial(self) -> bool:
+        """Whether every trial has gains of its own (``options.per_trial``)."""
+        return self.options.per_trial
+
+    @property
+    def _num_problems(self) -> int:
+        """Tuning problems: one per trial with per-trial gains, else one."""
+        return self.options.trials if self.options.per_trial else 1
+
     # -- evaluation --------------------------------------------------------------------
 
     def simulate(self) -> ClosedLoopTrajectory:
         if self._simulate is not None:
             return self._simulate(self.controller)
-        return rollout(self.plant, self.controller, self.reference, self.x0, self.times)
+        return rollout(self.plant, self.controller, self.reference, self.x0, self.times, options=self.options)
 
     def evaluate(self, sensitivities: bool = True) -> Evaluation:
         """Roll out and (unless ``sensitivities=False``) propagate at the current gains.
@@ -267,32 +292,39 @@ class Tuner:
             self.num_propagations += 1
         return evaluation
 
-    def quadratic_model(self, loss_only: bool = False) -> QuadraticModel | Tensor:
-        """The closure handed to a :class:`LeastSquaresOptimizer`.
+    def quadratic_model(self) -> QuadraticModel:
+        """The local model at the current gains, in the controller's order of θ (:meth:`Controller.gains_vector`).
 
-        At a trial point the optimizer asks for the loss alone
-        (``loss_only=True``): the rollout, without the sensitivities, which
-        are computed only if the trial is accepted. With per-trial gains, the
-        trials that have stopped (converged, stalled or frozen) are handed a
-        flat model (their last loss, zero gradient and curvature), so the
-        optimizer leaves them where they are.
+        What a :class:`LeastSquaresOptimizer` gets at the start point of its step
+        (``ModelClosure.model()``): the rollout and its sensitivities, summed over
+        the trials with shared gains, batched over them with per-trial gains. The
+        trials that have stopped (converged, stalled or frozen) are handed a flat
+        model (their last loss, zero gradient and curvature), so the optimizer
+        leaves them where they are.
         """
-        if loss_only:
-            evaluation = self.evaluate(sensitivities=False)
-            if evaluation.trajectory is None:  # restored from a checkpoint: only its sensitivities are kept
-                loss = evaluation.sensitivities.loss
-            else:
-                loss = self.loss(evaluation.trajectory)
-            if not self.per_trial:
-                return loss.sum()
-            settled = self._settled_mask(loss)
-            return torch.where(settled, self.history[-1].loss.to(loss), loss) if settled.any() else loss
         model = self.evaluate().sensitivities.quadratic_model(self.per_trial)
         if self.per_trial:
             settled = self._settled_mask(model.loss)
             if settled.any():
                 model = _flatten_settled(model, settled, self.history[-1].loss)
         return model
+
+    def rollout_loss(self) -> Tensor:
+        """The loss at the current gains from the rollout alone: ``()`` with shared gains (the trials'
+        sum), ``(B,)`` with per-trial gains (the stopped trials at their last loss).
+
+        What a :class:`LeastSquaresOptimizer` gets at a trial point (``ModelClosure.loss()``): the
+        sensitivities are propagated only if the trial is accepted and becomes the next start point.
+        """
+        evaluation = self.evaluate(sensitivities=False)
+        if evaluation.trajectory is None:  # restored from a checkpoint: only its sensitivities are kept
+            loss = evaluation.sensitivities.loss
+        else:
+            loss = self.loss(evaluation.trajectory)
+        if not self.per_trial:
+            return loss.sum()
+        settled = self._settled_mask(loss)
+        return torch.where(settled, self.history[-1].loss.to(loss), loss) if settled.any() else loss
 
     def _settled_mask(self, like: Tensor) -> Tensor:
         """``(B,)``: the trials that no longer move (per-trial gains only)."""
@@ -305,18 +337,18 @@ class Tuner:
     def _apply_step(self, evaluation: Evaluation) -> dict:
         """Step the optimizer from ``evaluation``; returns the step record for :attr:`step_info`.
 
-        A :class:`LeastSquaresOptimizer` reports its own record
-        (``last_step_info()``); for a stock optimizer the Tuner writes one with
-        the learning rate and the reduction the local quadratic model predicts
-        for the step actually taken.
+        A :class:`LeastSquaresOptimizer` steps on the Tuner's closure and reports its own
+        record (its :class:`~difftune_torch.optim.StepInfo`); any other optimizer steps on
+        ``.grad`` (:meth:`_gradient_step`).
         """
-        if isinstance(self.optimizer, LeastSquaresOptimizer):
-            self.optimizer.step(self.quadratic_model)
-            info = getattr(self.optimizer, "last_step_info", None)
-            record = info() if callable(info) else None
-            if record is None:
-                return {}
-            return dict(record) if isinstance(record, dict) else _as_dict(record)
+        if self._least_squares:
+            self.optimizer.step(self._closure)
+            return _step_record(self.optimizer.last_step_info())
+        return self._gradient_step(evaluation)
+
+    def _gradient_step(self, evaluation: Evaluation) -> dict:
+        """Write g into the gains' ``.grad`` and step a stock optimizer; the record has the learning
+        rate (and momentum) and the decision "accepted" (a stock optimizer tests nothing)."""
         sens = evaluation.sensitivities
         grad = sens.grad if self.per_trial else sens.grad.sum(0)
         if self.per_trial:
@@ -583,12 +615,12 @@ class Tuner:
             self.history.append(Iterate.of(first))
             self._current = first
             self.status = "running"
-            self._reopen(first.sensitivities.loss.shape[0] if self.per_trial else 1)
+            self._reopen(self._num_problems)
             warned = self._record_trust(self.initial_info, first, warned)
             if callback is not None:
                 callback(self, 0)
         elif self.iteration < iterations or self.status == "running":
-            num_problems = self.history[-1].loss.shape[0] if self.per_trial else 1
+            num_problems = self._num_problems
             if self.status != "running" or len(self._trial_status) != num_problems:
                 self._reopen(num_problems)
             self.status, self.message, self.stop_test = "running", "", None
@@ -896,7 +928,7 @@ class Tuner:
         statuses = _per_problem_strings(record.get("status"), len(self._trial_status))
         tests = _per_problem_strings(record.get("stop_test"), len(self._trial_status))
         messages = _per_problem_strings(record.get("message"), len(self._trial_status))
-        least_squares = isinstance(self.optimizer, LeastSquaresOptimizer)
+        least_squares = self._least_squares
         floor = max(xtol, _COLLAPSE_FLOOR)
         iteration = record["iteration"]
         unexplained: list[int] = []
@@ -1221,7 +1253,7 @@ class Tuner:
             self._trial_status, self._trial_test, self._trial_message, self._frozen = [], [], [], []
             self._collapsed, self._mispredicted = [], []
             if self.history:
-                count = self.history[-1].loss.shape[0] if self.per_trial else 1
+                count = self._num_problems
                 self._reopen(count)
                 if self.status != "running":
                     self._trial_status = [self.status] * count
@@ -1268,10 +1300,76 @@ def _check_run_arguments(iterations, rtol, xtol, gtol, time_limit, stall_iterati
         raise ValueError(f"max_backtracks must be an integer >= 0, got {max_backtracks!r}")
 
 
-def _as_dict(record) -> dict:
-    if hasattr(record, "__dataclass_fields__"):
-        return {name: getattr(record, name) for name in record.__dataclass_fields__}
-    return dict(vars(record))
+def _run_options(
+    options: RunOptions | None, compile: bool | None, controller: Controller, x0: Tensor, reference: ReferenceSamples
+) -> RunOptions:
+    """``options`` checked against the problem, or, without it, the options the problem implies."""
+    if options is None:
+        return RunOptions.infer(controller, x0, reference, compile=bool(compile))
+    if compile is not None and bool(compile) != options.compile:
+        raise ValueError(f"Tuner: compile={compile} disagrees with options={options}; set it in the options only")
+    try:
+        return options.checked(controller, x0, reference)
+    except ValueError as error:
+        raise ValueError(f"Tuner: {error}") from None
+
+
+def _step_record(info: StepInfo) -> dict:
+    """A :class:`StepInfo` as the Tuner's step record (its fields by name, values not copied)."""
+    return {f.name: getattr(info, f.name) for f in fields(info)}
+
+
+class _TunerClosure(ModelClosure):
+    """What a :class:`Tuner` hands its :class:`LeastSquaresOptimizer`: ``model()`` is
+    :meth:`Tuner.quadratic_model` and ``loss()`` :meth:`Tuner.rollout_loss`.
+
+    ``order`` (from :func:`_theta_order`) puts the model's entries into the optimizer's order of θ
+    when its param groups list the gains in another order than the controller declares them."""
+
+    def __init__(self, tuner: Tuner, order: Tensor | None) -> None:
+        self._tuner = tuner
+        self._order = order
+
+    def model(self) -> QuadraticModel:
+        model = self._tuner.quadratic_model()
+        return model if self._order is None else _reorder(model, self._order)
+
+    def loss(self) -> Tensor:
+        return self._tuner.rollout_loss()
+
+
+def _theta_order(controller: Controller, optimizer: LeastSquaresOptimizer) -> Tensor | None:
+    """The index ``i`` with ``θ_optimizer = θ_controller[..., i]``; ``None`` where the two orders agree.
+
+    Both θs come from :func:`~difftune_torch.optim.flatten_parameters`, the controller's over its
+    gains in declaration order, the optimizer's over its parameters in ``param_groups`` order; the
+    index follows each entry of one to its place in the other.  Every gain must be in the optimizer
+    (a ``ValueError`` names the missing ones): its step is on the whole gain vector.
+    """
+    held = optimizer.flat_parameters()
+    held_ids = {id(p) for p in held}
+    missing = [
+        spec.name for spec, p in zip(controller.gain_specs, controller.gain_parameters()) if id(p) not in held_ids
+    ]
+    if missing:
+        raise ValueError(
+            f"Tuner: {type(optimizer).__name__} does not step the gain(s) {missing} (not in its param groups, "
+            "or requires_grad=False); a least-squares optimizer steps the whole gain vector: build it over "
+            "controller.gain_param_groups()"
+        )
+    specs = controller.gain_specs
+    positions = unflatten_parameters(torch.arange(controller.num_gains), [spec.shape for spec in specs])
+    by_param = {id(p): pos for p, pos in zip(controller.gain_parameters(), positions)}
+    order = flatten_parameters([by_param[id(p)] for p in held])
+    return None if torch.equal(order, torch.arange(order.numel())) else order
+
+
+def _reorder(model: QuadraticModel, order: Tensor) -> QuadraticModel:
+    """``model`` with θ's entries taken in ``order``: ``g[i]``, ``G[i][:, i]``, the factor's columns ``i``."""
+    index = order.to(model.grad.device)
+    gram = model.gram[..., index, :][..., index]
+    factor = None if model.factor is None else model.factor[..., index]
+    return QuadraticModel(model.loss, model.grad[..., index], gram, factor, model.qtr)
 
 
 def _rng_state() -> dict:

@@ -14,8 +14,10 @@ from difftune_torch.optim import (
     LS,
     DampedBFGS,
     LevenbergMarquardt,
+    ModelClosure,
     QuadraticModel,
 )
+from difftune_torch.optim.problem_sets import mgh_problems
 from tests.optim.helpers import DT, OPTIMIZERS, exp_fit_data, exp_residuals
 
 
@@ -138,17 +140,23 @@ def test_a_stopped_optimizer_does_not_move_and_costs_one_loss_only_evaluation(na
     before = x.detach().clone()
     calls = []
 
-    def closure(loss_only=False):
-        calls.append(loss_only)
-        return A @ x - b
+    class Linear(ModelClosure):
+        def model(self):
+            calls.append("model")
+            return A @ x - b
 
+        def loss(self):
+            calls.append("loss")
+            return ((A @ x.detach() - b) ** 2).sum()
+
+    closure = Linear()
     loss = opt.step(closure)
-    assert calls == [True] and torch.equal(x.detach(), before)
+    assert calls == ["loss"] and torch.equal(x.detach(), before)
     assert float(loss) == pytest.approx(float(((A @ before - b) ** 2).sum()))
     assert opt.last_step_info().status == status and opt.last_step_info().n_evals == 1
     opt.resume()
     opt.step(closure)
-    assert len(calls) >= 2 and calls[1] is False  # a full evaluation again
+    assert len(calls) >= 2 and calls[1] == "model"  # a full evaluation again
 
 
 def test_stop_state_round_trips_through_state_dict():
@@ -203,3 +211,21 @@ def test_a_step_kept_short_by_the_damping_is_not_convergence():
     for _ in range(10):
         opt.step(lambda: b[0] * torch.exp(b[1] / (t + b[2])) - y)
         assert opt.last_step_info().status == "running", opt.last_step_info().message
+
+
+def test_alm_at_a_local_minimum_lost_in_round_off_reports_a_collapse_with_the_cosine():
+    """Moré–Garbow–Hillstrom's trigonometric function from its standard start: ALM reaches the local minimum
+    2.79506e-5 (scipy stops there too), where the gradient cosine stalls just above gtol; the damping then
+    grows until the step vanishes. That is a collapse of the trial steps, not a rule that gives no step."""
+
+    p = next(q for q in mgh_problems() if q.name.startswith("Trigonometric"))
+    x = torch.tensor(p.x0, dtype=DT, requires_grad=True)
+    opt = ALM([x])
+    for _ in range(100):
+        opt.step(lambda: p.residual(x))
+        info = opt.last_step_info()
+        if info.status != "running":
+            break
+    assert float((p.residual(x.detach()) ** 2).sum()) == pytest.approx(2.79506e-5, rel=1e-5)
+    assert (info.status, info.stop_test) == ("stalled", "step_collapse"), info.message
+    assert "gradient cosine at the start point was" in info.message
