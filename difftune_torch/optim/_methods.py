@@ -241,7 +241,9 @@ class GaussNewton(LeastSquaresOptimizer):
     raises :class:`NonFiniteLossError`).  ``safeguard=True`` evaluates the trial
     point and halves ``t`` (``t = 1, ½, ¼, …``) while the loss there rises or is
     inf/NaN, at most ``max_backtracks`` times; if every trial fails θ is kept and
-    the step is marked rejected (the next step starts again from ``t = 1``).  The
+    the step is marked rejected.  The next step starts from twice the fraction the
+    last one accepted (at most 1), or, after a step whose every trial failed, below
+    the last fraction tried, as :class:`LineSearch`'s warm start does.  The
     Gauss-Newton direction is solved once per step and only rescaled per trial.
 
     Args:
@@ -293,7 +295,8 @@ class GaussNewton(LeastSquaresOptimizer):
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         if self.defaults["safeguard"]:
-            state["fraction"] = torch.ones_like(model.loss)
+            start = state.get("next_fraction")
+            state["fraction"] = torch.ones_like(model.loss) if start is None else start.to(model.loss).clone()
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
         if not self.defaults["safeguard"]:
@@ -306,7 +309,12 @@ class GaussNewton(LeastSquaresOptimizer):
 
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
         ok = pending & torch.isfinite(actual) & (actual >= 0)
-        state["fraction"] = torch.where(pending & ~ok, 0.5 * state["fraction"], state["fraction"])
+        fraction = state["fraction"]
+        following = torch.where(ok, (2.0 * fraction).clamp(max=1.0), 0.5 * fraction)
+        previous = state.get("next_fraction")
+        previous = torch.ones_like(fraction) if previous is None else previous.to(fraction)
+        state["next_fraction"] = torch.where(pending, following, previous)
+        state["fraction"] = torch.where(pending & ~ok, 0.5 * fraction, fraction)
         return ok
 
 

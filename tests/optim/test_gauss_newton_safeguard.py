@@ -23,6 +23,7 @@ def test_a_rising_step_is_halved_until_the_loss_falls():
     assert info.decision == "accepted" and info.n_evals == 3  # start point, full step (rejected), half step
     assert x.item() == pytest.approx(2.0 + 0.5 * full, rel=1e-12)
     assert info.actual_reduction > 0
+    assert opt.state[x]["next_fraction"].item() == 1.0  # the next step starts from twice the accepted ½
 
     plain = torch.nn.Parameter(torch.tensor([2.0], dtype=DT))
     paper = GN([plain])
@@ -67,6 +68,8 @@ def test_every_trial_failing_keeps_theta_and_reports_rejected():
     info = opt.last_step_info()
     assert info.decision == "rejected" and info.n_evals == 1 + 4
     assert x.item() == 1.0
+    # the next step goes on below the last fraction tried (1/8), as LineSearch's warm start does
+    assert opt.state[x]["next_fraction"].item() == 1.0 / 16
 
 
 @pytest.mark.parametrize(
@@ -77,3 +80,23 @@ def test_options_are_validated(options, match):
     x = torch.nn.Parameter(torch.zeros(1, dtype=DT))
     with pytest.raises(ValueError, match=match):
         GN([x], **options)
+
+
+def test_batched_problems_keep_their_own_fractions():
+    # two batched 1-D problems r = atan(x): from x = 2 the full step fails and the half step is taken; from
+    # x = 0.5 the full step is taken at once. Each problem's next step starts from twice its own fraction.
+    x = torch.nn.Parameter(torch.tensor([[2.0], [0.5]], dtype=DT))
+    opt = GN([x], safeguard=True)
+
+    def closure():
+        with torch.enable_grad():
+            r = torch.atan(x[:, 0])
+        d = 1.0 / (1.0 + x.detach()[:, 0] ** 2)
+        return QuadraticModel(r.detach() ** 2, (2.0 * r.detach() * d)[:, None], (d * d)[:, None, None])
+
+    opt.step(closure)
+    assert opt.last_step_info().decision == ("accepted", "accepted")
+    assert opt.state[x]["next_fraction"].tolist() == [1.0, 1.0]
+    x0 = 2.0 - 0.5 * 5.0 * math.atan(2.0)
+    assert x[0, 0].item() == pytest.approx(x0, rel=1e-12)
+    assert x[1, 0].item() == pytest.approx(0.5 - 1.25 * math.atan(0.5), rel=1e-12)
