@@ -723,7 +723,8 @@ def _git() -> str:
 
 def _extra_methods() -> dict[str, Callable]:
     """Options of our optimizers beside their defaults: Moré's scaling for LM (at the paper's μ and at a
-    relative μ), ALM without it, the dogleg trust region, and GaussNewton's safeguard."""
+    relative μ), ALM without it, the dogleg trust region, Moré's trust-region LM, and GaussNewton's
+    safeguard."""
     extra = {}
     lm = inspect.signature(dto.LevenbergMarquardt.__init__).parameters
     alm = inspect.signature(dto.AdaptiveLevenbergMarquardt.__init__).parameters
@@ -736,6 +737,8 @@ def _extra_methods() -> dict[str, Callable]:
     if "dogleg" in alm:
         extra["ALM (dogleg)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True)
         extra["ALM (dogleg, no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True, scaling=False)
+    if "trust_region" in alm:
+        extra["ALM (trust region)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region=True)
     if "safeguard" in gn:
         extra["GaussNewton (safeguard)"] = _ours(dto.GaussNewton, safeguard=True)
     return extra

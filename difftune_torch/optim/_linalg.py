@@ -190,3 +190,75 @@ def largest_singular_value_squared(op, iterations: int = 20) -> Tensor:
             break
         v = w / value[:, None]
     return value
+
+
+def _spectral_model(model) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(σ², a, V, keep)`` with ``−½ (G + λI)⁻¹ g = −V (a / (σ² + λ))`` for every ``λ > 0``: from the SVD of
+    a dense factor with ``qtr`` (``a = σ·Uᵀqtr``), else from the eigen-decomposition of ``G``
+    (``a = ½ Vᵀg``); ``keep`` marks the directions the Gauss-Newton step keeps (``solve_least_squares``'s
+    default cut-offs)."""
+    factor = model.factor
+    if factor is not None and isinstance(factor, Tensor) and model.qtr is not None:
+        u, sv, vh = svd_of(model)
+        k, p = factor.shape[-2:]
+        keep = (sv > default_rcond_svd(k, p, sv.dtype) * sv.amax(-1, keepdim=True)) & (sv > 0)
+        a = sv * (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1)
+        return sv * sv, a, vh.transpose(-1, -2), keep
+    evals, evecs = torch.linalg.eigh(symmetrize(model.gram))
+    evals = evals.clamp_min(0.0)
+    keep = (evals > default_rcond(evals.shape[-1], evals.dtype) * evals.amax(-1, keepdim=True)) & (evals > 0)
+    a = 0.5 * (evecs.transpose(-1, -2) @ model.grad.unsqueeze(-1)).squeeze(-1)
+    return evals, a, evecs, keep
+
+
+def trust_region_lm_step(
+    model, radius: Tensor, start: Tensor, iterations: int = 10, tolerance: float = 0.1
+) -> tuple[Tensor, Tensor]:
+    """Moré's trust-region Levenberg-Marquardt step: ``(ε, λ)`` (``(B, p)``, ``(B,)``) with
+    ``ε(λ) = −½ (G + λI)⁻¹ g`` and ``‖ε‖`` within ``tolerance · Δ`` of ``radius Δ``, or ``λ = 0`` (the
+    Gauss-Newton step) when that is no longer than ``(1 + tolerance) Δ``.
+
+    ``λ`` solves the secular equation ``1/‖ε(λ)‖ = 1/Δ`` by Newton's method, which converges
+    monotonically from below: ``λ ← λ + (‖ε‖ − Δ)/Δ · ‖ε‖² / Σ aᵢ²/(σᵢ² + λ)³``, safeguarded in
+    ``[l, u]``, ``u = ‖½g‖/Δ`` and ``l`` the Newton step from ``λ = 0`` when ``G`` has full rank
+    (J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", 1978; MINPACK ``lmpar``).
+    ``start`` is the first guess (the previous ``λ``); at most ``iterations`` Newton steps."""
+    sig2, a, basis, keep = _spectral_model(model)
+    safe = torch.where(keep, sig2, torch.ones_like(sig2))
+    gn_coeff = torch.where(keep, a / safe, torch.zeros_like(a))
+    gn_norm = gn_coeff.norm(dim=-1)
+    full_rank = keep.all(-1)
+    # Newton step from λ = 0 (a lower bound on the root when G has full rank)
+    s3_zero = torch.where(keep, a * a / (safe * safe * safe), torch.zeros_like(a)).sum(-1)
+    lower = torch.where(
+        full_rank & (s3_zero > 0),
+        (gn_norm - radius) / radius * gn_norm**2 / torch.where(s3_zero > 0, s3_zero, torch.ones_like(s3_zero)),
+        torch.zeros_like(radius),
+    ).clamp_min(0.0)
+    upper = a.norm(dim=-1) / radius
+    lam = start.to(radius)
+    outside = ~((lam > lower) & (lam < upper))
+    lam = torch.where(outside, torch.maximum(1e-3 * upper, (lower * upper).sqrt()), lam)
+    done = gn_norm <= (1.0 + tolerance) * radius
+    lam = torch.where(done, torch.zeros_like(lam), lam)
+    for _ in range(iterations):
+        active = ~done & (lam > 0)
+        if not bool(active.any()):
+            break
+        denom = sig2 + torch.where(active, lam, torch.ones_like(lam))[:, None]
+        norm = (a / denom).norm(dim=-1)
+        phi = norm - radius
+        hit = phi.abs() <= tolerance * radius
+        done = done | (active & hit)
+        move = active & ~hit
+        lower = torch.where(move & (phi > 0), torch.maximum(lower, lam), lower)
+        upper = torch.where(move & (phi < 0), torch.minimum(upper, lam), upper)
+        s3 = (a * a / (denom * denom * denom)).sum(-1)
+        newton = lam + phi / radius * norm**2 / torch.where(s3 > 0, s3, torch.ones_like(s3))
+        inside = (newton > lower) & (newton < upper)
+        newton = torch.where(inside, newton, torch.maximum(1e-3 * upper, (lower * upper).sqrt()))
+        lam = torch.where(move, torch.maximum(lower, newton), lam)
+    coeff = torch.where(
+        (lam > 0)[:, None], a / (sig2 + torch.where(lam > 0, lam, torch.ones_like(lam))[:, None]), gn_coeff
+    )
+    return -bmv(basis, coeff), lam

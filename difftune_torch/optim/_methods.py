@@ -404,6 +404,20 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
     when ``ρ > η``; ``Δ₀`` is the length of the first Gauss-Newton step (1 if
     that is zero).  The radius is kept in ``state["radius"]``.
 
+    ``trust_region=True``: Moré's trust-region Levenberg-Marquardt (MINPACK's ``lmder``) instead of
+    the gain-ratio damping.  The step is ``ε = −½ (G + λD)⁻¹ g`` with ``λ`` from the secular equation
+    ``‖D^{½} ε‖ = Δ`` (to 10 %, :func:`trust_region_lm_step`), or the Gauss-Newton step (``λ = 0``)
+    where that is no longer than ``1.1 Δ``.  With ``ℓ = ‖D^{½} ε‖``: ``ρ ≤ ¼`` sets
+    ``Δ ← t · min(Δ, 10 ℓ)`` and ``λ ← λ / t``, ``t`` the minimiser of the parabola through
+    ``L(θ)``, the slope ``gᵀε`` and ``L(θ + ε)`` as a fraction of the step, kept in ``[0.1, ½]``
+    (``½`` when the loss did not rise, ``0.1`` when it rose a hundredfold or is not finite);
+    ``ρ ≥ ¾``, or any ``ρ > ¼`` with ``λ = 0``, sets ``Δ ← 2ℓ`` and ``λ ← λ/2``; the step is accepted
+    when ``ρ > η``.  ``Δ₀ = TRUST_RADIUS_FACTOR · ‖D^{½} θ₀‖`` (1 where that is 0), cut to the length
+    of the first trial step as MINPACK does; the factor is 1, scipy ``trf``'s ``Δ₀``
+    (MINPACK's ``factor`` is 100).  ``λ`` and ``Δ`` are kept in ``state["damping"]`` and
+    ``state["radius"]``; ``tau`` is not used.  A matrix-free model is refused (the secular
+    equation is solved on the SVD of the factor, or the eigen-decomposition of ``G``).
+
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         tau: ``μ₀ = τ · max diag(G)`` (default 1e-3).
@@ -411,11 +425,16 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         max_trials: trial evaluations per step (default 10).
         scaling: Moré's scaling by ``diag(G)``: ``"auto"`` (default), ``True`` or ``False``.
         dogleg: a dogleg trust-region step instead of the damped one (default ``False``).
+        trust_region: Moré's trust-region step instead of the gain-ratio damping (default ``False``;
+            not with ``dogleg``).
         **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
     evaluates_trials = True
+    #: ``Δ₀ = TRUST_RADIUS_FACTOR · ‖D^{½} θ₀‖`` for ``trust_region=True`` (scipy ``trf``'s 1; MINPACK's is 100)
+    TRUST_RADIUS_FACTOR = 1.0
+    _boolean_state = (*LeastSquaresOptimizer._boolean_state, "trust_first_trial")
 
     def __init__(
         self,
@@ -426,6 +445,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         max_trials: int = 10,
         scaling: bool | str = "auto",
         dogleg: bool = False,
+        trust_region: bool = False,
         lower: Any = -math.inf,
         upper: Any = math.inf,
         **options: Any,
@@ -440,6 +460,10 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
             raise ValueError(f"'scaling' must be True, False or 'auto', got {scaling!r}")
         if not isinstance(dogleg, bool):
             raise ValueError(f"'dogleg' must be a bool, got {dogleg!r}")  # noqa: TRY004
+        if not isinstance(trust_region, bool):
+            raise ValueError(f"'trust_region' must be a bool, got {trust_region!r}")  # noqa: TRY004
+        if dogleg and trust_region:
+            raise ValueError("'dogleg' and 'trust_region' are two different steps: set at most one of them")
         super().__init__(
             params,
             {
@@ -448,6 +472,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
                 "max_trials": max_trials,
                 "scaling": scaling,
                 "dogleg": dogleg,
+                "trust_region": trust_region,
                 "lower": lower,
                 "upper": upper,
             },
@@ -467,6 +492,9 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
                 first = la.solve_least_squares(scaled).norm(dim=-1)
                 state["radius"] = torch.where(first > 0, first, torch.ones_like(first))
             return
+        if self.defaults["trust_region"]:
+            self._prepare_trust_region(model, theta, state)
+            return
         if "damping" not in state:
             scaled, _ = _scaled_model(model, state)
             if scaled.factor is not None and not isinstance(scaled.factor, Tensor):  # matrix-free: σ_max² ≥ max Gⱼⱼ
@@ -481,6 +509,10 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         scaled, inv = _scaled_model(model, state)
         if self.defaults["dogleg"]:
             step = dogleg_step(scaled, state["radius"])
+        elif self.defaults["trust_region"]:
+            step, lam = la.trust_region_lm_step(scaled, state["radius"], state["damping"])
+            state["damping"] = lam
+            state["slope"] = la.bdot(scaled.grad, step)
         else:
             step = la.solve_damped(scaled, state["damping"])
         return step if inv is None else step * inv
@@ -496,6 +528,50 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         new = torch.where(shrink, 0.25 * length, torch.where(grow, 2.0 * radius, radius))
         tiny = torch.finfo(radius.dtype).tiny ** 0.5
         state["radius"] = torch.where(pending, new.clamp_min(tiny), radius)
+
+    def _prepare_trust_region(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        if model.factor is not None and not isinstance(model.factor, Tensor):
+            raise ValueError(
+                "trust_region=True needs a dense model (J, R or G) for the secular equation; this one is "
+                "matrix-free: raise jacobian_limit or use the damped step (trust_region=False)"
+            )
+        state["loss_now"] = model.loss.clone()
+        if "radius" not in state:
+            d = state["scale_diag"].to(theta).sqrt() if "scale_diag" in state else torch.ones_like(theta)
+            size = (d * theta).norm(dim=-1)
+            factor = self.TRUST_RADIUS_FACTOR
+            state["radius"] = torch.where(size > 0, factor * size, torch.full_like(size, factor))
+            state["damping"] = torch.zeros_like(model.loss)
+            state["trust_first_trial"] = torch.ones_like(model.loss, dtype=torch.bool)
+
+    def _judge_trust_region(self, state: dict, rho: Tensor, actual: Tensor, pending: Tensor) -> None:
+        """MINPACK's radius update (``lmder``) from the ratio ``ρ`` of the trial with step length
+        ``‖D^{½} ε‖``."""
+        step = state["step"]
+        if "scale_diag" in state:
+            step = step * state["scale_diag"].to(step).sqrt()
+        length = step.norm(dim=-1)
+        radius = torch.where(
+            state["trust_first_trial"] & pending, torch.minimum(state["radius"], length), state["radius"]
+        )
+        state["trust_first_trial"] = state["trust_first_trial"] & ~pending
+        lam, slope, loss = state["damping"], state["slope"], state["loss_now"].to(actual)
+        # the minimiser of the parabola through L(θ), its slope gᵀε and L(θ + ε), as a fraction of the step
+        temp = torch.where(
+            actual >= 0,
+            torch.full_like(actual, 0.5),
+            0.5 * slope / torch.where(slope + actual < 0, slope + actual, -1.0),
+        )
+        poor = ~torch.isfinite(actual) | (loss - actual >= 100.0 * loss) | ~(temp >= 0.1)
+        temp = torch.where(poor, torch.full_like(temp, 0.1), temp.clamp(max=0.5))
+        shrink = ~(rho > 0.25)
+        grow = ~shrink & ((rho >= 0.75) | (lam == 0))
+        new_radius = torch.where(shrink, temp * torch.minimum(radius, 10.0 * length), radius)
+        new_radius = torch.where(grow, 2.0 * length, new_radius)
+        new_lam = torch.where(shrink, lam / temp, torch.where(grow, 0.5 * lam, lam))
+        tiny = torch.finfo(radius.dtype).tiny ** 0.5
+        state["radius"] = torch.where(pending, new_radius.clamp_min(tiny), state["radius"])
+        state["damping"] = torch.where(pending, new_lam, lam)
 
     def update_damping(self, mu: Tensor, nu: Tensor, rho: Tensor, accepted: Tensor) -> tuple[Tensor, Tensor]:
         """New ``(μ, ν)`` (all ``(B,)``) from the gain ratio ``ρ`` and the decision (Nielsen's rule)."""
@@ -515,6 +591,9 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         ok = pending & good & (rho > self.defaults["eta"]) & (actual >= 0)
         if self.defaults["dogleg"]:
             self._judge_dogleg(state, rho, ok, pending)
+            return ok
+        if self.defaults["trust_region"]:
+            self._judge_trust_region(state, rho, actual, pending)
             return ok
         mu, nu = self.update_damping(state["damping"], state["nu"], rho, ok)
         huge = torch.finfo(mu.dtype).max ** 0.5

@@ -23,6 +23,7 @@ OPTIMIZERS = {
     "GN": lambda params, **kw: GaussNewton(params, **kw),
     "LM": lambda params, **kw: LevenbergMarquardt(params, damping=0.01, **kw),
     "ALM": lambda params, **kw: AdaptiveLevenbergMarquardt(params, **kw),
+    "ALM-TR": lambda params, **kw: AdaptiveLevenbergMarquardt(params, trust_region=True, **kw),
     "BFGS": lambda params, **kw: BFGS(params, **kw),
     "DampedBFGS": lambda params, **kw: DampedBFGS(params, **kw),
 }

@@ -28,8 +28,14 @@ def _solve(problem, **kw):
 
 @pytest.mark.parametrize(
     "kw",
-    [{"scaling": True}, {"dogleg": True}, {"dogleg": True, "scaling": True}],
-    ids=["more", "dogleg", "dogleg-more"],
+    [
+        {"scaling": True},
+        {"dogleg": True},
+        {"dogleg": True, "scaling": True},
+        {"trust_region": True},
+        {"trust_region": True, "scaling": False},
+    ],
+    ids=["more", "dogleg", "dogleg-more", "trust-region", "trust-region-unscaled"],
 )
 @pytest.mark.parametrize("problem", PROBLEMS, ids=[p.name for p in PROBLEMS])
 def test_options_reach_the_published_minima(problem, kw):
@@ -41,7 +47,9 @@ def test_options_reach_the_published_minima(problem, kw):
         assert f == pytest.approx(problem.f_star, rel=1e-5)
 
 
-@pytest.mark.parametrize("cls,kw", [(LM, {"damping": 0.5}), (ALM, {}), (ALM, {"dogleg": True})])
+@pytest.mark.parametrize(
+    "cls,kw", [(LM, {"damping": 0.5}), (ALM, {}), (ALM, {"dogleg": True}), (ALM, {"trust_region": True})]
+)
 def test_more_scaling_makes_the_steps_invariant_to_rescaling_the_parameters(cls, kw):
     # r(x) on x and on u = c ∘ x: with D = diag(G) the iterates map onto each other, x = u / c
     problem = PROBLEMS[3]  # box3d
