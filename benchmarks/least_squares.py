@@ -741,7 +741,7 @@ def _extra_methods() -> dict[str, Callable]:
     return extra
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="NIST higher difficulty and six MGH problems, 1 timed run")
     ap.add_argument(
@@ -760,27 +760,89 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", default=None, help="a JSON written by an earlier run, for a before/after table")
     ap.add_argument("--render", default=None, help="only rewrite --markdown from this results JSON (no runs)")
     ap.add_argument("--large-p-child", type=int, default=None, help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
+    return ap
 
+
+def _load_baseline(path: str | None) -> dict | None:
+    if not path:
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def _render_only(args: argparse.Namespace) -> int:
+    """``--render``: rewrite the markdown from a saved results JSON, running nothing."""
+    with open(args.render) as f:
+        saved = json.load(f)
+    fields = {f.name for f in dataclasses.fields(RunResult)}
+    results = [RunResult(**{k: v for k, v in row.items() if k in fields}) for row in saved["results"]]
+    meta = {
+        "repeats": args.repeats if args.repeats is not None else 3,
+        "budget_factor": args.budget_factor,
+        **saved["meta"],
+    }
+    with open(args.markdown, "w") as f:
+        f.write(
+            markdown(saved["summary"], results, saved["large_p"], saved["command"], meta, _load_baseline(args.baseline))
+        )
+    print(f"wrote {args.markdown} from {args.render}")
+    return 0
+
+
+def _large_p_section(args: argparse.Namespace, methods: list[str], ours: dict) -> dict:
+    """One ALM step per hidden width, each in a subprocess, and, unless quick, the MLP fit."""
+    large: dict = {"steps": []}
+    for hidden in (32, 96):
+        print(f"one ALM step, hidden {hidden} (subprocess)")
+        row = large_p_step_subprocess(hidden, args.large_p_timeout)
+        row["hidden"] = hidden
+        print("  ", row)
+        large["steps"].append(row)
+    if not args.quick:
+        large["fit"] = mlp_fit(
+            32, [m for m in methods if m in ours or m in ("torch LBFGS", "scipy trf")], args.fit_steps
+        )
+    return large
+
+
+def _write_outputs(
+    args: argparse.Namespace, argv: list[str] | None, summary: dict, results: list, large: dict, repeats: int
+) -> None:
+    meta = {
+        "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
+        "torch": torch.__version__,
+        "scipy": __import__("scipy").__version__,
+        "threads": torch.get_num_threads(),
+        "git": _git(),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "repeats": repeats,
+        "budget_factor": args.budget_factor,
+    }
+    command = "OMP_NUM_THREADS=1 python -m benchmarks.least_squares " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    with open(args.out, "w") as f:
+        json.dump(
+            {
+                "meta": meta,
+                "command": command,
+                "summary": summary,
+                "large_p": large,
+                "results": [{**asdict(r), "time": r.time} for r in results],
+            },
+            f,
+            indent=1,
+        )
+    with open(args.markdown, "w") as f:
+        f.write(markdown(summary, results, large, command.strip(), meta, _load_baseline(args.baseline)))
+    Path(args.out + ".partial").unlink(missing_ok=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
     if args.render is not None:
-        with open(args.render) as f:
-            saved = json.load(f)
-        fields = {f.name for f in dataclasses.fields(RunResult)}
-        results = [RunResult(**{k: v for k, v in row.items() if k in fields}) for row in saved["results"]]
-        baseline = None
-        if args.baseline:
-            with open(args.baseline) as f:
-                baseline = json.load(f)
-        meta = {
-            "repeats": args.repeats if args.repeats is not None else 3,
-            "budget_factor": args.budget_factor,
-            **saved["meta"],
-        }
-        with open(args.markdown, "w") as f:
-            f.write(markdown(saved["summary"], results, saved["large_p"], saved["command"], meta, baseline))
-        print(f"wrote {args.markdown} from {args.render}")
-        return 0
-
+        return _render_only(args)
     if args.large_p_child is not None:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
         print(json.dumps(large_p_step(args.large_p_child)))
@@ -809,54 +871,8 @@ def main(argv: list[str] | None = None) -> int:
     }
     families = {k: v for k, v in families.items() if any(r.family in v for r in results)}
     summary = summarise(results, methods, families)
-
-    large: dict = {}
-    if "large" in args.sets:
-        large["steps"] = []
-        for hidden in (32, 96):
-            print(f"one ALM step, hidden {hidden} (subprocess)")
-            row = large_p_step_subprocess(hidden, args.large_p_timeout)
-            row["hidden"] = hidden
-            print("  ", row)
-            large["steps"].append(row)
-        if not args.quick:
-            large["fit"] = mlp_fit(
-                32, [m for m in methods if m in ours or m in ("torch LBFGS", "scipy trf")], args.fit_steps
-            )
-
-    meta = {
-        "machine": f"{platform.machine()} {os.cpu_count()} CPUs",
-        "torch": torch.__version__,
-        "scipy": __import__("scipy").__version__,
-        "threads": torch.get_num_threads(),
-        "git": _git(),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-        "repeats": repeats,
-        "budget_factor": args.budget_factor,
-    }
-    baseline = None
-    if args.baseline:
-        with open(args.baseline) as f:
-            baseline = json.load(f)
-    command = "OMP_NUM_THREADS=1 python -m benchmarks.least_squares " + " ".join(
-        argv if argv is not None else sys.argv[1:]
-    )
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    with open(args.out, "w") as f:
-        json.dump(
-            {
-                "meta": meta,
-                "command": command,
-                "summary": summary,
-                "large_p": large,
-                "results": [{**asdict(r), "time": r.time} for r in results],
-            },
-            f,
-            indent=1,
-        )
-    with open(args.markdown, "w") as f:
-        f.write(markdown(summary, results, large, command.strip(), meta, baseline))
-    Path(args.out + ".partial").unlink(missing_ok=True)
+    large = _large_p_section(args, methods, ours) if "large" in args.sets else {}
+    _write_outputs(args, argv, summary, results, large, repeats)
     for label, rows in summary.items():
         print(f"\n{label}")
         for method, s in rows.items():

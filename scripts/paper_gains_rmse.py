@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("--methods", nargs="+", default=None, help="appendix columns (default: all five)")
     parser.add_argument("--out", type=Path, default=REPO / "results" / "paper_ablations" / "paper_gains_rmse.json")
     args = parser.parse_args(argv)
-    import render_paper_tables as renderer  # beside this script: its folder is sys.path[0]
+    import render_paper_tables as renderer  # beside this script: Python puts its own folder first on the import path
     import torch
 
     import difftune_torch

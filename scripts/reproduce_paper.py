@@ -215,7 +215,7 @@ def main(argv=None) -> int:
             print(f"rendered {path}")
         print(f"drew {monte_carlo_tables.figure(runs)}")
         return 0
-    import render_paper_tables  # beside this script: its folder is sys.path[0]
+    import render_paper_tables  # beside this script: Python puts its own folder first on the import path
 
     for path in render_paper_tables.render_all(args.results, write=True):
         print(f"rendered {path}")
