@@ -223,6 +223,8 @@ def trust_region_lm_step(
     ``[l, u]``, ``u = ‖½g‖/Δ`` and ``l`` the Newton step from ``λ = 0`` when ``G`` has full rank
     (J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", 1978; MINPACK ``lmpar``).
     ``start`` is the first guess (the previous ``λ``); at most ``iterations`` Newton steps."""
+    if not bool((torch.isfinite(radius) & (radius > 0)).all()):
+        raise ValueError(f"trust_region_lm_step: every radius must be positive and finite, got {radius.tolist()}")
     sig2, a, basis, keep = _spectral_model(model)
     safe = torch.where(keep, sig2, torch.ones_like(sig2))
     gn_coeff = torch.where(keep, a / safe, torch.zeros_like(a))

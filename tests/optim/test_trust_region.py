@@ -109,6 +109,12 @@ def test_state_dict_round_trips_mid_run():
     torch.testing.assert_close(y.detach(), x.detach(), rtol=0, atol=0)
 
 
+def test_a_radius_that_is_not_positive_is_refused():
+    model = _models()[0]
+    with pytest.raises(ValueError, match="every radius must be positive and finite"):
+        trust_region_lm_step(model, torch.tensor([1.0, 0.0], dtype=DT), torch.zeros(2, dtype=DT))
+
+
 def test_options_are_validated():
     x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
     with pytest.raises(ValueError, match="'trust_region' must be a bool"):
