@@ -146,6 +146,27 @@ class TuningResult:
         return self.gains_history[-1]
 
 
+@dataclass
+class _StopContext:
+    """The measures of one iteration that the per-problem stopping tests read (all ``(B,)`` or per-problem lists)."""
+
+    where: str
+    measures: dict
+    step_rel: Tensor
+    gn_rel: Tensor
+    rel_actual: Tensor
+    ratio: Tensor
+    statuses: list
+    tests: list
+    messages: list
+    rtol: float
+    xtol: float
+    gtol: float
+    stall_iterations: int | float
+    trust: ModelTrust | None
+    stop_on_rise: bool
+
+
 class Tuner:
     """Tunes ``controller``'s gains on a closed loop with any ``torch.optim`` optimizer.
 
@@ -569,12 +590,10 @@ class Tuner:
         iterate and up to ``iterations`` in total, whatever its status (the
         tests start afresh; frozen trials stay frozen).
 
-        Every iteration also records the model-trust diagnostic
-        (:func:`~difftune_torch.diagnostics.check_model_trust`): the largest
-        spectral radius of the model's closed-loop step Jacobians and the
-        fraction of samples above 1; a :class:`~difftune_torch.diagnostics.ModelTrustWarning`
-        is issued (once per call) where the model is locally unstable along
-        bounded states.
+        Every iteration records the model-trust diagnostic (:func:`~difftune_torch.diagnostics.check_model_trust`:
+        the largest spectral radius of the model's closed-loop step Jacobians, the fraction of samples above 1);
+        a :class:`~difftune_torch.diagnostics.ModelTrustWarning` is issued (once per call) where the model is
+        locally unstable along bounded states.
 
         ``callback(tuner, iteration)`` runs after every iteration, including the
         initial evaluation (iteration 0), once that iteration's status is settled,
@@ -928,137 +947,163 @@ class Tuner:
         statuses = _per_problem_strings(record.get("status"), len(self._trial_status))
         tests = _per_problem_strings(record.get("stop_test"), len(self._trial_status))
         messages = _per_problem_strings(record.get("message"), len(self._trial_status))
-        least_squares = self._least_squares
-        floor = max(xtol, _COLLAPSE_FLOOR)
-        iteration = record["iteration"]
-        unexplained: list[int] = []
-        for b, status in enumerate(self._trial_status):
-            if status != "running":
-                continue
-            cause = self._cause(b, float(ratio[b]), trust, backtracks > 0)
-            where = f"iteration {iteration}: "
-            reducible = float(measures["reducible"][b])
-            untrusted = trust is not None and bool(trust.untrusted[b] if self.per_trial else trust.untrusted.any())
-            if statuses[b] == "stalled":
-                test = tests[b] or "no_progress"
-                own = messages[b] or ""
-                own = own.removeprefix(f"stalled ({test}): ")  # the optimizer's message may name its test too
-                self._settle(
-                    b,
-                    "stalled",
-                    test,
-                    f"{where}the optimizer stalled ({test}): {own}" + (f"; {cause}" if cause else ""),
-                )
-            elif untrusted and (
-                float(measures["cosine"][b]) <= gtol
-                or (rtol > 0 and float(rel_actual[b]) < rtol)
-                or (float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol)
-            ):
-                self._settle(
-                    b,
-                    "stalled",
-                    "model_untrusted",
-                    (f"{where}a convergence test fired, but on a model that cannot be trusted here: {trust.message}"),
-                )
-            elif float(measures["cosine"][b]) <= gtol:
-                self._settle(
-                    b,
-                    "converged",
-                    "gtol",
-                    (
-                        f"{where}the projected gradient is orthogonal to the residuals "
-                        f"(cosine {float(measures['cosine'][b]):.3g} <= gtol {gtol:g})"
-                    ),
-                )
-            elif rtol > 0 and 0 <= float(rel_actual[b]) < rtol:
-                if reducible < rtol:
-                    self._settle(
-                        b,
-                        "converged",
-                        "ftol",
-                        (
-                            f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}, and the "
-                            f"local model can remove only {reducible:.3g} of the loss"
-                        ),
-                    )
-                else:
-                    self._settle(
-                        b,
-                        "stalled",
-                        "no_progress",
-                        (
-                            f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g} while the "
-                            f"local model predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"
-                        ),
-                    )
-                    if not cause:
-                        unexplained.append(b)
-            elif stop_on_rise and rtol > 0 and float(rel_actual[b]) < 0:
-                self._settle(
-                    b,
-                    "stalled",
-                    "loss_rise",
-                    (
-                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}: "
-                        f"the loss rose, and stop_on_rise stops there" + (f" ({cause})" if cause else "")
-                    ),
-                )
-            elif float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol:
+        tests_at = _StopContext(
+            where=f"iteration {record['iteration']}: ",
+            measures=measures,
+            step_rel=step_rel,
+            gn_rel=gn_rel,
+            rel_actual=rel_actual,
+            ratio=ratio,
+            statuses=statuses,
+            tests=tests,
+            messages=messages,
+            rtol=rtol,
+            xtol=xtol,
+            gtol=gtol,
+            stall_iterations=stall_iterations,
+            trust=trust,
+            stop_on_rise=stop_on_rise,
+        )
+        unexplained = [
+            b
+            for b, status in enumerate(self._trial_status)
+            if status == "running" and not self._stop_problem(b, tests_at, backtracks)
+        ]
+        if unexplained:
+            self._explain_stalls(current, unexplained, measures, theta)
+
+    def _stop_problem(self, b: int, m: _StopContext, backtracks: int) -> bool:
+        """Settle problem ``b`` if one of its stopping tests fires; ``False`` if it stalled for no cause found."""
+        cause = self._cause(b, float(m.ratio[b]), m.trust, backtracks > 0)
+        where, rtol, xtol, gtol = m.where, m.rtol, m.xtol, m.gtol
+        measures, rel_actual, step_rel, gn_rel = m.measures, m.rel_actual, m.step_rel, m.gn_rel
+        statuses, tests, messages = m.statuses, m.tests, m.messages
+        reducible = float(measures["reducible"][b])
+        trust = m.trust
+        untrusted = trust is not None and bool(trust.untrusted[b] if self.per_trial else trust.untrusted.any())
+        if statuses[b] == "stalled":
+            test = tests[b] or "no_progress"
+            own = messages[b] or ""
+            own = own.removeprefix(f"stalled ({test}): ")  # the optimizer's message may name its test too
+            self._settle(
+                b,
+                "stalled",
+                test,
+                f"{where}the optimizer stalled ({test}): {own}" + (f"; {cause}" if cause else ""),
+            )
+        elif untrusted and (
+            float(measures["cosine"][b]) <= gtol
+            or (rtol > 0 and float(rel_actual[b]) < rtol)
+            or (float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol)
+        ):
+            self._settle(
+                b,
+                "stalled",
+                "model_untrusted",
+                (f"{where}a convergence test fired, but on a model that cannot be trusted here: {trust.message}"),
+            )
+        elif float(measures["cosine"][b]) <= gtol:
+            self._settle(
+                b,
+                "converged",
+                "gtol",
+                (
+                    f"{where}the projected gradient is orthogonal to the residuals "
+                    f"(cosine {float(measures['cosine'][b]):.3g} <= gtol {gtol:g})"
+                ),
+            )
+        elif rtol > 0 and 0 <= float(rel_actual[b]) < rtol:
+            if reducible < rtol:
                 self._settle(
                     b,
                     "converged",
-                    "xtol",
+                    "ftol",
                     (
-                        f"{where}the step ({float(step_rel[b]):.3g} of |theta|) and the model's Gauss-Newton step "
-                        f"({float(gn_rel[b]):.3g}) are below xtol {xtol:g}"
+                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}, and the "
+                        f"local model can remove only {reducible:.3g} of the loss"
                     ),
                 )
-            elif statuses[b] == "converged" and self._confirms(tests[b], measures, b, step_rel, gn_rel):
-                self._settle(b, "converged", tests[b], f"{where}{messages[b]}")
-            elif statuses[b] == "converged":
+            else:
                 self._settle(
                     b,
                     "stalled",
                     "no_progress",
                     (
-                        f"{where}the optimizer stopped ({messages[b] or tests[b]}), but no convergence test confirms "
-                        f"it: gradient cosine {float(measures['cosine'][b]):.3g} > gtol {gtol:g}, the local model "
-                        f"predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"
+                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g} while the "
+                        f"local model predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"
                     ),
                 )
-                if not cause:
-                    unexplained.append(b)
-            else:
-                collapsed = float(step_rel[b]) <= floor and not float(rel_actual[b]) > floor  # no step, no progress
-                self._collapsed[b] = self._collapsed[b] + 1 if collapsed else 0
-                mispredicted = least_squares and not float(ratio[b]) >= _MISMATCH_RATIO
-                self._mispredicted[b] = self._mispredicted[b] + 1 if mispredicted else 0
-                if self._collapsed[b] >= stall_iterations:
-                    self._settle(
-                        b,
-                        "stalled",
-                        "step_collapse",
-                        (
-                            f"{where}the last {self._collapsed[b]} steps were shorter than {floor:g} of |theta| while "
-                            f"the model's Gauss-Newton step is {float(gn_rel[b]):.3g} of it: " + (cause or _UNEXPLAINED)
-                        ),
-                    )
-                    if not cause:
-                        unexplained.append(b)
-                elif self._mispredicted[b] >= stall_iterations:
-                    self._settle(
-                        b,
-                        "stalled",
-                        "model_mismatch",
-                        (
-                            f"{where}for {self._mispredicted[b]} steps the loss fell by less than "
-                            f"{_MISMATCH_RATIO:g} of the model's prediction (last ratio {float(ratio[b]):.3g}): "
-                            + (cause or "the model's gradients are wrong here: try experiment.model_step=plant")
-                        ),
-                    )
+                return bool(cause)
+        elif m.stop_on_rise and rtol > 0 and float(rel_actual[b]) < 0:
+            self._settle(
+                b,
+                "stalled",
+                "loss_rise",
+                (
+                    f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}: "
+                    f"the loss rose, and stop_on_rise stops there" + (f" ({cause})" if cause else "")
+                ),
+            )
+        elif float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol:
+            self._settle(
+                b,
+                "converged",
+                "xtol",
+                (
+                    f"{where}the step ({float(step_rel[b]):.3g} of |theta|) and the model's Gauss-Newton step "
+                    f"({float(gn_rel[b]):.3g}) are below xtol {xtol:g}"
+                ),
+            )
+        elif statuses[b] == "converged" and self._confirms(tests[b], measures, b, step_rel, gn_rel):
+            self._settle(b, "converged", tests[b], f"{where}{messages[b]}")
+        elif statuses[b] == "converged":
+            self._settle(
+                b,
+                "stalled",
+                "no_progress",
+                (
+                    f"{where}the optimizer stopped ({messages[b] or tests[b]}), but no convergence test confirms "
+                    f"it: gradient cosine {float(measures['cosine'][b]):.3g} > gtol {gtol:g}, the local model "
+                    f"predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"
+                ),
+            )
+            return bool(cause)
+        else:
+            return self._stall_counters(b, m, cause)
+        return True
 
-        if unexplained:
-            self._explain_stalls(current, unexplained, measures, theta)
+    def _stall_counters(self, b: int, m: _StopContext, cause: str | None) -> bool:
+        """Count collapsed and mispredicted steps of problem ``b``; settle it when either run reaches
+        ``stall_iterations``. ``False`` if it stalled by collapse for no cause found."""
+        floor = max(m.xtol, _COLLAPSE_FLOOR)
+        step_rel, ratio = float(m.step_rel[b]), float(m.ratio[b])
+        collapsed = step_rel <= floor and not float(m.rel_actual[b]) > floor  # no step, no progress
+        self._collapsed[b] = self._collapsed[b] + 1 if collapsed else 0
+        mispredicted = self._least_squares and not ratio >= _MISMATCH_RATIO
+        self._mispredicted[b] = self._mispredicted[b] + 1 if mispredicted else 0
+        if self._collapsed[b] >= m.stall_iterations:
+            self._settle(
+                b,
+                "stalled",
+                "step_collapse",
+                (
+                    f"{m.where}the last {self._collapsed[b]} steps were shorter than {floor:g} of |theta| while "
+                    f"the model's Gauss-Newton step is {float(m.gn_rel[b]):.3g} of it: " + (cause or _UNEXPLAINED)
+                ),
+            )
+            return bool(cause)
+        if self._mispredicted[b] >= m.stall_iterations:
+            self._settle(
+                b,
+                "stalled",
+                "model_mismatch",
+                (
+                    f"{m.where}for {self._mispredicted[b]} steps the loss fell by less than "
+                    f"{_MISMATCH_RATIO:g} of the model's prediction (last ratio {ratio:.3g}): "
+                    + (cause or "the model's gradients are wrong here: try experiment.model_step=plant")
+                ),
+            )
+        return True
 
     def _confirms(self, test: str | None, measures: dict, b: int, step_rel: Tensor, gn_rel: Tensor) -> bool:
         """Whether the tuner's own measures confirm the optimizer's convergence test ``test``, at the
