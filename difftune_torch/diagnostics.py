@@ -106,8 +106,9 @@ def check_model_trust(
         message = (
             f"the model is locally unstable where the seen states stay bounded{trials}: the spectral radius of "
             f"its closed-loop step Jacobian reaches {float(radius[worst]):.4g} on "
-            f"{100 * float(fraction[worst]):.3g}% of the samples, so the sensitivities grow without bound "
-            f"(by e^{float(growth[worst]):.3g}) and the gradients are not to be trusted; "
+            f"{100 * float(fraction[worst]):.3g}% of the samples, so the sensitivities grow instead of decaying "
+            f"(by e^{float(growth[worst]):.3g} along this run, without bound over a longer one) and the gradients "
+            "are not to be trusted; "
             + (
                 "the model is the plant's own step, so the loop itself grows within the horizon: the gains sit at "
                 "its stability limit"

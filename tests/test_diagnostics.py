@@ -76,7 +76,7 @@ def test_check_model_trust_flags_sustained_instability_along_bounded_states_and_
     assert not run.diverged.any()
     euler = check_model_trust(propagate_sensitivities(model, controller, run.states, run.reference, times, loss))
     assert not euler.trusted and euler.unstable_fraction.item() == 1.0
-    assert "grow without bound" in euler.message and "model_step=plant" in euler.message
+    assert "grow instead of decaying" in euler.message and "model_step=plant" in euler.message
     exact = propagate_sensitivities(IntegratedSystem(model), controller, run.states, run.reference, times, loss)
     assert check_model_trust(exact).trusted and exact.spectral_radius_max.item() < 1
     controller.set_gains_vector(torch.tensor([100.0, 2.0]))  # the RK4 loop itself grows here (bounded over 10 s)
@@ -109,7 +109,7 @@ def test_the_gymnasium_pendulum_with_an_euler_model_stalls_with_the_diagnostic()
     # Forward Euler goes unstable at k_p > 20 k_d - 10 (k_d ≤ 2 here) where the RK4 plant is still
     # stable: the model's gradient vanishes at its own optimum, k_p ≈ 36, which is not the plant's.
     tuner = _pendulum_tuner("system")
-    with pytest.warns(ModelTrustWarning, match="grow without bound"):
+    with pytest.warns(ModelTrustWarning, match="grow instead of decaying"):
         result = tuner.run(60, rtol=1e-4)
     assert result.status == "stalled" and result.stop_test == "model_untrusted", result.message
     assert "not to be trusted" in result.message and "model_step=plant" in result.message
