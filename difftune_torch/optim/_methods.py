@@ -93,7 +93,22 @@ def dogleg_step(model: QuadraticModel, radius: Tensor) -> Tensor:
     return torch.where((gn_norm <= radius)[:, None], gn, step)
 
 
-class LineSearch(LeastSquaresOptimizer):
+class _SafeguardedSteps:
+    """For leaves with the options ``safeguard`` and ``max_backtracks``: with ``safeguard`` the trial
+    points are evaluated and judged, up to ``max_backtracks`` shortened retries per step."""
+
+    defaults: dict
+
+    @property
+    def evaluates_trials(self) -> bool:  # type: ignore[override]
+        return self.defaults["safeguard"]
+
+    @property
+    def max_trials(self) -> int:  # type: ignore[override]
+        return self.defaults["max_backtracks"] + 1
+
+
+class LineSearch(_SafeguardedSteps, LeastSquaresOptimizer):
     r"""Hyperparameter-free line search along the gradient (DiffTune+ LS, paper eq. 15).
 
     .. math::
@@ -168,14 +183,6 @@ class LineSearch(LeastSquaresOptimizer):
             **options,
         )
 
-    @property
-    def evaluates_trials(self) -> bool:  # type: ignore[override]
-        return self.defaults["safeguard"]
-
-    @property
-    def max_trials(self) -> int:  # type: ignore[override]
-        return self.defaults["max_backtracks"] + 1
-
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         start = torch.ones_like(model.loss)
         if self.defaults["safeguard"] and self.defaults["warm_start"] and "accepted_scale" in state:
@@ -220,7 +227,7 @@ class LineSearch(LeastSquaresOptimizer):
             state["accepted_scale"] = torch.where(failed, 0.5 * state["scale"], state["accepted_scale"])
 
 
-class GaussNewton(LeastSquaresOptimizer):
+class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
     r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13).
 
     .. math::
@@ -284,14 +291,6 @@ class GaussNewton(LeastSquaresOptimizer):
             },
             **options,
         )
-
-    @property
-    def evaluates_trials(self) -> bool:  # type: ignore[override]
-        return self.defaults["safeguard"]
-
-    @property
-    def max_trials(self) -> int:  # type: ignore[override]
-        return self.defaults["max_backtracks"] + 1
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         if self.defaults["safeguard"]:
