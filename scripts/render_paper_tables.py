@@ -20,6 +20,7 @@ import math
 import re
 import sys
 from pathlib import Path
+from types import ModuleType
 
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "results" / "paper"
@@ -34,7 +35,8 @@ CASE_TITLES = {
     "quad_circle": "quadrotor 3D circle",
     "quad_figure8": "quadrotor 3D figure 8",
 }
-METHODS = ("gd", "gdm", "lm_paper", "ls_paper", "gn_paper", "bfgs_paper", "alm", "dbfgs")
+#: the order of the methods in every table (Table 1's, then the safeguarded ones)
+TABLE_ORDER = ("gd", "gdm", "lm_paper", "ls_paper", "gn_paper", "bfgs_paper", "alm", "dbfgs")
 LABELS = {
     "gd": "GD (`gd`)",
     "gdm": "GDM (`gdm`)",
@@ -52,22 +54,27 @@ PAPER_RMSE = {
     "lm_paper": {"dubins_circle": 0.01, "quad_circle": 0.128, "quad_figure8": 0.260},
     "ls_paper": {"dubins_circle": 8.5e-5, "quad_circle": 0.119, "quad_figure8": 0.291},
 }
-#: appendix A.1/A.2 method columns -> our presets
-APPENDIX_METHODS = {"gd": "gd", "gdm": "gdm", "ls": "ls_paper", "gn": "gn_paper", "lm": "lm_paper"}
 QUAD_GAIN_ROWS = [(name, axis) for name in ("k_x", "k_v", "k_R", "k_Omega") for axis in "xyz"]
 GAIN_SYMBOLS = {"k_x": "k_p", "k_v": "k_v", "k_R": "k_R", "k_Omega": "k_Ω"}
 #: held-control stability limits: quadrotor k_Ω,i < 2 J_i / dt, Dubins k_v, k_ω < 2 / dt
 QUAD_INERTIA, QUAD_DT, DUBINS_DT = (0.0820, 0.0845, 0.1377), 0.0025, 0.01
 
 
-def _paper_gains() -> dict:
-    """Appendix A.1/A.2 (means), from ``scripts/monte_carlo_tables.py`` (the one copy of them)."""
+def _appendix() -> ModuleType:
+    """``scripts/monte_carlo_tables.py``: the one copy of appendix A.1/A.2 (``PAPER``) and of the map from
+    its method columns to our presets (``PRESETS``)."""
     spec = importlib.util.spec_from_file_location("monte_carlo_tables", REPO / "scripts" / "monte_carlo_tables.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
+    return module
+
+
+def _paper_gains() -> dict:
+    """Appendix A.1/A.2 (means) per case, keyed by our presets."""
+    module = _appendix()
     out = {}
     for trajectory, case in (("circle", "quad_circle"), ("figure8", "quad_figure8")):
-        out[case] = {APPENDIX_METHODS[m]: [mean for mean, _ in rows] for m, rows in module.PAPER[trajectory].items()}
+        out[case] = {module.PRESETS[m]: [mean for mean, _ in rows] for m, rows in module.PAPER[trajectory].items()}
     return out
 
 
@@ -97,7 +104,8 @@ def pfmt(value: float) -> str:
 def _ordered(runs: dict) -> list[tuple[str, dict]]:
     """The runs of a case in the tables' method order, then any other preset."""
     return sorted(
-        runs.items(), key=lambda item: (METHODS.index(item[0]) if item[0] in METHODS else len(METHODS), item[0])
+        runs.items(),
+        key=lambda item: (TABLE_ORDER.index(item[0]) if item[0] in TABLE_ORDER else len(TABLE_ORDER), item[0]),
     )
 
 
@@ -132,7 +140,7 @@ def readme_block(results: dict) -> str:
         "| method | " + " | ".join(f"{CASE_TITLES[c]} (paper)" for c in CASES) + " |",
         "|---|" + "---|" * len(CASES),
     ]
-    for method in METHODS:
+    for method in TABLE_ORDER:
         cells = [LABELS[method]]
         for case in CASES:
             r = results[case].get(method)
@@ -168,7 +176,7 @@ def table1_block(results: dict) -> str:
 
 def gains_block(results: dict, case: str) -> str:
     paper = _paper_gains()[case]
-    methods = list(APPENDIX_METHODS.values())
+    methods = list(_appendix().PRESETS.values())
     lines = [
         "| gain | " + " | ".join(f"{LABELS[m]}: paper / ours (Δ)" for m in methods) + " |",
         "|---|" + "---|" * len(methods),
@@ -241,7 +249,7 @@ def stability_block(results: dict) -> str:
         "| method | Dubins k_v, k_ω | 3D circle k_Ω (x, y, z) | 3D figure 8 k_Ω (x, y, z) |",
         "|---|---|---|---|",
     ]
-    for method in METHODS:
+    for method in TABLE_ORDER:
         cells = [LABELS[method]]
         r = results["dubins_circle"].get(method)
         if r is None:

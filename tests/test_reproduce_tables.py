@@ -37,7 +37,7 @@ def test_every_readme_number_has_a_results_file():
     block = renderer.committed_block((REPO / "README.md").read_text(), "readme")
     assert block is not None
     for case in renderer.CASES:
-        for method in renderer.METHODS:
+        for method in renderer.TABLE_ORDER:
             r = results[case].get(method)
             if r is None:
                 continue
