@@ -146,6 +146,32 @@ class TuningResult:
         return self.gains_history[-1]
 
 
+@dataclass(frozen=True)
+class _RunSettings:
+    """The tolerances and safeguards of one :meth:`Tuner.run` call, checked once."""
+
+    rtol: float
+    xtol: float
+    gtol: float
+    time_limit: float | None
+    stall_iterations: int
+    max_backtracks: int
+    stop_on_rise: bool
+    stability_margin: bool
+
+    def __post_init__(self) -> None:
+        for name in ("rtol", "xtol", "gtol"):
+            value = getattr(self, name)
+            if not (value >= 0 and value < math.inf):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if self.time_limit is not None and not self.time_limit >= 0:
+            raise ValueError(f"time_limit must be None or >= 0 seconds, got {self.time_limit}")
+        for name, least in (("stall_iterations", 1), ("max_backtracks", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+
+
 @dataclass
 class _StopContext:
     """The measures of one iteration that the per-problem stopping tests read (all ``(B,)`` or per-problem lists)."""
@@ -159,12 +185,8 @@ class _StopContext:
     statuses: list
     tests: list
     messages: list
-    rtol: float
-    xtol: float
-    gtol: float
-    stall_iterations: int | float
+    settings: _RunSettings
     trust: ModelTrust | None
-    stop_on_rise: bool
 
 
 class Tuner:
@@ -600,24 +622,14 @@ class Tuner:
         so a checkpoint taken there (:meth:`state_dict`) resumes exactly. A run
         restored with :meth:`load_state_dict` continues from its last iterate.
         """
-        _check_run_arguments(iterations, rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks)
+        if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+            raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
+        settings = _RunSettings(
+            rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks, stop_on_rise, stability_margin
+        )
         started = call_started = time.perf_counter()
         warned = self._begin_run(iterations, callback)
-        started = self._run_iterations(
-            iterations,
-            rtol,
-            callback,
-            xtol,
-            gtol,
-            time_limit,
-            stall_iterations,
-            max_backtracks,
-            stop_on_rise,
-            stability_margin,
-            started,
-            call_started,
-            warned,
-        )
+        started = self._run_iterations(iterations, settings, callback, started, call_started, warned)
         if self.status == "running":
             self._finish_run(iterations)
         self._elapsed += time.perf_counter() - started
@@ -668,16 +680,9 @@ class Tuner:
 
     def _run_iterations(
         self,
-        iterations,
-        rtol,
-        callback,
-        xtol,
-        gtol,
-        time_limit,
-        stall_iterations,
-        max_backtracks,
-        stop_on_rise,
-        stability_margin,
+        iterations: int,
+        settings: _RunSettings,
+        callback: Callable[[Tuner, int], None] | None,
         started: float,
         call_started: float,
         warned: bool,
@@ -689,6 +694,7 @@ class Tuner:
         while self.status == "running":
             if self.iteration >= iterations:
                 break
+            time_limit = settings.time_limit
             if time_limit is not None and time.perf_counter() - call_started >= time_limit:
                 self.status, self.stop_test = "time_limit", None
                 self.message = (
@@ -703,23 +709,14 @@ class Tuner:
                 self._hold(previous.gains, ~self._active_mask(previous.gains.device))
             iteration = len(self.history)
             record["iteration"] = iteration
-            taken = self._stable_step(previous, record, iteration, iterations, max_backtracks, stability_margin)
+            taken = self._stable_step(
+                previous, record, iteration, iterations, settings.max_backtracks, settings.stability_margin
+            )
             if taken is None:
                 break
             current, backtracks, newly_frozen = taken
             warned = self._accept_step(
-                previous,
-                current,
-                record,
-                backtracks,
-                newly_frozen,
-                iterations,
-                rtol,
-                xtol,
-                gtol,
-                stall_iterations,
-                stop_on_rise,
-                warned,
+                previous, current, record, backtracks, newly_frozen, iterations, settings, warned
             )
             if callback is not None:
                 # After the status is settled, so that a checkpoint taken here resumes exactly.
@@ -847,11 +844,7 @@ class Tuner:
         backtracks: int,
         newly_frozen: list[int],
         iterations: int,
-        rtol: float,
-        xtol: float,
-        gtol: float,
-        stall_iterations: int,
-        stop_on_rise: bool,
+        settings: _RunSettings,
         warned: bool,
     ) -> bool:
         """Record the step taken to ``current`` and run the stopping tests.
@@ -879,20 +872,7 @@ class Tuner:
         trust = self._trust(current.sensitivities)
         warned = self._record_trust(record, current, warned, trust)
         self.step_info.append(record)
-        self._stopping_tests(
-            record,
-            previous,
-            current,
-            before,
-            after,
-            rtol,
-            xtol,
-            gtol,
-            stall_iterations,
-            backtracks,
-            trust,
-            stop_on_rise,
-        )
+        self._stopping_tests(record, previous, current, before, after, settings, backtracks, trust)
         if "running" not in self._trial_status or len(self.history) - 1 >= iterations:
             self._finish_run(iterations)
         return warned
@@ -916,26 +896,23 @@ class Tuner:
 
     def _stopping_tests(
         self,
-        record,
-        previous,
-        current,
-        before,
-        after,
-        rtol,
-        xtol,
-        gtol,
-        stall_iterations,
-        backtracks,
-        trust,
-        stop_on_rise=False,
+        record: dict,
+        previous: Evaluation,
+        current: Evaluation,
+        before: Tensor,
+        after: Tensor,
+        settings: _RunSettings,
+        backtracks: int,
+        trust: ModelTrust | None,
     ) -> None:
         """Settle every active problem whose stopping test fires (see :meth:`run`)."""
+        xtol = settings.xtol
         model = current.sensitivities.quadratic_model(self.per_trial)
         theta = current.gains.reshape(len(self._trial_status), -1)
         step = (current.gains - previous.gains).reshape(theta.shape)
         measures = _model_measures(model, theta, *self.controller.bounds())
-        step_rel = step.norm(dim=-1) / (theta.norm(dim=-1) + xtol).clamp_min(torch.finfo(theta.dtype).tiny)
         scale = (theta.norm(dim=-1) + xtol).clamp_min(torch.finfo(theta.dtype).tiny)
+        step_rel = step.norm(dim=-1) / scale
         gn_rel = measures["gn_step"] / scale
         rel_actual = (before - after) / before.clamp_min(torch.finfo(before.dtype).tiny)
         predicted = _per_problem(record.get("predicted_reduction"), before)
@@ -957,12 +934,8 @@ class Tuner:
             statuses=statuses,
             tests=tests,
             messages=messages,
-            rtol=rtol,
-            xtol=xtol,
-            gtol=gtol,
-            stall_iterations=stall_iterations,
+            settings=settings,
             trust=trust,
-            stop_on_rise=stop_on_rise,
         )
         unexplained = [
             b
@@ -975,7 +948,7 @@ class Tuner:
     def _stop_problem(self, b: int, m: _StopContext, backtracks: int) -> bool:
         """Settle problem ``b`` if one of its stopping tests fires; ``False`` if it stalled for no cause found."""
         cause = self._cause(b, float(m.ratio[b]), m.trust, backtracks > 0)
-        where, rtol, xtol, gtol = m.where, m.rtol, m.xtol, m.gtol
+        where, rtol, xtol, gtol = m.where, m.settings.rtol, m.settings.xtol, m.settings.gtol
         measures, rel_actual, step_rel, gn_rel = m.measures, m.rel_actual, m.step_rel, m.gn_rel
         statuses, tests, messages = m.statuses, m.tests, m.messages
         reducible = float(measures["reducible"][b])
@@ -1034,7 +1007,7 @@ class Tuner:
                     ),
                 )
                 return bool(cause)
-        elif m.stop_on_rise and rtol > 0 and float(rel_actual[b]) < 0:
+        elif m.settings.stop_on_rise and rtol > 0 and float(rel_actual[b]) < 0:
             self._settle(
                 b,
                 "stalled",
@@ -1075,13 +1048,13 @@ class Tuner:
     def _stall_counters(self, b: int, m: _StopContext, cause: str | None) -> bool:
         """Count collapsed and mispredicted steps of problem ``b``; settle it when either run reaches
         ``stall_iterations``. ``False`` if it stalled by collapse for no cause found."""
-        floor = max(m.xtol, _COLLAPSE_FLOOR)
+        floor = max(m.settings.xtol, _COLLAPSE_FLOOR)
         step_rel, ratio = float(m.step_rel[b]), float(m.ratio[b])
         collapsed = step_rel <= floor and not float(m.rel_actual[b]) > floor  # no step, no progress
         self._collapsed[b] = self._collapsed[b] + 1 if collapsed else 0
         mispredicted = self._least_squares and not ratio >= _MISMATCH_RATIO
         self._mispredicted[b] = self._mispredicted[b] + 1 if mispredicted else 0
-        if self._collapsed[b] >= m.stall_iterations:
+        if self._collapsed[b] >= m.settings.stall_iterations:
             self._settle(
                 b,
                 "stalled",
@@ -1092,7 +1065,7 @@ class Tuner:
                 ),
             )
             return bool(cause)
-        if self._mispredicted[b] >= m.stall_iterations:
+        if self._mispredicted[b] >= m.settings.stall_iterations:
             self._settle(
                 b,
                 "stalled",
@@ -1328,21 +1301,6 @@ class Tuner:
             trial_message=list(self._trial_message),
             frozen_trials=sum(self._frozen),
         )
-
-
-def _check_run_arguments(iterations, rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks) -> None:
-    """Raise a ``ValueError`` for an argument of :meth:`Tuner.run` out of its range."""
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
-        raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
-    for name, value in (("rtol", rtol), ("xtol", xtol), ("gtol", gtol)):
-        if not (value >= 0 and value < math.inf):
-            raise ValueError(f"{name} must be finite and >= 0, got {value}")
-    if time_limit is not None and not time_limit >= 0:
-        raise ValueError(f"time_limit must be None or >= 0 seconds, got {time_limit}")
-    if isinstance(stall_iterations, bool) or not isinstance(stall_iterations, int) or stall_iterations < 1:
-        raise ValueError(f"stall_iterations must be an integer >= 1, got {stall_iterations!r}")
-    if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int) or max_backtracks < 0:
-        raise ValueError(f"max_backtracks must be an integer >= 0, got {max_backtracks!r}")
 
 
 def _run_options(
