@@ -646,7 +646,7 @@ def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool 
                 a <= 1.5 * b,
             )
         )
-    for method in (gn, "GaussNewton (safeguard)"):
+    for method in (gn, "GaussNewton (paper)"):
         hi = rows(method, "nist-higher")
         if not hi:
             continue
@@ -723,8 +723,8 @@ def _git() -> str:
 
 def _extra_methods() -> dict[str, Callable]:
     """Options of our optimizers beside their defaults: Moré's scaling for LM (at the paper's μ and at a
-    relative μ), ALM without it, the dogleg trust region, Moré's trust-region LM, and GaussNewton's
-    safeguard."""
+    relative μ), ALM without it, the dogleg trust region, Moré's trust-region LM, and GaussNewton as the paper
+    states it (no line search) and without its step bound or its subspace fallback."""
     extra = {}
     lm = inspect.signature(dto.LevenbergMarquardt.__init__).parameters
     alm = inspect.signature(dto.AdaptiveLevenbergMarquardt.__init__).parameters
@@ -740,7 +740,11 @@ def _extra_methods() -> dict[str, Callable]:
     if "trust_region" in alm:
         extra["ALM (trust region)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region=True)
     if "safeguard" in gn:
-        extra["GaussNewton (safeguard)"] = _ours(dto.GaussNewton, safeguard=True)
+        extra["GaussNewton (paper)"] = _ours(dto.GaussNewton, safeguard=False)
+    if "max_step" in gn:
+        extra["GaussNewton (no step bound)"] = _ours(dto.GaussNewton, max_step=None)
+    if "subspace" in gn:
+        extra["GaussNewton (no subspace)"] = _ours(dto.GaussNewton, subspace=False)
     return extra
 
 

@@ -154,6 +154,8 @@ class GaussNewtonConfig(OptimizerConfig):
     rcond: float | None = _D(_GN, "rcond")
     safeguard: bool = _D(_GN, "safeguard")
     max_backtracks: int = _D(_GN, "max_backtracks")
+    max_step: float | None = _D(_GN, "max_step")
+    subspace: bool = _D(_GN, "subspace")
     projection: str = _D(_GN, "projection")
 
 

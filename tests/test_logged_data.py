@@ -210,7 +210,8 @@ def test_gn_and_lm_steps_are_the_optimizers_formulas(logged):
     sens = propagate_sensitivities(model, controller, traj.states, traj.reference, traj.times, loss)
     g, G = sens.grad[0], sens.gram[0]
     lower, upper = controller.bounds()
-    gn = tune_from_recordings(recs[:1], model, controller, loss, GaussNewton(controller.gain_param_groups()))
+    paper_gn = GaussNewton(controller.gain_param_groups(), safeguard=False)  # the full step, as the formula says
+    gn = tune_from_recordings(recs[:1], model, controller, loss, paper_gn)
     expected = torch.minimum(torch.maximum(theta0 - 0.5 * torch.linalg.pinv(G) @ g, lower), upper)
     torch.testing.assert_close(gn.gains, expected, rtol=1e-9, atol=1e-12)
     controller.set_gains_vector(theta0)

@@ -299,7 +299,7 @@ def test_mispredicted_reductions_stall_the_run_with_the_likely_cause():
         times,
         x0,
         loss,
-        GaussNewton(controller.gain_param_groups()),
+        GaussNewton(controller.gain_param_groups(), safeguard=False),  # the paper's step: every step is taken
         plant=ODEPlant(model),
     )
     result = tuner.run(30, rtol=1e-4)

@@ -15,6 +15,7 @@ optimizer:
   name: gn_paper
   _target_: difftune_torch.optim.GaussNewton
   rcond: null
+  safeguard: false
   projection: clip
 experiment:
   model_step: system

@@ -24,7 +24,18 @@ from .quadratic_model import QuadraticModel
 ACCEPTED, REJECTED, CONVERGED = 0, 1, 2
 DECISIONS = ("accepted", "rejected", "converged")
 #: stop tests, indexed by the stop code kept in the state (0: not stopped)
-STOP_TESTS = (None, "ftol", "xtol", "gtol", "step_collapse", "curvature", "no_progress", "zero_step", "flat")
+STOP_TESTS = (
+    None,
+    "ftol",
+    "xtol",
+    "gtol",
+    "step_collapse",
+    "curvature",
+    "no_progress",
+    "zero_step",
+    "flat",
+    "degenerate",
+)
 _CONVERGED_CODES = (1, 2, 3)
 _BOUND_KEYS = ("lower", "upper")
 _GLOBAL_EXEMPT = ("lower", "upper", "lr")
@@ -278,6 +289,9 @@ class LeastSquaresOptimizer(Optimizer):
     jacobian_limit: int = 2**24
     #: consecutive steps with every trial rejected after which the optimizer reports "stalled"
     stall_after: int = 3
+    #: methods that evaluate their trials: also stall ("step_collapse") after ``stall_after`` accepted steps in
+    #: a row that were shorter than the collapse radius (scaled by J's column norms) while xtol did not fire
+    short_step_stall: bool = False
 
     def __init__(
         self,
@@ -627,6 +641,9 @@ class LeastSquaresOptimizer(Optimizer):
         "stop_code",
         "n_failed",
         "last_stop_code",
+        "n_short",
+        "start_rank",
+        "stop_rank",
     )
     _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small", "bound_pins")
 
@@ -656,6 +673,8 @@ class LeastSquaresOptimizer(Optimizer):
             if "stop_code" in st:
                 st["stop_code"] = torch.zeros_like(st["stop_code"])
                 st["n_failed"] = torch.zeros_like(st["n_failed"])
+                for key in ("n_short", "start_rank", "start_loss", "stop_rank"):
+                    st.pop(key, None)
                 for key in (
                     "check_previous",
                     "previous_loss",
@@ -793,9 +812,25 @@ class LeastSquaresOptimizer(Optimizer):
             )
             code = torch.where(flat, torch.full_like(code, STOP_TESTS.index("flat")), code)
         st["start_cosine"] = cosine
+        dense = not isinstance(model.factor, JacobianOperator)
+        if dense and "start_rank" not in st:  # what J looked like where the problem started
+            st["start_rank"], st["start_loss"] = (
+                la.pseudo_rank(_masked(model, (~pinned).to(g.dtype))),
+                model.loss.clone(),
+            )
         gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
-        code = torch.where(gtol_hit, torch.full_like(code, 3), code)
         st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
+        if dense and bool((gtol_hit & (model.loss > 0)).any()):
+            # stationary where J lost rank on the way and the residual is not at round-off of the start's: the
+            # model degenerated (parameters running to an asymptote, an underflowed exponential), no minimum
+            rank = la.pseudo_rank(_masked(model, (~pinned).to(g.dtype)))
+            eps = torch.finfo(g.dtype).eps
+            lost = (rank < st["start_rank"].to(rank)) & (model.loss > eps * eps * st["start_loss"].to(g.dtype))
+            degenerate = gtol_hit & lost
+            code = torch.where(degenerate, torch.full_like(code, STOP_TESTS.index("degenerate")), code)
+            st["stop_rank"] = torch.where(degenerate, rank, st.get("stop_rank", torch.zeros_like(rank)).to(rank))
+            gtol_hit = gtol_hit & ~degenerate
+        code = torch.where(gtol_hit, torch.full_like(code, 3), code)
         return code
 
     def _run_trials(
@@ -979,6 +1014,17 @@ class LeastSquaresOptimizer(Optimizer):
         code = torch.where(zero_hit, torch.full_like(code, STOP_TESTS.index("zero_step")), code)
         stuck = failed & (code == 0) & (st["n_failed"] >= self.stall_after)
         code = torch.where(stuck, torch.full_like(code, STOP_TESTS.index("no_progress")), code)
+        if self.short_step_stall and self.evaluates_trials:
+            # accepted steps that no longer move θ (xtol did not fire: the Gauss-Newton step is not short)
+            d = _column_scale(model)
+            scaled_step, scaled_theta = (d * (t.theta - theta0)).norm(dim=-1), (d * theta0).norm(dim=-1)
+            short = active & t.accepted & (code == 0) & (scaled_step <= floor * (floor + scaled_theta))
+            count = st.get("n_short", torch.zeros_like(st["n_failed"])).to(st["n_failed"])
+            st["n_short"] = torch.where(short, count + 1, torch.zeros_like(count))
+            crawled = short & (st["n_short"] >= self.stall_after)
+            code = torch.where(crawled, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
+            rel = scaled_step / scaled_theta.clamp_min(torch.finfo(model.grad.dtype).tiny)
+            st["stop_value"] = torch.where(crawled, rel.to(st["stop_value"]), st["stop_value"])
         return code
 
     def _stopped_step(self, closure: Closure, st: dict) -> Tensor:
@@ -1148,17 +1194,21 @@ class LeastSquaresOptimizer(Optimizer):
         values = st.get("stop_value", torch.zeros(len(codes))).tolist()
         decisions = st["last_decision"].tolist()
         failed = st["n_failed"].tolist() if "n_failed" in st else [0] * len(codes)
+        short = st["n_short"].tolist() if "n_short" in st else [0] * len(codes)
+        ranks = list(zip(st["stop_rank"].tolist(), st["start_rank"].tolist())) if "stop_rank" in st else None
         status, tests, messages = [], [], []
-        for c, v, d, n in zip(codes, values, decisions, failed):
+        for i, (c, v, d, n, k) in enumerate(zip(codes, values, decisions, failed, short)):
+            if STOP_TESTS[c] == "degenerate" and ranks is not None:
+                v = ranks[i]
             test = STOP_TESTS[c]
             status.append("running" if c == 0 else "converged" if c in _CONVERGED_CODES else "stalled")
             tests.append(test)
-            messages.append(self._message(test, v, d, int(n)))
+            messages.append(self._message(test, v, d, int(n), crawled=int(k) >= self.stall_after))
         if batched:
             return {"status": tuple(status), "stop_test": tuple(tests), "message": tuple(messages)}
         return {"status": status[0], "stop_test": tests[0], "message": messages[0]}
 
-    def _message(self, test: str | None, value: float, decision: int, n_failed: int) -> str:
+    def _message(self, test: str | None, value: Any, decision: int, n_failed: int, crawled: bool = False) -> str:
         o = self.defaults
         name = type(self).__name__
         if test is None:
@@ -1182,6 +1232,21 @@ class LeastSquaresOptimizer(Optimizer):
             return (
                 f"converged (gtol): the projected gradient is orthogonal to the residual to within "
                 f"gtol={o['gtol']:g} (largest cosine {value:.2e}, or a zero loss/gradient)"
+            )
+        if test == "degenerate":
+            rank, start = value if isinstance(value, tuple) else ("?", "?")
+            return (
+                f"stalled (degenerate): the gradient is orthogonal to the residual to within gtol={o['gtol']:g}, "
+                f"but J has lost rank on the way (pseudo-rank {rank}, {start} at the start) at a residual far from "
+                "zero: the model degenerates here (parameters running off to an asymptote, an exponential that "
+                "underflowed), which is no minimum; check θ for huge entries and start elsewhere"
+            )
+        if test == "step_collapse" and crawled:
+            return (
+                f"stalled (step_collapse): {self.stall_after} accepted steps in a row moved θ by no more than "
+                f"max(xtol, eps) of ‖θ‖ (scaled by J's column norms; the last {value:.2e}) while the model's "
+                "Gauss-Newton step is longer: the line search keeps only a vanishing fraction of the direction "
+                "(a curved valley, a plateau or an ill-conditioned J), so no test confirms convergence"
             )
         if test == "step_collapse":
             return (

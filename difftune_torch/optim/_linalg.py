@@ -151,6 +151,52 @@ def solve_least_squares(model, rcond: float | None = None) -> Tensor:
     return -0.5 * bmv(vh.transpose(-1, -2), coeff)
 
 
+def pseudo_rank(model) -> Tensor:
+    """The number of singular values of the factor above :func:`solve_least_squares`'s default cut-off
+    (eigenvalues of ``G`` with ``gram`` only) ``(B,)``, the rank its Gauss-Newton step works with."""
+    factor = model.factor
+    if factor is None:
+        evals = torch.linalg.eigvalsh(symmetrize(model.gram))
+        cut = default_rcond(evals.shape[-1], evals.dtype)
+        return ((evals > cut * evals.amax(-1, keepdim=True)) & (evals > 0)).sum(-1)
+    k, p = factor.shape[-2:]
+    sv = svd_of(model)[1]
+    return ((sv > default_rcond_svd(k, p, sv.dtype) * sv.amax(-1, keepdim=True)) & (sv > 0)).sum(-1)
+
+
+def gauss_newton_spectrum(model, rcond: float | None = None) -> tuple[Tensor, Tensor, Tensor] | None:
+    """The Gauss-Newton step in the model's singular basis: ``(V, c, rank)`` with ``V`` ``(B, p, q)`` the right
+    singular vectors of the factor (eigenvectors of ``G`` with ``gram`` only) in order of decreasing singular
+    value, ``c`` ``(B, q)`` the step's coefficients along them and ``rank`` ``(B,)`` how many are kept, so that
+    ``−V[..., :k] c[:k]`` is the minimiser of the model over the ``k`` dominant directions and ``k = rank``
+    gives :func:`solve_least_squares`'s step (same cut-offs: ``c = 0`` beyond ``rank``).
+
+    With a factor and ``qtr``: ``cᵢ = uᵢᵀqtr / σᵢ``; with a factor only: ``cᵢ = ½ vᵢᵀg / σᵢ²``; with ``gram``
+    only: ``cᵢ = ½ vᵢᵀg / λᵢ``.  ``None`` for a matrix-free factor (no basis is formed)."""
+    factor = model.factor
+    if _is_operator(factor):
+        return None
+    if factor is None:
+        p = model.grad.shape[-1]
+        evals, evecs = torch.linalg.eigh(symmetrize(model.gram))
+        evals, basis = evals.flip(-1), evecs.flip(-1)
+        cut = default_rcond(p, model.grad.dtype) if rcond is None else rcond
+        keep = (evals > cut * evals[..., :1]) & (evals > 0)
+        safe = torch.where(keep, evals, torch.ones_like(evals))
+        coeff = torch.where(keep, 0.5 * bmv(basis.transpose(-1, -2), model.grad) / safe, torch.zeros_like(evals))
+        return basis, coeff, keep.sum(-1)
+    k, p = factor.shape[-2:]
+    cut = default_rcond_svd(k, p, factor.dtype) if rcond is None else rcond
+    u, sv, vh = svd_of(model)
+    keep = (sv > cut * sv.amax(-1, keepdim=True)) & (sv > 0)
+    safe = torch.where(keep, sv, torch.ones_like(sv))
+    if model.qtr is not None:
+        coeff = (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1) / safe
+    else:
+        coeff = 0.5 * bmv(vh, model.grad) / (safe * safe)
+    return vh.transpose(-1, -2), torch.where(keep, coeff, torch.zeros_like(coeff)), keep.sum(-1)
+
+
 def solve_damped(model, damping: Tensor) -> Tensor:
     """The Levenberg-Marquardt step ``ε = −½ (G + μI)⁻¹ g`` ``(B, p)`` for ``damping μ (B,) > 0``.
 

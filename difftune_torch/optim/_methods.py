@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from . import _linalg as la
-from ._base import REJECTED, LeastSquaresOptimizer
+from ._base import REJECTED, LeastSquaresOptimizer, _column_scale
 from .quadratic_model import QuadraticModel
 
 
@@ -228,93 +228,190 @@ class LineSearch(_SafeguardedSteps, LeastSquaresOptimizer):
 
 
 class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
-    r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13).
+    r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13), with a line search and a subspace fallback.
 
     .. math::
-        \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + t\,\varepsilon^*),
+        \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + t\,\varepsilon_k),
 
-    the minimum-norm minimiser of ``L̃`` (:func:`solve_least_squares`).  When the
+    ``ε*`` the minimum-norm minimiser of ``L̃`` (:func:`solve_least_squares`).  When the
     model has a factor ``R`` (``G = RᵀR``: ``J`` itself for a residual closure)
-    it is solved on ``R`` by its SVD, ``ε = −V Σ⁺ Uᵀ qtr``, singular values at or
-    below ``rcond · σ_max`` dropped (default ``max(k, p)·eps``), so the condition
+    it is solved on ``R`` by its SVD ``R = U Σ Vᵀ``, ``ε* = −V Σ⁺ Uᵀ qtr``, singular values
+    at or below ``rcond · σ_max`` dropped (default ``max(k, p)·eps``), so the condition
     number is that of ``J``, not its square; with ``gram`` only, ``G⁺`` is the
     eigen pseudo-inverse, eigenvalues at or below ``rcond · λ_max`` dropped
     (default ``p·eps``).  A singular or ill-conditioned model never crashes or
     yields NaN.
 
-    ``safeguard=False`` (default) is the paper's variant: ``t = 1``, no
+    ``safeguard=True`` (default) globalises the step and stays Gauss-Newton (no damping):
+
+    * **Line search.**  The trial point is evaluated and accepted when it meets the sufficient
+      decrease (Armijo) condition in the model's terms, ``L(θ) − L(θ + s) ≥ c₁ (L − L̃(θ + s))``,
+      ``c₁ =`` :attr:`SUFFICIENT_DECREASE` (along the Gauss-Newton direction the predicted
+      reduction is ``(1 − t/2)`` times the linear term ``−gᵀs``, so this is Armijo's test with a
+      constant between ``c₁/2`` and ``c₁``).  Otherwise ``t`` is shrunk by the minimiser of the
+      parabola through ``L(θ)``, the slope ``gᵀs`` and the trial loss, kept in ``[0.1, ½]``
+      (½ for an inf/NaN trial; Nocedal & Wright §3.5), at most ``max_backtracks`` times.
+    * **Step bound.**  A trial step is at most ``max_step · ‖Dθ‖`` long, ``‖D·‖`` the norm scaled
+      by ``J``'s column norms (MINPACK's scaling, which the ``xtol`` test uses), so that one step
+      cannot throw θ far past where the model was taken (e.g. onto a plateau where an
+      exponential underflows); no bound where ``Dθ = 0`` or ``max_step=None``.
+    * **Subspace fallback** (``subspace=True``; Lindström & Wedin's subspace minimisation, as in
+      ELSUNC/ENLSIP).  ``ε_k = −Σ_{i≤k} cᵢ vᵢ`` is the minimiser of the model over the ``k``
+      dominant right singular directions (:func:`gauss_newton_spectrum`; ``ε_rank = ε*``).  A
+      step starts with ``k`` the pseudo-rank; when a rejected trial would shrink ``t`` below
+      :attr:`SUBSPACE_FRACTION` of ``ε_k``, the direction is dominated by small singular values
+      that the loss does not follow, and the step goes on along ``ε_{k−1}`` from the step's first
+      fraction instead.  Matrix-free (no SVD) the full direction is kept.
+    * **Warm start.**  A step's first ``t`` is twice the fraction the previous step accepted (at
+      most 1), or half the last one tried after a step whose every trial failed.
+
+    If every trial fails θ is kept and the step is marked rejected.  The spectrum is computed
+    once per step and only recombined per trial.  Accepted steps that stop moving θ (shorter
+    than the ``xtol`` radius while the Gauss-Newton step is not) for :attr:`stall_after` steps in
+    a row end the run as ``"stalled"`` (``"step_collapse"``).
+
+    ``safeguard=False`` is the paper's variant: ``t = 1``, ``k`` the pseudo-rank, no
     acceptance test, one closure call per step; where the model is poor a step
     can raise the loss, or land where it is not finite (the next step then
-    raises :class:`NonFiniteLossError`).  ``safeguard=True`` evaluates the trial
-    point and halves ``t`` (``t = 1, ½, ¼, …``) while the loss there rises or is
-    inf/NaN, at most ``max_backtracks`` times; if every trial fails θ is kept and
-    the step is marked rejected.  The next step starts from twice the fraction the
-    last one accepted (at most 1), or, after a step whose every trial failed, below
-    the last fraction tried, as :class:`LineSearch`'s warm start does.  The
-    Gauss-Newton direction is solved once per step and only rescaled per trial.
+    raises :class:`NonFiniteLossError`).  ``max_step`` and ``subspace`` need ``safeguard``.
 
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
         rcond: relative cut-off, on singular values of the factor or on eigenvalues
             of ``gram`` (default ``None``: the defaults above).
-        safeguard: test the step and halve it while the loss rises (default ``False``).
-        max_backtracks: halvings after the first trial (default 30: ``t`` down to ``2⁻³⁰ ≈ 1e-9``,
-            the range LineSearch's 10 interpolated shrinks of at least 0.1 span; used with ``safeguard``).
+        safeguard: the line search, step bound and subspace fallback above (default ``True``);
+            ``False``: the paper's full step.
+        max_backtracks: trials after the first within one step (default 30).
+        max_step: bound on a trial step relative to ``‖Dθ‖`` (default 0.2; ``None``: no bound).
+        subspace: fall back to fewer singular directions when the line search fails (default ``True``).
         **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
+
+    #: ``c₁`` of the sufficient-decrease test
+    SUFFICIENT_DECREASE = 1e-4
+    #: the interpolated shrink factor of ``t`` is kept in ``[MIN_SHRINK, MAX_SHRINK]``
+    MIN_SHRINK, MAX_SHRINK = 0.1, 0.5
+    #: a rejected trial that would shrink ``t`` below this fraction of ``ε_k`` drops a direction
+    SUBSPACE_FRACTION = 1e-3
+    GROWTH = 2.0
 
     def __init__(
         self,
         params: Iterable,
         *,
         rcond: float | None = None,
-        safeguard: bool = False,
+        safeguard: bool = True,
         max_backtracks: int = 30,
+        max_step: float | None = 0.2,
+        subspace: bool = True,
         lower: Any = -math.inf,
         upper: Any = math.inf,
         **options: Any,
     ):
         if rcond is not None:
             rcond = _positive_float(rcond, "rcond", allow_zero=True)
-        if not isinstance(safeguard, bool):
-            raise ValueError(f"'safeguard' must be a bool, got {safeguard!r}")  # noqa: TRY004
+        for name, flag in (("safeguard", safeguard), ("subspace", subspace)):
+            if not isinstance(flag, bool):
+                raise ValueError(f"'{name}' must be a bool, got {flag!r}")  # noqa: TRY004
         _positive_int(max_backtracks, "max_backtracks")
+        if max_step is not None:
+            max_step = _positive_float(max_step, "max_step")
         super().__init__(
             params,
             {
                 "rcond": rcond,
                 "safeguard": safeguard,
                 "max_backtracks": max_backtracks,
+                "max_step": max_step,
+                "subspace": subspace,
                 "lower": lower,
                 "upper": upper,
             },
             **options,
         )
 
+    @property
+    def short_step_stall(self) -> bool:  # type: ignore[override]
+        return self.defaults["safeguard"]
+
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
-        if self.defaults["safeguard"]:
-            start = state.get("next_fraction")
-            state["fraction"] = torch.ones_like(model.loss) if start is None else start.to(model.loss).clone()
+        if not self.defaults["safeguard"]:
+            return
+        start = state.get("next_fraction")
+        start = torch.ones_like(model.loss) if start is None else start.to(model.loss).clone()
+        state["fraction"], state["first_fraction"] = start, start.clone()
+        state.pop("rank", None)
+        bound = self.defaults["max_step"]
+        if bound is None:
+            state.pop("step_bound", None)
+        else:
+            length = bound * (_column_scale(model) * theta).norm(dim=-1)
+            if "accepted_length" in state:  # twice the last accepted step: θ may pass through 0 on its way
+                length = torch.maximum(length, self.GROWTH * state["accepted_length"].to(length))
+            state["step_bound"] = torch.where(length > 0, length, torch.full_like(length, math.inf))
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
         if not self.defaults["safeguard"]:
             return la.solve_least_squares(model, self.defaults["rcond"])
-        step = getattr(model, "_gauss_newton_step", None)  # the masked model lives for one step
-        if step is None:
-            step = la.solve_least_squares(model, self.defaults["rcond"])
-            model._gauss_newton_step = step
-        return state["fraction"][:, None] * step
+        direction = self._direction(model, state)
+        fraction = state["fraction"]
+        if "step_bound" in state:
+            state["scale"] = _column_scale(model)
+            length = (state["scale"] * direction).norm(dim=-1)
+            room = state["step_bound"] / torch.where(length > 0, length, torch.ones_like(length))
+            fraction = torch.minimum(fraction, room)
+        state["used_fraction"] = fraction
+        step = fraction[:, None] * direction
+        state["slope"] = la.bdot(model.grad, step)
+        return step
+
+    def _direction(self, model: QuadraticModel, state: dict) -> Tensor:
+        """``ε_k`` ``(B, p)`` for ``k = state["rank"]`` (the pseudo-rank at a step's first trial); the
+        spectrum is kept on the (masked) model object, which lives for one step."""
+        spectrum = getattr(model, "_gauss_newton_spectrum", None)
+        if spectrum is None:
+            spectrum = la.gauss_newton_spectrum(model, self.defaults["rcond"]) if self.defaults["subspace"] else None
+            if spectrum is None:  # matrix-free, or no subspace fallback: the full direction only
+                spectrum = (la.solve_least_squares(model, self.defaults["rcond"]),)
+            model._gauss_newton_spectrum = spectrum
+        if len(spectrum) == 1:
+            state["rank"] = torch.zeros_like(model.loss, dtype=torch.long)
+            return spectrum[0]
+        basis, coeff, rank = spectrum
+        k = rank if "rank" not in state else torch.minimum(state["rank"].to(rank), rank)
+        state["rank"] = k
+        kept = torch.arange(coeff.shape[-1], device=coeff.device) < k[:, None]
+        return -la.bmv(basis, torch.where(kept, coeff, torch.zeros_like(coeff)))
 
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
-        ok = pending & torch.isfinite(actual) & (actual >= 0)
-        fraction = state["fraction"]
-        following = torch.where(ok, (2.0 * fraction).clamp(max=1.0), 0.5 * fraction)
+        ok = pending & torch.isfinite(actual) & (actual >= 0) & (actual >= self.SUFFICIENT_DECREASE * predicted)
+        used, slope = state["used_fraction"], state["slope"]
+        # the parabola through L(θ), the slope gᵀs and the trial loss; ½ where it has no minimum in (0, s)
+        usable = torch.isfinite(actual) & (slope < 0) & (slope + actual < 0)
+        interpolated = slope / (2.0 * torch.where(usable, slope + actual, torch.ones_like(slope)))
+        shrink = torch.where(
+            usable, interpolated.clamp(self.MIN_SHRINK, self.MAX_SHRINK), torch.full_like(slope, self.MAX_SHRINK)
+        )
+        following = torch.where(ok, (2.0 * used).clamp(max=1.0), 0.5 * used)
         previous = state.get("next_fraction")
-        previous = torch.ones_like(fraction) if previous is None else previous.to(fraction)
+        previous = torch.ones_like(used) if previous is None else previous.to(used)
         state["next_fraction"] = torch.where(pending, following, previous)
-        state["fraction"] = torch.where(pending & ~ok, 0.5 * fraction, fraction)
+        if "step_bound" in state:
+            length = (state["scale"] * state["step"]).norm(dim=-1)
+            last = state.get("accepted_length", torch.zeros_like(length)).to(length)
+            state["accepted_length"] = torch.where(ok, length, last)
+        fraction = shrink * used
+        rank = state["rank"]
+        drop = pending & ~ok & (fraction < self.SUBSPACE_FRACTION) & (rank > 1)
+        state["rank"] = torch.where(drop, rank - 1, rank)
+        fraction = torch.where(drop, state["first_fraction"], fraction)
+        state["fraction"] = torch.where(pending & ~ok, fraction, state["fraction"])
         return ok
+
+    def finish(self, state: dict, decision: Tensor) -> None:
+        for key in ("fraction", "first_fraction", "used_fraction", "slope", "rank", "step_bound", "scale"):
+            state.pop(key, None)
 
 
 class LevenbergMarquardt(LeastSquaresOptimizer):

@@ -118,7 +118,7 @@ def test_compute_step_runs_once_per_trial_when_a_bound_pins_a_component():
     G = torch.tensor([[1.0, 0.9], [0.9, 1.0]], dtype=DT)
     g = torch.tensor([-0.1, -2.0], dtype=DT)  # inward for component 0, whose GN step is outward
     x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
-    opt = Counting([{"params": [x], "lower": torch.tensor([0.0, -10.0], dtype=DT)}])
+    opt = Counting([{"params": [x], "lower": torch.tensor([0.0, -10.0], dtype=DT)}], safeguard=False)  # one trial
     opt.step(lambda: QuadraticModel(torch.tensor(5.0, dtype=DT), g, G))
     assert Counting.calls == 1
     assert x[0].item() == 0.0 and x[1].item() == pytest.approx(1.0)  # the free component's GN step: −½ g₁/G₁₁

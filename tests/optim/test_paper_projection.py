@@ -36,7 +36,7 @@ def test_line_search_clip_uses_alpha_from_the_full_gradient_then_clips():
 @pytest.mark.parametrize(
     "cls, options, solve",
     [
-        (GN, {}, lambda: torch.linalg.solve(G, g)),
+        (GN, {"safeguard": False}, lambda: torch.linalg.solve(G, g)),
         (LM, {"damping": 0.7}, lambda: torch.linalg.solve(G + 0.7 * torch.eye(3, dtype=DT), g)),
     ],
 )
@@ -55,7 +55,7 @@ def test_bfgs_first_clip_step_is_the_line_search_clip_step():
 
 def test_clip_without_active_bounds_equals_the_default():
     theta0 = torch.tensor([5.0, 5.0, 5.0], dtype=DT)
-    for cls, options in ((LS, {"safeguard": False}), (GN, {}), (LM, {"damping": 0.3}), (BFGS, {})):
+    for cls, options in ((LS, {"safeguard": False}), (GN, {"safeguard": False}), (LM, {"damping": 0.3}), (BFGS, {})):
         torch.testing.assert_close(_step(cls, theta0, projection="clip", **options), _step(cls, theta0, **options))
 
 

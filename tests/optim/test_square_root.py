@@ -89,10 +89,11 @@ def test_matrix_free_path_gives_the_dense_steps(name):
         return torch.tanh(W @ x) + 0.1 * (W @ x) ** 2 - 0.3 * target
 
     cls = {"LS": LS, "GN": GN, "LM": LM, "ALM": ALM}[name]
+    options = {"safeguard": False} if name == "GN" else {}  # matrix-free GN has no subspace fallback
     runs = []
     for limit in (LeastSquaresOptimizer.jacobian_limit, 0):
         x = torch.nn.Parameter(torch.full((10,), 0.1, dtype=DT))
-        opt = cls([x])
+        opt = cls([x], **options)
         opt.jacobian_limit = limit
         losses = [float(opt.step(lambda x=x: residual(x))) for _ in range(3)]
         runs.append((x.detach().clone(), losses))

@@ -59,7 +59,7 @@ def test_ftol_fires_on_a_curve_fit_with_residual_at_the_optimum(cls):
 
 
 def test_ftol_of_a_method_without_trial_evaluations_is_judged_at_the_next_step():
-    opt, _ab, _ = _fit(GN, 60, xtol=0.0, gtol=0.0)
+    opt, _ab, _ = _fit(GN, 60, safeguard=False, xtol=0.0, gtol=0.0)
     info = opt.last_step_info()
     assert (info.status, info.stop_test, info.decision) == ("converged", "ftol", "converged")
     assert info.step_norm == 0.0 and info.n_evals == 1
