@@ -264,3 +264,71 @@ def trust_region_lm_step(
         (lam > 0)[:, None], a / (sig2 + torch.where(lam > 0, lam, torch.ones_like(lam))[:, None]), gn_coeff
     )
     return -bmv(basis, coeff), lam
+
+
+def _default_lm_parameter(lower: Tensor, upper: Tensor) -> Tensor:
+    return torch.maximum(1e-3 * upper, (lower * upper).sqrt())
+
+
+def trf_trust_region_step(
+    model, radius: Tensor, start: Tensor, iterations: int = 10, tolerance: float = 0.01
+) -> tuple[Tensor, Tensor]:
+    """The trust-region subproblem step of scipy ``least_squares(method="trf")``: ``(ε, λ)``
+    (``(B, p)``, ``(B,)``) with ``ε(λ) = −½ (G + λI)⁻¹ g``.
+
+    Where ``G`` has full rank (a factor with at least ``p`` rows, and no singular value or eigenvalue cut
+    off by :func:`_spectral_model`) and the Gauss-Newton step has ``‖ε(0)‖ ≤ Δ``, that step and ``λ = 0``.
+    Otherwise ``φ(λ) = ‖ε(λ)‖ − Δ`` is driven towards 0 by at most ``iterations`` steps
+    ``λ ← λ − (φ + Δ)/Δ · φ/φ'`` (Newton's method on ``1/‖ε‖ = 1/Δ``), stopping once
+    ``|φ| < tolerance · Δ`` (the ``λ`` returned is the one after that update); the bracket starts at
+    ``[l, u]``, ``u = ‖½g‖/Δ`` and ``l = −φ(0)/φ'(0)`` for full rank (else 0), is tightened by
+    ``l ← max(l, λ − φ/φ')`` and by ``u ← λ`` where ``φ < 0``, and a ``λ`` outside it is reset to
+    ``max(10⁻³ u, √(l u))``.  ``start`` is the first guess (the previous ``λ``; reset in the same way,
+    and when it is 0 for a rank-deficient ``G``).  The step is then rescaled to ``‖ε‖ = Δ`` exactly
+    (J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", 1978; the variant on
+    one SVD of ``J`` that scipy's ``trf`` uses)."""
+    if not bool((torch.isfinite(radius) & (radius > 0)).all()):
+        raise ValueError(f"trf_trust_region_step: every radius must be positive and finite, got {radius.tolist()}")
+    sig2, a, basis, keep = _spectral_model(model)
+    # the thin SVD of a k × p factor has min(k, p) singular values: full rank needs k ≥ p
+    full_rank = keep.all(-1) & (keep.shape[-1] >= model.grad.shape[-1])
+    safe = torch.where(keep, sig2, torch.ones_like(sig2))
+    gn_coeff = torch.where(keep, a / safe, torch.zeros_like(a))
+    gn_norm = gn_coeff.norm(dim=-1)
+    use_gn = full_rank & (gn_norm <= radius)
+    a_norm = a.norm(dim=-1)
+    upper = a_norm / radius
+    s3_zero = torch.where(keep, a * a / (safe * safe * safe), torch.zeros_like(a)).sum(-1)
+    # −φ(0)/φ'(0) = (‖ε(0)‖ − Δ) ‖ε(0)‖ / Σ aᵢ²/σᵢ⁶
+    lower = torch.where(
+        full_rank & (s3_zero > 0),
+        (gn_norm - radius) * gn_norm / torch.where(s3_zero > 0, s3_zero, torch.ones_like(s3_zero)),
+        torch.zeros_like(radius),
+    )
+    lam = start.to(radius)
+    lam = torch.where(~torch.isfinite(lam) | (~full_rank & (lam == 0)), _default_lm_parameter(lower, upper), lam)
+    # g = 0: nothing to solve (ε = 0); keeps the divisions below away from 0/0
+    done = use_gn | ~(a_norm > 0)
+    for _ in range(iterations):
+        active = ~done
+        if not bool(active.any()):
+            break
+        lam = torch.where(active & ((lam < lower) | (lam > upper)), _default_lm_parameter(lower, upper), lam)
+        denom = sig2 + torch.where(active, lam, torch.ones_like(lam))[:, None]
+        norm = (a / denom).norm(dim=-1)
+        phi = norm - radius
+        dphi = -(a * a / (denom * denom * denom)).sum(-1) / torch.where(active, norm, torch.ones_like(norm))
+        upper = torch.where(active & (phi < 0), lam, upper)
+        ratio = phi / torch.where(active & (dphi < 0), dphi, -torch.ones_like(dphi))
+        lower = torch.where(active, torch.maximum(lower, lam - ratio), lower)
+        lam = torch.where(active, lam - (phi + radius) * ratio / radius, lam)
+        done = done | (active & (phi.abs() < tolerance * radius))
+    damped = ~use_gn & (a_norm > 0)
+    # λ ≤ 0 is possible after the last Newton update on a singular G: keep the system positive definite
+    tiny = torch.finfo(lam.dtype).tiny ** 0.5
+    lam = torch.where(damped, lam, torch.zeros_like(lam))
+    shift = torch.where(damped, lam.clamp_min(tiny), torch.ones_like(lam))
+    coeff = torch.where(damped[:, None], a / (sig2 + shift[:, None]), gn_coeff)
+    length = coeff.norm(dim=-1)
+    rescale = torch.where(damped & (length > 0), radius / torch.where(length > 0, length, torch.ones_like(length)), 1.0)
+    return -bmv(basis, coeff * rescale[:, None]), lam

@@ -433,6 +433,8 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
     evaluates_trials = True
     #: ``Δ₀ = TRUST_RADIUS_FACTOR · ‖D^{½} θ₀‖`` for ``trust_region=True`` (scipy ``trf``'s 1; MINPACK's is 100)
     TRUST_RADIUS_FACTOR = 1.0
+    #: the radius rules of ``trust_region``: MINPACK ``lmder``'s, or scipy ``least_squares(method="trf")``'s
+    TRUST_REGION_RULES = ("minpack", "trf")
     _boolean_state = (*LeastSquaresOptimizer._boolean_state, "trust_first_trial")
 
     def __init__(
@@ -459,8 +461,10 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
             raise ValueError(f"'scaling' must be True, False or 'auto', got {scaling!r}")
         if not isinstance(dogleg, bool):
             raise ValueError(f"'dogleg' must be a bool, got {dogleg!r}")  # noqa: TRY004
-        if not isinstance(trust_region, bool):
-            raise ValueError(f"'trust_region' must be a bool, got {trust_region!r}")  # noqa: TRY004
+        if trust_region is True:
+            trust_region = "minpack"
+        if trust_region is not False and trust_region not in self.TRUST_REGION_RULES:
+            raise ValueError(f"'trust_region' must be False, True, 'minpack' or 'trf', got {trust_region!r}")
         if dogleg and trust_region:
             raise ValueError("'dogleg' and 'trust_region' are two different steps: set at most one of them")
         super().__init__(
@@ -491,6 +495,9 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
                 first = la.solve_least_squares(scaled).norm(dim=-1)
                 state["radius"] = torch.where(first > 0, first, torch.ones_like(first))
             return
+        if self.defaults["trust_region"] == "trf":
+            self._prepare_trf(model, theta, state)
+            return
         if self.defaults["trust_region"]:
             self._prepare_trust_region(model, theta, state)
             return
@@ -508,6 +515,9 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         scaled, inv = _scaled_model(model, state)
         if self.defaults["dogleg"]:
             step = dogleg_step(scaled, state["radius"])
+        elif self.defaults["trust_region"] == "trf":
+            step, lam = la.trf_trust_region_step(scaled, state["radius"], state["damping"])
+            state["damping"] = lam
         elif self.defaults["trust_region"]:
             step, lam = la.trust_region_lm_step(scaled, state["radius"], state["damping"])
             state["damping"] = lam
@@ -528,12 +538,48 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         tiny = torch.finfo(radius.dtype).tiny ** 0.5
         state["radius"] = torch.where(pending, new.clamp_min(tiny), radius)
 
-    def _prepare_trust_region(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+    def _refuse_matrix_free(self, model: QuadraticModel) -> None:
         if model.factor is not None and not isinstance(model.factor, Tensor):
+            rule = self.defaults["trust_region"]
             raise ValueError(
-                "trust_region=True needs a dense model (J, R or G) for the secular equation; this one is "
+                f"trust_region={rule!r} needs a dense model (J, R or G) for the secular equation; this one is "
                 "matrix-free: raise jacobian_limit or use the damped step (trust_region=False)"
             )
+
+    def _prepare_trf(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        self._refuse_matrix_free(model)
+        if "radius" not in state:
+            d = state["scale_diag"].to(theta).sqrt() if "scale_diag" in state else torch.ones_like(theta)
+            size = (d * theta).norm(dim=-1)
+            state["radius"] = torch.where(size > 0, size, torch.ones_like(size))
+            state["damping"] = torch.zeros_like(model.loss)
+
+    def _judge_trf(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
+        """scipy ``trf``'s rules for the trial with step length ``ℓ = ‖D^{½} ε‖``: accept when the loss
+        fell; the new radius and the warm-started ``λ ← λ Δ/Δ_new``; a non-finite trial only shrinks Δ."""
+        step = state["step"]
+        if "scale_diag" in state:
+            step = step * state["scale_diag"].to(step).sqrt()
+        length = step.norm(dim=-1)
+        radius, lam = state["radius"], state["damping"]
+        finite = torch.isfinite(actual)
+        ratio = torch.where(
+            predicted > 0,
+            actual / torch.where(predicted > 0, predicted, torch.ones_like(predicted)),
+            ((predicted == 0) & (actual == 0)).to(actual.dtype),
+        )
+        grow = (ratio > 0.75) & (length > 0.95 * radius)
+        new_radius = torch.where(ratio < 0.25, 0.25 * length, torch.where(grow, 2.0 * radius, radius))
+        new_radius = torch.where(finite, new_radius, 0.25 * length)
+        tiny = torch.finfo(radius.dtype).tiny ** 0.5
+        new_radius = new_radius.clamp_min(tiny)
+        new_lam = torch.where(finite, lam * radius / new_radius, lam)
+        state["radius"] = torch.where(pending, new_radius, radius)
+        state["damping"] = torch.where(pending, new_lam, lam)
+        return pending & finite & (actual > 0)
+
+    def _prepare_trust_region(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
+        self._refuse_matrix_free(model)
         state["loss_now"] = model.loss.clone()
         if "radius" not in state:
             d = state["scale_diag"].to(theta).sqrt() if "scale_diag" in state else torch.ones_like(theta)
@@ -581,6 +627,8 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         return new_mu, new_nu
 
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
+        if self.defaults["trust_region"] == "trf":
+            return self._judge_trf(state, predicted, actual, pending)
         good = (predicted > 0) & torch.isfinite(actual)
         rho = torch.where(
             good,
