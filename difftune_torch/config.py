@@ -174,6 +174,7 @@ class AdaptiveLevenbergMarquardtConfig(OptimizerConfig):
     max_trials: int = _D(_ALM, "max_trials")
     scaling: Any = _D(_ALM, "scaling")  # "auto", true or false
     dogleg: bool = _D(_ALM, "dogleg")
+    trust_region: Any = _D(_ALM, "trust_region")  # "auto", "trf", "minpack", true (= "minpack") or false
 
 
 @dataclass

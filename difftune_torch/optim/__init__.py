@@ -20,7 +20,7 @@ from ._base import (
 )
 from ._closure import ModelClosure
 from ._flat import flatten_parameters, unflatten_parameters
-from ._linalg import cgls, solve_damped, solve_least_squares, trust_region_lm_step
+from ._linalg import cgls, solve_damped, solve_least_squares, trf_trust_region_step, trust_region_lm_step
 from ._methods import (
     BFGS,
     AdaptiveLevenbergMarquardt,
@@ -79,6 +79,7 @@ __all__ = [
     "robust_loss",
     "solve_damped",
     "solve_least_squares",
+    "trf_trust_region_step",
     "trust_region_lm_step",
     "unflatten_parameters",
 ]

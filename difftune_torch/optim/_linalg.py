@@ -284,8 +284,9 @@ def trf_trust_region_step(
     ``[l, u]``, ``u = ‖½g‖/Δ`` and ``l = −φ(0)/φ'(0)`` for full rank (else 0), is tightened by
     ``l ← max(l, λ − φ/φ')`` and by ``u ← λ`` where ``φ < 0``, and a ``λ`` outside it is reset to
     ``max(10⁻³ u, √(l u))``.  ``start`` is the first guess (the previous ``λ``; reset in the same way,
-    and when it is 0 for a rank-deficient ``G``).  The step is then rescaled to ``‖ε‖ = Δ`` exactly
-    (J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", 1978; the variant on
+    and when it is 0 for a rank-deficient ``G``).  The step is then rescaled to ``‖ε‖ = Δ`` exactly; a
+    ``λ ≤ 0`` after the last update (a singular ``G`` whose minimum-norm Gauss-Newton step is shorter
+    than Δ) is taken as 0, that step, rescaled (J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", 1978; the variant on
     one SVD of ``J`` that scipy's ``trf`` uses)."""
     if not bool((torch.isfinite(radius) & (radius > 0)).all()):
         raise ValueError(f"trf_trust_region_step: every radius must be positive and finite, got {radius.tolist()}")
@@ -323,12 +324,13 @@ def trf_trust_region_step(
         lower = torch.where(active, torch.maximum(lower, lam - ratio), lower)
         lam = torch.where(active, lam - (phi + radius) * ratio / radius, lam)
         done = done | (active & (phi.abs() < tolerance * radius))
-    damped = ~use_gn & (a_norm > 0)
-    # λ ≤ 0 is possible after the last Newton update on a singular G: keep the system positive definite
-    tiny = torch.finfo(lam.dtype).tiny ** 0.5
+    # the last Newton update can leave λ ≤ 0 where G is singular and the minimum-norm Gauss-Newton step is
+    # shorter than Δ (φ < 0 for every λ ≥ 0): λ = 0 then, the minimum-norm step (rescaled below)
+    damped = ~use_gn & (a_norm > 0) & (lam > 0)
     lam = torch.where(damped, lam, torch.zeros_like(lam))
-    shift = torch.where(damped, lam.clamp_min(tiny), torch.ones_like(lam))
+    shift = torch.where(damped, lam, torch.ones_like(lam))
     coeff = torch.where(damped[:, None], a / (sig2 + shift[:, None]), gn_coeff)
     length = coeff.norm(dim=-1)
-    rescale = torch.where(damped & (length > 0), radius / torch.where(length > 0, length, torch.ones_like(length)), 1.0)
+    stretch = ~use_gn & (length > 0)
+    rescale = torch.where(stretch, radius / torch.where(length > 0, length, torch.ones_like(length)), 1.0)
     return -bmv(basis, coeff * rescale[:, None]), lam

@@ -435,6 +435,8 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
     TRUST_RADIUS_FACTOR = 1.0
     #: the radius rules of ``trust_region``: MINPACK ``lmder``'s, or scipy ``least_squares(method="trf")``'s
     TRUST_REGION_RULES = ("minpack", "trf")
+    #: the steps :meth:`prepare` chooses from (``state["step_rule"]`` is the index of this step's)
+    STEP_RULES = ("damping", "dogleg", "minpack", "trf")
     _boolean_state = (*LeastSquaresOptimizer._boolean_state, "trust_first_trial")
 
     def __init__(
@@ -444,9 +446,9 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         tau: float = 1e-3,
         eta: float = 1e-3,
         max_trials: int = 10,
-        scaling: bool | str = "auto",
+        scaling: bool | str = False,
         dogleg: bool = False,
-        trust_region: bool = False,
+        trust_region: bool | str = "auto",
         lower: Any = -math.inf,
         upper: Any = math.inf,
         **options: Any,
@@ -463,9 +465,11 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
             raise ValueError(f"'dogleg' must be a bool, got {dogleg!r}")  # noqa: TRY004
         if trust_region is True:
             trust_region = "minpack"
-        if trust_region is not False and trust_region not in self.TRUST_REGION_RULES:
-            raise ValueError(f"'trust_region' must be False, True, 'minpack' or 'trf', got {trust_region!r}")
-        if dogleg and trust_region:
+        if trust_region is not False and trust_region not in ("auto", *self.TRUST_REGION_RULES):
+            raise ValueError(
+                f"'trust_region' must be 'auto', 'trf', 'minpack', True (= 'minpack') or False, got {trust_region!r}"
+            )
+        if dogleg and trust_region in self.TRUST_REGION_RULES:
             raise ValueError("'dogleg' and 'trust_region' are two different steps: set at most one of them")
         super().__init__(
             params,
@@ -486,24 +490,39 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
     def max_trials(self) -> int:  # type: ignore[override]
         return self.defaults["max_trials"]
 
+    def _rule(self, model: QuadraticModel) -> str:
+        """The step of this model: ``"dogleg"``, ``"trf"``, ``"minpack"`` or ``"damping"`` (the gain-ratio
+        damping); ``trust_region="auto"`` gives ``"trf"`` on a dense model and ``"damping"`` on a matrix-free
+        one (the trust-region subproblem is solved on the spectrum of the factor or of ``G``)."""
+        if self.defaults["dogleg"]:
+            return "dogleg"
+        rule = self.defaults["trust_region"]
+        if rule == "auto":
+            return "damping" if la._is_operator(model.factor) else "trf"
+        return rule or "damping"
+
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         if self.defaults["scaling"]:  # "auto" or True
             _update_scale(model, state, auto=self.defaults["scaling"] == "auto")
-        if self.defaults["dogleg"]:
+        rule = self._rule(model)
+        # an int in the state (load_state_dict keeps ints, not strings)
+        code = self.STEP_RULES.index(rule)
+        if state.get("step_rule", code) != code:  # "auto" met a model of the other kind: start that rule afresh
+            for key in ("radius", "damping", "nu", "trust_first_trial", "loss_now"):
+                state.pop(key, None)
+        state["step_rule"] = code
+        if rule == "dogleg":
             if "radius" not in state:
                 scaled, _ = _scaled_model(model, state)
                 first = la.solve_least_squares(scaled).norm(dim=-1)
                 state["radius"] = torch.where(first > 0, first, torch.ones_like(first))
-            return
-        if self.defaults["trust_region"] == "trf":
+        elif rule == "trf":
             self._prepare_trf(model, theta, state)
-            return
-        if self.defaults["trust_region"]:
+        elif rule == "minpack":
             self._prepare_trust_region(model, theta, state)
-            return
-        if "damping" not in state:
+        elif "damping" not in state:
             scaled, _ = _scaled_model(model, state)
-            if scaled.factor is not None and not isinstance(scaled.factor, Tensor):  # matrix-free: σ_max² ≥ max Gⱼⱼ
+            if la._is_operator(scaled.factor):  # matrix-free: σ_max² ≥ max Gⱼⱼ
                 diag = la.largest_singular_value_squared(scaled.factor)
             else:
                 diag = scaled.gram_diagonal().amax(-1)
@@ -513,12 +532,13 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
 
     def compute_step(self, model: QuadraticModel, state: dict) -> Tensor:
         scaled, inv = _scaled_model(model, state)
-        if self.defaults["dogleg"]:
+        rule = self.STEP_RULES[state["step_rule"]]
+        if rule == "dogleg":
             step = dogleg_step(scaled, state["radius"])
-        elif self.defaults["trust_region"] == "trf":
+        elif rule == "trf":
             step, lam = la.trf_trust_region_step(scaled, state["radius"], state["damping"])
             state["damping"] = lam
-        elif self.defaults["trust_region"]:
+        elif rule == "minpack":
             step, lam = la.trust_region_lm_step(scaled, state["radius"], state["damping"])
             state["damping"] = lam
             state["slope"] = la.bdot(scaled.grad, step)
@@ -627,7 +647,8 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         return new_mu, new_nu
 
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
-        if self.defaults["trust_region"] == "trf":
+        rule = self.STEP_RULES[state["step_rule"]]
+        if rule == "trf":
             return self._judge_trf(state, predicted, actual, pending)
         good = (predicted > 0) & torch.isfinite(actual)
         rho = torch.where(
@@ -636,10 +657,10 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
             torch.full_like(predicted, -math.inf),
         )
         ok = pending & good & (rho > self.defaults["eta"]) & (actual >= 0)
-        if self.defaults["dogleg"]:
+        if rule == "dogleg":
             self._judge_dogleg(state, rho, ok, pending)
             return ok
-        if self.defaults["trust_region"]:
+        if rule == "minpack":
             self._judge_trust_region(state, rho, actual, pending)
             return ok
         mu, nu = self.update_damping(state["damping"], state["nu"], rho, ok)

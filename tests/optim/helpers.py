@@ -23,7 +23,8 @@ OPTIMIZERS = {
     "GN": lambda params, **kw: GaussNewton(params, **kw),
     "LM": lambda params, **kw: LevenbergMarquardt(params, damping=0.01, **kw),
     "ALM": lambda params, **kw: AdaptiveLevenbergMarquardt(params, **kw),
-    "ALM-TR": lambda params, **kw: AdaptiveLevenbergMarquardt(params, trust_region=True, **kw),
+    "ALM-damping": lambda params, **kw: AdaptiveLevenbergMarquardt(params, trust_region=False, scaling="auto", **kw),
+    "ALM-TR": lambda params, **kw: AdaptiveLevenbergMarquardt(params, trust_region="minpack", **kw),
     "BFGS": lambda params, **kw: BFGS(params, **kw),
     "DampedBFGS": lambda params, **kw: DampedBFGS(params, **kw),
 }

@@ -114,10 +114,12 @@ def test_pinned_component_stays_and_others_move(name):
     opt = OPTIMIZERS[name]([{"params": [x], "lower": 0.0}])
     opt.step(lambda: torch.stack([x[0] + 1.0, x[1] - 2.0]))
     assert x[0].item() == 0.0
-    if name in ("LM", "ALM"):  # the damping shortens the step a little
+    if name in ("LM", "ALM-damping"):  # the damping shortens the step a little
         assert 1.9 < x[1].item() <= 2.0
     elif name == "ALM-TR":  # Δ₀ = 1 where θ₀ = 0 (D = 1 here): the step ends within 10 % of the radius
         assert 0.9 <= x[1].item() <= 1.1
+    elif name == "ALM":  # scipy trf's rules: Δ₀ = 1 where θ₀ = 0, the damped step rescaled onto the radius
+        assert x[1].item() == pytest.approx(1.0, abs=1e-12)
     else:  # the whole step length goes to the free component: exact on this model
         assert x[1].item() == pytest.approx(2.0, abs=1e-12)
 

@@ -29,13 +29,25 @@ def _solve(problem, **kw):
 @pytest.mark.parametrize(
     "kw",
     [
+        {},
         {"scaling": True},
-        {"dogleg": True},
+        {"trust_region": False, "scaling": "auto"},
+        {"trust_region": False, "scaling": True},
+        {"dogleg": True, "scaling": False},
         {"dogleg": True, "scaling": True},
-        {"trust_region": True},
-        {"trust_region": True, "scaling": False},
+        {"trust_region": "minpack", "scaling": True},
+        {"trust_region": "minpack", "scaling": False},
     ],
-    ids=["more", "dogleg", "dogleg-more", "trust-region", "trust-region-unscaled"],
+    ids=[
+        "default",
+        "trf-more",
+        "damping",
+        "damping-more",
+        "dogleg",
+        "dogleg-more",
+        "trust-region",
+        "trust-region-unscaled",
+    ],
 )
 @pytest.mark.parametrize("problem", PROBLEMS, ids=[p.name for p in PROBLEMS])
 def test_options_reach_the_published_minima(problem, kw):
@@ -48,7 +60,14 @@ def test_options_reach_the_published_minima(problem, kw):
 
 
 @pytest.mark.parametrize(
-    "cls,kw", [(LM, {"damping": 0.5}), (ALM, {}), (ALM, {"dogleg": True}), (ALM, {"trust_region": True})]
+    "cls,kw",
+    [
+        (LM, {"damping": 0.5}),
+        (ALM, {}),
+        (ALM, {"trust_region": False}),
+        (ALM, {"dogleg": True}),
+        (ALM, {"trust_region": "minpack"}),
+    ],
 )
 def test_more_scaling_makes_the_steps_invariant_to_rescaling_the_parameters(cls, kw):
     # r(x) on x and on u = c ∘ x: with D = diag(G) the iterates map onto each other, x = u / c
@@ -135,7 +154,10 @@ def test_alm_calls_compute_step_once_per_evaluated_trial_on_a_bound():
             return super().compute_step(model, state)
 
     x = torch.nn.Parameter(torch.tensor([0.0, -3.0], dtype=DT))
-    opt = Counting([{"params": [x], "lower": torch.tensor([0.0, -10.0], dtype=DT)}], tau=1e-8)
+    # the gain-ratio damping (its τ), the library's default before the trust region
+    opt = Counting(
+        [{"params": [x], "lower": torch.tensor([0.0, -10.0], dtype=DT)}], tau=1e-8, trust_region=False, scaling="auto"
+    )
 
     def residual():  # the linear part couples the components as G = [[1, .9], [.9, 1]] does above
         return torch.stack(
@@ -156,7 +178,7 @@ def test_alm_calls_compute_step_once_per_evaluated_trial_on_a_bound():
 
 def _alm_run(steps=5, jacobian_limit=None, **options):
     x = torch.nn.Parameter(torch.tensor([0.5, 30.0, -2.0], dtype=DT))
-    opt = ALM([x], **options)
+    opt = ALM([x], **{"trust_region": False, **options})  # the gain-ratio damping
     if jacobian_limit is not None:
         opt.jacobian_limit = jacobian_limit
     t = torch.linspace(0.0, 1.0, 7, dtype=DT)
@@ -165,13 +187,13 @@ def _alm_run(steps=5, jacobian_limit=None, **options):
     return x.detach().clone(), opt
 
 
-def test_alm_scales_by_default_where_diag_g_is_at_hand_and_not_matrix_free():
-    auto, opt = _alm_run()
-    assert opt.defaults["scaling"] == "auto"
+def test_alm_scaling_auto_scales_where_diag_g_is_at_hand_and_not_matrix_free():
+    auto, opt = _alm_run(scaling="auto")
+    assert ALM([torch.nn.Parameter(torch.zeros(1, dtype=DT))]).defaults["scaling"] is False  # the default
     torch.testing.assert_close(auto, _alm_run(scaling=True)[0], rtol=0, atol=0)
     assert not torch.equal(auto, _alm_run(scaling=False)[0])
     # matrix-free there is no diag(G): "auto" leaves the model unscaled (True refuses it, tested above)
-    free, opt = _alm_run(jacobian_limit=0)
+    free, opt = _alm_run(jacobian_limit=0, scaling="auto")
     assert "scale_diag" not in opt.state[opt.param_groups[0]["params"][0]]
     torch.testing.assert_close(free, _alm_run(jacobian_limit=0, scaling=False)[0], rtol=1e-9, atol=1e-12)
 
