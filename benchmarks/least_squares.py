@@ -542,10 +542,11 @@ def markdown(
         "- Our optimizers get a memoising residual closure (a residual computed at an accepted trial point "
         "serves the next step's Jacobian, as MINPACK reuses it).",
         "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8), its default "
-        "scaling (`x_scale='jac'` since scipy 1.16, MINPACK's for `lm`) and the same budget (`max_nfev`); our "
-        "optimizers run with their default options and stopping tolerances (1e-8). A method named by its "
-        "class alone runs with its defaults (AdaptiveLevenbergMarquardt: Moré's scaling, `scaling='auto'`); "
-        "the other rows name the options that differ.",
+        "scaling (`lm`: MINPACK's, by the Jacobian's column norms, `x_scale='jac'`; `trf`: none, `x_scale=1`) "
+        "and the same budget (`max_nfev`); our optimizers run with their default options and stopping "
+        "tolerances (1e-8). A method named by its class alone runs with its defaults "
+        "(AdaptiveLevenbergMarquardt: `trust_region='auto'`, scipy trf's trust-region rules on these dense "
+        "models, `scaling=False`); the other rows name the options that differ.",
         "- The machine is shared: wall times carry the noise of other processes; counts do not.",
         "",
     ]
@@ -723,7 +724,8 @@ def _git() -> str:
 
 def _extra_methods() -> dict[str, Callable]:
     """Options of our optimizers beside their defaults: Moré's scaling for LM (at the paper's μ and at a
-    relative μ), ALM without it, the dogleg trust region, Moré's trust-region LM, and GaussNewton's
+    relative μ), ALM's gain-ratio damping (with Moré's scaling and without), its trf trust region with Moré's
+    scaling, the dogleg trust region, MINPACK's trust-region LM ("ALM (trust region)"), and GaussNewton's
     safeguard."""
     extra = {}
     lm = inspect.signature(dto.LevenbergMarquardt.__init__).parameters
@@ -732,13 +734,15 @@ def _extra_methods() -> dict[str, Callable]:
     if "scaling" in lm:
         extra["LM (Moré scaling)"] = _ours(dto.LevenbergMarquardt, scaling=True)
         extra["LM (Moré scaling, μ = 1e-6)"] = _ours(dto.LevenbergMarquardt, scaling=True, damping=1e-6)
-    if "scaling" in alm:
-        extra["ALM (no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, scaling=False)
+    if "trust_region" in alm:  # the gain-ratio damping, with Moré's scaling (the earlier default) and without
+        extra["ALM (gain-ratio damping)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region=False, scaling="auto")
+        extra["ALM (no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region=False, scaling=False)
+        extra["ALM (trf, Moré scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region="trf", scaling="auto")
     if "dogleg" in alm:
-        extra["ALM (dogleg)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True)
+        extra["ALM (dogleg)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True, scaling="auto")
         extra["ALM (dogleg, no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True, scaling=False)
     if "trust_region" in alm:
-        extra["ALM (trust region)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region=True)
+        extra["ALM (trust region)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region="minpack", scaling="auto")
     if "safeguard" in gn:
         extra["GaussNewton (safeguard)"] = _ours(dto.GaussNewton, safeguard=True)
     return extra

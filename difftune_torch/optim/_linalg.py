@@ -286,8 +286,8 @@ def trf_trust_region_step(
     ``max(10⁻³ u, √(l u))``.  ``start`` is the first guess (the previous ``λ``; reset in the same way,
     and when it is 0 for a rank-deficient ``G``).  The step is then rescaled to ``‖ε‖ = Δ`` exactly; a
     ``λ ≤ 0`` after the last update (a singular ``G`` whose minimum-norm Gauss-Newton step is shorter
-    than Δ) is taken as 0, that step, rescaled (J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", 1978; the variant on
-    one SVD of ``J`` that scipy's ``trf`` uses)."""
+    than Δ) is taken as 0: that minimum-norm step, rescaled.  (J. J. Moré, "The Levenberg-Marquardt
+    algorithm: implementation and theory", 1978, on one SVD of ``J``, as scipy's ``trf`` solves it.)"""
     if not bool((torch.isfinite(radius) & (radius > 0)).all()):
         raise ValueError(f"trf_trust_region_step: every radius must be positive and finite, got {radius.tolist()}")
     sig2, a, basis, keep = _spectral_model(model)

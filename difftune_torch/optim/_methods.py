@@ -368,70 +368,85 @@ class LevenbergMarquardt(LeastSquaresOptimizer):
 
 
 class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
-    r"""Levenberg–Marquardt with gain-ratio damping: hyperparameter-free and monotone.
+    r"""Levenberg–Marquardt that adapts its own damping: hyperparameter-free and monotone.
 
-    Step ``ε = −½ (G + μI)⁻¹ g``; the trial point is evaluated and the gain ratio
+    Every trial point is evaluated and judged by the gain ratio
 
     .. math::
-        \rho = \frac{L(\theta) - L(\theta+\varepsilon)}{L(\theta) - \tilde L(\theta+\varepsilon)}
+        \rho = \frac{L(\theta) - L(\theta+\varepsilon)}{L(\theta) - \tilde L(\theta+\varepsilon)},
 
-    decides.  ``ρ > η`` (``η = 1e-3``): accept, ``μ ← μ·max(1/3, 1 − (2ρ − 1)³)``,
-    ``ν ← 2``.  Otherwise (including an inf/NaN trial loss): reject,
-    ``μ ← μ·ν``, ``ν ← 2ν``, and try again within the same step, at most
-    ``max_trials`` times; if all fail θ is kept and the step is marked rejected
-    (μ keeps its grown value for the next step).  This is Nielsen's rule
-    (H. B. Nielsen, "Damping parameter in Marquardt's method", IMM-REP-1999-05;
-    Madsen, Nielsen, Tingleff, "Methods for non-linear least squares problems",
-    2004).  The initial damping is ``μ₀ = τ · max diag(G)`` with ``τ = 1e-3``
-    (same references), which makes it invariant to the scale of the loss.
-    Accepted steps never raise the loss.
+    at most ``max_trials`` trials per step; if all fail θ is kept and the step is marked rejected (the
+    next step goes on from the state the last trial left).  Accepted steps never raise the loss.  The
+    step is one of four (``trust_region`` and ``dogleg``; ``D`` below is Moré's scaling, ``D = I``
+    without it).
 
-    To change the damping rule, subclass and override :meth:`update_damping`.
+    **Trust region, scipy trf's rules** (``trust_region="trf"``; the default ``"auto"`` on a dense
+    model, i.e. a ``J``, ``R`` or ``G`` at hand): the Levenberg-Marquardt step
+    ``ε = −½ (G + λD)⁻¹ g`` in the region ``‖D^{½} ε‖ ≤ Δ``, as scipy's
+    ``least_squares(method="trf")`` takes it without bounds (:func:`trf_trust_region_step`): the
+    Gauss-Newton step (``λ = 0``) where ``G`` has full rank and that step fits, else ``λ`` from the
+    secular equation ``‖D^{½} ε(λ)‖ = Δ`` to 1 % (at most 10 Newton iterations, warm-started from the
+    previous ``λ``) and the step rescaled to length Δ exactly.  With ``ℓ = ‖D^{½} ε‖`` and ``ρ`` as
+    above (``ρ = 1`` when neither reduction is positive but both are 0, else 0 where the predicted one
+    is not positive): ``ρ < ¼`` sets ``Δ ← ¼ ℓ``; ``ρ > ¾`` with ``ℓ > 0.95 Δ`` sets ``Δ ← 2Δ``; then
+    ``λ ← λ · Δ_old / Δ_new``.  The trial is accepted when the loss fell (``L(θ+ε) < L(θ)``, whatever
+    ``ρ``; ``eta`` is not used); an inf/NaN trial loss sets ``Δ ← ¼ ℓ`` and keeps ``λ``.
+    ``Δ₀ = ‖D^{½} θ₀‖`` (1 where that is 0), ``λ₀ = 0``.  ``λ`` and ``Δ`` are kept in
+    ``state["damping"]`` and ``state["radius"]``; ``tau`` is not used.  scipy's ``trf`` scales by
+    ``x_scale = 1`` by default, hence ``scaling=False`` here.
 
-    Scaling (default ``"auto"``): Moré's damping ``μ D`` with ``D = diag(G)``
-    (running maximum), as in :class:`LevenbergMarquardt`, so that the steps are
-    invariant to a rescaling of the parameters, as MINPACK's ``lmder`` and scipy's
-    ``least_squares`` (``x_scale="jac"``) scale them; ``μ₀ = τ · max diag(D^{-½} G D^{-½})
-    = τ``.  ``"auto"`` scales wherever ``diag(G)`` is at hand (a dense ``J``,
-    ``R`` or ``G``) and leaves a matrix-free model unscaled; ``True`` refuses a
-    matrix-free model; ``False`` damps by ``μ I``, ``μ₀ = τ · max diag(G)``.
+    **Gain-ratio damping** (``trust_region=False``; ``"auto"`` on a matrix-free model, where the
+    trust-region subproblem, solved on the spectrum of the factor or of ``G``, is not at hand): step
+    ``ε = −½ (G + μD)⁻¹ g``.  ``ρ > η``: accept, ``μ ← μ·max(1/3, 1 − (2ρ − 1)³)``, ``ν ← 2``.
+    Otherwise (including an inf/NaN trial loss): reject, ``μ ← μ·ν``, ``ν ← 2ν``, and try again within
+    the same step (μ keeps its grown value for the next step).  This is Nielsen's rule (H. B. Nielsen,
+    "Damping parameter in Marquardt's method", IMM-REP-1999-05; Madsen, Nielsen, Tingleff, "Methods for
+    non-linear least squares problems", 2004).  ``μ₀ = τ · max diag(D^{-½} G D^{-½})`` with
+    ``τ = 1e-3`` (same references; ``τ`` with Moré's scaling, ``τ · max diag(G)`` without; matrix-free
+    ``τ · σ_max²`` by power iteration), which makes it invariant to the scale of the loss.  To change
+    the damping rule, subclass and override :meth:`update_damping`.
 
-    ``dogleg=True``: a trust region instead of the damping.  The step is
-    Powell's dogleg (:func:`dogleg_step`) in ``‖D^{½} ε‖ ≤ Δ`` (``D = I``
-    without scaling); ``ρ < ¼`` shrinks ``Δ`` to ``¼ ‖D^{½} ε‖``, ``ρ > ¾`` on the
-    boundary doubles it (Nocedal & Wright, Algorithm 4.1), the step is accepted
-    when ``ρ > η``; ``Δ₀`` is the length of the first Gauss-Newton step (1 if
-    that is zero).  The radius is kept in ``state["radius"]``.
+    **MINPACK's trust region** (``trust_region="minpack"`` or ``True``): Moré's trust-region
+    Levenberg-Marquardt as in MINPACK's ``lmder``: ``λ`` from the secular equation to 10 %
+    (:func:`trust_region_lm_step`), or the Gauss-Newton step (``λ = 0``) where that is no longer than
+    ``1.1 Δ``.  With ``ℓ = ‖D^{½} ε‖``: ``ρ ≤ ¼`` sets ``Δ ← t · min(Δ, 10 ℓ)`` and ``λ ← λ / t``, ``t``
+    the minimiser of the parabola through ``L(θ)``, the slope ``gᵀε`` and ``L(θ + ε)`` as a fraction of
+    the step, kept in ``[0.1, ½]`` (``½`` when the loss did not rise, ``0.1`` when it rose a hundredfold
+    or is not finite); ``ρ ≥ ¾``, or any ``ρ > ¼`` with ``λ = 0``, sets ``Δ ← 2ℓ`` and ``λ ← λ/2``; the
+    step is accepted when ``ρ > η``.  ``Δ₀ = TRUST_RADIUS_FACTOR · ‖D^{½} θ₀‖`` (1 where that is 0), cut
+    to the length of the first trial step as MINPACK does; the factor is 1, scipy ``trf``'s ``Δ₀``
+    (MINPACK's ``factor`` is 100).
 
-    ``trust_region=True``: Moré's trust-region Levenberg-Marquardt (MINPACK's ``lmder``) instead of
-    the gain-ratio damping.  The step is ``ε = −½ (G + λD)⁻¹ g`` with ``λ`` from the secular equation
-    ``‖D^{½} ε‖ = Δ`` (to 10 %, :func:`trust_region_lm_step`), or the Gauss-Newton step (``λ = 0``)
-    where that is no longer than ``1.1 Δ``.  With ``ℓ = ‖D^{½} ε‖``: ``ρ ≤ ¼`` sets
-    ``Δ ← t · min(Δ, 10 ℓ)`` and ``λ ← λ / t``, ``t`` the minimiser of the parabola through
-    ``L(θ)``, the slope ``gᵀε`` and ``L(θ + ε)`` as a fraction of the step, kept in ``[0.1, ½]``
-    (``½`` when the loss did not rise, ``0.1`` when it rose a hundredfold or is not finite);
-    ``ρ ≥ ¾``, or any ``ρ > ¼`` with ``λ = 0``, sets ``Δ ← 2ℓ`` and ``λ ← λ/2``; the step is accepted
-    when ``ρ > η``.  ``Δ₀ = TRUST_RADIUS_FACTOR · ‖D^{½} θ₀‖`` (1 where that is 0), cut to the length
-    of the first trial step as MINPACK does; the factor is 1, scipy ``trf``'s ``Δ₀``
-    (MINPACK's ``factor`` is 100).  ``λ`` and ``Δ`` are kept in ``state["damping"]`` and
-    ``state["radius"]``; ``tau`` is not used.  A matrix-free model is refused (the secular
-    equation is solved on the SVD of the factor, or the eigen-decomposition of ``G``).
+    **Dogleg** (``dogleg=True``): Powell's dogleg (:func:`dogleg_step`) in ``‖D^{½} ε‖ ≤ Δ``;
+    ``ρ < ¼`` shrinks ``Δ`` to ``¼ ‖D^{½} ε‖``, ``ρ > ¾`` on the boundary doubles it (Nocedal & Wright,
+    Algorithm 4.1), the step is accepted when ``ρ > η``; ``Δ₀`` is the length of the first Gauss-Newton
+    step (1 if that is zero).
+
+    The explicit trust regions (``"trf"``, ``"minpack"``) refuse a matrix-free model.  Which step a
+    problem took last is ``STEP_RULES[state["step_rule"]]``; where ``"auto"`` meets a model of the other
+    kind (dense after matrix-free, or back) that rule starts afresh.
+
+    Scaling (default ``False``): Moré's ``D = diag(G)`` (running componentwise maximum), as in
+    :class:`LevenbergMarquardt`, makes the steps invariant to a rescaling of the parameters, as
+    MINPACK's ``lmder`` and scipy's ``least_squares(method="lm")`` scale them.  ``"auto"`` scales wherever
+    ``diag(G)`` is at hand (a dense ``J``, ``R`` or ``G``) and leaves a matrix-free model unscaled;
+    ``True`` refuses a matrix-free model.
 
     Args:
         params: parameters or param groups (groups may set ``lower``/``upper``).
-        tau: ``μ₀ = τ · max diag(G)`` (default 1e-3).
-        eta: acceptance threshold on ρ (default 1e-3).
+        tau: ``μ₀`` of the gain-ratio damping, relative to ``max diag(G)`` (default 1e-3).
+        eta: acceptance threshold on ρ of the damping, MINPACK's region and the dogleg (default 1e-3).
         max_trials: trial evaluations per step (default 10).
-        scaling: Moré's scaling by ``diag(G)``: ``"auto"`` (default), ``True`` or ``False``.
-        dogleg: a dogleg trust-region step instead of the damped one (default ``False``).
-        trust_region: Moré's trust-region step instead of the gain-ratio damping (default ``False``;
-            not with ``dogleg``).
+        scaling: Moré's scaling by ``diag(G)``: ``False`` (default), ``"auto"`` or ``True``.
+        dogleg: a dogleg trust-region step (default ``False``; with ``trust_region`` False or ``"auto"``).
+        trust_region: ``"auto"`` (default: ``"trf"`` on a dense model, the gain-ratio damping on a
+            matrix-free one), ``"trf"``, ``"minpack"`` (``True``) or ``False`` (the gain-ratio damping).
         **options: the base's options (``ftol``, ``xtol``, ``gtol``, ``robust``,
             ``weights``, ``projection``; see :class:`LeastSquaresOptimizer`).
     """
 
     evaluates_trials = True
-    #: ``Δ₀ = TRUST_RADIUS_FACTOR · ‖D^{½} θ₀‖`` for ``trust_region=True`` (scipy ``trf``'s 1; MINPACK's is 100)
+    #: ``Δ₀ = TRUST_RADIUS_FACTOR · ‖D^{½} θ₀‖`` for ``trust_region="minpack"`` (scipy trf's 1; MINPACK's 100)
     TRUST_RADIUS_FACTOR = 1.0
     #: the radius rules of ``trust_region``: MINPACK ``lmder``'s, or scipy ``least_squares(method="trf")``'s
     TRUST_REGION_RULES = ("minpack", "trf")
