@@ -252,36 +252,34 @@ def test_bfgs_stopped_by_negative_curvature_is_a_stall():
     assert result.iterations < 30
 
 
-def test_an_optimizer_that_claims_convergence_the_tuner_cannot_confirm_is_reported_stalled():
+@pytest.mark.parametrize(
+    ("claimed", "expected", "in_message"),
+    [
+        # calls the second step converged by xtol, far from the optimum: the tuner cannot confirm it
+        (("converged", "xtol", "converged (xtol)"), ("stalled", "no_progress"), "no convergence test confirms it"),
+        # says it stalled: believed
+        (
+            ("stalled", "curvature", "the curvature turned negative"),
+            ("stalled", "curvature"),
+            "the curvature turned negative",
+        ),
+    ],
+    ids=["unconfirmed-convergence-is-stalled", "an-optimizer-stall-is-believed"],
+)
+def test_the_tuner_checks_what_the_optimizer_says_about_its_stop(claimed, expected, in_message):
     from difftune_torch.optim import GaussNewton
 
-    class Hasty(GaussNewton):  # calls the second step converged by xtol, far from the optimum
+    class Claiming(GaussNewton):
         def last_step_info(self):
             info = super().last_step_info()
             if info.n_steps >= 2:
-                info.status, info.stop_test, info.message = "converged", "xtol", "converged (xtol)"
+                info.status, info.stop_test, info.message = claimed
             return info
 
-    tuner, _ = _exact(lambda c: Hasty(c.gain_param_groups(), ftol=0.0, xtol=0.0, gtol=0.0))
+    tuner, _ = _exact(lambda c: Claiming(c.gain_param_groups(), ftol=0.0, xtol=0.0, gtol=0.0))
     result = tuner.run(30)
-    assert result.status == "stalled" and result.stop_test == "no_progress" and result.iterations == 2
-    assert "no convergence test confirms it" in result.message
-
-
-def test_an_optimizer_that_says_it_stalled_is_believed():
-    from difftune_torch.optim import GaussNewton
-
-    class Tired(GaussNewton):
-        def last_step_info(self):
-            info = super().last_step_info()
-            if info.n_steps >= 2:
-                info.status, info.stop_test, info.message = "stalled", "curvature", "the curvature turned negative"
-            return info
-
-    tuner, _ = _exact(lambda c: Tired(c.gain_param_groups(), ftol=0.0, xtol=0.0, gtol=0.0))
-    result = tuner.run(30)
-    assert result.status == "stalled" and result.stop_test == "curvature" and result.iterations == 2
-    assert "the curvature turned negative" in result.message
+    assert (result.status, result.stop_test, result.iterations) == (*expected, 2)
+    assert in_message in result.message
 
 
 def test_mispredicted_reductions_stall_the_run_with_the_likely_cause():
