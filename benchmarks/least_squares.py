@@ -34,7 +34,9 @@ and one gradient (a vector-Jacobian product, counted under ``njev``).
 ``nfev_to_solve`` is the count at which the RSS first met the solved test.
 Every method gets the same budget of residual evaluations, ``100·(n+1)``
 (``--budget-factor``); our optimizers stop earlier when a step reports
-``converged``/``stalled`` (or the decision ``converged``).  Wall times are
+``converged``/``stalled`` (or the decision ``converged``).  They check the
+budget between steps, so the trials of the last step may go past it; a case
+counts as solved only if the RSS met the test within the budget.  Wall times are
 medians over ``--repeats`` timed runs after one untimed warm-up run.
 
 Run
@@ -254,6 +256,12 @@ def run_method(method: str, problem: Problem, budget: int) -> tuple[float, _Coun
     raise ValueError(f"unknown method {method!r}; expected one of {list(OURS) + list(REFERENCE)}")
 
 
+def _solved_within(budget: int, f: float, count: _Counter) -> bool:
+    """Solved, and first solved within the budget: our optimizers check the budget between steps, so a
+    step's trials can go past it (scipy's ``max_nfev`` cannot); evaluations past it do not count."""
+    return is_solved(f, count.problem.f_min) and count.to_solve is not None and count.to_solve <= budget
+
+
 def benchmark(
     problems: list[Problem], methods: list[str], repeats: int, budget_factor: int, log=print, partial: str | None = None
 ) -> list[RunResult]:
@@ -283,7 +291,7 @@ def benchmark(
                 m=problem.m,
                 f_min=problem.f_min,
                 f_final=f,
-                solved=is_solved(f, problem.f_min),
+                solved=_solved_within(budget, f, count),
                 nfev=count.nfev,
                 njev=count.njev,
                 nfev_to_solve=count.to_solve,
@@ -529,9 +537,9 @@ def markdown(
         "",
         (
             "*Solved*: final RSS within a relative 1e-6 of the certified (NIST) or known (MGH) minimum, or ≤ 1e-10 "
-            "where that minimum is 0. *nfev*/*njev*: residual/Jacobian evaluations until the method stopped "
-            "(torch LBFGS: closure calls, each a residual and a gradient). *to solve*: residual evaluations until "
-            "the RSS first met the solved test (solved cases). Budget: "
+            "where that minimum is 0, first met within the budget. *nfev*/*njev*: residual/Jacobian evaluations "
+            "until the method stopped (torch LBFGS: closure calls, each a residual and a gradient). *to solve*: "
+            "residual evaluations until the RSS first met the solved test (solved cases). Budget: "
             f"{meta['budget_factor']}·(n+1) residual evaluations. Times: {timing}, then the median over cases."
         ),
         "",
