@@ -34,7 +34,9 @@ and one gradient (a vector-Jacobian product, counted under ``njev``).
 ``nfev_to_solve`` is the count at which the RSS first met the solved test.
 Every method gets the same budget of residual evaluations, ``100·(n+1)``
 (``--budget-factor``); our optimizers stop earlier when a step reports
-``converged``/``stalled`` (or the decision ``converged``).  Wall times are
+``converged``/``stalled`` (or the decision ``converged``).  They check the
+budget between steps, so the trials of the last step may go past it; a case
+counts as solved only if the RSS met the test within the budget.  Wall times are
 medians over ``--repeats`` timed runs after one untimed warm-up run.
 
 Run
@@ -254,6 +256,12 @@ def run_method(method: str, problem: Problem, budget: int) -> tuple[float, _Coun
     raise ValueError(f"unknown method {method!r}; expected one of {list(OURS) + list(REFERENCE)}")
 
 
+def _solved_within(budget: int, f: float, count: _Counter) -> bool:
+    """Solved, and first solved within the budget: our optimizers check the budget between steps, so a
+    step's trials can go past it (scipy's ``max_nfev`` cannot); evaluations past it do not count."""
+    return is_solved(f, count.problem.f_min) and count.to_solve is not None and count.to_solve <= budget
+
+
 def benchmark(
     problems: list[Problem], methods: list[str], repeats: int, budget_factor: int, log=print, partial: str | None = None
 ) -> list[RunResult]:
@@ -283,7 +291,7 @@ def benchmark(
                 m=problem.m,
                 f_min=problem.f_min,
                 f_final=f,
-                solved=is_solved(f, problem.f_min),
+                solved=_solved_within(budget, f, count),
                 nfev=count.nfev,
                 njev=count.njev,
                 nfev_to_solve=count.to_solve,
@@ -529,9 +537,9 @@ def markdown(
         "",
         (
             "*Solved*: final RSS within a relative 1e-6 of the certified (NIST) or known (MGH) minimum, or ≤ 1e-10 "
-            "where that minimum is 0. *nfev*/*njev*: residual/Jacobian evaluations until the method stopped "
-            "(torch LBFGS: closure calls, each a residual and a gradient). *to solve*: residual evaluations until "
-            "the RSS first met the solved test (solved cases). Budget: "
+            "where that minimum is 0, first met within the budget. *nfev*/*njev*: residual/Jacobian evaluations "
+            "until the method stopped (torch LBFGS: closure calls, each a residual and a gradient). *to solve*: "
+            "residual evaluations until the RSS first met the solved test (solved cases). Budget: "
             f"{meta['budget_factor']}·(n+1) residual evaluations. Times: {timing}, then the median over cases."
         ),
         "",
@@ -542,10 +550,11 @@ def markdown(
         "- Our optimizers get a memoising residual closure (a residual computed at an accepted trial point "
         "serves the next step's Jacobian, as MINPACK reuses it).",
         "- scipy receives the same autograd Jacobian (`jac=`), its default tolerances (1e-8), its default "
-        "scaling (`x_scale='jac'` since scipy 1.16, MINPACK's for `lm`) and the same budget (`max_nfev`); our "
-        "optimizers run with their default options and stopping tolerances (1e-8). A method named by its "
-        "class alone runs with its defaults (AdaptiveLevenbergMarquardt: Moré's scaling, `scaling='auto'`); "
-        "the other rows name the options that differ.",
+        "scaling (`lm`: MINPACK's, by the Jacobian's column norms, `x_scale='jac'`; `trf`: none, `x_scale=1`) "
+        "and the same budget (`max_nfev`); our optimizers run with their default options and stopping "
+        "tolerances (1e-8). A method named by its class alone runs with its defaults "
+        "(AdaptiveLevenbergMarquardt: `trust_region='auto'`, scipy trf's trust-region rules on these dense "
+        "models, `scaling=False`); the other rows name the options that differ.",
         "- The machine is shared: wall times carry the noise of other processes; counts do not.",
         "",
     ]
@@ -723,8 +732,9 @@ def _git() -> str:
 
 def _extra_methods() -> dict[str, Callable]:
     """Options of our optimizers beside their defaults: Moré's scaling for LM (at the paper's μ and at a
-    relative μ), ALM without it, the dogleg trust region, Moré's trust-region LM, and GaussNewton as the paper
-    states it (no line search) and without its step bound or its subspace fallback."""
+    relative μ), ALM's gain-ratio damping (with Moré's scaling and without), its trf trust region with Moré's
+    scaling, the dogleg trust region, MINPACK's trust-region LM ("ALM (trust region)"), and GaussNewton as the
+    paper states it (no line search) and without its step bound or its subspace fallback."""
     extra = {}
     lm = inspect.signature(dto.LevenbergMarquardt.__init__).parameters
     alm = inspect.signature(dto.AdaptiveLevenbergMarquardt.__init__).parameters
@@ -732,13 +742,15 @@ def _extra_methods() -> dict[str, Callable]:
     if "scaling" in lm:
         extra["LM (Moré scaling)"] = _ours(dto.LevenbergMarquardt, scaling=True)
         extra["LM (Moré scaling, μ = 1e-6)"] = _ours(dto.LevenbergMarquardt, scaling=True, damping=1e-6)
-    if "scaling" in alm:
-        extra["ALM (no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, scaling=False)
+    if "trust_region" in alm:  # the gain-ratio damping, with Moré's scaling (the earlier default) and without
+        extra["ALM (gain-ratio damping)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region=False, scaling="auto")
+        extra["ALM (no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region=False, scaling=False)
+        extra["ALM (trf, Moré scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region="trf", scaling="auto")
     if "dogleg" in alm:
-        extra["ALM (dogleg)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True)
+        extra["ALM (dogleg)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True, scaling="auto")
         extra["ALM (dogleg, no scaling)"] = _ours(dto.AdaptiveLevenbergMarquardt, dogleg=True, scaling=False)
     if "trust_region" in alm:
-        extra["ALM (trust region)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region=True)
+        extra["ALM (trust region)"] = _ours(dto.AdaptiveLevenbergMarquardt, trust_region="minpack", scaling="auto")
     if "safeguard" in gn:
         extra["GaussNewton (paper)"] = _ours(dto.GaussNewton, safeguard=False)
     if "max_step" in gn:
