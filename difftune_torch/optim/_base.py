@@ -815,23 +815,32 @@ class LeastSquaresOptimizer(Optimizer):
         dense = not isinstance(model.factor, JacobianOperator)
         if dense and "start_rank" not in st:  # what J looked like where the problem started
             st["start_rank"], st["start_loss"] = (
-                la.pseudo_rank(_masked(model, (~pinned).to(g.dtype))),
+                la.pseudo_rank(model),
                 model.loss.clone(),
             )
         gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
         st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
-        if dense and bool((gtol_hit & (model.loss > 0)).any()):
-            # stationary where J lost rank on the way and the residual is not at round-off of the start's: the
-            # model degenerated (parameters running to an asymptote, an underflowed exponential), no minimum
-            rank = la.pseudo_rank(_masked(model, (~pinned).to(g.dtype)))
-            eps = torch.finfo(g.dtype).eps
-            lost = (rank < st["start_rank"].to(rank)) & (model.loss > eps * eps * st["start_loss"].to(g.dtype))
-            degenerate = gtol_hit & lost
-            code = torch.where(degenerate, torch.full_like(code, STOP_TESTS.index("degenerate")), code)
-            st["stop_rank"] = torch.where(degenerate, rank, st.get("stop_rank", torch.zeros_like(rank)).to(rank))
-            gtol_hit = gtol_hit & ~degenerate
         code = torch.where(gtol_hit, torch.full_like(code, 3), code)
-        return code
+        # ftol/xtol of a step taken unevaluated fired at this evaluation; gtol just now
+        fresh = _is_converged(code) & (st["stop_code"].to(code.device) == 0)
+        return self._degenerate(st, model, code, fresh)
+
+    def _degenerate(self, st: dict, model: QuadraticModel, code: Tensor, fired: Tensor) -> Tensor:
+        """Turn the convergence tests in ``fired`` into the stall ``"degenerate"`` where ``J`` (at the model's
+        point, bounds or not) has a lower pseudo-rank than at the problem's first step while the
+        residual is not at round-off of the start's (``L > eps² L₀``): a stationary point or vanishing steps
+        there are an asymptote of a degenerating model, not a minimum; returns the stop codes ``(B,)``."""
+        if isinstance(model.factor, JacobianOperator) or "start_rank" not in st:
+            return code
+        if not bool((fired & (model.loss > 0)).any()):
+            return code
+        g = model.grad
+        rank = la.pseudo_rank(model)
+        eps = torch.finfo(g.dtype).eps
+        lost = (rank < st["start_rank"].to(rank)) & (model.loss > eps * eps * st["start_loss"].to(g.dtype))
+        degenerate = fired & lost
+        st["stop_rank"] = torch.where(degenerate, rank, st.get("stop_rank", torch.zeros_like(rank)).to(rank))
+        return torch.where(degenerate, torch.full_like(code, STOP_TESTS.index("degenerate")), code)
 
     def _run_trials(
         self,
@@ -965,6 +974,7 @@ class LeastSquaresOptimizer(Optimizer):
             xtol_hit = small & (code == 0) & (t.actual >= 0)
             code = torch.where(xtol_hit, torch.full_like(code, 2), code)
             st["stop_value"] = torch.where(xtol_hit, relative_step, st["stop_value"])
+            code = self._degenerate(st, model, code, (ftol_hit | xtol_hit) & _is_converged(code))
         else:  # judged at the next evaluation, when the loss at the new point is known
             st["check_previous"] = active & t.accepted
             st["previous_loss"] = model.loss.clone()
@@ -1236,10 +1246,11 @@ class LeastSquaresOptimizer(Optimizer):
         if test == "degenerate":
             rank, start = value if isinstance(value, tuple) else ("?", "?")
             return (
-                f"stalled (degenerate): the gradient is orthogonal to the residual to within gtol={o['gtol']:g}, "
-                f"but J has lost rank on the way (pseudo-rank {rank}, {start} at the start) at a residual far from "
-                "zero: the model degenerates here (parameters running off to an asymptote, an exponential that "
-                "underflowed), which is no minimum; check θ for huge entries and start elsewhere"
+                "stalled (degenerate): a convergence test holds here (the gradient orthogonal to the residual, or "
+                f"steps that no longer lower the loss), but J has lost rank on the way (pseudo-rank {rank}, {start} "
+                "at the start) at a residual far from zero: the model degenerates here (parameters running off to "
+                "an asymptote, an exponential that underflowed), which is no minimum; check θ for huge entries and "
+                "start elsewhere"
             )
         if test == "step_collapse" and crawled:
             return (

@@ -26,9 +26,9 @@ def _linear(m=8, p=3, seed=0):
     return torch.randn(m, p, generator=g, dtype=DT), torch.randn(m, generator=g, dtype=DT)
 
 
-def _fit(cls, steps=60, **kw):
+def _fit(cls, steps=60, start=(1.0, 0.5), **kw):
     t, y = exp_fit_data()
-    ab = torch.nn.Parameter(torch.tensor([1.0, 0.5], dtype=DT))
+    ab = torch.nn.Parameter(torch.tensor(start, dtype=DT))
     c = torch.nn.Parameter(torch.zeros(1, dtype=DT))
     opt = cls([ab, c], **kw)
     for _ in range(steps):
@@ -59,10 +59,22 @@ def test_ftol_fires_on_a_curve_fit_with_residual_at_the_optimum(cls):
 
 
 def test_ftol_of_a_method_without_trial_evaluations_is_judged_at_the_next_step():
-    opt, _ab, _ = _fit(GN, 60, safeguard=False, xtol=0.0, gtol=0.0)
+    # from (1, 0.5) the full steps run off to a → 0, b → −11, where J lost rank (a "degenerate" stall);
+    # from (2, 1) they reach the minimum
+    opt, _ab, _ = _fit(GN, 60, start=(2.0, 1.0), safeguard=False, xtol=0.0, gtol=0.0)
     info = opt.last_step_info()
     assert (info.status, info.stop_test, info.decision) == ("converged", "ftol", "converged")
     assert info.step_norm == 0.0 and info.n_evals == 1
+
+
+def test_ftol_where_j_lost_rank_on_the_way_is_a_degenerate_stall_not_convergence():
+    # from (1, 0.5) the paper's full steps run off to a → 0, b → −11: the model is the constant c, the loss
+    # 12.7 (the minimum is 1.4e-3), cond(J) ~ 1e16, and the steps no longer lower the loss
+    opt, ab, _ = _fit(GN, 60, safeguard=False, xtol=0.0, gtol=0.0)
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test) == ("stalled", "degenerate"), info.message
+    assert info.loss > 10.0 and abs(ab[0].item()) < 1e-10
+    assert "pseudo-rank 2, 3 at the start" in info.message
 
 
 def test_xtol_fires_when_the_steps_become_negligible():
