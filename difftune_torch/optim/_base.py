@@ -76,7 +76,8 @@ class StepInfo:
     ``status`` is ``"running"``, ``"converged"`` (``stop_test`` names the test
     that fired: ``"ftol"``, ``"xtol"`` or ``"gtol"``) or ``"stalled"``
     (``stop_test`` names the cause: ``"step_collapse"``, ``"curvature"``,
-    ``"no_progress"`` or ``"zero_step"``); ``message`` says it in one sentence.
+    ``"no_progress"``, ``"zero_step"``, ``"flat"`` or ``"degenerate"``); ``message`` says it in one
+    sentence.
     """
 
     loss: Any  #: loss at the start point
@@ -241,7 +242,17 @@ class LeastSquaresOptimizer(Optimizer):
     is not zero (``"zero_step"``), the Jacobian (and so the gradient) is zero on
     the free components at a non-zero loss (``"flat"``, checked before
     ``gtol``), or a leaf says so
-    (:meth:`mark_stalled`, e.g. BFGS on ``sᵀy ≤ 0``: ``"curvature"``).  Once a
+    (:meth:`mark_stalled`, e.g. BFGS on ``sᵀy ≤ 0``: ``"curvature"``).  A
+    convergence test (``gtol``, ``ftol``, ``xtol``) that fires where ``J`` has a
+    lower pseudo-rank than at the problem's first step (the cut-off of
+    :func:`solve_least_squares`) while ``L > eps²·L₀`` (the residual is not at
+    round-off of the start's) reports ``"stalled"`` (``"degenerate"``) instead:
+    there the model has degenerated (parameters running off to an asymptote, an
+    exponential that underflowed) and no minimum is attained.  With
+    :attr:`short_step_stall` (GaussNewton's line search), :attr:`stall_after`
+    accepted steps in a row no longer than the ``step_collapse`` radius (in the
+    ``xtol`` metric ``‖D·‖``) while ``xtol`` did not fire also end as
+    ``"step_collapse"``, the message saying so.  Once a
     problem has converged or stalled, further :meth:`step` calls do not move
     its θ; when every problem has stopped a step costs one loss-only evaluation
     (and no Jacobian).  :meth:`resume` clears the stop.

@@ -251,10 +251,12 @@ class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
       constant between ``c₁/2`` and ``c₁``).  Otherwise ``t`` is shrunk by the minimiser of the
       parabola through ``L(θ)``, the slope ``gᵀs`` and the trial loss, kept in ``[0.1, ½]``
       (½ for an inf/NaN trial; Nocedal & Wright §3.5), at most ``max_backtracks`` times.
-    * **Step bound.**  A trial step is at most ``max_step · ‖Dθ‖`` long, ``‖D·‖`` the norm scaled
-      by ``J``'s column norms (MINPACK's scaling, which the ``xtol`` test uses), so that one step
-      cannot throw θ far past where the model was taken (e.g. onto a plateau where an
-      exponential underflows); no bound where ``Dθ = 0`` or ``max_step=None``.
+    * **Step bound.**  A trial step is at most ``max(max_step · ‖Dθ‖, GROWTH · ℓ)`` long, ``‖D·‖``
+      the norm scaled by ``J``'s column norms (MINPACK's scaling, which the ``xtol`` test uses) and
+      ``ℓ`` the scaled length of the last accepted step (so that steps that work may grow and θ can
+      pass through 0), so that one step cannot throw θ far past where the model was taken (e.g.
+      onto a plateau where an exponential underflows); no bound where both are 0 or with
+      ``max_step=None``.
     * **Subspace fallback** (``subspace=True``; Lindström & Wedin's subspace minimisation, as in
       ELSUNC/ENLSIP).  ``ε_k = −Σ_{i≤k} cᵢ vᵢ`` is the minimiser of the model over the ``k``
       dominant right singular directions (:func:`gauss_newton_spectrum`; ``ε_rank = ε*``).  A
@@ -294,6 +296,7 @@ class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
     MIN_SHRINK, MAX_SHRINK = 0.1, 0.5
     #: a rejected trial that would shrink ``t`` below this fraction of ``ε_k`` drops a direction
     SUBSPACE_FRACTION = 1e-3
+    #: the step bound is at least ``GROWTH`` times the scaled length of the last accepted step
     GROWTH = 2.0
 
     def __init__(
