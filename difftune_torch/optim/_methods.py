@@ -263,7 +263,8 @@ class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
       step starts with ``k`` the pseudo-rank; when a rejected trial would shrink ``t`` below
       :attr:`SUBSPACE_FRACTION` of ``ε_k``, the direction is dominated by small singular values
       that the loss does not follow, and the step goes on along ``ε_{k−1}`` from the step's first
-      fraction instead.  Matrix-free (no SVD) the full direction is kept.
+      fraction instead; once ``ε₁`` has failed too, it goes back to ``ε_rank`` and shrinks on from
+      where it left it.  Matrix-free (no SVD) the full direction is kept.
     * **Warm start.**  A step's first ``t`` is twice the fraction the previous step accepted (at
       most 1), or half the last one tried after a step whose every trial failed.
 
@@ -405,15 +406,30 @@ class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
             last = state.get("accepted_length", torch.zeros_like(length)).to(length)
             state["accepted_length"] = torch.where(ok, length, last)
         fraction = shrink * used
-        rank = state["rank"]
-        drop = pending & ~ok & (fraction < self.SUBSPACE_FRACTION) & (rank > 1)
-        state["rank"] = torch.where(drop, rank - 1, rank)
-        fraction = torch.where(drop, state["first_fraction"], fraction)
-        state["fraction"] = torch.where(pending & ~ok, fraction, state["fraction"])
+        state["fraction"] = torch.where(
+            pending & ~ok, self._subspace_fallback(state, pending & ~ok, fraction), fraction
+        )
         return ok
 
+    def _subspace_fallback(self, state: dict, failed: Tensor, fraction: Tensor) -> Tensor:
+        """Where a failed trial's next fraction is below :attr:`SUBSPACE_FRACTION`: one direction fewer
+        (from the step's first fraction), or, once the one-dimensional direction has failed too, back to
+        the full direction from the fraction where it was left; returns the next fractions ``(B,)``."""
+        rank = state["rank"]
+        none = torch.zeros_like(failed)
+        dropped, exhausted = state.get("dropped", none), state.get("exhausted", none)
+        low = failed & (fraction < self.SUBSPACE_FRACTION) & ~exhausted
+        drop, back = low & (rank > 1), low & (rank == 1) & dropped
+        state["left_at"] = torch.where(drop & ~dropped, fraction, state.get("left_at", fraction))
+        state["dropped"], state["exhausted"] = dropped | drop, exhausted | back
+        full = torch.full_like(rank, torch.iinfo(rank.dtype).max)  # clipped to the pseudo-rank by _direction
+        state["rank"] = torch.where(drop, rank - 1, torch.where(back, full, rank))
+        fraction = torch.where(drop, state["first_fraction"], fraction)
+        return torch.where(back, state["left_at"], fraction)
+
     def finish(self, state: dict, decision: Tensor) -> None:
-        for key in ("fraction", "first_fraction", "used_fraction", "slope", "rank", "step_bound", "scale"):
+        step_keys = ("fraction", "first_fraction", "used_fraction", "slope", "rank", "step_bound", "scale")
+        for key in (*step_keys, "dropped", "exhausted", "left_at"):
             state.pop(key, None)
 
 
