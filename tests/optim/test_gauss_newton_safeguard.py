@@ -103,6 +103,22 @@ def test_the_subspace_fallback_drops_a_direction_the_loss_does_not_follow():
     assert y[0].item() < 1e-3  # the full direction only allows a sliver of the step
 
 
+def test_after_the_last_subspace_direction_fails_the_full_direction_is_shrunk_on():
+    # J = diag(1, 1e-3) at 0 and r = (1e-6, 1e-3): the full direction (−1e-6, −1) lowers the loss only below
+    # t ≈ 1e-4, the dominant direction (−1e-6, 0) only below t ≈ 1e-6 (the 1e12·x₀² term); after both fell
+    # below 1e-3 the full direction is taken up again where it was left and accepted near t = 5e-5
+    def residual(x):
+        return torch.stack([x[0] + 1e-6 + 1e12 * x[0] ** 2, 1e-3 * x[1] + 1e-3 + 10.0 * x[1] ** 2])
+
+    x = torch.nn.Parameter(torch.zeros(2, dtype=DT))
+    opt = GN([x], max_step=None)
+    opt.step(lambda: residual(x))
+    info = opt.last_step_info()
+    assert info.decision == "accepted"
+    assert -1e-4 < x[1].item() < -1e-5  # along the full direction (the dominant one leaves x₁ at 0)
+    assert info.actual_reduction > 1e-11  # the dominant direction's best gain is below 1e-18
+
+
 def test_the_safeguarded_step_never_raises_the_loss_where_the_full_step_leaves_the_finite_region():
     """BoxBOD from NIST's first start: the full Gauss-Newton step overflows the exponential."""
     problem = next(p for p in nist_problems(("BoxBOD",)) if p.start == "start 1")
