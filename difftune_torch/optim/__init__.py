@@ -20,7 +20,14 @@ from ._base import (
 )
 from ._closure import ModelClosure
 from ._flat import flatten_parameters, unflatten_parameters
-from ._linalg import cgls, solve_damped, solve_least_squares, trf_trust_region_step, trust_region_lm_step
+from ._linalg import (
+    cgls,
+    gauss_newton_spectrum,
+    solve_damped,
+    solve_least_squares,
+    trf_trust_region_step,
+    trust_region_lm_step,
+)
 from ._methods import (
     BFGS,
     AdaptiveLevenbergMarquardt,
@@ -75,6 +82,7 @@ __all__ = [
     "cgls",
     "dogleg_step",
     "flatten_parameters",
+    "gauss_newton_spectrum",
     "irls_weights",
     "robust_loss",
     "solve_damped",

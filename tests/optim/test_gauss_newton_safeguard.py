@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from difftune_torch.optim import GN, NonFiniteLossError, QuadraticModel
+from difftune_torch.optim import GN, NonFiniteLossError, QuadraticModel, gauss_newton_spectrum, solve_least_squares
 from difftune_torch.optim.problem_sets import mgh_problems, nist_problems
 from tests.optim.helpers import DT
 
@@ -27,6 +27,22 @@ def _run(problem, budget=None, **options):
             break
     with torch.no_grad():
         return float((problem.residual(x) ** 2).sum()), info, calls
+
+
+def test_the_spectrum_recombines_to_the_gauss_newton_step_and_its_truncations():
+    g = torch.Generator().manual_seed(3)
+    J = torch.randn(1, 7, 3, generator=g, dtype=DT) * torch.tensor([1.0, 1e-2, 1e-4], dtype=DT)
+    r = torch.randn(1, 7, generator=g, dtype=DT)
+    factor = QuadraticModel((r * r).sum(-1), 2.0 * torch.einsum("bm,bmp->bp", r, J), factor=J, qtr=r)
+    gram = QuadraticModel(factor.loss, factor.grad, J.transpose(-1, -2) @ J)
+    for model in (factor, gram):
+        basis, coeff, rank = gauss_newton_spectrum(model)
+        assert rank.tolist() == [3]
+        torch.testing.assert_close(-(basis @ coeff[..., None])[..., 0], solve_least_squares(model), rtol=1e-8, atol=0)
+    # ε₁ minimises ‖J ε + r‖ over the dominant right singular direction v₁: −(u₁ᵀr/σ₁) v₁
+    u, s, vh = torch.linalg.svd(J[0], full_matrices=False)
+    basis, coeff, _ = gauss_newton_spectrum(factor)
+    torch.testing.assert_close(-basis[0, :, 0] * coeff[0, 0], -(u[:, 0] @ r[0]) / s[0] * vh[0], rtol=1e-12, atol=0)
 
 
 def test_a_rising_step_is_shrunk_by_the_interpolated_factor():
