@@ -330,10 +330,11 @@ def trf_trust_region_step(
     ``[l, u]``, ``u = ‖½g‖/Δ`` and ``l = −φ(0)/φ'(0)`` for full rank (else 0), is tightened by
     ``l ← max(l, λ − φ/φ')`` and by ``u ← λ`` where ``φ < 0``, and a ``λ`` outside it is reset to
     ``max(10⁻³ u, √(l u))``.  ``start`` is the first guess (the previous ``λ``; reset in the same way,
-    and when it is 0 for a rank-deficient ``G``).  The step is then rescaled to ``‖ε‖ = Δ`` exactly; a
-    ``λ ≤ 0`` after the last update (a singular ``G`` whose minimum-norm Gauss-Newton step is shorter
-    than Δ) is taken as 0: that minimum-norm step, rescaled.  (J. J. Moré, "The Levenberg-Marquardt
-    algorithm: implementation and theory", 1978, on one SVD of ``J``, as scipy's ``trf`` solves it.)"""
+    and when it is 0 for a rank-deficient ``G``).  The damped step is then rescaled to ``‖ε‖ = Δ`` exactly;
+    a ``λ ≤ 0`` after the last update (a singular ``G`` whose minimum-norm Gauss-Newton step is shorter
+    than Δ, so the model's minimum lies inside the region) is taken as 0: that minimum-norm step as it
+    is.  (J. J. Moré, "The Levenberg-Marquardt algorithm: implementation and theory", 1978, on one SVD
+    of ``J``, as scipy's ``trf`` solves it.)"""
     if not bool((torch.isfinite(radius) & (radius > 0)).all()):
         raise ValueError(f"trf_trust_region_step: every radius must be positive and finite, got {radius.tolist()}")
     sig2, a, basis, keep = _spectral_model(model)
@@ -371,12 +372,13 @@ def trf_trust_region_step(
         lam = torch.where(active, lam - (phi + radius) * ratio / radius, lam)
         done = done | (active & (phi.abs() < tolerance * radius))
     # the last Newton update can leave λ ≤ 0 where G is singular and the minimum-norm Gauss-Newton step is
-    # shorter than Δ (φ < 0 for every λ ≥ 0): λ = 0 then, the minimum-norm step (rescaled below)
+    # shorter than Δ (φ < 0 for every λ ≥ 0): the model's minimum lies inside the region, so λ = 0 and that
+    # step as it is (stretched to Δ it would overshoot the minimum, and beyond twice it raise the model)
     damped = ~use_gn & (a_norm > 0) & (lam > 0)
     lam = torch.where(damped, lam, torch.zeros_like(lam))
     shift = torch.where(damped, lam, torch.ones_like(lam))
     coeff = torch.where(damped[:, None], a / (sig2 + shift[:, None]), gn_coeff)
     length = coeff.norm(dim=-1)
-    stretch = ~use_gn & (length > 0)
+    stretch = damped & (length > 0)
     rescale = torch.where(stretch, radius / torch.where(length > 0, length, torch.ones_like(length)), 1.0)
     return -bmv(basis, coeff * rescale[:, None]), lam

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from difftune_torch.optim import QuadraticModel
@@ -74,6 +74,8 @@ def test_linear_problems(seed, m, p, log_cond, name, bounded):
     name=st.sampled_from(sorted(OPTIMIZERS)),
     bounded=st.booleans(),
 )
+# a bound pins one of two parameters: the masked model is singular and its minimum-norm step fits the region
+@example(seed=250, m=6, p=2, log_cond=6, name="ALM", bounded=True)
 def test_nonlinear_problems(seed, m, p, log_cond, name, bounded):
     A, b, x0, lower, upper = _problem(seed, m, p, log_cond)
     x = torch.nn.Parameter(x0.clone())

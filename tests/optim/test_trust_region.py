@@ -170,17 +170,19 @@ def test_the_trf_step_takes_gauss_newton_only_inside_the_radius_and_at_full_rank
         torch.testing.assert_close(step[0], gn[0], rtol=1e-9, atol=1e-12)
         steps.append(step)
     torch.testing.assert_close(steps[0], steps[1], rtol=1e-7, atol=1e-10)
-    # two residuals, three parameters: G is singular, so even a radius the minimum-norm Gauss-Newton
-    # step fits in gets a damped step of length Δ
+    # two residuals, three parameters: G is singular, and the minimum-norm Gauss-Newton step fits in
+    # the radius: the model's minimum lies inside the region
     g = torch.Generator().manual_seed(4)
     jac, r = torch.randn(1, 2, 3, generator=g, dtype=DT), torch.randn(1, 2, generator=g, dtype=DT)
     wide = QuadraticModel.from_residuals(r, jac, square_root=True)
     radius = 2.0 * solve_least_squares(wide).norm(dim=-1)
     gn = solve_least_squares(wide)
     step, lam = trf_trust_region_step(wide, radius, torch.zeros_like(radius))
-    # φ(λ) < 0 for every λ ≥ 0 here, so Newton's λ ends at 0: the minimum-norm step, stretched to Δ
+    # φ(λ) < 0 for every λ ≥ 0 here, so Newton's λ ends at 0: the minimum-norm step as it is (stretched
+    # to Δ = 2‖ε‖ it would land where the model is back at L, and beyond that above it)
     assert lam.item() == 0.0
-    torch.testing.assert_close(step, 2.0 * gn, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(step, gn, rtol=1e-12, atol=1e-15)
+    assert (wide.loss - wide.predicted_loss(step)).item() > 0
 
 
 def test_the_trf_step_refuses_a_radius_that_is_not_positive():
