@@ -627,7 +627,8 @@ def markdown(
 
 
 def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool | None]]:
-    """The acceptance checks, each as (what, measured, met); ``met`` is None where the run lacks the data."""
+    """The acceptance checks, each as (what, measured, met); ``met`` is None where the run lacks the data
+    or the row is shown for comparison only."""
     out: list[tuple[str, str, bool | None]] = []
     alm, gn = "AdaptiveLevenbergMarquardt", "GaussNewton"
 
@@ -661,11 +662,13 @@ def targets(results: list[RunResult], large: dict) -> list[tuple[str, str, bool 
             continue
         solved = sum(r.solved for r in hi.values())
         every = [r for r in results if r.method == method and r.family.startswith("nist-")]
+        target = method == gn  # the paper's unchecked step is shown beside it, not held to the target
         out.append(
             (
-                f"NIST higher difficulty: {method} solves ≥ 14 of its 16 cases",
+                f"NIST higher difficulty: {method} solves ≥ 14 of its 16 cases"
+                + ("" if target else " (for comparison, not a target)"),
                 f"{solved} / {len(hi)} (all NIST: {sum(r.solved for r in every)} / {len(every)})",
-                solved >= 14,
+                solved >= 14 if target else None,
             )
         )
     mgh_alm, mgh_trf = rows(alm, "mgh"), rows("scipy trf", "mgh")
