@@ -21,6 +21,7 @@ OPTIMIZERS = {
     "LS": lambda params, **kw: LineSearch(params, **kw),
     "LS-paper": lambda params, **kw: LineSearch(params, safeguard=False, **kw),
     "GN": lambda params, **kw: GaussNewton(params, **kw),
+    "GN-paper": lambda params, **kw: GaussNewton(params, safeguard=False, **kw),
     "LM": lambda params, **kw: LevenbergMarquardt(params, damping=0.01, **kw),
     "ALM": lambda params, **kw: AdaptiveLevenbergMarquardt(params, **kw),
     "ALM-damping": lambda params, **kw: AdaptiveLevenbergMarquardt(params, trust_region=False, scaling="auto", **kw),

@@ -204,9 +204,9 @@ def test_residual_and_model_closures_agree(name):
         m = exp_model(ab2.detach()[None], c2.detach()[None], t, y[None], square_root=True)
         return QuadraticModel(m.loss[0], m.grad[0], factor=m.factor[0], qtr=m.qtr[0])
 
-    # GN has no acceptance test and leaves for cond(G) ~ 1e29 at the third step, where autograd's
-    # and the analytic J's round-off give different steps: compared over its first two steps only
-    for _ in range(2 if name == "GN" else 4):
+    # the paper's GN has no acceptance test and leaves for cond(G) ~ 1e29 at the third step, where
+    # autograd's and the analytic J's round-off give different steps: compared over its first two steps
+    for _ in range(2 if name == "GN-paper" else 4):
         o1.step(lambda: exp_residuals(ab, c, t, y))
         o2.step(model)
     torch.testing.assert_close(ab.detach(), ab2.detach(), rtol=1e-10, atol=1e-12)

@@ -49,7 +49,7 @@ def test_bad_square_root_shapes_raise(kwargs, match):
         QuadraticModel(torch.tensor(1.0, dtype=DT), torch.zeros(3, dtype=DT), **kwargs)
 
 
-@pytest.mark.parametrize("name", ["LS", "GN", "LM", "ALM", "BFGS"])
+@pytest.mark.parametrize("name", ["LS", "GN", "GN-paper", "LM", "ALM", "BFGS"])
 def test_factor_model_gives_the_gram_model_step(name):
     from tests.optim.helpers import OPTIMIZERS
 
