@@ -29,6 +29,12 @@ def default_rcond(p: int, dtype: torch.dtype) -> float:
     return max(p, 1) * torch.finfo(dtype).eps
 
 
+def kept_directions(values: Tensor, rcond: float) -> Tensor:
+    """The singular values of a factor (or eigenvalues of ``G``) ``(B, q)`` a Gauss-Newton step keeps: positive
+    and above ``rcond`` times the largest."""
+    return (values > rcond * values.amax(-1, keepdim=True)) & (values > 0)
+
+
 def pinv_solve(gram: Tensor, rhs: Tensor, rcond: float) -> Tensor:
     """``G⁺ rhs`` for symmetric positive semi-definite ``G (B, p, p)``.
 
@@ -37,8 +43,7 @@ def pinv_solve(gram: Tensor, rhs: Tensor, rcond: float) -> Tensor:
     minimum-norm least-squares solution instead of an error or a NaN.
     """
     evals, evecs = torch.linalg.eigh(symmetrize(gram))
-    lam_max = evals.amax(-1, keepdim=True)
-    keep = (evals > rcond * lam_max) & (evals > 0)
+    keep = kept_directions(evals, rcond)
     inv = torch.where(keep, 1.0 / torch.where(keep, evals, torch.ones_like(evals)), torch.zeros_like(evals))
     coeff = (evecs.transpose(-1, -2) @ rhs.unsqueeze(-1)).squeeze(-1) * inv
     return bmv(evecs, coeff)
@@ -140,7 +145,7 @@ def solve_least_squares(model, rcond: float | None = None) -> Tensor:
     if rcond is None:
         rcond = default_rcond_svd(k, p, factor.dtype)
     u, sv, vh = svd_of(model)
-    keep = (sv > rcond * sv.amax(-1, keepdim=True)) & (sv > 0)
+    keep = kept_directions(sv, rcond)
     safe = torch.where(keep, sv, torch.ones_like(sv))
     if model.qtr is not None:
         coeff = torch.where(
@@ -158,10 +163,10 @@ def pseudo_rank(model) -> Tensor:
     if factor is None:
         evals = torch.linalg.eigvalsh(symmetrize(model.gram))
         cut = default_rcond(evals.shape[-1], evals.dtype)
-        return ((evals > cut * evals.amax(-1, keepdim=True)) & (evals > 0)).sum(-1)
+        return kept_directions(evals, cut).sum(-1)
     k, p = factor.shape[-2:]
     sv = svd_of(model)[1]
-    return ((sv > default_rcond_svd(k, p, sv.dtype) * sv.amax(-1, keepdim=True)) & (sv > 0)).sum(-1)
+    return kept_directions(sv, default_rcond_svd(k, p, sv.dtype)).sum(-1)
 
 
 def gauss_newton_spectrum(model, rcond: float | None = None) -> tuple[Tensor, Tensor, Tensor] | None:
@@ -181,14 +186,14 @@ def gauss_newton_spectrum(model, rcond: float | None = None) -> tuple[Tensor, Te
         evals, evecs = torch.linalg.eigh(symmetrize(model.gram))
         evals, basis = evals.flip(-1), evecs.flip(-1)
         cut = default_rcond(p, model.grad.dtype) if rcond is None else rcond
-        keep = (evals > cut * evals[..., :1]) & (evals > 0)
+        keep = kept_directions(evals, cut)
         safe = torch.where(keep, evals, torch.ones_like(evals))
         coeff = torch.where(keep, 0.5 * bmv(basis.transpose(-1, -2), model.grad) / safe, torch.zeros_like(evals))
         return basis, coeff, keep.sum(-1)
     k, p = factor.shape[-2:]
     cut = default_rcond_svd(k, p, factor.dtype) if rcond is None else rcond
     u, sv, vh = svd_of(model)
-    keep = (sv > cut * sv.amax(-1, keepdim=True)) & (sv > 0)
+    keep = kept_directions(sv, cut)
     safe = torch.where(keep, sv, torch.ones_like(sv))
     if model.qtr is not None:
         coeff = (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1) / safe
@@ -247,14 +252,19 @@ def _spectral_model(model) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     if factor is not None and isinstance(factor, Tensor) and model.qtr is not None:
         u, sv, vh = svd_of(model)
         k, p = factor.shape[-2:]
-        keep = (sv > default_rcond_svd(k, p, sv.dtype) * sv.amax(-1, keepdim=True)) & (sv > 0)
+        keep = kept_directions(sv, default_rcond_svd(k, p, sv.dtype))
         a = sv * (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1)
         return sv * sv, a, vh.transpose(-1, -2), keep
     evals, evecs = torch.linalg.eigh(symmetrize(model.gram))
     evals = evals.clamp_min(0.0)
-    keep = (evals > default_rcond(evals.shape[-1], evals.dtype) * evals.amax(-1, keepdim=True)) & (evals > 0)
+    keep = kept_directions(evals, default_rcond(evals.shape[-1], evals.dtype))
     a = 0.5 * (evecs.transpose(-1, -2) @ model.grad.unsqueeze(-1)).squeeze(-1)
     return evals, a, evecs, keep
+
+
+def _default_lm_parameter(lower: Tensor, upper: Tensor) -> Tensor:
+    """``λ = max(10⁻³ u, √(l u))``, the secular-equation iteration's restart inside the bracket ``[l, u]``."""
+    return torch.maximum(1e-3 * upper, (lower * upper).sqrt())
 
 
 def trust_region_lm_step(
@@ -286,7 +296,7 @@ def trust_region_lm_step(
     upper = a.norm(dim=-1) / radius
     lam = start.to(radius)
     outside = ~((lam > lower) & (lam < upper))
-    lam = torch.where(outside, torch.maximum(1e-3 * upper, (lower * upper).sqrt()), lam)
+    lam = torch.where(outside, _default_lm_parameter(lower, upper), lam)
     done = gn_norm <= (1.0 + tolerance) * radius
     lam = torch.where(done, torch.zeros_like(lam), lam)
     for _ in range(iterations):
@@ -304,16 +314,12 @@ def trust_region_lm_step(
         s3 = (a * a / (denom * denom * denom)).sum(-1)
         newton = lam + phi / radius * norm**2 / torch.where(s3 > 0, s3, torch.ones_like(s3))
         inside = (newton > lower) & (newton < upper)
-        newton = torch.where(inside, newton, torch.maximum(1e-3 * upper, (lower * upper).sqrt()))
+        newton = torch.where(inside, newton, _default_lm_parameter(lower, upper))
         lam = torch.where(move, torch.maximum(lower, newton), lam)
     coeff = torch.where(
         (lam > 0)[:, None], a / (sig2 + torch.where(lam > 0, lam, torch.ones_like(lam))[:, None]), gn_coeff
     )
     return -bmv(basis, coeff), lam
-
-
-def _default_lm_parameter(lower: Tensor, upper: Tensor) -> Tensor:
-    return torch.maximum(1e-3 * upper, (lower * upper).sqrt())
 
 
 def trf_trust_region_step(

@@ -74,6 +74,19 @@ def _scaled_model(model: QuadraticModel, state: dict) -> tuple[QuadraticModel, T
     return cached
 
 
+def _scaled_norm(v: Tensor, state: dict) -> Tensor:
+    """``‖D^{½} v‖`` ``(B,)`` in Moré's scaling kept in the state (``‖v‖`` without scaling)."""
+    if "scale_diag" in state:
+        v = v * state["scale_diag"].to(v).sqrt()
+    return v.norm(dim=-1)
+
+
+def _initial_radius(theta: Tensor, state: dict, factor: float) -> Tensor:
+    """``Δ₀ = factor · ‖D^{½} θ₀‖`` ``(B,)``, ``factor`` where that norm is 0."""
+    size = _scaled_norm(theta, state)
+    return torch.where(size > 0, factor * size, torch.full_like(size, factor))
+
+
 def dogleg_step(model: QuadraticModel, radius: Tensor) -> Tensor:
     """Powell's dogleg in the trust region ``‖ε‖ ≤ radius`` ``(B,)``: the Gauss-Newton step if it fits,
     else the point where the path from the Cauchy point (the model's minimiser along ``−g``) to the
@@ -678,10 +691,7 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         return step if inv is None else step * inv
 
     def _judge_dogleg(self, state: dict, rho: Tensor, ok: Tensor, pending: Tensor) -> None:
-        step = state["step"]
-        if "scale_diag" in state:
-            step = step * state["scale_diag"].to(step).sqrt()
-        length = step.norm(dim=-1)
+        length = _scaled_norm(state["step"], state)
         radius = state["radius"]
         shrink = ~(rho >= 0.25)
         grow = (rho > 0.75) & (length >= 0.99 * radius)
@@ -700,18 +710,13 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
     def _prepare_trf(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         self._refuse_matrix_free(model)
         if "radius" not in state:
-            d = state["scale_diag"].to(theta).sqrt() if "scale_diag" in state else torch.ones_like(theta)
-            size = (d * theta).norm(dim=-1)
-            state["radius"] = torch.where(size > 0, size, torch.ones_like(size))
+            state["radius"] = _initial_radius(theta, state, 1.0)
             state["damping"] = torch.zeros_like(model.loss)
 
     def _judge_trf(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
         """scipy ``trf``'s rules for the trial with step length ``ℓ = ‖D^{½} ε‖``: accept when the loss
         fell; the new radius and the warm-started ``λ ← λ Δ/Δ_new``; a non-finite trial only shrinks Δ."""
-        step = state["step"]
-        if "scale_diag" in state:
-            step = step * state["scale_diag"].to(step).sqrt()
-        length = step.norm(dim=-1)
+        length = _scaled_norm(state["step"], state)
         radius, lam = state["radius"], state["damping"]
         finite = torch.isfinite(actual)
         ratio = torch.where(
@@ -733,20 +738,14 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
         self._refuse_matrix_free(model)
         state["loss_now"] = model.loss.clone()
         if "radius" not in state:
-            d = state["scale_diag"].to(theta).sqrt() if "scale_diag" in state else torch.ones_like(theta)
-            size = (d * theta).norm(dim=-1)
-            factor = self.TRUST_RADIUS_FACTOR
-            state["radius"] = torch.where(size > 0, factor * size, torch.full_like(size, factor))
+            state["radius"] = _initial_radius(theta, state, self.TRUST_RADIUS_FACTOR)
             state["damping"] = torch.zeros_like(model.loss)
             state["trust_first_trial"] = torch.ones_like(model.loss, dtype=torch.bool)
 
     def _judge_trust_region(self, state: dict, rho: Tensor, actual: Tensor, pending: Tensor) -> None:
         """MINPACK's radius update (``lmder``) from the ratio ``ρ`` of the trial with step length
         ``‖D^{½} ε‖``."""
-        step = state["step"]
-        if "scale_diag" in state:
-            step = step * state["scale_diag"].to(step).sqrt()
-        length = step.norm(dim=-1)
+        length = _scaled_norm(state["step"], state)
         radius = torch.where(
             state["trust_first_trial"] & pending, torch.minimum(state["radius"], length), state["radius"]
         )
