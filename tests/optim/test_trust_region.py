@@ -266,6 +266,46 @@ def test_the_default_solves_the_hard_nist_starts_within_the_budget(name):
     assert nfev <= budget
 
 
+def test_the_default_takes_scipy_trfs_radii_trial_by_trial_on_bennett5(monkeypatch):
+    # scipy's trf (unscaled, its default x_scale=1) and ALM's default on Bennett5 from start 1: the radius
+    # each trial is judged in, recorded where each method updates it, agrees over all of scipy's trials
+    np = pytest.importorskip("numpy")
+    trf = pytest.importorskip("scipy.optimize._lsq.trf")
+    from scipy.optimize import least_squares
+
+    if not hasattr(trf, "update_tr_radius"):
+        pytest.skip("this scipy's trf has no update_tr_radius to trace")
+    problem = nist_problems(("Bennett5",))[0]
+    scipy_radii, our_radii = [], []
+    update = trf.update_tr_radius
+
+    def traced_update(radius, *args):
+        scipy_radii.append(radius)
+        return update(radius, *args)
+
+    monkeypatch.setattr(trf, "update_tr_radius", traced_update)
+
+    def fun(v):
+        with torch.no_grad():
+            return problem.residual(torch.from_numpy(np.array(v, dtype=np.float64))).numpy()
+
+    def jac(v):
+        return torch.func.jacrev(problem.residual)(torch.from_numpy(np.array(v, dtype=np.float64))).numpy()
+
+    least_squares(fun, np.array(problem.x0), jac=jac, method="trf", max_nfev=100 * (problem.n + 1))
+    judge = ALM._judge_trf
+
+    def traced_judge(self, state, *args):
+        our_radii.extend(state["radius"].tolist())
+        return judge(self, state, *args)
+
+    monkeypatch.setattr(ALM, "_judge_trf", traced_judge)
+    _default_run("Bennett5")
+    assert len(scipy_radii) > 300 and len(our_radii) >= len(scipy_radii)
+    ours = torch.tensor(our_radii[: len(scipy_radii)], dtype=DT)
+    torch.testing.assert_close(ours, torch.tensor(scipy_radii, dtype=DT), rtol=1e-3, atol=0)
+
+
 def test_the_default_trust_region_state_round_trips():
     problem = nist_problems(("Rat43",))[0]
     x = torch.nn.Parameter(torch.tensor(problem.x0, dtype=DT))
