@@ -42,17 +42,23 @@ def test_the_step_solves_the_secular_equation_to_a_tenth_of_the_radius(path):
     torch.testing.assert_close(step, solve_damped(model, lam), rtol=1e-9, atol=1e-12)
 
 
-def test_the_gauss_newton_step_is_taken_where_it_fits_and_both_paths_agree():
+def _check_gauss_newton_where_it_fits(secular_step, start):
+    """A radius 1.05× the first problem's Gauss-Newton step (it fits) and 0.5× the second's (it does not):
+    the first gets that step and λ = 0, the second a damped one; the SVD and eigen paths agree."""
     sqrt, gram = _models()
     gn = solve_least_squares(sqrt)
-    radius = torch.stack([1.05 * gn[0].norm(), 0.5 * gn[1].norm()])  # fits within 10 %; does not
+    radius = torch.stack([1.05 * gn[0].norm(), 0.5 * gn[1].norm()])
     steps = []
     for model in (sqrt, gram):
-        step, lam = trust_region_lm_step(model, radius, torch.ones_like(radius))
+        step, lam = secular_step(model, radius, start * torch.ones_like(radius))
         assert lam[0].item() == 0.0 and lam[1].item() > 0
         torch.testing.assert_close(step[0], gn[0], rtol=1e-9, atol=1e-12)
         steps.append(step)
     torch.testing.assert_close(steps[0], steps[1], rtol=1e-7, atol=1e-10)
+
+
+def test_the_gauss_newton_step_is_taken_where_it_fits_and_both_paths_agree():
+    _check_gauss_newton_where_it_fits(trust_region_lm_step, 1.0)  # fits within 10 %
 
 
 def _run(problem, steps=400, **options):
@@ -160,16 +166,7 @@ def test_the_trf_step_is_the_damped_step_of_its_lambda_rescaled_onto_the_radius(
 
 
 def test_the_trf_step_takes_gauss_newton_only_inside_the_radius_and_at_full_rank():
-    sqrt, gram = _models()
-    gn = solve_least_squares(sqrt)
-    radius = torch.stack([1.05 * gn[0].norm(), 0.5 * gn[1].norm()])  # fits; does not
-    steps = []
-    for model in (sqrt, gram):
-        step, lam = trf_trust_region_step(model, radius, torch.zeros_like(radius))
-        assert lam[0].item() == 0.0 and lam[1].item() > 0
-        torch.testing.assert_close(step[0], gn[0], rtol=1e-9, atol=1e-12)
-        steps.append(step)
-    torch.testing.assert_close(steps[0], steps[1], rtol=1e-7, atol=1e-10)
+    _check_gauss_newton_where_it_fits(trf_trust_region_step, 0.0)
     # two residuals, three parameters: G is singular, and the minimum-norm Gauss-Newton step fits in
     # the radius: the model's minimum lies inside the region
     g = torch.Generator().manual_seed(4)
