@@ -243,7 +243,7 @@ class RunConfig:
     dtype: str = "float64"
     chunk_size: int | None = None
     #: torch.compile the closed loop, the EKF step and the sensitivities (a one-time
-    #: compilation; pays off for long runs, see docs/runner.md).
+    #: compilation; pays off for long runs, see docs/reference/runner.md).
     compile: bool = False
     #: Continue from ``checkpoint.pt`` in the run directory (start afresh when there is none).
     resume: bool = False

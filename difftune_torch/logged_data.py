@@ -7,7 +7,7 @@ sensitivities run along the logged states with the *nominal model's*
 Jacobians (:func:`~difftune_torch.sensitivity.propagate_sensitivities`), so no
 simulator of the real system is needed.
 
-File formats (both ordinary, both documented in ``docs/noise_and_logged_data.md``):
+File formats (both ordinary, both documented in ``docs/tutorials/tuning-from-logs.md``):
 
 **CSV** (long format, one row per sample, experiments one after another)::
 

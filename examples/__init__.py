@@ -1,1 +1,1 @@
-"""Worked examples of bringing your own system to difftune-torch (see docs/extending.md)."""
+"""Worked examples of bringing your own system to difftune-torch (see docs/tutorials/your-own-system.md)."""

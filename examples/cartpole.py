@@ -7,7 +7,7 @@ for tracking by DiffTune+. Run it::
     python -m examples.cartpole            # LS and adaptive LM from Python
     python -m difftune_torch hydra.searchpath=[file://examples/configs] experiment=cartpole
 
-See docs/extending.md for the walk-through.
+See docs/tutorials/your-own-system.md for the walk-through.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Inverted pendulum with a PD controller: the smallest complete model (docs/extending.md)."""
+"""Inverted pendulum with a PD controller: the smallest complete model (docs/tutorials/your-own-system.md)."""
 
 import torch
 

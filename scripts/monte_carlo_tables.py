@@ -16,7 +16,7 @@ Per trajectory: the tuned gains, mean ± std over the noisy trials, per method, 
 paper's; then per method the largest relative gap between the mean noisy loss and the
 noise-free loss, the true RMSE, and the EKF's estimation RMSE. The blocks, each between
 ``<!-- paper-tables:NAME begin -->`` and ``<!-- paper-tables:NAME end -->``, are in
-``docs/monte_carlo_tables.md`` and (the gaps) ``docs/paper_reproduction.md``.
+``docs/explanation/monte-carlo.md`` and (the gaps) ``docs/explanation/paper-reproduction.md``.
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ REPO = Path(__file__).resolve().parent.parent
 NOISY = REPO / "results" / "paper_noisy"
 CLEAN = REPO / "results" / "paper"
 EARLIER = REPO / "results" / "noisy_mc_100x20"
-DOC = REPO / "docs" / "monte_carlo_tables.md"
-PAPER_DOC = REPO / "docs" / "paper_reproduction.md"
+DOC = REPO / "docs" / "explanation" / "monte-carlo.md"
+PAPER_DOC = REPO / "docs" / "explanation" / "paper-reproduction.md"
 FIGURE = REPO / "docs" / "figures" / "noisy_vs_clean.png"
 
 #: appendix columns -> the preset that is the paper's method

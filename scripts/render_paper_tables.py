@@ -2,8 +2,8 @@
 """Render the paper-reproduction tables from the results files of ``scripts/reproduce_paper.py``.
 
 Reads ``results/paper/<case>/<method>.json`` and rewrites the generated blocks, each between
-``<!-- paper-tables:NAME begin -->`` and ``<!-- paper-tables:NAME end -->``, of ``README.md``
-(the "What it reproduces" table) and ``docs/paper_reproduction.md`` (Table 1 side by side,
+``<!-- paper-tables:NAME begin -->`` and ``<!-- paper-tables:NAME end -->``, of
+``docs/explanation/paper-reproduction.md`` (the summary table, Table 1 side by side,
 the gains against appendix A.1/A.2, every run, the held-control stability limits, the BFGS
 stops). The text around the blocks is written by hand; the numbers in the blocks never are.
 
@@ -25,8 +25,7 @@ from types import ModuleType
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "results" / "paper"
 SWEEP = REPO / "results" / "gram_sweep"
-README = REPO / "README.md"
-DOC = REPO / "docs" / "paper_reproduction.md"
+DOC = REPO / "docs" / "explanation" / "paper-reproduction.md"
 FIGURE = REPO / "docs" / "paper_reproduction" / "loss_reduction.png"
 
 CASES = ("dubins_circle", "quad_circle", "quad_figure8")
@@ -330,8 +329,8 @@ def sweep_block(folder: Path = SWEEP) -> str:
 
 def blocks(results: dict) -> dict[Path, dict[str, str]]:
     return {
-        README: {"readme": readme_block(results)},
         DOC: {
+            "summary": readme_block(results),
             "table1": table1_block(results),
             "gains_circle": gains_block(results, "quad_circle"),
             "gains_figure8": gains_block(results, "quad_figure8"),

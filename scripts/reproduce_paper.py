@@ -8,8 +8,8 @@ as ``python -m difftune_torch`` composes them) and run by the runner
 ``resume=true``: re-running after an interruption continues where it stopped and a
 finished run is only read back. The run's summary, the settings that matter for the paper
 (model step, projection, Gram metric, stop rule), every step's record (decision, stop
-reason) and the command go to ``<results>/<case>/<method>.json``. Afterwards the README's
-"What it reproduces" section and the generated tables of ``docs/paper_reproduction.md``
+reason) and the command go to ``<results>/<case>/<method>.json``. Afterwards the summary
+and the other generated tables of ``docs/explanation/paper-reproduction.md``
 are rendered from those files (``scripts/render_paper_tables.py``).
 
 Methods: the paper presets ``gd``, ``gdm`` (with the paper's discrete model step),
@@ -26,7 +26,7 @@ Examples::
         --results results/paper_ablations/no_stop_on_rise --no-render  # an ablation, beside the tables' data
     python scripts/reproduce_paper.py --noisy --trials 100 --iterations 20 --methods ls_paper gn_paper
         # the noisy Monte Carlo through the runner (<case>_noisy presets), into <results>_noisy/,
-        # then the appendix-format tables of docs/monte_carlo_tables.md (scripts/monte_carlo_tables.py)
+        # then the appendix-format tables of docs/explanation/monte-carlo.md (scripts/monte_carlo_tables.py)
 
 The quadrotor runs use ``compile=true`` (the closed loop, the Jacobians and the
 recursion compiled once per run); ``--no-compile`` runs them eagerly.

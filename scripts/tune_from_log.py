@@ -7,7 +7,7 @@ come from an experiment preset in configs/experiment/, the optimizer from
 configs/optimizer/ (one that needs no trial simulation: gd, gdm, gn, lm,
 ls_paper, bfgs and the other *_paper presets); Hydra overrides go after ``--``, e.g.
 ``-- experiment.controller.lower=0.5 optimizer.damping=5``. The log's format is
-in docs/noise_and_logged_data.md.
+in docs/tutorials/tuning-from-logs.md.
 
 Nothing is written unless every step is finite: a malformed log is rejected
 with the column and the row, a non-finite option, step or gain stops the

@@ -1,4 +1,4 @@
-"""The documentation's code runs as written: docs/extending.md's Python snippets, from any folder."""
+"""The documentation's code runs as written: docs/tutorials/your-own-system.md's Python snippets, from any folder."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ def python_snippets(path: Path) -> list[str]:
 def test_extending_snippets_run_in_order_from_a_temporary_folder(tmp_path):
     """One script of every snippet, run where only the package (not the repository) is importable:
     no `examples.` import, no reliance on the repository root as the working directory."""
-    snippets = python_snippets(ROOT / "docs" / "extending.md")
+    snippets = python_snippets(ROOT / "docs" / "tutorials" / "your-own-system.md")
     assert len(snippets) >= 8
     for snippet in snippets:
         assert "from examples" not in snippet and "import examples" not in snippet

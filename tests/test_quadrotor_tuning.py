@@ -164,7 +164,7 @@ def test_gauss_newton_takes_its_metric_from_the_whole_state_on_the_quadrotor_onl
 def test_second_order_methods_tune_the_circle_without_diverging(optimizer, tmp_path):
     # optimizer=gn with G from the position alone ended at iteration 2 (every shortened step diverged,
     # 0.996x); with the presets each method lowers the RMSE to at most 0.7x of the initial 0.2819 m in
-    # 20 iterations (docs/runner.md has the figures).
+    # 20 iterations (docs/reference/runner.md has the figures).
     from difftune_torch import compose
     from difftune_torch.experiment import run_experiment
 

@@ -1,4 +1,4 @@
-"""The README's and docs' paper tables are rendered from results/paper, never edited by hand."""
+"""The docs' paper tables are rendered from results/paper, never edited by hand."""
 
 from __future__ import annotations
 
@@ -31,10 +31,10 @@ def test_the_committed_tables_are_the_rendered_results():
     )
 
 
-def test_every_readme_number_has_a_results_file():
+def test_every_summary_number_has_a_results_file():
     renderer = _renderer()
     results = renderer.load_results()
-    block = renderer.committed_block((REPO / "README.md").read_text(), "readme")
+    block = renderer.committed_block(renderer.DOC.read_text(), "summary")
     assert block is not None
     for case in renderer.CASES:
         for method in renderer.TABLE_ORDER:

@@ -1,6 +1,6 @@
 # @package experiment.estimator
 # Noisy sensors of the paper's appendix B and an error-state EKF on SO(3) in the loop
-# (difftune_torch/estimation, docs/noise_and_logged_data.md). The controller sees the
+# (difftune_torch/estimation, docs/how-to/noise-and-estimation.md). The controller sees the
 # estimate, the plant evolves the truth, the sensitivities and the loss use the estimate.
 _target_: difftune_torch.estimation.ekf_in_the_loop
 sensor:

@@ -44,10 +44,10 @@ hparams:
   gdm_lr: 1.0e-3
   gdm_momentum: 0.5
   lm_damping: 20.0
-  # The Gram metric of gn_paper here (docs/paper_reproduction.md, scripts/sweep_gram_metric.py): G from the
+  # The Gram metric of gn_paper here (docs/explanation/paper-reproduction.md, scripts/sweep_gram_metric.py): G from the
   # whole state, as eq. 13 is typeset. The other paper presets use the loss's own (the position error).
   gn_paper_gram_state_weights: [1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0,  1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]
-  # The Gram metric of optimizer=gn (configs/optimizer/gn.yaml, docs/optimizers.md "GN"): the whole state.
+  # The Gram metric of optimizer=gn (configs/optimizer/gn.yaml, docs/reference/optimizers.md "GN"): the whole state.
   # The position loss leaves the attitude-rate gains (k_Omega, yaw most) nearly undetermined; G from the
   # position alone makes GN's step huge along them and every shortening of it diverges. The whole-state G
   # also charges a gain change for what it does to v, Omega and R, which keeps those gains where they are.

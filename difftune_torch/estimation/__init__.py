@@ -1,6 +1,6 @@
 """Noisy sensors, an extended Kalman filter, and the closed loop on estimates.
 
-See ``docs/noise_and_logged_data.md``.
+See ``docs/how-to/noise-and-estimation.md``.
 """
 
 from .closed_loop import (

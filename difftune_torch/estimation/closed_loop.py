@@ -50,7 +50,7 @@ class EstimatedClosedLoop:
     EKF predict with its ``jacfwd`` Jacobian, sensors, update). The per-sample
     work is hundreds of tiny operations, so fusing them pays (``python -m
     scripts.estimation_batch_cost --compile`` measures it; figures in
-    docs/noise_and_logged_data.md); states equal the eager loop's to round-off.
+    docs/how-to/noise-and-estimation.md); states equal the eager loop's to round-off.
     It costs a one-time compilation per batch shape (a second graph when
     ``jacobian_every`` > 1). The plant must have a step function (``ODEPlant``
     with ``euler``/``rk4``, ``DiscretePlant``).

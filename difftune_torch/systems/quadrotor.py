@@ -50,7 +50,7 @@ class Quadrotor(System):
     :meth:`rhs` is the continuous model the plant integrates (``Ṙ = R Ω^`` as
     is), so an explicit integrator lets ``R`` drift off SO(3) by its local
     error per step; ``substeps`` or :class:`SO3ProjectedPlant` bound the drift
-    (measured drifts: docs/quadrotor_reproduction.md). No stabilising term is
+    (measured drifts: docs/lab-notes/quadrotor-setting.md). No stabilising term is
     added to ``Ṙ``: the RK4 stage points leave SO(3) by ``O(dt²)``, where a
     Baumgarte term ``−(k/2) R (RᵀR − I)`` is not zero.
     """

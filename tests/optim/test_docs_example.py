@@ -1,4 +1,4 @@
-"""The dogleg subclass shown in docs/optimizers.md, run exactly as it stands there."""
+"""The dogleg subclass shown in docs/reference/optimizers.md, run exactly as it stands there."""
 
 from __future__ import annotations
 
@@ -12,13 +12,13 @@ from difftune_torch import optim
 from tests.optim.helpers import DT
 from tests.optim.problems import PROBLEMS
 
-DOC = Path(__file__).resolve().parents[2] / "docs" / "optimizers.md"
+DOC = Path(__file__).resolve().parents[2] / "docs" / "reference" / "optimizers.md"
 
 
 def _example() -> str:
     text = DOC.read_text(encoding="utf-8")
     match = re.search(r"<!-- dogleg-example -->\n```python\n(.*?)```", text, re.DOTALL)
-    assert match, "docs/optimizers.md lost its dogleg example"
+    assert match, "docs/reference/optimizers.md lost its dogleg example"
     return match.group(1)
 
 

@@ -9,7 +9,7 @@ header: |-
 footer: |-
   Print the whole composed configuration:   python -m difftune_torch --cfg job
   Hydra's own options (multirun, sweeps):   python -m difftune_torch --hydra-help
-  More: README.md and docs/runner.md.
+  More: README.md and docs/reference/runner.md.
 template: |-
   ${hydra.help.header}
 
