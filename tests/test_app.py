@@ -225,7 +225,7 @@ def test_the_tracking_plot_labels_its_axes_with_units(tmp_path, monkeypatch):
 
     seen = {}
 
-    def capture(times, reference, runs, indices, names, path, title=""):
+    def capture(times, reference, runs, indices, names, path, title="", **kwargs):
         seen["names"] = [names[i] for i in indices]
         return path
 
