@@ -74,7 +74,9 @@ def compose(*overrides: str) -> DictConfig:
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
-    from hydra.errors import HydraException, MissingConfigException, OverrideParseException
+    from hydra.errors import HydraException
+
+    from .config_errors import config_error
 
     for override in overrides:
         if not isinstance(override, str):
@@ -85,22 +87,8 @@ def compose(*overrides: str) -> DictConfig:
     try:
         with initialize_config_dir(config_dir=config_dir(), version_base="1.3"):
             cfg = hydra_compose("config", overrides=list(overrides))
-    except OverrideParseException as error:
-        detail = " ".join(str(error).strip().splitlines()[:2])
-        raise ValueError(f"config error: cannot parse an override: {detail}") from error
-    except MissingConfigException as error:
-        options = [
-            line.strip()
-            for line in str(error).splitlines()
-            if line.startswith("\t") and "=" not in line and not line.strip().endswith("schema")
-        ]  # the typed schemas are not presets
-        available = f" (available: {', '.join(options)})" if options else ""
-        key = _missing_group(error, overrides)
-        raise ValueError(f"config error at '{key}': {_first_line(error)}{available}") from error
     except HydraException as error:
-        key = getattr(error.__cause__, "full_key", None) or _override_key(error, overrides)
-        cause = error.__cause__ if error.__cause__ is not None else error
-        raise ValueError(f"config error at '{key}': {_first_line(error)} ({_first_line(cause)})") from error
+        raise config_error(error, overrides) or ValueError(f"config error: {_first_line(error)}") from error
     finally:  # initialize_config_dir replaces the singleton on exit: look it up again
         GlobalHydra.instance().clear()
         if saved is not None:
@@ -112,23 +100,6 @@ def compose(*overrides: str) -> DictConfig:
 def _first_line(error: BaseException) -> str:
     text = str(error).strip()
     return text.splitlines()[0] if text else type(error).__name__
-
-
-def _missing_group(error: BaseException, overrides: tuple[str, ...]) -> str:
-    """The config group of a ``Could not find 'group/option'`` error."""
-    for override in overrides:
-        key, _, value = override.lstrip("+~").partition("=")
-        if f"'{key.replace('.', '/')}/{value}'" in str(error):
-            return key
-    return "defaults"
-
-
-def _override_key(error: BaseException, overrides: tuple[str, ...]) -> str:
-    for override in overrides:
-        key = override.lstrip("+~").partition("=")[0]
-        if f"'{key}'" in str(error) or f" {override}" in str(error):
-            return key
-    return "overrides"
 
 
 def _build(node: DictConfig, key: str, **kwargs: Any):

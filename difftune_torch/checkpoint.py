@@ -55,6 +55,7 @@ def save_checkpoint(path: Path, tuner: Tuner, cfg: DictConfig, extras: dict[str,
     payload = {
         "version": FORMAT_VERSION,
         "config": config_fingerprint(cfg),
+        "iterations": int(cfg.iterations),  # the run's budget: a resume extends it only when given more
         "tuner": tuner.state_dict(),
         "extras": {name: obj.state_dict() for name, obj in (extras or {}).items()},
     }
@@ -65,6 +66,12 @@ def save_checkpoint(path: Path, tuner: Tuner, cfg: DictConfig, extras: dict[str,
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
+
+
+def saved_budget(path: Path) -> int | None:
+    """The iteration budget of the run that wrote the checkpoint ``path`` (None: an older checkpoint)."""
+    budget = torch.load(Path(path), map_location="cpu", weights_only=False).get("iterations")
+    return None if budget is None else int(budget)
 
 
 def load_checkpoint(path: Path, cfg: DictConfig, extras: dict[str, Any] | None = None) -> dict[str, Any]:

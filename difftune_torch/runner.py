@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
@@ -15,7 +16,8 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from .builder import Experiment, build_tuner
-from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint, saved_budget
+from .checks import check_model
 from .config import validate
 from .figures import write_figures
 from .job import default_threads, job_state
@@ -102,7 +104,11 @@ def _writing(path: Path, state: str) -> Iterator[None]:
 
 
 def _resume(cfg: DictConfig, tuner: Tuner, checkpoint: Path | None, extras: dict[str, Any]) -> int | None:
-    """Load ``checkpoint`` into ``tuner`` when ``cfg.resume``; the iteration resumed at, or None."""
+    """Load ``checkpoint`` into ``tuner`` when ``cfg.resume``; the iteration resumed at, or None.
+
+    A run that ended (converged, stalled, out of iterations) stays ended unless ``iterations``
+    is larger than its own budget; then it continues from its last iterate.
+    """
     if not cfg.resume:
         return None
     if checkpoint is None:
@@ -111,15 +117,62 @@ def _resume(cfg: DictConfig, tuner: Tuner, checkpoint: Path | None, extras: dict
         logger.info("resume=true but no %s yet: starting afresh", checkpoint)
         return None
     tuner.load_state_dict(load_checkpoint(checkpoint, cfg, extras))
-    if tuner.status == "max_iterations" and int(cfg.iterations) > tuner.iteration:
-        tuner.status = "running"  # a larger budget extends a finished run
+    budget = saved_budget(checkpoint)
+    if tuner.status != "running" and int(cfg.iterations) > max(tuner.iteration, budget or 0):
+        tuner.status = "running"  # a larger budget extends an ended run
     logger.info("resumed %s at iteration %d (status %s)", checkpoint, tuner.iteration, tuner.status)
     return tuner.iteration
+
+
+def _ended(cfg: DictConfig, tuner: Tuner, output_dir: Path) -> dict[str, Any] | None:
+    """The results of a resumed run that had ended, left as they are (nothing is run or written);
+    None when the run goes on or has no results.json yet."""
+    results = output_dir / "results.json"
+    if tuner.status == "running" or not results.exists():
+        return None
+    logger.info(
+        "the run in %s had ended at iteration %d (status %s): nothing to do, nothing written. "
+        "To extend it, resume with a larger iteration budget: resume=true iterations=%d hydra.run.dir=%s",
+        output_dir,
+        tuner.iteration,
+        tuner.status,
+        max(tuner.iteration, int(cfg.iterations)) + 50,
+        output_dir,
+    )
+    return json.loads(results.read_text())
+
+
+def _first_evaluation(cfg: DictConfig, tuner: Tuner, unit: str | None, started: float) -> None:
+    """The model check and the first rollout (with its sensitivities), each announced and timed.
+
+    ``Tuner.run`` would do both silently; done here first, its evaluation is memoised on the gains
+    and the run reuses it, so the results are the same.
+    """
+    if getattr(tuner, "check", False):
+        logger.info("checking the model under torch.func (shapes, bounds, traceability) ...")
+        t0 = time.perf_counter()
+        check_model(tuner.model, tuner.controller, tuner.reference, tuner.x0, tuner.times[1] - tuner.times[0])
+        tuner.check = False  # passed: Tuner.run need not repeat it
+        logger.info("model check passed in %.1f s", time.perf_counter() - t0)
+    samples = tuner.times.shape[0]
+    compiling = " (compile=true: this includes the one-time compilation)" if cfg.compile else ""
+    logger.info("first rollout and sensitivities, %d samples%s ...", samples, compiling)
+    t0 = time.perf_counter()
+    first = tuner.evaluate()
+    rmse = getattr(first.sensitivities, "rmse", None)
+    shown = "" if rmse is None else f", RMSE {float(rmse.double().mean()):.4g}" + (f" {unit}" if unit else "")
+    logger.info(
+        "first rollout done in %.1f s%s (elapsed %.1f s)",
+        time.perf_counter() - t0,
+        shown,
+        time.perf_counter() - started,
+    )
 
 
 def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
     started = time.perf_counter()
     log = cfg.logging
+    logger.info("building %s with optimizer %s ...", cfg.experiment.name, cfg.optimizer.name)
     experiment, tuner = build_tuner(cfg)
     initial_gains = experiment.controller.gains_vector()
     iterations = int(cfg.iterations)
@@ -129,6 +182,11 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
         _check_writable(output_dir)
         checkpoint = output_dir / CHECKPOINT_NAME
     resumed_at = _resume(cfg, tuner, checkpoint, extras)
+    if resumed_at is not None and output_dir is not None and (ended := _ended(cfg, tuner, output_dir)) is not None:
+        return ended
+    unit = rmse_unit(experiment)
+    if resumed_at is None:
+        _first_evaluation(cfg, tuner, unit, started)
     save = checkpoint is not None and bool(log.checkpoint)
     recorder = Recorder(
         output_dir,
@@ -137,7 +195,6 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
         flush_secs=int(log.flush_secs),
     )
     bar = _progress_bar(cfg, f"{experiment.name}/{cfg.optimizer.name}", iterations, tuner.iteration)
-    unit = rmse_unit(experiment)
     try:
         recorder.restore_totals(tuner)
 

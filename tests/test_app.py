@@ -104,11 +104,56 @@ def test_monte_carlo_run_logs_spread_and_draws_the_band(tmp_path):
     assert (tmp_path / "loss.png").exists() and (tmp_path / "tracking.png").exists()
 
 
-def test_a_wrong_value_on_the_command_line_fails_naming_the_key(tmp_path):
-    done = _run(["iterations=lots", f"hydra.run.dir={tmp_path / 'bad'}"], tmp_path)
-    assert done.returncode != 0
-    assert "full_key: iterations" in done.stderr  # (an unknown optimizer name: tests/test_config.py)
-    assert not (tmp_path / "bad" / "results.json").exists()
+def _one_config_error(done: subprocess.CompletedProcess) -> str:
+    """The error of a rejected command line: exit 2, at most three lines, none of Hydra's own report."""
+    assert done.returncode == 2, done.stderr[-3000:]
+    lines = done.stderr.strip().splitlines()
+    assert 1 <= len(lines) <= 3, done.stderr
+    assert lines[0].startswith("difftune: ")
+    for hydra_report in ("Config search path", "HYDRA_FULL_ERROR", "Traceback"):
+        assert hydra_report not in done.stderr
+    return done.stderr
+
+
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (
+            ["experiment=dubins_circl"],
+            ["config error at 'experiment'", "did you mean 'dubins_circle'?", "quad_figure8"],
+        ),
+        (["experiment.controller.k_foo=1.0"], ["'experiment.controller.k_foo'", "gains: k_p, k_v, k_psi, k_omega"]),
+        (["experiment.dt=-1"], ["config error at 'experiment.dt'"]),
+    ],
+    ids=["preset", "gain", "value"],  # the other messages, without a process each: tests/test_config_errors.py
+)
+def test_every_config_error_is_one_short_report_and_leaves_no_run_folder(tmp_path, args, expected):
+    done = _run([*args, "logging.progress=false"], tmp_path)
+    report = _one_config_error(done)
+    for text in expected:
+        assert text in report
+    assert not (tmp_path / "outputs").exists(), sorted(p.name for p in (tmp_path / "outputs").rglob("*"))
+
+
+def test_a_run_directory_that_cannot_be_made_is_one_line_not_a_traceback(tmp_path):
+    (tmp_path / "a_file").write_text("x")
+    report = _one_config_error(_run([f"hydra.run.dir={tmp_path / 'a_file' / 'run'}"], tmp_path))
+    assert "cannot make the run directory" in report and "a_file" in report
+
+
+def test_resume_without_a_run_dir_continues_the_latest_run_and_an_ended_run_stays_as_it_is(tmp_path):
+    args = ["iterations=1", *SHORT]
+    assert _run(args, tmp_path).returncode == 0
+    (run_dir,) = (tmp_path / "outputs" / "dubins_circle" / "ls").iterdir()
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.suffix != ".log"}
+    done = _run([*args, "resume=true"], tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    output = done.stdout + done.stderr
+    assert f"continuing the latest run of dubins_circle / ls, {run_dir}" in output
+    assert "had ended at iteration 1 (status max_iterations)" in output
+    assert [p.name for p in run_dir.parent.iterdir()] == [run_dir.name]  # no new run folder
+    after = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.suffix != ".log"}
+    assert after == before
 
 
 def _sweep(tmp_path: Path, launcher: list[str]) -> list[dict]:
@@ -149,7 +194,12 @@ def test_help_explains_the_keys_lists_every_preset_and_optimizer_and_no_schema(t
     done = _run(["--help"], tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     text = done.stdout
-    sections = ("== Main keys ==", "== Presets (experiment=) ==", "== Optimizers (optimizer=) ==", "== Examples ==")
+    sections = (
+        "== Main keys ==",
+        "== Presets (experiment=) and their gains (experiment.controller.NAME=V) ==",
+        "== Optimizers (optimizer=) ==",
+        "== Examples ==",
+    )
     for section in sections:
         assert section in text
     configs = REPO / "configs"
@@ -157,6 +207,15 @@ def test_help_explains_the_keys_lists_every_preset_and_optimizer_and_no_schema(t
         for preset in sorted(p.stem for p in (configs / group).glob("*.yaml")):
             assert f"\n  {preset} " in text, f"{group}={preset} is missing from --help"
     assert "schema" not in text
+    from hydra.utils import instantiate
+
+    from difftune_torch import compose
+
+    for preset in sorted(p.stem for p in (configs / "experiment").glob("*.yaml")):
+        gains = [spec.name for spec in instantiate(compose(f"experiment={preset}").experiment.controller).gain_specs]
+        entry = text.split(f"\n  {preset} ", 1)[1].split("\n", 2)[1]
+        assert entry.strip().startswith(f"gains: {', '.join(gains)}"), (preset, entry)
+    assert "python -m difftune_torch.gains" in text
 
 
 def test_a_run_without_a_terminal_logs_every_iteration_and_the_unit(tmp_path):

@@ -113,6 +113,30 @@ def test_resuming_a_finished_run_returns_its_results_and_can_extend_it(tmp_path)
     _same(longer, straight)
 
 
+def _files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("stop", [["iterations=2"], ["iterations=20", "rtol=0.5"]], ids=["budget", "converged"])
+def test_resuming_an_ended_run_with_the_same_config_changes_nothing(tmp_path, stop, caplog):
+    """No iteration, no file written or added (results.json, events, checkpoint, figures byte for byte),
+    and a line that says the run had ended and how to extend it."""
+    overrides = ["optimizer=ls", *stop, "experiment.duration=1.0", "logging.progress=false"]
+    first = run_experiment(make_cfg(*overrides), tmp_path)
+    assert first["status"] in ("max_iterations", "converged")
+    before = _files(tmp_path)
+    with caplog.at_level("INFO", logger="difftune_torch.runner"):
+        again = run_experiment(make_cfg(*overrides, "resume=true"), tmp_path)
+    assert again == json.loads(before["results.json"])
+    assert _files(tmp_path) == before
+    assert f"had ended at iteration {first['iterations']} (status {first['status']})" in caplog.text
+    assert "resume=true iterations=" in caplog.text
+    longer = run_experiment(
+        make_cfg(*[o for o in overrides if "iterations" not in o], "iterations=25", "resume=true"), tmp_path
+    )
+    assert longer["iterations"] > first["iterations"]
+
+
 def test_resume_refuses_a_checkpoint_of_another_configuration(tmp_path):
     run_experiment(make_cfg("iterations=1", *NOISY), tmp_path)
     with pytest.raises(ValueError, match=r"config error at 'resume'.*experiment\.dt"):

@@ -9,7 +9,7 @@ header: |-
 footer: |-
   Print the whole composed configuration:   python -m difftune_torch --cfg job
   Hydra's own options (multirun, sweeps):   python -m difftune_torch --hydra-help
-  More: README.md and docs/reference/runner.md.
+  More: README.md and the docs (docs/reference/runner.md: the command line).
 template: |-
   ${hydra.help.header}
 
@@ -23,7 +23,9 @@ template: |-
     dtype=float64        float64 (default) or float32; the gains are built in it
     device=cpu           cpu, cuda, cuda:1, ...
     compile=false        torch.compile the loop and the sensitivities: a one-time compilation, then faster
-    resume=true          continue from checkpoint.pt in hydra.run.dir=<the run's folder>
+    resume=true          continue a run: the latest of this experiment and optimizer, or the one in
+                         hydra.run.dir=<the run's folder>; an ended run is left as it is unless
+                         iterations= exceeds its budget
     threads=N            intra-op threads (default: 1 for one trial, every core for a batch)
     logging=minimal      results.json only (no TensorBoard, figures, checkpoints, progress bar)
     plant=NAME           how the loop is simulated: ode_rk4 (default), ode_rk4_fine, ode_rk4_so3,
@@ -33,13 +35,22 @@ template: |-
                          experiment.controller.k_p=0.3, experiment.x0=[0,0,0,0,0],
                          experiment.model_step=plant (exact gradients of the RK4 plant)
 
-  == Presets (experiment=) ==
+  == Presets (experiment=) and their gains (experiment.controller.NAME=V) ==
     dubins_circle        Dubins car on the unit circle (paper 5.1)
+                         gains: k_p, k_v, k_psi, k_omega
     dubins_circle_noisy  the same, every state measured with Gaussian noise, an EKF in the loop
+                         gains: k_p, k_v, k_psi, k_omega
     quad_circle          quadrotor on a 3D circle (paper 5.2)
+                         gains: k_x, k_v, k_R, k_Omega (3 each: k_x=[16,16,16])
     quad_circle_noisy    the same with noisy sensors and an EKF
+                         gains: k_x, k_v, k_R, k_Omega (3 each)
     quad_figure8         quadrotor on a 3D figure 8 (paper 5.2)
+                         gains: k_x, k_v, k_R, k_Omega (3 each)
     quad_figure8_noisy   the same with noisy sensors and an EKF
+                         gains: k_x, k_v, k_R, k_Omega (3 each)
+    The gains of any configuration, e.g. a controller or model of your own given by its path:
+      python -m difftune_torch.gains experiment=quad_circle
+      python -m difftune_torch.gains experiment.controller._target_=mypkg.MyController
 
   == Optimizers (optimizer=) ==
     ls          DiffTune+ line search with the safeguard: a rising step is never taken (default)
@@ -62,6 +73,7 @@ template: |-
     python -m difftune_torch experiment=dubins_circle_noisy trials=10 iterations=5 logging=minimal
     python -m difftune_torch experiment.controller.k_p=0.3 optimizer=gd iterations=20
     python -m difftune_torch -m optimizer=ls,lm,gn iterations=10    # a sweep, one run each
-    python -m difftune_torch resume=true hydra.run.dir=outputs/dubins_circle/ls/<date_time>
+    python -m difftune_torch resume=true iterations=200              # continue the latest dubins_circle/ls run
+    tensorboard --logdir outputs                                    # every run above; sweeps: --logdir multirun
 
   ${hydra.help.footer}
