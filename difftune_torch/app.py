@@ -31,6 +31,9 @@ def main() -> None:
     lines, exit 2. A run directory that cannot be made is one line too. With
     ``HYDRA_FULL_ERROR=1`` set by the caller, Hydra's full report is kept.
     """
+    if "resume=true" in sys.argv[1:] and not any(a.startswith("hydra.output_subdir=") for a in sys.argv):
+        # the resumed run's .hydra/ keeps the config it was started with, and an ended run stays as it is
+        sys.argv.append("hydra.output_subdir=null")
     if os.environ.get("HYDRA_FULL_ERROR") == "1":
         _hydra_app()
         return

@@ -1,12 +1,15 @@
-"""The documentation's code runs as written: docs/tutorials/your-own-system.md's Python snippets, from any folder."""
+"""The documentation: its code runs as written, and the site builds with ``mkdocs build --strict``."""
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -39,3 +42,36 @@ def test_extending_snippets_run_in_order_from_a_temporary_folder(tmp_path):
     assert "sensitivity check passed" in out
     assert "SemiImplicitPendulum: RMSE" in out and "Pendulum: RMSE" in out
     assert not (work / "outputs").exists()
+
+
+TUTORIALS = ["tune-the-car.md", "optimizers-in-your-project.md"]
+
+
+@pytest.mark.parametrize("page", TUTORIALS)
+def test_the_tutorials_python_runs_as_written(page, capsys):
+    snippets = python_snippets(ROOT / "docs" / "tutorials" / page)
+    assert snippets
+    for index, snippet in enumerate(snippets):
+        exec(compile(snippet, f"docs/tutorials/{page}[python block {index}]", "exec"), {})
+        printed = capsys.readouterr().out
+        assert printed.strip()
+        if "Tuner(" in snippet:
+            assert printed.split()[0] in ("converged", "stalled")  # a status word, never a lie about how it stopped
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mkdocs") is None, reason="the docs extra is not installed")
+def test_the_site_builds_strict(tmp_path):
+    """Every page in the nav, every link, every API page and docstring (a warning fails the build)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "NO_MKDOCS_2_WARNING": "1"}
+    done = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-4000:]
+    api = (tmp_path / "site" / "reference" / "api" / "runner" / "index.html").read_text()
+    assert ":func:`" not in api and ":class:`" not in api  # the Sphinx roles are rendered
+    assert 'href="#difftune_torch.config.validate"' in api  # ... as links to the API entries
