@@ -131,7 +131,7 @@ def _ended(cfg: DictConfig, tuner: Tuner, output_dir: Path) -> dict[str, Any] | 
     if tuner.status == "running" or not results.exists():
         return None
     logger.info(
-        "the run in %s had ended at iteration %d (status %s): nothing to do, nothing written. "
+        "the run in %s had ended at iteration %d (status %s): nothing was run and no output changed. "
         "To extend it, resume with a larger iteration budget: resume=true iterations=%d hydra.run.dir=%s",
         output_dir,
         tuner.iteration,

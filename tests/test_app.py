@@ -145,15 +145,15 @@ def test_resume_without_a_run_dir_continues_the_latest_run_and_an_ended_run_stay
     args = ["iterations=1", *SHORT]
     assert _run(args, tmp_path).returncode == 0
     (run_dir,) = (tmp_path / "outputs" / "dubins_circle" / "ls").iterdir()
-    before = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.suffix != ".log"}
+    before = {str(p): p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.suffix != ".log"}
     done = _run([*args, "resume=true"], tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     output = done.stdout + done.stderr
     assert f"continuing the latest run of dubins_circle / ls, {run_dir}" in output
     assert "had ended at iteration 1 (status max_iterations)" in output
     assert [p.name for p in run_dir.parent.iterdir()] == [run_dir.name]  # no new run folder
-    after = {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.suffix != ".log"}
-    assert after == before
+    after = {str(p): p.read_bytes() for p in run_dir.rglob("*") if p.is_file() and p.suffix != ".log"}
+    assert after == before  # .hydra/ included: the resumed run keeps the config it was started with
 
 
 def _sweep(tmp_path: Path, launcher: list[str]) -> list[dict]:
