@@ -1,7 +1,7 @@
 """Hydra's and OmegaConf's composition errors in the runner's own style.
 
 Every config error reads ``config error at '<key>': <what is wrong>``, names the nearest
-valid name (``difflib``) and, on a second line, the valid choices: the presets of a config
+valid name (``difflib``) and, in parentheses, the valid choices: the presets of a config
 group, the keys of a config node, and for a key under ``experiment.controller`` the
 controller's gain names. :func:`config_error` turns a composition error into that
 :class:`ValueError`; ``compose`` and the command line both raise or print it.
@@ -49,7 +49,7 @@ def _preset_error(error: MissingConfigException) -> str:
     if key == "optimizer":
         message += f" ({CUSTOM_OPTIMIZER})"
     if options:
-        message += f"\n  (available: {', '.join(options)})"
+        message += f" (available: {', '.join(options)})"
     return message
 
 
@@ -87,8 +87,8 @@ def _key_error(key: str, cause: BaseException, overrides: list[str]) -> str:
     others = [k for k in keys if k not in gains]
     message = f"config error at '{key}': {where} has no key '{leaf}'{nearest(leaf, gains + others)}"
     if gains:
-        return message + f"\n  gains: {', '.join(gains)}; other keys: {', '.join(others)}"
-    return message + f"\n  keys: {', '.join(keys)}"
+        return message + f" (gains: {', '.join(gains)}; other keys: {', '.join(others)})"
+    return message + f" (keys: {', '.join(keys)})"
 
 
 def config_error(error: BaseException, args: Sequence[str] = ()) -> ValueError | None:

@@ -67,11 +67,14 @@ def test_build_tuner_gives_the_runners_problem(overrides):
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        (("optimizer=nope",), r"config error at 'optimizer': no preset 'nope'(.|\n)*\(available: .*lm.*\)"),
-        (("plant=nope",), r"config error at 'plant': (.|\n)*\(available: .*ode_rk4.*\)"),
+        (("optimizer=nope",), r"config error at 'optimizer': no preset 'nope'.*\(available: .*lm.*\)"),
+        (("plant=nope",), r"config error at 'plant': .*\(available: .*ode_rk4.*\)"),
         (("trials=abc",), r"config error at 'trials': .*'abc'"),
         (("experiment.dt=fast",), r"config error at 'experiment.dt'"),
-        (("experiment.nokey=1",), r"config error at 'experiment.nokey': 'experiment' has no key 'nokey'\n  keys: name, "),
+        (
+            ("experiment.nokey=1",),
+            r"config error at 'experiment.nokey': 'experiment' has no key 'nokey' \(keys: name",
+        ),
         (("optimizer=gd", "optimizer.lr=x"), r"config error at 'optimizer.lr'"),
         (("trials=0",), r"config error at 'trials': must be >= 1"),
         (("experiment.duration=0.001",), r"config error at 'experiment.duration': must exceed dt"),

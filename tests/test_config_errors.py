@@ -23,7 +23,7 @@ def test_a_composition_error_names_the_key_the_nearest_name_and_the_choices(over
     with pytest.raises(ValueError) as info:
         compose(override)
     message = str(info.value)
-    assert len(message.splitlines()) <= 2
+    assert len(message.splitlines()) == 1  # scripts print it as their one-line error
     for text in expected:
         assert text in message, message
 
