@@ -75,3 +75,13 @@ def test_the_site_builds_strict(tmp_path):
     api = (tmp_path / "site" / "reference" / "api" / "runner" / "index.html").read_text()
     assert ":func:`" not in api and ":class:`" not in api  # the Sphinx roles are rendered
     assert 'href="#difftune_torch.config.validate"' in api  # ... as links to the API entries
+
+
+def test_the_nav_hook_leaves_out_pages_not_in_docs_yet(tmp_path):
+    """A nav entry whose file is absent is dropped (and a section left empty with it); the rest is kept."""
+    spec = importlib.util.spec_from_file_location("docs_hooks", ROOT / "docs_build" / "hooks.py")
+    hooks = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(hooks)
+    (tmp_path / "a.md").write_text("# a")
+    nav = [{"Home": "a.md"}, {"Later": [{"B": "b.md"}]}, {"Mixed": [{"A": "a.md"}, {"C": "c.md"}]}]
+    assert hooks._present(nav, tmp_path) == [{"Home": "a.md"}, {"Mixed": [{"A": "a.md"}]}]
