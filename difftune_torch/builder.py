@@ -232,6 +232,10 @@ def build_experiment(cfg: DictConfig) -> Experiment:
 
 def _build_experiment(cfg: DictConfig) -> Experiment:
     exp = cfg.experiment
+    if exp.get("mujoco") is not None:  # the model, plant, controller, reference and loss come from an MJCF file
+        from .mujoco.build import build_mujoco_experiment
+
+        return build_mujoco_experiment(cfg)
     dtype = DTYPES[cfg.dtype]
     device = torch.device(cfg.device)
     options = RunOptions.from_config(cfg)

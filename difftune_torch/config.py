@@ -87,6 +87,28 @@ class LossConfig:
 
 
 @dataclass
+class MuJoCoConfig:
+    """``experiment.mujoco``: the problem is a MuJoCo model (``difftune_torch.mujoco``, the ``mujoco`` extra).
+
+    The builder then builds the system from ``xml`` (passing it and the substeps to
+    ``experiment.system``'s target), the controller and the reference from the system, the
+    MuJoCo plant, and the loss from ``weights``; ``experiment.x0: []`` starts at the model's
+    ``qpos0`` at rest, ``experiment.loss.state_weights: []`` takes ``weights``.
+    """
+
+    # An MJCF file: a packaged model's name (arm.xml, quadrotor.xml) or a path.
+    xml: str = MISSING
+    # mj_steps per sample: experiment.dt / timestep (null: derived from them; an error if dt is not a multiple).
+    substeps: int | None = None
+    # Loss weights by state or joint name ("elbow", "root.x"; a joint names all its positions);
+    # null: the positions of the actuated joints, weight 1.
+    weights: dict[str, float] | None = None
+    # With trials > 1: every trial's body masses and inertias scaled by its own factor, uniform in
+    # [1 - mass_spread, 1 + mass_spread] (drawn from the seed); 0: every trial has the nominal model.
+    mass_spread: float = 0.0
+
+
+@dataclass
 class ExperimentConfig:
     name: str = MISSING
     system: Any = MISSING
@@ -109,6 +131,8 @@ class ExperimentConfig:
     # a _target_ node building a factory ``(Experiment) -> simulate``, or null
     # for full state feedback. ``simulate(controller) -> ClosedLoopTrajectory``.
     estimator: Any = None
+    # A MuJoCo model as the plant and the source of the step Jacobians (MuJoCoConfig); null: not MuJoCo.
+    mujoco: MuJoCoConfig | None = None
 
 
 # -- optimizers ------------------------------------------------------------------------------

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
+from torch.func import jacfwd, vmap
 
 from .optim.robust import RobustLoss, irls_weights, robust_loss
 
@@ -42,6 +43,13 @@ class TrackingLoss:
     ``J`` are scaled by ``√ρ'(‖e_k‖²/s²)``, so ``g = 2 J̃ᵀ r̃`` is the exact
     gradient and ``G = J̃ᵀ J̃`` the IRLS Gram matrix. The RMSE stays the plain
     one. ``None`` (the default) is the quadratic loss.
+
+    ``difference`` replaces ``x − x_d`` for states that do not live in a vector space (a
+    quaternion): ``difference(x, x_d)`` maps states ``(..., n)`` and desired states to
+    errors ``(..., n)``, elementwise over the leading dimensions, differentiable by
+    ``torch.func``; the weights apply to its entries, and the sensitivities carry its
+    Jacobian in ``x`` (:meth:`difference_jacobian`). ``None`` (the default) is ``x − x_d``.
+    :meth:`weights_by_name` builds ``state_weights`` from state or joint names.
     """
 
     state_weights: Sequence[float] | Tensor
@@ -50,6 +58,7 @@ class TrackingLoss:
     gram_control_weight: float | None = None
     robust: str | RobustLoss | None = None
     robust_scale: float = 1.0
+    difference: Callable[[Tensor, Tensor], Tensor] | None = None
     _weights: Tensor = field(init=False, repr=False)
     _robust: RobustLoss | None = field(init=False, repr=False)
     _gram_weights: Tensor | None = field(init=False, repr=False)
@@ -121,7 +130,34 @@ class TrackingLoss:
         """Weighted errors ``√w_i (x_i − x_d,i)`` on the weighted states, ``(..., q)``."""
         index, root = self.weighted_indices(states.shape[-1])
         root = root.to(states)
-        return root * (states[..., index.to(states.device)] - desired[..., index.to(states.device)])
+        index = index.to(states.device)
+        if self.difference is None:
+            return root * (states[..., index] - desired[..., index])
+        return root * self.difference(states, desired)[..., index]
+
+    def difference_jacobian(self, states: Tensor, desired: Tensor) -> Tensor | None:
+        """``∂ difference(x, x_d)/∂x`` ``(..., n, n)`` at every state, ``None`` for the plain ``x − x_d``."""
+        if self.difference is None:
+            return None
+        n = states.shape[-1]
+        desired = desired.expand_as(states)
+        jac = vmap(jacfwd(self.difference, argnums=0))(states.reshape(-1, n), desired.reshape(-1, n))
+        return jac.reshape(*states.shape, n)
+
+    @staticmethod
+    def weights_by_name(names: Sequence[str], weights: Mapping[str, float]) -> list[float]:
+        """One weight per state from ``weights`` by name: a key names a state (``"elbow"``,
+        ``"base.x"``) or every state whose name starts with the key and a dot (``"base"`` for
+        ``"base.x"``, ``"base.qw"``, ...); a state that no key names gets 0. A key that names
+        no state is a ``ValueError`` listing the names."""
+        out = [0.0] * len(names)
+        for key, value in weights.items():
+            hits = [i for i, name in enumerate(names) if name == key or name.startswith(f"{key}.")]
+            if not hits:
+                raise ValueError(f"TrackingLoss: no state is named {key!r} (the states: {', '.join(names)})")
+            for i in hits:
+                out[i] = float(value)
+        return out
 
     def sample_weights(self, errors: Tensor) -> Tensor | None:
         """IRLS weights ``ρ'(‖e_k‖²/s²)`` of the samples, ``(..., N)`` for errors ``(..., N, q)``;

@@ -372,6 +372,8 @@ class _ResidualRows:
     gram_root_lambda: float
     errors: Tensor
     sample_root: Tensor | None
+    #: ``(B, N, n, n)``: ``∂e/∂x`` of the loss's ``difference`` (``None`` for ``x − x_d``)
+    error_jacobian: Tensor | None = None
 
 
 @dataclass
@@ -434,6 +436,7 @@ def _residual_rows(
     rows = _ResidualRows(
         index, root_w, root_lambda, separate_gram, gram_index, gram_root_w, gram_root_lambda, errors, sample_root
     )
+    rows.error_jacobian = loss.difference_jacobian(states, desired.to(states))
     return rows, state_loss, robust_loss
 
 
@@ -485,7 +488,8 @@ def _add_chunk(
     separate_gram, sample_root = rows.separate_gram, rows.sample_root
     jacobian_rows: list[Tensor] = []
     residual_rows: list[Tensor] = []
-    J_x = rows.root_w[:, None] * chunk[:, 1:, rows.index, :]  # sensitivities of the errors at start+1 .. end
+    S = chunk[:, 1:] if rows.error_jacobian is None else rows.error_jacobian[:, start + 1 : end + 1] @ chunk[:, 1:]
+    J_x = rows.root_w[:, None] * S[:, :, rows.index, :]  # sensitivities of the errors at start+1 .. end
     r_x = rows.errors[:, start + 1 : end + 1]
     if sample_root is not None:
         weights = sample_root[:, start + 1 : end + 1, None]
@@ -494,7 +498,7 @@ def _add_chunk(
     if square_root and not separate_gram:
         residual_rows.append(r_x.reshape(batch, -1))
     if separate_gram:  # G in its own metric; L and g keep the loss's weights
-        J_x = rows.gram_root_w[:, None] * chunk[:, 1:, rows.gram_index, :]
+        J_x = rows.gram_root_w[:, None] * S[:, :, rows.gram_index, :]
         if sample_root is not None:
             J_x = sample_root[:, start + 1 : end + 1, None, None] * J_x
     J_x = J_x.reshape(batch, -1, p)

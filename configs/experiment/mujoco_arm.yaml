@@ -1,0 +1,41 @@
+# A two-link arm in MuJoCo (difftune_torch/mujoco/models/arm.xml): vertical plane, torque motors,
+# joint PD gains tuned to track one sine per joint. Needs the mujoco extra: pip install -e ".[mujoco]".
+# A model of one's own: experiment.mujoco.xml=path/to/robot.xml (the PD, its initial gains, the
+# reference and the loss are all built from the model).
+defaults:
+  - experiment_schema
+  - _self_
+
+name: mujoco_arm
+mujoco:
+  xml: arm.xml
+  # null: experiment.dt / the model's timestep (0.01 / 0.002 = 5 mj_steps per sample)
+  substeps: null
+  # null: weight 1 on the position of every actuated joint
+  weights: null
+system:
+  _target_: difftune_torch.mujoco.MuJoCoSystem
+  # central differences of mjd_transitionFD
+  fd_eps: 1.0e-6
+  # threads stepping the trials and the sensitivities' samples (null: every core)
+  workers: null
+controller:
+  _target_: difftune_torch.mujoco.JointPD
+  # initial gains k_p = M_jj w^2, k_d = 2 zeta w M_jj (M the joint-space inertia at qpos0): the same rule for every model
+  bandwidth: 6.283185307179586
+  damping: 1.0
+  lower: 0.0
+reference:
+  _target_: difftune_torch.mujoco.JointSines
+  amplitude: 0.5
+  frequency: 0.25
+dt: 0.01
+duration: 4.0
+# []: the model's qpos0, at rest
+x0: []
+loss:
+  # []: from experiment.mujoco.weights
+  state_weights: []
+  control_weight: 0.0
+iterations: 30
+rtol: 0.0
