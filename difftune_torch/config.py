@@ -101,8 +101,8 @@ class MuJoCoConfig:
     # mj_steps per sample: experiment.dt / timestep (null: derived from them; an error if dt is not a multiple).
     substeps: int | None = None
     # Loss weights by state or joint name ("elbow", "root.x"; a joint names all its positions);
-    # null: the positions of the actuated joints, weight 1.
-    weights: dict[str, float] | None = None
+    # empty: the positions of the actuated joints, weight 1.
+    weights: dict[str, float] = field(default_factory=dict)
     # With trials > 1: every trial's body masses and inertias scaled by its own factor, uniform in
     # [1 - mass_spread, 1 + mass_spread] (drawn from the seed); 0: every trial has the nominal model.
     mass_spread: float = 0.0

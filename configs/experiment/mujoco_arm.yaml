@@ -11,8 +11,8 @@ mujoco:
   xml: arm.xml
   # null: experiment.dt / the model's timestep (0.01 / 0.002 = 5 mj_steps per sample)
   substeps: null
-  # null: weight 1 on the position of every actuated joint
-  weights: null
+  # {}: weight 1 on the position of every actuated joint (else by name: {shoulder: 1.0, elbow_vel: 0.1})
+  weights: {}
 system:
   _target_: difftune_torch.mujoco.MuJoCoSystem
   # central differences of mjd_transitionFD
@@ -21,8 +21,8 @@ system:
   workers: null
 controller:
   _target_: difftune_torch.mujoco.JointPD
-  # initial gains k_p = M_jj w^2, k_d = 2 zeta w M_jj (M the joint-space inertia at qpos0): the same rule for every model
-  bandwidth: 6.283185307179586
+  # initial gains k_p = w^2, k_d = 2 zeta w per unit of inertia (tau = M(qpos0) a): the same rule for every model
+  bandwidth: 12.566370614359172
   damping: 1.0
   lower: 0.0
 reference:

@@ -16,7 +16,7 @@ except ImportError as error:  # pragma: no cover - exercised by a test that hide
         f"(or pip install difftune-torch[mujoco]); importing mujoco failed: {error}"
     ) from error
 
-from .controllers import JointPD, MuJoCoGeometricController, initial_joint_gains
+from .controllers import JointPD, MuJoCoGeometricController, initial_joint_gains, joint_inertias
 from .plant import MuJoCoPlant
 from .references import JointSines, QuadrotorReferenceInMuJoCo
 from .system import MuJoCoSystem, load_model
@@ -29,5 +29,6 @@ __all__ = [
     "MuJoCoSystem",
     "QuadrotorReferenceInMuJoCo",
     "initial_joint_gains",
+    "joint_inertias",
     "load_model",
 ]

@@ -199,6 +199,75 @@ class Engine:
         else:
             self.read(data, out)
 
+    # -- transition Jacobians of one mj_step -----------------------------------------
+
+    def transition(self, model: mujoco.MjModel, data: mujoco.MjData, A: np.ndarray, B: np.ndarray) -> None:
+        """``A``, ``B`` of one ``mj_step`` at the data's state, in tangent coordinates: MuJoCo's
+        :func:`mujoco.mjd_transitionFD`, or :meth:`tangent_differences` where MuJoCo has none (RK4)."""
+        if int(model.opt.integrator) == int(mujoco.mjtIntegrator.mjINT_RK4):
+            self.tangent_differences(model, data, A, B)
+        else:
+            mujoco.mjd_transitionFD(model, data, self.fd_eps, True, A, B, None, None)
+
+    def tangent_differences(self, model: mujoco.MjModel, data: mujoco.MjData, A: np.ndarray, B: np.ndarray) -> None:
+        """Central differences of one ``mj_step`` in the tangent coordinates, as ``mjd_transitionFD`` takes
+        them (which MuJoCo does not offer for RK4): a position moves by :func:`mujoco.mj_integratePos`, the
+        outputs are compared by :func:`mujoco.mj_differentiatePos`; a control outside its ``ctrlrange``
+        gets a zero column and one at a bound a one-sided difference, as MuJoCo clamps it."""
+        nq, nv, na, eps = self.nq, self.nv, self.na, self.fd_eps
+        x0 = np.empty(self.n)
+        self.read(data, x0)
+        u0 = data.ctrl.copy()
+        outputs = {}
+
+        def stepped(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+            self.load(data, x, u)
+            data.qacc_warmstart[:] = 0.0
+            mujoco.mj_step(model, data)
+            out = np.empty(self.n)
+            self.read(data, out)
+            return out
+
+        def tangent(plus: np.ndarray, minus: np.ndarray, scale: float) -> np.ndarray:
+            dq = np.empty(nv)
+            mujoco.mj_differentiatePos(model, dq, scale, minus[:nq], plus[:nq])
+            return np.concatenate([dq, (plus[nq:] - minus[nq:]) / scale])
+
+        for i in range(2 * nv + na):
+            pair = []
+            for sign in (1.0, -1.0):
+                x = x0.copy()
+                if i < nv:
+                    velocity = np.zeros(nv)
+                    velocity[i] = sign
+                    mujoco.mj_integratePos(model, x[:nq], velocity, eps)
+                else:
+                    x[nq + i - nv] += sign * eps
+                pair.append(stepped(x, u0))
+            A[:, i] = tangent(pair[0], pair[1], 2.0 * eps)
+        for k in range(self.nu):
+            low, high = model.actuator_ctrlrange[k]
+            limited = bool(model.actuator_ctrllimited[k])
+            value = u0[k]
+            up = bool(not limited or value + eps <= high)
+            down = bool(not limited or value - eps >= low)
+            if limited and not low <= value <= high:
+                up = down = False
+            if not (up or down):
+                B[:, k] = 0.0
+                continue
+            u_plus, u_minus = u0.copy(), u0.copy()
+            u_plus[k] += eps if up else 0.0
+            u_minus[k] -= eps if down else 0.0
+            key = "nominal"
+            if not (up and down) and key not in outputs:
+                outputs[key] = stepped(x0, u0)
+            plus = stepped(x0, u_plus) if up else outputs[key]
+            minus = stepped(x0, u_minus) if down else outputs[key]
+            B[:, k] = tangent(plus, minus, (int(up) + int(down)) * eps)
+        self.load(data, x0, u0)
+        data.qacc_warmstart[:] = 0.0
+
     # -- rows ------------------------------------------------------------------------
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -221,7 +290,7 @@ class Engine:
         """``∂x⁺/∂x (R, n, n)``, ``∂x⁺/∂u (R, n, nu)`` of the rows, in the state's own coordinates.
 
         Over the substeps ``A = A_s ⋯ A_1`` and ``B = Σ_i A_s ⋯ A_{i+1} B_i``, each factor from
-        :func:`mujoco.mjd_transitionFD` (central differences) at the substep's state.
+        :meth:`transition` (central differences) at the substep's state.
         """
         rows, nt = x.shape[0], self.maps.nt
         A = np.empty((rows, nt, nt))
@@ -237,7 +306,7 @@ class Engine:
                 self.load(data, x[r], u[r])
                 a, b = np.eye(nt), np.zeros((nt, self.nu))
                 for _ in range(self.substeps):
-                    mujoco.mjd_transitionFD(model, data, self.fd_eps, True, a_i, b_i, None, None)
+                    self.transition(model, data, a_i, b_i)
                     a, b = a_i @ a, a_i @ b + b_i
                     mujoco.mj_step(model, data)
                 A[r], B[r] = a, b

@@ -82,7 +82,7 @@ def default_weights(model: mujoco.MjModel) -> dict[str, float]:
     except ValueError as error:
         _fail(
             "experiment.mujoco.weights",
-            f"is null, and the default (the actuated joints' positions) does not apply ({error}); "
+            f"is empty, and the default (the actuated joints' positions) does not apply ({error}); "
             "name the states to weight, e.g. experiment.mujoco.weights={root.x:1,root.y:1,root.z:1}",
         )
     return {joint_name(model, a.joint): 1.0 for a in sorted(actuators, key=lambda a: a.joint)}
@@ -134,7 +134,7 @@ def build_mujoco_experiment(cfg: DictConfig) -> Experiment:
     if len(exp.loss.state_weights):
         weights = [float(w) for w in exp.loss.state_weights]
     else:
-        by_name = exp.mujoco.weights if exp.mujoco.weights is not None else default_weights(model)
+        by_name = exp.mujoco.weights if len(exp.mujoco.weights) else default_weights(model)
         with _keyed("experiment.mujoco.weights"):
             weights = TrackingLoss.weights_by_name(system.state_names, dict(by_name))
     gram_weights = exp.loss.get("gram_state_weights")

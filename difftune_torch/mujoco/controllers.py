@@ -81,35 +81,42 @@ def joint_actuators(model: mujoco.MjModel) -> list[JointActuator]:
     return out
 
 
-def initial_joint_gains(
-    model: mujoco.MjModel, qpos: Sequence[float] | np.ndarray, joints: Sequence[int], bandwidth: float, damping: float
-) -> tuple[list[float], list[float]]:
-    """The one rule for the joint PD's initial gains, the same for every model.
-
-    With ``M`` the joint-space inertia at ``qpos`` (``mj_fullM``, armature included) and
-    ``m_j = M_jj`` the inertia a joint's actuator sees::
-
-        k_p,j = m_j ω²,   k_d,j = 2 ζ ω m_j        (ω = ``bandwidth`` in rad/s, ζ = ``damping``)
-
-    which places the poles of every joint, taken alone and without gravity, at ``−ζω ± ω√(ζ²−1)``.
-    """
+def joint_inertias(model: mujoco.MjModel, qpos: Sequence[float] | np.ndarray, joints: Sequence[int]) -> np.ndarray:
+    """``M_J``: the joint-space inertia ``M`` at ``qpos`` (``mj_fullM``, armature included) on the rows and
+    columns of ``joints`` (hinge or slide joints, one degree of freedom each)."""
     data = mujoco.MjData(model)
     data.qpos[:] = qpos
     mujoco.mj_forward(model, data)
     inertia = np.zeros((model.nv, model.nv))
     mujoco.mj_fullM(model, data, inertia)
-    diagonal = [float(inertia[model.jnt_dofadr[j], model.jnt_dofadr[j]]) for j in joints]
-    return [m * bandwidth**2 for m in diagonal], [2.0 * damping * bandwidth * m for m in diagonal]
+    dofs = [int(model.jnt_dofadr[j]) for j in joints]
+    return inertia[np.ix_(dofs, dofs)]
+
+
+def initial_joint_gains(count: int, bandwidth: float, damping: float) -> tuple[list[float], list[float]]:
+    """The one rule for the joint PD's initial gains, the same for every model and joint::
+
+        k_p = ω²,   k_d = 2 ζ ω        (ω = ``bandwidth`` in rad/s, ζ = ``damping``)
+
+    per unit of inertia (:class:`JointPD`, ``τ = M_J a``), which places the poles of the arm linearised
+    at its initial configuration, without gravity and in continuous time, at ``−ζω ± ω√(ζ²−1)`` for
+    every joint.
+    """
+    return [bandwidth**2] * count, [2.0 * damping * bandwidth] * count
 
 
 class JointPD(Controller):
-    """A PD law per actuated joint, mapped onto the model's actuators::
+    """A PD law per actuated joint, in accelerations, mapped onto the model's actuators::
 
-        τ_j = k_p,j (q_d,j − q_j) + k_d,j (q̇_d,j − q̇_j),     ctrl_a = τ_j / (gear_a · gain_a) [+ gear_a q_d,j]
+        a_j = k_p,j (q_d,j − q_j) + k_d,j (q̇_d,j − q̇_j),   τ = M_J a,
+        ctrl_a = τ_j / (gear_a · gain_a)  [+ gear_a q_d,j]
 
-    for actuator ``a`` driving joint ``j``. The gains ``k_p``, ``k_d`` (each one entry per actuated
-    joint, in the model's joint order, whatever the actuators' order) start from
-    :func:`initial_joint_gains` at the system's initial state unless given. Motors
+    for actuator ``a`` driving joint ``j``, with ``M_J`` the joint-space inertia of the actuated joints
+    at the model's ``qpos0`` (:func:`joint_inertias`, a constant matrix). The gains ``k_p`` (1/s²) and
+    ``k_d`` (1/s) act per unit of inertia and, at ``qpos0``, on decoupled joints: every joint of every
+    model starts from the same :func:`initial_joint_gains` (unless given), and the tuning sees gains of
+    one scale whose effects on the joints do not mix through the arm's inertia. Each has one entry per
+    actuated joint, in the model's joint order, whatever the actuators' order (:attr:`joint_names`). Motors
     (no bias) take the torque; a position servo (``<position>``) takes a setpoint, to which
     ``add_to_setpoints=True`` adds the PD's correction (its own stiffness acts besides);
     ``False`` refuses such models. Reads ``q_d`` and ``qd_d`` ``(..., J)`` from the reference
@@ -121,7 +128,7 @@ class JointPD(Controller):
         system: MuJoCoSystem,
         k_p: float | Sequence[float] | None = None,
         k_d: float | Sequence[float] | None = None,
-        bandwidth: float = 2.0 * math.pi,
+        bandwidth: float = 4.0 * math.pi,
         damping: float = 1.0,
         lower: float = 0.0,
         upper: float = math.inf,
@@ -139,7 +146,10 @@ class JointPD(Controller):
             raise ValueError(f"JointPD: actuators {servos} are position servos; add_to_setpoints=True drives them")
         joints = sorted(a.joint for a in actuators)
         self.joint_names = [joint_name(model, j) for j in joints]
-        default_p, default_d = initial_joint_gains(model, model.qpos0, joints, bandwidth, damping)
+        default_p, default_d = initial_joint_gains(len(joints), bandwidth, damping)
+        self.register_buffer(
+            "inertia", torch.as_tensor(joint_inertias(model, model.qpos0, joints)).to(torch.get_default_dtype())
+        )
         self.add_gain("k_p", default_p if k_p is None else k_p, lower, upper, shape=(len(joints),))
         self.add_gain("k_d", default_d if k_d is None else k_d, lower, upper, shape=(len(joints),))
         column = {j: i for i, j in enumerate(joints)}
@@ -154,7 +164,8 @@ class JointPD(Controller):
 
     def forward(self, x: Tensor, ref: Mapping[str, Tensor]) -> Tensor:
         q, qd = x[..., self.qpos_index], x[..., self.qvel_index]
-        torque = self.k_p * (ref["q_d"] - q) + self.k_d * (ref["qd_d"] - qd)
+        acceleration = self.k_p * (ref["q_d"] - q) + self.k_d * (ref["qd_d"] - qd)
+        torque = (self.inertia.to(x) * acceleration.unsqueeze(-2)).sum(-1)
         per_actuator = torque[..., self.joint_of_actuator] * self.scale.to(x)
         return per_actuator + ref["q_d"][..., self.joint_of_actuator] * self.setpoint.to(x)
 

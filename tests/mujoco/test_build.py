@@ -1,0 +1,138 @@
+"""experiment.mujoco: the presets, a user's model by path, and bad input named before any computation."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from difftune_torch import build_tuner, check_sensitivities, compose
+from difftune_torch.builder import build_experiment
+from difftune_torch.controllers.base import Controller
+from difftune_torch.mujoco import JointPD, MuJoCoGeometricController, MuJoCoPlant, MuJoCoSystem
+from difftune_torch.mujoco.build import _refuse_options
+
+USER_ARM = Path(__file__).parent / "data" / "user_arm.xml"
+
+
+class OneOutput(Controller):
+    """A controller with one output, for a model with two actuators."""
+
+    def __init__(self, system, **options) -> None:
+        super().__init__()
+        self.add_gain("k", 1.0, lower=0.0)
+
+    def forward(self, x, ref):
+        return self.k * x[..., :1]
+
+
+def test_the_arm_preset_builds_the_mujoco_problem():
+    experiment = build_experiment(compose("experiment=mujoco_arm"))
+    assert isinstance(experiment.model, MuJoCoSystem) and experiment.model.substeps == 5
+    assert isinstance(experiment.plant, MuJoCoPlant) and isinstance(experiment.controller, JointPD)
+    assert experiment.times.shape == (401,) and experiment.x0.tolist() == [0.0, 0.0, 0.0, 0.0]
+    assert experiment.loss.weighted_indices(4)[0].tolist() == [0, 1]  # shoulder and elbow positions
+    assert experiment.reference["state"].shape == (401, 4)
+
+
+def test_a_users_model_by_path_gets_its_pd_gains_reference_and_loss_from_the_model():
+    cfg = compose("experiment=mujoco_arm", f"experiment.mujoco.xml={USER_ARM}")
+    experiment = build_experiment(cfg)
+    assert experiment.model.substeps == 2  # 0.01 s / 5 ms
+    assert experiment.controller.joint_names == ["hip", "knee"]
+    assert experiment.reference["q_d"].shape == (401, 2)
+    assert experiment.model.model.opt.integrator == 1  # RK4
+
+
+def test_sensitivities_match_central_differences_of_the_mujoco_rollout_loss_on_the_arm():
+    experiment, _ = build_tuner(compose("experiment=mujoco_arm", "experiment.duration=2.0"))
+    check = check_sensitivities(
+        experiment.model,
+        experiment.controller,
+        experiment.reference,
+        experiment.times,
+        experiment.x0,
+        experiment.loss,
+        directions=3,
+    )
+    assert check.passed and check.max_error <= 1e-5, str(check)
+
+
+def test_sensitivities_match_central_differences_of_the_mujoco_rollout_loss_on_the_quadrotor():
+    experiment, _ = build_tuner(compose("experiment=mujoco_quadrotor", "experiment.duration=2.0"))
+    assert isinstance(experiment.controller, MuJoCoGeometricController)
+    check = check_sensitivities(
+        experiment.model,
+        experiment.controller,
+        experiment.reference,
+        experiment.times,
+        experiment.x0,
+        experiment.loss,
+        directions=3,
+    )
+    assert check.passed and check.max_error <= 1e-5, str(check)
+
+
+def test_trials_with_randomised_masses_get_models_of_their_own():
+    cfg = compose("experiment=mujoco_arm", "trials=3", "experiment.mujoco.mass_spread=0.2", "experiment.duration=0.5")
+    experiment = build_experiment(cfg)
+    masses = [model.body_mass[1] for model in experiment.model.trial_models]
+    assert len(set(masses)) == 3 and all(0.8 * 1.2 <= m <= 1.2 * 1.2 for m in masses)
+    assert experiment.model.model.body_mass[1] == pytest.approx(1.2)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "key", "message"),
+    [
+        (
+            ["experiment.mujoco.xml=/nowhere/robot.xml"],
+            "experiment.mujoco.xml",
+            "no MuJoCo model at '/nowhere/robot.xml'",
+        ),
+        (["experiment.dt=0.011"], "experiment.dt", "not a multiple of the model's timestep 0.002"),
+        (["experiment.mujoco.substeps=4"], "experiment.mujoco.substeps", "experiment.dt=0.01 s rules"),
+        (["compile=true"], "compile", "compile=true cannot apply to a MuJoCo plant"),
+        (
+            ["experiment.controller._target_=tests.mujoco.test_build.OneOutput"],
+            "experiment.controller",
+            r"gives \(1,\) controls, the model has 2 actuators \(shoulder_motor, elbow_motor\)",
+        ),
+        (["+experiment.mujoco.weights.wrist=1.0"], "experiment.mujoco.weights", "no state is named 'wrist'"),
+        (["experiment.x0=[0.0, 0.0]"], "experiment.x0", "the model's state .* has 4"),
+    ],
+)
+def test_bad_input_is_named_before_any_computation(overrides, key, message):
+    with pytest.raises(ValueError, match=rf"config error at '{key}': .*{message}"):
+        build_experiment(compose("experiment=mujoco_arm", *overrides))
+
+
+def test_a_model_mujoco_cannot_parse_is_named_with_its_path_and_message(tmp_path):
+    bad = tmp_path / "robot.xml"
+    bad.write_text("<mujoco><worldbody><body><geom type='sphere'/></body></worldbody></mujoco")
+    with pytest.raises(
+        ValueError, match=r"config error at 'experiment.mujoco.xml': MuJoCo cannot load '.*robot.xml': "
+    ):
+        build_experiment(compose("experiment=mujoco_arm", f"experiment.mujoco.xml={bad}"))
+
+
+def test_without_actuated_joints_the_weights_must_be_named():
+    from difftune_torch.mujoco.build import default_weights
+    from difftune_torch.mujoco.system import load_model
+
+    with pytest.raises(ValueError, match="config error at 'experiment.mujoco.weights': is empty"):
+        default_weights(load_model("quadrotor.xml"))
+    cfg = compose("experiment=mujoco_arm", "+experiment.mujoco.weights.elbow_vel=0.5")
+    assert build_experiment(cfg).loss.weighted_indices(4)[0].tolist() == [3]
+
+
+def test_device_cuda_is_refused_by_name():
+    cfg = compose("experiment=mujoco_arm")
+    cfg = OmegaConf.merge(cfg, {"device": "cuda"})  # past validate, which needs a GPU to accept it
+    with pytest.raises(ValueError, match="config error at 'device': device=cuda cannot apply to a MuJoCo plant"):
+        _refuse_options(cfg)
+
+
+def test_a_mujoco_tuner_runs_an_iteration():
+    experiment, tuner = build_tuner(compose("experiment=mujoco_arm", "optimizer=alm", "experiment.duration=1.0"))
+    result = tuner.run(2)
+    assert torch.isfinite(result.loss_history).all() and result.loss_history[-1] < result.loss_history[0]
