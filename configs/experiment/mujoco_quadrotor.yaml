@@ -39,3 +39,10 @@ loss:
   control_weight: 0.0
 iterations: 20
 rtol: 0.0
+# The paper's hyperparameters do not exist for this problem: what the gd, gdm and lm presets read, set
+# to the quadrotor circle's (untuned here; the hyperparameter-free ls, gn and alm need none).
+hparams:
+  gd_lr: 1.0e-3
+  gdm_lr: 1.0e-3
+  gdm_momentum: 0.5
+  lm_damping: 20.0
