@@ -37,5 +37,5 @@ def test_a_difference_hook_replaces_x_minus_x_desired_and_reports_its_jacobian()
     wrapped = TrackingLoss([1.0, 1.0], difference=lambda x, d: torch.atan2(torch.sin(x - d), torch.cos(x - d)))
     x, d = torch.tensor([[3.0, 0.1]]), torch.tensor([[-3.0, 0.0]])
     assert wrapped.state_errors(x, d)[0].tolist() == pytest.approx([6.0 - 2 * math.pi, 0.1])
-    assert wrapped.difference_jacobian(x, d).tolist() == pytest.approx([[[1.0, 0.0], [0.0, 1.0]]])
+    torch.testing.assert_close(wrapped.difference_jacobian(x, d), torch.eye(2).unsqueeze(0))
     assert TrackingLoss([1.0, 1.0]).difference_jacobian(x, d) is None
