@@ -3,8 +3,8 @@
     python -m benchmarks.mujoco_friction [--frictionloss 0.2] [--iterations 10]
 
 From the repository root, with the mujoco extra. The packaged arm with ``frictionloss`` on both
-joints (a copy of the MJCF in a temporary directory), tuned by ALM for ``--iterations`` from the
-preset's initial gains; at the tuned gains, the derivative of the loss in ``k_d[0]`` from the
+joints (a copy of the MJCF in a temporary directory), at the preset's initial gains or after
+``--iterations`` of ALM from them: the derivative of the loss in ``k_d[0]`` from the
 sensitivities against central differences of the rollout loss with steps ``h = 1e-6, 1e-4, 1e-2``
 (relative to ``k_d[0]``). On the frictionless arm the same differences agree with the sensitivities;
 with dry friction MuJoCo's constraint solver makes the step piecewise smooth, and the loss's
@@ -46,7 +46,7 @@ def derivatives(xml: str, iterations: int) -> tuple[float, list[tuple[float, flo
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frictionloss", type=float, default=0.2)
-    parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--iterations", type=int, default=0)
     args = parser.parse_args()
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
@@ -57,7 +57,8 @@ def main() -> None:
         for label, xml in (("no friction", "arm.xml"), (f"frictionloss {args.frictionloss} N m", str(rough))):
             analytic, fds = derivatives(xml, args.iterations)
             fd_text = ", ".join(f"h = {h:g} k_d: {value:+.4g}" for h, value in fds)
-            print(f"{label}: dL/dk_d[0] after {args.iterations} ALM iterations: sensitivities {analytic:+.4g}; {fd_text}")
+            where = f"after {args.iterations} ALM iterations" if args.iterations else "at the initial gains"
+            print(f"{label}, {where}: dL/dk_d[0] {analytic:+.4g} (sensitivities); {fd_text}")
 
 
 if __name__ == "__main__":
