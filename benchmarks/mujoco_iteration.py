@@ -6,7 +6,8 @@ From the repository root, with the mujoco extra. Part 1, batch 1 on ``experiment
 plain rollout of the MuJoCo plant; the sensitivities' parts (``mjd_transitionFD`` chained over the
 substeps at every seen sample, the controller's ``vmap(jacrev)`` Jacobians, the rest of
 ``propagate_sensitivities``), with the samples' step Jacobians computed on 1 thread and on every
-core (they are independent given the seen states); and iterations of ``Tuner.run`` with
+core (they are independent given the seen states), and with forward instead of central differences
+(``experiment.system.fd_centered=false``); and iterations of ``Tuner.run`` with
 ``optimizer=alm`` (time per iteration and the rollouts and propagations it took). Part 2: 8 trials
 with masses randomised by ±20 % (one ``MjModel`` and ``MjData`` per trial), a rollout and a
 propagation on 1 thread against every core. Medians of ``--repeats`` runs after a warm-up; the
@@ -109,10 +110,15 @@ def main() -> None:
 
     serial_experiment, serial_tuner = problem("experiment.system.workers=1")
     parallel_experiment, parallel_tuner = problem(f"experiment.system.workers={cores}")
+    forward_experiment, forward_tuner = problem(
+        f"experiment.system.workers={cores}", "experiment.system.fd_centered=false"
+    )
     serial = parts(serial_experiment, args.repeats)
     parallel = parts(parallel_experiment, args.repeats)
+    forward = parts(forward_experiment, args.repeats)
     serial.update(iterations(serial_tuner, args.iterations))
     parallel.update(iterations(parallel_tuner, args.iterations))
+    forward.update(iterations(forward_tuner, args.iterations))
     samples = serial_experiment.times.shape[0] - 1
     substeps = serial_experiment.model.substeps
 
@@ -123,8 +129,9 @@ def main() -> None:
         f"- `experiment=mujoco_arm`: {samples} samples × {substeps} `mj_step`s, batch 1; iterations of "
         f"`optimizer=alm` (iterations 2 to {args.iterations + 1} of a run); medians of {args.repeats} after a warm-up",
         "",
-        f"| part | 1 thread | {cores} threads | ÷ rollout (1 thread) | ÷ rollout ({cores} threads) |",
-        "|---|---|---|---|---|",
+        f"| part | 1 thread | {cores} threads | {cores} threads, forward differences | ÷ rollout: 1 thread | "
+        f"{cores} threads | {cores} threads, forward |",
+        "|---|---|---|---|---|---|---|",
     ]
     for key, label in (
         ("rollout", "(1) plain rollout of the MuJoCo plant"),
@@ -135,14 +142,16 @@ def main() -> None:
         ("iteration", "(2) one tuning iteration (`Tuner.run`, ALM)"),
     ):
         lines.append(
-            f"| {label} | {ms(serial[key])} | {ms(parallel[key])} | {serial[key] / serial['rollout']:.2f} | "
-            f"{parallel[key] / parallel['rollout']:.2f} |"
+            f"| {label} | {ms(serial[key])} | {ms(parallel[key])} | {ms(forward[key])} | "
+            f"{serial[key] / serial['rollout']:.2f} | {parallel[key] / parallel['rollout']:.2f} | "
+            f"{forward[key] / forward['rollout']:.2f} |"
         )
     lines += [
         "",
-        f"Rollouts per iteration: {serial['rollouts_per_iteration']:.2f} (1 thread), "
-        f"{parallel['rollouts_per_iteration']:.2f} ({cores} threads); propagations per iteration: "
-        f"{serial['propagations_per_iteration']:.2f}, {parallel['propagations_per_iteration']:.2f}. "
+        f"Rollouts per iteration: {serial['rollouts_per_iteration']:.2f}, {parallel['rollouts_per_iteration']:.2f}, "
+        f"{forward['rollouts_per_iteration']:.2f}; propagations per iteration: "
+        f"{serial['propagations_per_iteration']:.2f}, {parallel['propagations_per_iteration']:.2f}, "
+        f"{forward['propagations_per_iteration']:.2f} (same columns). "
         f"The step itself (ALM's solve) is the remainder: (2) − rollouts × (1) − propagations × (a+b+c).",
         "",
     ]

@@ -15,8 +15,9 @@ mujoco:
   weights: {}
 system:
   _target_: difftune_torch.mujoco.MuJoCoSystem
-  # central differences of mjd_transitionFD
+  # the differences of mjd_transitionFD: step, and central (false: forward, half the cost)
   fd_eps: 1.0e-6
+  fd_centered: true
   # threads stepping the trials and the sensitivities' samples (null: every core)
   workers: null
 controller:

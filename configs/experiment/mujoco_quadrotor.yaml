@@ -15,6 +15,7 @@ mujoco:
 system:
   _target_: difftune_torch.mujoco.MuJoCoSystem
   fd_eps: 1.0e-6
+  fd_centered: true
   workers: null
 controller:
   _target_: difftune_torch.mujoco.MuJoCoGeometricController

@@ -119,11 +119,17 @@ class Engine:
     """
 
     def __init__(
-        self, models: Sequence[mujoco.MjModel], substeps: int, fd_eps: float, workers: int | None = None
+        self,
+        models: Sequence[mujoco.MjModel],
+        substeps: int,
+        fd_eps: float,
+        workers: int | None = None,
+        fd_centered: bool = True,
     ) -> None:
         self.models = list(models)
         self.substeps = int(substeps)
         self.fd_eps = float(fd_eps)
+        self.fd_centered = bool(fd_centered)
         model = self.models[0]
         self.nq, self.nv, self.na, self.nu = model.nq, model.nv, model.na, model.nu
         self.n = self.nq + self.nv + self.na
@@ -203,11 +209,12 @@ class Engine:
 
     def transition(self, model: mujoco.MjModel, data: mujoco.MjData, A: np.ndarray, B: np.ndarray) -> None:
         """``A``, ``B`` of one ``mj_step`` at the data's state, in tangent coordinates: MuJoCo's
-        :func:`mujoco.mjd_transitionFD`, or :meth:`tangent_differences` where MuJoCo has none (RK4)."""
+        :func:`mujoco.mjd_transitionFD` (central or forward differences), or :meth:`tangent_differences`
+        (central) where MuJoCo has none (RK4)."""
         if int(model.opt.integrator) == int(mujoco.mjtIntegrator.mjINT_RK4):
             self.tangent_differences(model, data, A, B)
         else:
-            mujoco.mjd_transitionFD(model, data, self.fd_eps, True, A, B, None, None)
+            mujoco.mjd_transitionFD(model, data, self.fd_eps, self.fd_centered, A, B, None, None)
 
     def tangent_differences(self, model: mujoco.MjModel, data: mujoco.MjData, A: np.ndarray, B: np.ndarray) -> None:
         """Central differences of one ``mj_step`` in the tangent coordinates, as ``mjd_transitionFD`` takes

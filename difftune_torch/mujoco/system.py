@@ -92,7 +92,8 @@ class MuJoCoSystem(System):
 
     :meth:`step` runs MuJoCo and works under ``torch.func`` (``vmap``, ``jacrev``, ``jacfwd``):
     its derivatives are :meth:`step_jacobians`, MuJoCo's :func:`mujoco.mjd_transitionFD`
-    (central differences of step ``fd_eps``) at every substep, chained (``A = A_s ⋯ A_1``),
+    (central differences of step ``fd_eps``; forward ones, at half the cost, with
+    ``fd_centered=False``) at every substep, chained (``A = A_s ⋯ A_1``),
     and mapped from MuJoCo's tangent coordinates to the state's own numbers (quaternions of
     free and ball joints included). An actuator whose control lies outside its ``ctrlrange``
     is clamped by MuJoCo and gets a zero column in ``∂x⁺/∂u``. A step that MuJoCo reports as
@@ -118,6 +119,7 @@ class MuJoCoSystem(System):
         fd_eps: float = 1e-6,
         workers: int | None = None,
         trial_models: Sequence[mujoco.MjModel] | None = None,
+        fd_centered: bool = True,
     ) -> None:
         super().__init__()
         if not isinstance(model, mujoco.MjModel):
@@ -134,7 +136,7 @@ class MuJoCoSystem(System):
                 raise ValueError("MuJoCoSystem: every trial model needs the nominal model's nq, nv, na and nu")
         self.model = model
         self.trial_models = list(trial_models) if trial_models else None
-        self.engine = Engine(self.trial_models or [model], substeps, fd_eps, workers)
+        self.engine = Engine(self.trial_models or [model], substeps, fd_eps, workers, fd_centered)
         self._handle = register(self.engine)
         self.substeps = int(substeps)
         self.state_dim = self.engine.n

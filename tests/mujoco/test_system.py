@@ -208,3 +208,12 @@ def test_rk4_models_get_central_differences_in_the_tangent_space():
     engine.tangent_differences(euler.model, data, own, B_own)
     mujoco.mjd_transitionFD(euler.model, data, 1e-6, True, theirs, B_theirs, None, None)
     assert abs(own - theirs).max() < 1e-6 and abs(B_own - B_theirs).max() < 1e-6
+
+
+def test_forward_differences_cost_half_and_stay_close(arm):
+    forward = MuJoCoSystem("arm.xml", substeps=5, fd_centered=False)
+    x, u = moving_state(arm), torch.tensor([1.5, -0.7])
+    A, B = arm.step_jacobians(x, u, torch.tensor(0.01))
+    A_fwd, B_fwd = forward.step_jacobians(x, u, torch.tensor(0.01))
+    assert 0 < (A - A_fwd).abs().max() / A.abs().max() < 1e-4
+    assert (B - B_fwd).abs().max() / B.abs().max() < 1e-4
