@@ -180,7 +180,9 @@ class Engine:
     # -- one row ---------------------------------------------------------------------
 
     def load(self, data: mujoco.MjData, x: np.ndarray, u: np.ndarray) -> None:
+        """The state and control into ``data``, its clock at 0 (the step is that of a time-invariant model)."""
         nq, nv = self.nq, self.nv
+        data.time = 0.0
         data.qpos[:] = x[:nq]
         data.qvel[:] = x[nq : nq + nv]
         if self.na:
