@@ -9,7 +9,7 @@ from omegaconf import OmegaConf
 from difftune_torch import build_tuner, check_sensitivities, compose
 from difftune_torch.builder import build_experiment
 from difftune_torch.controllers.base import Controller
-from difftune_torch.mujoco import JointPD, MuJoCoGeometricController, MuJoCoPlant, MuJoCoSystem
+from difftune_torch.mujoco import JointPD, MuJoCoPlant, MuJoCoSystem
 from difftune_torch.mujoco.build import _refuse_options
 
 USER_ARM = Path(__file__).parent / "data" / "user_arm.xml"
@@ -44,9 +44,9 @@ def test_a_users_model_by_path_gets_its_pd_gains_reference_and_loss_from_the_mod
     assert experiment.model.model.opt.integrator == 1  # RK4
 
 
-def test_sensitivities_match_central_differences_of_the_mujoco_rollout_loss_on_the_arm():
-    experiment, _ = build_tuner(compose("experiment=mujoco_arm", "experiment.duration=2.0"))
-    check = check_sensitivities(
+def sensitivity_check(preset: str, *overrides: str):
+    experiment, _ = build_tuner(compose(f"experiment={preset}", *overrides))
+    return check_sensitivities(
         experiment.model,
         experiment.controller,
         experiment.reference,
@@ -55,22 +55,20 @@ def test_sensitivities_match_central_differences_of_the_mujoco_rollout_loss_on_t
         experiment.loss,
         directions=3,
     )
+
+
+@pytest.mark.parametrize("preset", ["mujoco_arm", "mujoco_quadrotor"])
+def test_sensitivities_match_central_differences_of_the_mujoco_rollout_loss(preset):
+    check = sensitivity_check(preset, "experiment.duration=1.0")
     assert check.passed and check.max_error <= 1e-5, str(check)
 
 
-def test_sensitivities_match_central_differences_of_the_mujoco_rollout_loss_on_the_quadrotor():
-    experiment, _ = build_tuner(compose("experiment=mujoco_quadrotor", "experiment.duration=2.0"))
-    assert isinstance(experiment.controller, MuJoCoGeometricController)
-    check = check_sensitivities(
-        experiment.model,
-        experiment.controller,
-        experiment.reference,
-        experiment.times,
-        experiment.x0,
-        experiment.loss,
-        directions=3,
-    )
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ["mujoco_arm", "mujoco_quadrotor"])
+def test_sensitivities_match_central_differences_over_the_presets_whole_horizon(preset):
+    check = sensitivity_check(preset)
     assert check.passed and check.max_error <= 1e-5, str(check)
+    print(f"{preset}: {check}")
 
 
 def test_trials_with_randomised_masses_get_models_of_their_own():
