@@ -26,7 +26,16 @@ from pathlib import Path
 import torch
 from torch.func import jacrev, vmap
 
-from difftune_torch import build_tuner, compose, propagate_sensitivities, rollout
+from difftune_torch import LocalJacobians, build_tuner, compose, propagate_sensitivities, rollout
+
+
+class CachedJacobians(LocalJacobians):
+    """The local Jacobians of the first call, returned again: what is left of a propagation without them."""
+
+    def __call__(self, x, ref, theta, dt):
+        if not hasattr(self, "cached"):
+            self.cached = super().__call__(x, ref, theta, dt)
+        return self.cached
 
 
 def median_time(fn, repeats: int) -> float:
@@ -56,16 +65,18 @@ def parts(experiment, repeats: int) -> dict[str, float]:
     def controller_jacobians():
         vmap(jacrev(controller.control_with_gains, argnums=(0, 2)))(states, rows, theta)
 
-    out = {
+    cached = CachedJacobians(model, controller)
+
+    def propagate(jacobians=None):
+        propagate_sensitivities(model, controller, run.states, run.reference, times, loss, jacobians=jacobians)
+
+    return {
         "rollout": median_time(lambda: rollout(plant, controller, reference, x0, times), repeats),
         "transition_fd": median_time(lambda: model.engine.jacobians(xs, us), repeats),
         "controller_jacobians": median_time(controller_jacobians, repeats),
-        "propagation": median_time(
-            lambda: propagate_sensitivities(model, controller, run.states, run.reference, times, loss), repeats
-        ),
+        "rest_of_propagation": median_time(lambda: propagate(cached), repeats),
+        "propagation": median_time(propagate, repeats),
     }
-    out["rest_of_propagation"] = out["propagation"] - out["transition_fd"] - out["controller_jacobians"]
-    return out
 
 
 def iterations(tuner, count: int) -> dict[str, float]:
@@ -137,8 +148,8 @@ def main() -> None:
         ("rollout", "(1) plain rollout of the MuJoCo plant"),
         ("transition_fd", f"(a) `mjd_transitionFD` × {substeps} substeps, chained, at every seen sample"),
         ("controller_jacobians", "(b) controller Jacobians (`vmap(jacrev)`)"),
-        ("rest_of_propagation", "(c) rest of the propagation (recursion, g, G, QR, spectral radii)"),
-        ("propagation", "(a+b+c) `propagate_sensitivities`"),
+        ("rest_of_propagation", "(c) the propagation without (a), (b) (recursion, g, G, QR, spectral radii)"),
+        ("propagation", "(a+b+c) `propagate_sensitivities`, timed whole"),
         ("iteration", "(2) one tuning iteration (`Tuner.run`, ALM)"),
     ):
         lines.append(
@@ -152,7 +163,7 @@ def main() -> None:
         f"{forward['rollouts_per_iteration']:.2f}; propagations per iteration: "
         f"{serial['propagations_per_iteration']:.2f}, {parallel['propagations_per_iteration']:.2f}, "
         f"{forward['propagations_per_iteration']:.2f} (same columns). "
-        f"The step itself (ALM's solve) is the remainder: (2) − rollouts × (1) − propagations × (a+b+c).",
+        f"The step itself (ALM's solve) is the remainder: (2) − rollouts × (1) − propagations × (a+b+c). Each row is timed on its own (medians), so the parts need not add up exactly on a loaded machine.",
         "",
     ]
     one, many = batch(1, args.repeats), batch(cores, args.repeats)
