@@ -163,7 +163,9 @@ def main() -> None:
         f"{forward['rollouts_per_iteration']:.2f}; propagations per iteration: "
         f"{serial['propagations_per_iteration']:.2f}, {parallel['propagations_per_iteration']:.2f}, "
         f"{forward['propagations_per_iteration']:.2f} (same columns). "
-        f"The step itself (ALM's solve) is the remainder: (2) − rollouts × (1) − propagations × (a+b+c). Each row is timed on its own (medians), so the parts need not add up exactly on a loaded machine.",
+        f"The step itself (ALM's solve) is the remainder: "
+        "(2) − rollouts × (1) − propagations × (a+b+c). Each row is timed on its own (medians), so the parts "
+        "need not add up exactly on a loaded machine.",
         "",
     ]
     one, many = batch(1, args.repeats), batch(cores, args.repeats)
