@@ -41,7 +41,10 @@ def _rows(engine: Engine, x: Tensor, u: Tensor, dt: Tensor) -> tuple[np.ndarray,
             f"the model has {engine.n} states (qpos, qvel, act) and {engine.nu} actuators"
         )
     engine.check_interval(dt.detach().cpu().double().numpy())
-    as_rows = lambda t: t.detach().expand(*lead, t.shape[-1]).reshape(-1, t.shape[-1]).cpu().double().numpy()  # noqa: E731
+
+    def as_rows(t: Tensor) -> np.ndarray:
+        return t.detach().expand(*lead, t.shape[-1]).reshape(-1, t.shape[-1]).cpu().double().numpy()
+
     return as_rows(x), as_rows(u), lead
 
 

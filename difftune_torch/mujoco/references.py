@@ -9,6 +9,7 @@ from torch import Tensor
 
 from ..trajectories.base import Reference, ReferenceSamples
 from ..trajectories.quadrotor import QuadrotorReference
+from ._engine import TANGENT_JOINTS, joint_name
 from .controllers import FLIP, joint_actuators
 from .system import MuJoCoSystem
 
@@ -41,9 +42,9 @@ class JointSines(Reference):
             if model.jnt_limited[j]:
                 low, high = model.jnt_range[j]
                 q0 = float(self.qpos0[index])
-                room = min(amplitude, 0.5 * min(q0 - low, high - q0))
+                room = min(amplitude, 0.5 * float(min(q0 - low, high - q0)))
             if not room > 0:
-                raise ValueError(f"JointSines: joint {j} starts at a limit of its range, no room for a sine")
+                raise ValueError(f"JointSines: joint {joint_name(model, j)!r} starts at a limit of its range")
             amplitudes.append(room)
         self.amplitudes = amplitudes
         self.frequencies = [frequency * (1.0 + i / 2.0) for i in range(len(joints))]
@@ -73,7 +74,7 @@ class QuadrotorReferenceInMuJoCo(Reference):
         if not isinstance(reference, QuadrotorReference):
             raise TypeError(f"QuadrotorReferenceInMuJoCo needs a QuadrotorReference, got {type(reference).__name__}")
         model = system.model
-        free = [j for j in range(model.njnt) if int(model.jnt_type[j]) == 0]
+        free = [j for j in range(model.njnt) if TANGENT_JOINTS.get(int(model.jnt_type[j])) == "free"]
         if len(free) != 1:
             raise ValueError(f"QuadrotorReferenceInMuJoCo needs a model with one free joint, it has {len(free)}")
         self.reference = reference
