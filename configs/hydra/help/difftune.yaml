@@ -40,6 +40,8 @@ template: |-
     quad_circle_noisy    the same with noisy sensors and an EKF
     quad_figure8         quadrotor on a 3D figure 8 (paper 5.2)
     quad_figure8_noisy   the same with noisy sensors and an EKF
+    mujoco_arm           a two-link arm in MuJoCo, joint PD (the mujoco extra; experiment.mujoco.xml=your.xml)
+    mujoco_quadrotor     a quadrotor in MuJoCo, geometric controller through a rotor mixer (the mujoco extra)
 
   == Optimizers (optimizer=) ==
     ls          DiffTune+ line search with the safeguard: a rising step is never taken (default)
