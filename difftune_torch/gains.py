@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import torch
 from hydra.utils import instantiate
 
-from .builder import compose
+from .builder import build_experiment, compose
 from .config import DTYPES
 
 __all__ = ["gain_table", "main"]
@@ -27,7 +27,12 @@ def gain_table(*overrides: str) -> list[str]:
     previous = torch.get_default_dtype()
     torch.set_default_dtype(DTYPES[cfg.dtype])  # the gains in the run's dtype, as the runner builds them
     try:
-        controller = instantiate(cfg.experiment.controller)
+        if cfg.experiment.get("mujoco") is not None:  # a MuJoCo controller is sized from its model
+            controller = build_experiment(cfg).controller
+        else:
+            controller = instantiate(cfg.experiment.controller)
+    except ValueError:
+        raise
     except Exception as error:  # instantiate wraps the cause; name the key
         raise ValueError(f"config error at 'experiment.controller': could not build it: {error}") from error
     finally:

@@ -207,12 +207,10 @@ def test_help_explains_the_keys_lists_every_preset_and_optimizer_and_no_schema(t
         for preset in sorted(p.stem for p in (configs / group).glob("*.yaml")):
             assert f"\n  {preset} " in text, f"{group}={preset} is missing from --help"
     assert "schema" not in text
-    from hydra.utils import instantiate
-
-    from difftune_torch import compose
+    from difftune_torch.gains import gain_table
 
     for preset in sorted(p.stem for p in (configs / "experiment").glob("*.yaml")):
-        gains = [spec.name for spec in instantiate(compose(f"experiment={preset}").experiment.controller).gain_specs]
+        gains = [line.split()[0] for line in gain_table(f"experiment={preset}")[1:]]
         entry = text.split(f"\n  {preset} ", 1)[1].split("\n", 2)[1]
         assert entry.strip().startswith(f"gains: {', '.join(gains)}"), (preset, entry)
     assert "python -m difftune_torch.gains" in text

@@ -22,3 +22,13 @@ def test_a_controller_that_cannot_be_built_is_a_config_error(capsys):
         main(["experiment.controller._target_=no.such.Controller"])
     assert info.value.code == 2
     assert "config error at 'experiment.controller'" in capsys.readouterr().err
+
+
+def test_a_mujoco_model_given_by_path_lists_one_gain_per_actuated_joint():
+    pytest.importorskip("mujoco")
+    from pathlib import Path
+
+    user_arm = Path(__file__).parent / "mujoco" / "data" / "user_arm.xml"
+    lines = gain_table("experiment=mujoco_arm", f"experiment.mujoco.xml={user_arm}")
+    assert lines[0] == "mujoco_arm: JointPD"
+    assert [line.split()[:2] for line in lines[1:]] == [["k_p", "2"], ["k_d", "2"]]

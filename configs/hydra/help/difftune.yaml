@@ -48,9 +48,14 @@ template: |-
                          gains: k_x, k_v, k_R, k_Omega (3 each)
     quad_figure8_noisy   the same with noisy sensors and an EKF
                          gains: k_x, k_v, k_R, k_Omega (3 each)
+    mujoco_arm           a two-link arm in MuJoCo, joint PD (the mujoco extra; experiment.mujoco.xml=your.xml)
+                         gains: k_p, k_d (one per actuated joint)
+    mujoco_quadrotor     a quadrotor in MuJoCo, geometric controller through a rotor mixer (the mujoco extra)
+                         gains: k_x, k_v, k_R, k_Omega (3 each)
     The gains of any configuration, e.g. a controller or model of your own given by its path:
       python -m difftune_torch.gains experiment=quad_circle
       python -m difftune_torch.gains experiment.controller._target_=mypkg.MyController
+      python -m difftune_torch.gains experiment=mujoco_arm experiment.mujoco.xml=path/to/robot.xml
 
   == Optimizers (optimizer=) ==
     ls          DiffTune+ line search with the safeguard: a rising step is never taken (default)
