@@ -18,25 +18,24 @@ from . import _linalg as la
 from ._closure import ModelClosure
 from ._flat import flatten_parameters, unflatten_parameters
 from ._jacobian import JacobianOperator, jacobian
+from ._stopping import (
+    STALL_CAUSES,
+    STOP_TESTS,
+    Tolerances,
+    code_of,
+    column_scale,
+    ftol_hit,
+    gradient_cosine,
+    is_converged,
+    roundoff_hit,
+    status_of,
+    stop_message,
+)
 from .quadratic_model import QuadraticModel
 
 #: decision codes of a step (``StepInfo.decision`` spells them out)
 ACCEPTED, REJECTED, CONVERGED = 0, 1, 2
 DECISIONS = ("accepted", "rejected", "converged")
-#: stop tests, indexed by the stop code kept in the state (0: not stopped)
-STOP_TESTS = (
-    None,
-    "ftol",
-    "xtol",
-    "gtol",
-    "step_collapse",
-    "curvature",
-    "no_progress",
-    "zero_step",
-    "flat",
-    "degenerate",
-)
-_CONVERGED_CODES = (1, 2, 3)
 _BOUND_KEYS = ("lower", "upper")
 _GLOBAL_EXEMPT = ("lower", "upper", "lr")
 #: how a step meets the bounds (the ``projection`` option of every leaf)
@@ -588,7 +587,8 @@ class LeastSquaresOptimizer(Optimizer):
                 if out.qtr is not None:
                     qtr = out.qtr.detach().to(**kw).reshape(batch, -1)
                     _check_qtr(factor, qtr, grad, type(self).__name__)
-            return _Evaluation(QuadraticModel(loss, grad, gram, factor, qtr), batched)
+            untrusted = None if out.untrusted is None else out.untrusted.to(ref.device).reshape(batch)
+            return _Evaluation(QuadraticModel(loss, grad, gram, factor, qtr, untrusted), batched)
         r = self._residuals(out)
         if r is None:
             raise TypeError(
@@ -671,9 +671,9 @@ class LeastSquaresOptimizer(Optimizer):
     def mark_stalled(self, state: dict, mask: Tensor, cause: str) -> None:
         """Stop the problems in ``mask`` ``(B,)`` with status "stalled" and stop test ``cause``
         (one of the stall causes of :data:`STOP_TESTS`); for leaves whose update rule breaks down."""
-        code = STOP_TESTS.index(cause)
-        if code in _CONVERGED_CODES or code == 0:
-            raise ValueError(f"'{cause}' is not a stall cause; use one of {STOP_TESTS[4:]}")
+        if cause not in STALL_CAUSES:
+            raise ValueError(f"'{cause}' is not a stall cause; use one of {STALL_CAUSES}")
+        code = code_of(cause)
         state["stop_code"] = torch.where(
             mask & (state["stop_code"] == 0), torch.full_like(state["stop_code"], code), state["stop_code"]
         )
@@ -761,7 +761,7 @@ class LeastSquaresOptimizer(Optimizer):
 
         decision = torch.full((batch,), REJECTED, dtype=torch.long, device=g.device)
         decision[trials.accepted] = ACCEPTED
-        converged_before = stopped_before & _is_converged(code)
+        converged_before = stopped_before & is_converged(code)
         decision[converged_before] = CONVERGED
         predicted = torch.where(stopped_before, torch.zeros_like(trials.predicted), trials.predicted)
         self.finish(st, decision)
@@ -792,7 +792,7 @@ class LeastSquaresOptimizer(Optimizer):
             short, prev_step = st.pop("previous_short", None), st.pop("previous_step", None)
             model_small = st.pop("previous_model_small", torch.ones_like(prev))
             act = prev_loss - model.loss
-            hit = prev & model_small & _ftol_hit(act, prev_pred, prev_loss, o["ftol"])
+            hit = prev & model_small & ftol_hit(act, prev_pred, prev_loss, o["ftol"])
             code = torch.where(hit, torch.full_like(code, 1), code)
             st["stop_value"] = torch.where(
                 hit,
@@ -811,16 +811,13 @@ class LeastSquaresOptimizer(Optimizer):
         o = self.defaults
         g = model.grad
         gproj = g.masked_fill(pinned, 0.0)
-        cosine = _gradient_cosine(model, gproj)
+        cosine = gradient_cosine(model, gproj)
         if "stop_value" not in st:
             st["stop_value"] = torch.zeros(g.shape[0], dtype=g.dtype, device=g.device)
-        if not isinstance(model.factor, JacobianOperator):  # J = 0 on the free components: a plateau, no minimum
-            flat = (
-                (code == 0)
-                & (model.loss > 0)
-                & (gproj == 0).all(-1)
-                & (model.gram_diagonal().masked_fill(pinned, 0.0) == 0).all(-1)
-            )
+        if not isinstance(model.factor, JacobianOperator):
+            # J = 0 everywhere: a plateau, no minimum; a component pinned on a bound with a non-zero
+            # column is a first-order optimum of the box (the projected gradient is zero): gtol below
+            flat = (code == 0) & (model.loss > 0) & (g == 0).all(-1) & (model.gram_diagonal() == 0).all(-1)
             code = torch.where(flat, torch.full_like(code, STOP_TESTS.index("flat")), code)
         st["start_cosine"] = cosine
         dense = not isinstance(model.factor, JacobianOperator)
@@ -833,8 +830,17 @@ class LeastSquaresOptimizer(Optimizer):
         st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
         code = torch.where(gtol_hit, torch.full_like(code, 3), code)
         # ftol/xtol of a step taken unevaluated fired at this evaluation; gtol just now
-        fresh = _is_converged(code) & (st["stop_code"].to(code.device) == 0)
-        return self._degenerate(st, model, code, fresh)
+        fresh = is_converged(code) & (st["stop_code"].to(code.device) == 0)
+        return self._confirmed(st, model, code, fresh)
+
+    def _confirmed(self, st: dict, model: QuadraticModel, code: Tensor, fired: Tensor) -> Tensor:
+        """The convergence tests in ``fired`` that stand: ``"degenerate"`` where J lost rank (:meth:`_degenerate`),
+        ``"model_untrusted"`` where the model says it cannot be trusted (``model.untrusted``)."""
+        code = self._degenerate(st, model, code, fired)
+        if model.untrusted is not None:
+            untrusted = fired & is_converged(code) & model.untrusted.to(fired.device).reshape(fired.shape)
+            code = torch.where(untrusted, torch.full_like(code, code_of("model_untrusted")), code)
+        return code
 
     def _degenerate(self, st: dict, model: QuadraticModel, code: Tensor, fired: Tensor) -> Tensor:
         """Turn the convergence tests in ``fired`` into the stall ``"degenerate"`` where ``J`` (at the model's
@@ -969,7 +975,7 @@ class LeastSquaresOptimizer(Optimizer):
         o = self.defaults
         xtol = o["xtol"]
         tiny = torch.finfo(model.grad.dtype).tiny
-        d = _column_scale(model)  # xtol in the metric of J's column norms: invariant to rescaling θ
+        d = column_scale(model)  # xtol in the metric of J's column norms: invariant to rescaling θ
         scaled_step, scaled_theta = (d * (t.theta - theta0)).norm(dim=-1), (d * theta0).norm(dim=-1)
         radius = xtol * (xtol + scaled_theta)
         small = active & t.accepted & (code == 0) & (scaled_step <= radius)
@@ -979,13 +985,13 @@ class LeastSquaresOptimizer(Optimizer):
             small, model_small = self._gauss_newton_small(model, theta0, t, d, radius, small, batched)
         relative_step = scaled_step / scaled_theta.clamp_min(tiny)
         if self.evaluates_trials:
-            ftol_hit = active & t.accepted & model_small & _ftol_hit(t.actual, t.predicted, model.loss, o["ftol"])
-            code = torch.where(ftol_hit & (code == 0), torch.full_like(code, 1), code)
-            st["stop_value"] = torch.where(ftol_hit, t.actual / model.loss.clamp_min(tiny), st["stop_value"])
-            xtol_hit = small & (code == 0) & (t.actual >= 0)
-            code = torch.where(xtol_hit, torch.full_like(code, 2), code)
-            st["stop_value"] = torch.where(xtol_hit, relative_step, st["stop_value"])
-            code = self._degenerate(st, model, code, (ftol_hit | xtol_hit) & _is_converged(code))
+            fhit = active & t.accepted & model_small & ftol_hit(t.actual, t.predicted, model.loss, o["ftol"])
+            code = torch.where(fhit & (code == 0), torch.full_like(code, 1), code)
+            st["stop_value"] = torch.where(fhit, t.actual / model.loss.clamp_min(tiny), st["stop_value"])
+            xhit = small & (code == 0) & (t.actual >= 0)
+            code = torch.where(xhit, torch.full_like(code, 2), code)
+            st["stop_value"] = torch.where(xhit, relative_step, st["stop_value"])
+            code = self._confirmed(st, model, code, (fhit | xhit) & is_converged(code))
         else:  # judged at the next evaluation, when the loss at the new point is known
             st["check_previous"] = active & t.accepted
             st["previous_loss"] = model.loss.clone()
@@ -993,7 +999,7 @@ class LeastSquaresOptimizer(Optimizer):
             st["previous_short"] = small
             st["previous_step"] = relative_step
             st["previous_model_small"] = model_small
-        code = self._stall_tests(st, model, code, theta0, t, active)
+        code = self._stall_tests(st, model, code, theta0, t, active, batched)
         st["stop_code"] = code
         if "check_previous" in st:
             st["check_previous"] = st["check_previous"] & (code == 0)
@@ -1007,22 +1013,29 @@ class LeastSquaresOptimizer(Optimizer):
         # a step can be short, or reduce the loss little, because it is damped or cut, not because θ
         # has converged: the model's Gauss-Newton step (pinned components removed) must be as short,
         # and its predicted reduction as small, for xtol and ftol to fire
+        gn, reduction = self._gauss_newton(model, theta0, t, batched)
+        small = small & ((d * gn).norm(dim=-1) <= radius)
+        model_small = reduction <= self.defaults["ftol"] * model.loss
+        return small, model_small
+
+    def _gauss_newton(self, model: QuadraticModel, theta0: Tensor, t: _Trials, batched: bool) -> tuple[Tensor, Tensor]:
+        """The model's Gauss-Newton step at ``theta0`` (pinned components removed) and its predicted reduction."""
         batch = model.loss.shape[0]
         key = t.pinned.cpu().numpy().tobytes()
         masked = t.masked_models.get(key) or _masked(model, (~t.pinned).to(model.grad.dtype))
         if isinstance(model.factor, JacobianOperator):
             self._scatter(theta0, batched, batch)
         gn = la.solve_least_squares(masked)
-        small = small & ((d * gn).norm(dim=-1) <= radius)
-        model_small = _reduction(masked, gn) <= self.defaults["ftol"] * model.loss
         self._scatter(t.theta, batched, batch)
-        return small, model_small
+        return gn, _reduction(masked, gn)
 
     def _stall_tests(
-        self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials, active: Tensor
+        self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials, active: Tensor, batched: bool
     ) -> Tensor:
         """Count the failed steps and apply the step_collapse, zero_step and no_progress tests to the
-        problems whose step failed; returns the stop codes ``(B,)``."""
+        problems whose step failed; a stall where the model's Gauss-Newton step predicts less than the
+        rounding of the loss is the convergence ``"roundoff"`` instead; returns the stop codes ``(B,)``."""
+        before = code.clone()
         failed = active & ~t.accepted
         st["n_failed"] = torch.where(failed, st["n_failed"] + 1, torch.zeros_like(st["n_failed"]))
         theta_norm = theta0.norm(dim=-1)
@@ -1037,7 +1050,7 @@ class LeastSquaresOptimizer(Optimizer):
         code = torch.where(stuck, torch.full_like(code, STOP_TESTS.index("no_progress")), code)
         if self.short_step_stall and self.evaluates_trials:
             # accepted steps that no longer move θ (xtol did not fire: the Gauss-Newton step is not short)
-            d = _column_scale(model)
+            d = column_scale(model)
             scaled_step, scaled_theta = (d * (t.theta - theta0)).norm(dim=-1), (d * theta0).norm(dim=-1)
             short = active & t.accepted & (code == 0) & (scaled_step <= floor * (floor + scaled_theta))
             count = st.get("n_short", torch.zeros_like(st["n_failed"])).to(st["n_failed"])
@@ -1046,6 +1059,16 @@ class LeastSquaresOptimizer(Optimizer):
             code = torch.where(crawled, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
             rel = scaled_step / scaled_theta.clamp_min(torch.finfo(model.grad.dtype).tiny)
             st["stop_value"] = torch.where(crawled, rel.to(st["stop_value"]), st["stop_value"])
+        stalled = (code != before) & ~is_converged(code)
+        if bool(stalled.any()) and not isinstance(model.factor, JacobianOperator):
+            gn, reduction = self._gauss_newton(model, theta0, t, batched)
+            # a zero Gauss-Newton step predicts nothing because the model has no curvature, not because the
+            # loss is at its floor (that is "zero_step")
+            floor_hit = stalled & (gn != 0).any(-1) & roundoff_hit(reduction, model.loss)
+            code = torch.where(floor_hit, torch.full_like(code, code_of("roundoff")), code)
+            relative = reduction / model.loss.clamp_min(torch.finfo(model.grad.dtype).tiny)
+            st["stop_value"] = torch.where(floor_hit, relative.to(st["stop_value"]), st["stop_value"])
+            code = self._confirmed(st, model, code, floor_hit)
         return code
 
     def _stopped_step(self, closure: Closure, st: dict) -> Tensor:
@@ -1053,7 +1076,7 @@ class LeastSquaresOptimizer(Optimizer):
         batch = st["batch"]
         loss = self._evaluate_loss(closure, batch, st.get("last_batched", True), "after every problem stopped")
         code = st["stop_code"]
-        decision = torch.where(_is_converged(code), torch.full_like(code, CONVERGED), torch.full_like(code, REJECTED))
+        decision = torch.where(is_converged(code), torch.full_like(code, CONVERGED), torch.full_like(code, REJECTED))
         zeros = torch.zeros_like(loss)
         nan = torch.full_like(loss, math.nan)
         length = nan if "step_length" in st else None
@@ -1222,7 +1245,7 @@ class LeastSquaresOptimizer(Optimizer):
             if STOP_TESTS[c] == "degenerate" and ranks is not None:
                 v = ranks[i]
             test = STOP_TESTS[c]
-            status.append("running" if c == 0 else "converged" if c in _CONVERGED_CODES else "stalled")
+            status.append(status_of(c))
             tests.append(test)
             messages.append(self._message(test, v, d, int(n), crawled=int(k) >= self.stall_after))
         if batched:
@@ -1230,114 +1253,20 @@ class LeastSquaresOptimizer(Optimizer):
         return {"status": status[0], "stop_test": tests[0], "message": messages[0]}
 
     def _message(self, test: str | None, value: Any, decision: int, n_failed: int, crawled: bool = False) -> str:
-        o = self.defaults
+        if test is not None:
+            return stop_message(test, value, self.tolerances(), crawled=crawled)
         name = type(self).__name__
-        if test is None:
-            if decision == ACCEPTED:
-                return f"{name}: step accepted"
-            return (
-                f"{name}: step rejected, every trial failed to lower the loss ({n_failed} step(s) in a row; "
-                f"stalled after {self.stall_after}); θ kept"
-            )
-        if test == "ftol":
-            return (
-                f"converged (ftol): the last step lowered the loss by {value:.2e} of itself and the model "
-                f"predicted no more than ftol={o['ftol']:g} either"
-            )
-        if test == "xtol":
-            return (
-                f"converged (xtol): the last step changed θ by {value:.2e} of ‖θ‖ (scaled by J's column "
-                f"norms), within xtol={o['xtol']:g}, and so would the model's Gauss-Newton step"
-            )
-        if test == "gtol":
-            return (
-                f"converged (gtol): the projected gradient is orthogonal to the residual to within "
-                f"gtol={o['gtol']:g} (largest cosine {value:.2e}, or a zero loss/gradient)"
-            )
-        if test == "degenerate":
-            rank, start = value if isinstance(value, tuple) else ("?", "?")
-            return (
-                "stalled (degenerate): a convergence test holds here (the gradient orthogonal to the residual, or "
-                f"steps that no longer lower the loss), but J has lost rank on the way (pseudo-rank {rank}, {start} "
-                "at the start) at a residual far from zero: the model degenerates here (parameters running off to "
-                "an asymptote, an exponential that underflowed), which is no minimum; check θ for huge entries and "
-                "start elsewhere"
-            )
-        if test == "step_collapse" and crawled:
-            return (
-                f"stalled (step_collapse): {self.stall_after} accepted steps in a row moved θ by no more than "
-                f"max(xtol, eps) of ‖θ‖ (scaled by J's column norms; the last {value:.2e}) while the model's "
-                "Gauss-Newton step is longer: the line search keeps only a vanishing fraction of the direction "
-                "(a curved valley, a plateau or an ill-conditioned J), so no test confirms convergence"
-            )
-        if test == "step_collapse":
-            return (
-                "stalled (step_collapse): the trial steps shrank to nothing without lowering the loss; the "
-                "gradient or Jacobian is probably inaccurate (check it against central finite differences) "
-                "or the loss is too noisy at this scale (e.g. round-off near a minimum); the largest gradient "
-                f"cosine at the start point was {value:.2e}, gtol={o['gtol']:g}"
-            )
-        if test == "curvature":
-            return (
-                "stalled (curvature): sᵀy ≤ 0 along the last step, the BFGS update is undefined (the loss is "
-                "not convex there); DampedBFGS goes on in such cases"
-            )
-        if test == "no_progress":
-            return (
-                f"stalled (no_progress): {self.stall_after} steps in a row had every trial rejected; the "
-                "local model does not describe the loss (inaccurate derivatives, noise, or a non-smooth loss)"
-            )
-        if test == "flat":
-            return (
-                "stalled (flat): the Jacobian is zero here, the residuals do not depend on θ (a plateau, e.g. "
-                "an exponential that underflowed, or a closure that ignores the parameters): no derivative "
-                "can point anywhere; start elsewhere"
-            )
+        if decision == ACCEPTED:
+            return f"{name}: step accepted"
         return (
-            "stalled (zero_step): the update rule gives no step, or the bounds cut it to nothing, although "
-            "the projected gradient is not zero (no positive curvature along the direction, every singular "
-            "value below the cut-off, or a step pointing out of the box)"
+            f"{name}: step rejected, every trial failed to lower the loss ({n_failed} step(s) in a row; "
+            f"stalled after {self.stall_after}); θ kept"
         )
 
-
-def _is_converged(code: Tensor) -> Tensor:
-    return (code >= 1) & (code <= 3)
-
-
-def _ftol_hit(actual: Tensor, predicted: Tensor, loss: Tensor, ftol: float) -> Tensor:
-    if ftol == 0:
-        return torch.zeros_like(loss, dtype=torch.bool)
-    bound = ftol * loss
-    # the model must have been right too (gain ratio above ¼, as scipy's least_squares asks): a reduction
-    # lost in round-off where the model predicted one is no convergence
-    agrees = actual >= 0.25 * predicted
-    return torch.isfinite(actual) & (actual >= 0) & agrees & (actual <= bound) & (predicted.abs() <= bound)
-
-
-def _column_scale(model: QuadraticModel) -> Tensor:
-    """``Dⱼ = ‖Jⱼ‖ = √Gⱼⱼ`` ``(B, p)`` (1 where a column vanishes, and everywhere for a matrix-free model)."""
-    if isinstance(model.factor, JacobianOperator):
-        return torch.ones_like(model.grad)
-    d = model.gram_diagonal().clamp_min(0.0).sqrt()
-    return torch.where(d > 0, d, torch.ones_like(d))
-
-
-def _gradient_cosine(model: QuadraticModel, gproj: Tensor) -> Tensor:
-    """``maxⱼ |(Pg)ⱼ| / (2 ‖r‖ ‖Jⱼ‖)`` ``(B,)``; 0 where the projected gradient vanishes, inf where the
-    column norms are not known (matrix-free) or zero against a non-zero gradient entry."""
-    zero = (gproj == 0).all(-1)
-    if isinstance(model.factor, JacobianOperator):
-        cos = torch.full_like(model.loss, math.inf)
-    else:
-        cols = model.gram_diagonal().clamp_min(0.0).sqrt()
-        denom = 2.0 * model.loss.clamp_min(0.0).sqrt()[:, None] * cols
-        ratio = torch.where(
-            denom > 0,
-            gproj.abs() / torch.where(denom > 0, denom, torch.ones_like(denom)),
-            torch.where(gproj == 0, torch.zeros_like(gproj), torch.full_like(gproj, math.inf)),
-        )
-        cos = ratio.amax(-1)
-    return torch.where(zero, torch.zeros_like(cos), cos)
+    def tolerances(self) -> Tolerances:
+        """The stopping tolerances of this optimizer, as the messages quote them."""
+        o = self.defaults
+        return Tolerances(o["ftol"], o["xtol"], o["gtol"], self.stall_after)
 
 
 def _check_qtr(factor: Tensor, qtr: Tensor, grad: Tensor, name: str) -> None:

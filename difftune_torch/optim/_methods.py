@@ -10,7 +10,8 @@ import torch
 from torch import Tensor
 
 from . import _linalg as la
-from ._base import REJECTED, LeastSquaresOptimizer, _column_scale
+from ._base import REJECTED, LeastSquaresOptimizer
+from ._stopping import column_scale
 from .quadratic_model import QuadraticModel
 
 
@@ -363,7 +364,7 @@ class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
         if bound is None:
             state.pop("step_bound", None)
         else:
-            length = bound * (_column_scale(model) * theta).norm(dim=-1)
+            length = bound * (column_scale(model) * theta).norm(dim=-1)
             if "accepted_length" in state:  # twice the last accepted step: θ may pass through 0 on its way
                 length = torch.maximum(length, self.GROWTH * state["accepted_length"].to(length))
             state["step_bound"] = torch.where(length > 0, length, torch.full_like(length, math.inf))
@@ -374,7 +375,7 @@ class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
         direction = self._direction(model, state)
         fraction = state["fraction"]
         if "step_bound" in state:
-            state["scale"] = _column_scale(model)
+            state["scale"] = column_scale(model)
             length = (state["scale"] * direction).norm(dim=-1)
             room = state["step_bound"] / torch.where(length > 0, length, torch.ones_like(length))
             fraction = torch.minimum(fraction, room)

@@ -35,6 +35,12 @@ class QuadraticModel:
 
     A loss of ``+inf`` marks a point where the model could not be evaluated (a
     diverged simulation, for instance); ``grad`` and ``gram`` are then ignored.
+
+    ``untrusted`` (optional, a bool tensor of the shape of ``loss``) marks the problems
+    whose model describes itself rather than the loss (e.g. sensitivities of a locally
+    unstable model along states that stayed bounded,
+    :attr:`~difftune_torch.sensitivity.Sensitivities.trust`): a convergence test that
+    fires there is reported as the stall ``"model_untrusted"``.
     """
 
     loss: Tensor
@@ -42,6 +48,7 @@ class QuadraticModel:
     gram: Tensor | None = None
     factor: Tensor | None = None
     qtr: Tensor | None = None
+    untrusted: Tensor | None = None
 
     def __post_init__(self) -> None:
         loss, grad, gram, factor, qtr = self.loss, self.grad, self._gram, self.factor, self.qtr
@@ -66,6 +73,10 @@ class QuadraticModel:
             k = factor.shape[-2]
             if tuple(qtr.shape) != batch + (k,):
                 raise ValueError(f"QuadraticModel.qtr must have shape {batch + (k,)}, got {tuple(qtr.shape)}")
+        if self.untrusted is not None:
+            if not isinstance(self.untrusted, Tensor) or tuple(self.untrusted.shape) != batch:
+                raise ValueError(f"QuadraticModel.untrusted must be a bool tensor of shape {batch}")
+            self.untrusted = self.untrusted.to(torch.bool)
 
     @property
     def batched(self) -> bool:

@@ -241,3 +241,60 @@ def test_alm_at_a_local_minimum_lost_in_round_off_reports_a_collapse_with_the_co
     assert float((p.residual(x.detach()) ** 2).sum()) == pytest.approx(2.79506e-5, rel=1e-5)
     assert (info.status, info.stop_test) == ("stalled", "step_collapse"), info.message
     assert "gradient cosine at the start point was" in info.message
+
+
+@pytest.mark.parametrize("name", sorted(OPTIMIZERS))
+def test_an_optimum_on_a_bound_is_converged_by_gtol_not_a_plateau(name):
+    # y = a·t fitted to y = 2t with a <= 1: the optimum is a = 1 on the bound, where the projected
+    # gradient is zero (the gradient only pushes a against its bound): gtol, not "flat"
+    t = torch.linspace(0.0, 1.0, 11, dtype=DT)
+    a = torch.nn.Parameter(torch.tensor([0.5], dtype=DT))
+    opt = OPTIMIZERS[name]([{"params": [a], "upper": 1.0}])
+    for _ in range(30):
+        opt.step(lambda: a * t - 2.0 * t)
+        info = opt.last_step_info()
+        if info.status != "running":
+            break
+    assert a.item() == 1.0
+    assert (info.status, info.stop_test) == ("converged", "gtol"), info.message
+    assert "against their bounds" in info.message
+
+
+def test_a_loss_at_its_round_off_floor_converges_by_the_roundoff_test():
+    # L = 1 + (x − 1)² at x = 1 + 3e-8: the gradient cosine 3e-8 is above gtol, and the Gauss-Newton step
+    # removes (x − 1)² = 9e-16 of a loss of 1, below its rounding (10 ulps); the loss as evaluated rises by
+    # 8 ulps at every call (round-off noise larger than that reduction), so every trial fails
+    x = torch.nn.Parameter(torch.tensor([1.0 + 3e-8], dtype=DT))
+    calls = []
+
+    def closure():
+        calls.append(None)
+        d = x.detach() - 1.0
+        loss = 1.0 + (d * d).sum() + 8 * len(calls) * torch.finfo(DT).eps
+        return QuadraticModel(loss, 2.0 * d, torch.eye(1, dtype=DT))
+
+    opt = LS([x], max_backtracks=30)
+    opt.step(closure)
+    info = opt.last_step_info()
+    assert (info.status, info.stop_test) == ("converged", "roundoff"), info.message
+    assert "rounding of the loss" in info.message and x.item() == 1.0 + 3e-8
+
+
+@pytest.mark.parametrize("name", sorted(OPTIMIZERS))
+def test_a_convergence_on_a_model_marked_untrusted_is_a_model_untrusted_stall(name):
+    a, b = _linear()
+    x = torch.nn.Parameter(torch.zeros(3, dtype=DT))
+    opt = OPTIMIZERS[name]([x])
+
+    def closure():
+        model = QuadraticModel.from_residuals(a @ x.detach() - b, a)
+        model.untrusted = torch.tensor(True)
+        return model
+
+    for _ in range(60):
+        opt.step(closure)
+        info = opt.last_step_info()
+        if info.status != "running":
+            break
+    assert (info.status, info.stop_test) == ("stalled", "model_untrusted"), info.message
+    assert "cannot be trusted" in info.message
