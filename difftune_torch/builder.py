@@ -257,6 +257,9 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
     if exp.model_step == "plant":  # the sensitivities' model: the model's rhs, integrated as the plant does
         with _keyed("experiment.model_step"):
             model = IntegratedSystem(model, exp.plant.method, exp.plant.substeps)
+        model.is_plant_step = exp.plant.system is None and exp.plant.wrapper is None
+    elif exp.plant.kind != "ode" and exp.plant.system is None and exp.plant.wrapper is None:
+        model.is_plant_step = True  # the discrete plant steps this very system
     gram_weights = exp.loss.get("gram_state_weights")
     gram_control = exp.loss.get("gram_control_weight")
     with _keyed("experiment.loss"):
@@ -312,5 +315,10 @@ def build_tuner(cfg: DictConfig) -> tuple[Experiment, Tuner]:
         simulate=experiment.simulate,
         chunk_size=cfg.chunk_size,
         options=experiment.options,
+    )
+    tuner.exact_step_advice = (  # a configuration's terms
+        "try experiment.model_step=plant"
+        if cfg.experiment.plant.kind == "ode"
+        else "a semi-implicit model step, or a smaller experiment.dt"
     )
     return experiment, tuner

@@ -8,8 +8,9 @@ stay bounded there (the real loop, or the plant, is stable), the model and the
 loop disagree: the sensitivities grow without bound, and the gradient ``g`` and
 the curvature ``G`` built from them describe the model, not the loop. Typical
 causes are a discrete model step that is less stable than the plant's (forward
-Euler under an RK4 plant: use ``experiment.model_step=plant`` or a semi-implicit
-step) and gains at the sampled-data stability limit.
+Euler under an RK4 plant: differentiate the plant's own step,
+:class:`~difftune_torch.systems.IntegratedSystem`, or use a semi-implicit step) and
+gains at the sampled-data stability limit.
 
 :func:`check_model_trust` reads the diagnostic the sensitivities already carry
 (:attr:`~difftune_torch.sensitivity.Sensitivities.spectral_radius_max`,
@@ -37,6 +38,12 @@ GROWTH_LIMIT = 1e3
 SUSTAINED_GROWTH_LIMIT = 2.0
 #: The fraction of unstable steps that counts as sustained instability.
 SUSTAINED_FRACTION = 0.5
+
+
+_EXACT_STEP = (
+    "differentiate the plant's own step: IntegratedSystem(system, method) as the model beside "
+    "ODEPlant(system, method), or a semi-implicit model step"
+)
 
 
 class ModelTrustWarning(UserWarning):
@@ -69,6 +76,7 @@ def check_model_trust(
     sustained_growth_limit: float = SUSTAINED_GROWTH_LIMIT,
     sustained_fraction: float = SUSTAINED_FRACTION,
     exact_model: bool = False,
+    advice: str | None = None,
 ) -> ModelTrust | None:
     """The :class:`ModelTrust` of ``sensitivities``; ``None`` when they carry no spectral radii.
 
@@ -79,8 +87,10 @@ def check_model_trust(
     the instability is sustained (at least ``sustained_fraction`` of the steps
     unstable): the model's loop is then unstable along a run that was not.
     ``exact_model=True`` says the model is the plant's own step
-    (:class:`~difftune_torch.systems.IntegratedSystem`): the message then names the
-    loop's own stability limit instead of the model step.
+    (:attr:`System.is_plant_step <difftune_torch.systems.base.System.is_plant_step>`): the
+    message then names the loop's own stability limit instead of the model step.
+    ``advice`` is how the message tells the caller to use the plant's exact step (default:
+    in Python terms; the runner gives its configuration key).
     """
     if not growth_limit > 1 or not sustained_growth_limit > 1:
         raise ValueError(
@@ -113,8 +123,8 @@ def check_model_trust(
                 "the model is the plant's own step, so the loop itself grows within the horizon: the gains sit at "
                 "its stability limit"
                 if exact_model
-                else "the model's discrete step is less stable than the loop (try experiment.model_step=plant or a "
-                "semi-implicit model step), or the gains sit at the loop's stability limit"
+                else f"the model's discrete step is less stable than the loop ({advice or _EXACT_STEP}), or the gains "
+                "sit at the loop's stability limit"
             )
         )
     return ModelTrust(radius, fraction, growth, untrusted, message)

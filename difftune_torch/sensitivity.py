@@ -15,7 +15,9 @@ time so that memory does not grow with the horizon.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -76,6 +78,10 @@ class Sensitivities:
     factor: Tensor | None = None
     #: ``(B, p)``: ``Qᵀr`` with ``grad = 2 Rᵀ qtr`` (an exact Gauss-Newton model only).
     qtr: Tensor | None = None
+    #: The model-trust verdict (:class:`~difftune_torch.diagnostics.ModelTrust`) of these sensitivities:
+    #: which trials' model is locally unstable where the seen states stay bounded; ``None`` without
+    #: spectral radii. :meth:`quadratic_model` marks those trials ``untrusted``.
+    trust: Any = None
 
     def quadratic_model(self, per_trial: bool) -> QuadraticModel:
         """The local model for the optimizer: per trial (batched) or summed over trials.
@@ -83,12 +89,14 @@ class Sensitivities:
         With :attr:`factor` the model carries the square-root form; summed over
         trials it is the QR of the trials' stacked ``R`` (and ``Qᵀr``).
         """
+        untrusted = None if self.trust is None else self.trust.untrusted
         if per_trial:
-            return QuadraticModel(self.loss, self.grad, self.gram, self.factor, self.qtr)
+            return QuadraticModel(self.loss, self.grad, self.gram, self.factor, self.qtr, untrusted)
+        untrusted = None if untrusted is None else untrusted.any()
         if self.factor is None:
-            return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0))
+            return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0), untrusted=untrusted)
         factor, qtr = _stacked_qr(self.factor, self.qtr)
-        return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0), factor, qtr)
+        return QuadraticModel(self.loss.sum(), self.grad.sum(0), self.gram.sum(0), factor, qtr, untrusted)
 
 
 class LocalJacobians:
@@ -274,6 +282,7 @@ def propagate_sensitivities(
     jacobians: LocalJacobians | None = None,
     spectral_radius: bool = True,
     square_root: bool = True,
+    warn_untrusted: bool = True,
 ) -> Sensitivities:
     """Loss, RMSE, ``g`` and ``G`` of the tracking loss along the seen ``states (B, N, n)``.
 
@@ -311,7 +320,11 @@ def propagate_sensitivities(
     be trusted (:func:`~difftune_torch.diagnostics.check_model_trust`). Its cost
     is one eigenvalue computation of an ``n × n`` matrix per evaluated step (on
     at most about :data:`RADIUS_SAMPLES` steps, evenly strided; the growth sums
-    ``stride · log ρ`` over them).
+    ``stride · log ρ`` over them). The verdict is :attr:`Sensitivities.trust`; where a
+    trial is untrusted a :class:`~difftune_torch.diagnostics.ModelTrustWarning` is issued
+    (``warn_untrusted=False``: not; the :class:`~difftune_torch.Tuner` warns once per run), and
+    :meth:`Sensitivities.quadratic_model` marks the trial so that an optimizer does not report
+    a convergence there.
     """
     reference = _checked_reference(system, controller, states, reference, times)
     batch, num_samples, state_dim = states.shape
@@ -356,7 +369,8 @@ def propagate_sensitivities(
         sums.S = chunk[:, -1]
         _add_chunk(sums, rows, chunk, u, dh_dx, dh_dtheta, start, end, keep_sensitivities, square_root)
 
-    return _finished(sums, diverged, state_loss, robust_loss, num_samples, spectral_radius, keep_sensitivities)
+    sensitivities = _finished(sums, diverged, state_loss, robust_loss, num_samples, spectral_radius, keep_sensitivities)
+    return _with_trust(sensitivities, system, warn_untrusted)
 
 
 @dataclass
@@ -573,3 +587,13 @@ def _finished(
         state_sensitivities=torch.cat(sums.kept_states, dim=1) if keep_sensitivities else None,
         control_sensitivities=torch.cat(sums.kept_controls, dim=1) if keep_sensitivities else None,
     )
+
+
+def _with_trust(sensitivities: Sensitivities, system: System, warn: bool) -> Sensitivities:
+    """``sensitivities`` with their model-trust verdict (:attr:`Sensitivities.trust`); warns where untrusted."""
+    from .diagnostics import ModelTrustWarning, check_model_trust
+
+    sensitivities.trust = check_model_trust(sensitivities, exact_model=bool(getattr(system, "is_plant_step", False)))
+    if warn and sensitivities.trust is not None and not sensitivities.trust.trusted:
+        warnings.warn(sensitivities.trust.message, ModelTrustWarning, stacklevel=3)
+    return sensitivities

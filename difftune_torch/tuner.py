@@ -6,7 +6,6 @@ import math
 import random
 import time
 import warnings
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 
@@ -14,9 +13,27 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from ._safeguards import DivergenceGuard, Guard, MarginGuard, Refusal, backtrack
+from ._stopping import (
+    GTOL,
+    MAX_BACKTRACKS,
+    PROBED_STALLS,
+    STALL_ITERATIONS,
+    XTOL,
+    Measures,
+    Problem,
+    RunSettings,
+    Verdict,
+    gradient_tests,
+    measures,
+    plural,
+    probe_finding,
+    run_rules,
+    run_status,
+)
 from .checks import check_model, check_tuner_inputs
 from .controllers.base import Controller
-from .diagnostics import ModelTrust, ModelTrustWarning, check_model_trust
+from .diagnostics import _EXACT_STEP, ModelTrust, ModelTrustWarning, check_model_trust
 from .loss import TrackingLoss
 from .optim import (
     LeastSquaresOptimizer,
@@ -26,10 +43,11 @@ from .optim import (
     flatten_parameters,
     unflatten_parameters,
 )
+from .optim._stopping import stop_message
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
 from .run_options import RunOptions
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
-from .systems.base import IntegratedSystem, System
+from .systems.base import System
 from .trajectories.base import ReferenceSamples
 
 
@@ -71,27 +89,8 @@ _SENSITIVITY_FIELDS = ("loss", "state_loss", "rmse", "grad", "gram", "diverged")
 #: Optional fields a checkpoint keeps when present (older checkpoints lack them).
 _OPTIONAL_SENSITIVITY_FIELDS = ("spectral_radius_max", "unstable_fraction", "unstable_growth", "factor", "qtr")
 
-#: Default relative-step tolerance of :meth:`Tuner.run` (MINPACK's recommended √ε of float64).
-XTOL = 1.49e-8
-#: Default projected-gradient tolerance of :meth:`Tuner.run` (on MINPACK's cosine measure).
-GTOL = 1e-8
-#: Default number of consecutive collapsed or mispredicted steps that make a run "stalled".
-STALL_ITERATIONS = 5
-#: Default number of halvings of a step after which the closed loop diverges.
-MAX_BACKTRACKS = 10
-#: A step shorter than this (relative to θ) counts as collapsed even with ``xtol=0``.
-_COLLAPSE_FLOOR = 1e-12
-#: An actual reduction below this fraction of the predicted one counts as a misprediction.
-_MISMATCH_RATIO = 0.1
-#: What a step across the model's stability margin did (see :meth:`Tuner.run`).
-_MARGIN_CROSSED = (
-    "took the loop across the model's stability margin (the loss rose and the spectral radius of "
-    "the closed-loop step Jacobians went above 1 along bounded states)"
-)
-#: Placeholder of a stall's cause until :meth:`Tuner._explain_stalls` has probed it.
-_UNEXPLAINED = "<cause being probed>"
-#: The tests a converged status names.
-CONVERGENCE_TESTS = ("ftol", "xtol", "gtol")
+#: The advice a Tuner gives, from Python, for a model that is not the plant's exact step.
+EXACT_STEP_ADVICE = _EXACT_STEP
 
 
 @dataclass
@@ -111,8 +110,8 @@ class TuningResult:
     message: str
     wall_time_s: float
     step_info: list[dict] = field(default_factory=list)
-    #: The test that ended the run: "ftol", "xtol", "gtol" (converged), a stall cause
-    #: ("no_progress", "step_collapse", "model_mismatch", "stability_limit", ...), else ``None``.
+    #: The test that ended the run: "ftol", "xtol", "gtol", "roundoff" (converged), a stall cause
+    #: ("no_progress", "step_collapse", "model_untrusted", "stability_limit", ...), else ``None``.
     stop_test: str | None = None
     #: Per problem (each trial with per-trial gains, else one): its status, test and message.
     trial_status: list[str] = field(default_factory=list)
@@ -120,6 +119,9 @@ class TuningResult:
     trial_message: list[str] = field(default_factory=list)
     #: Trials frozen at their last good gains because every shortened step diverged.
     frozen_trials: int = 0
+    #: Closed-loop rollouts and sensitivity propagations the run made (the two costs of tuning).
+    num_rollouts: int = 0
+    num_propagations: int = 0
 
     @property
     def iterations(self) -> int:
@@ -144,49 +146,6 @@ class TuningResult:
     @property
     def final_gains(self) -> Tensor:
         return self.gains_history[-1]
-
-
-@dataclass(frozen=True)
-class _RunSettings:
-    """The tolerances and safeguards of one :meth:`Tuner.run` call, checked once."""
-
-    rtol: float
-    xtol: float
-    gtol: float
-    time_limit: float | None
-    stall_iterations: int
-    max_backtracks: int
-    stop_on_rise: bool
-    stability_margin: bool
-
-    def __post_init__(self) -> None:
-        for name in ("rtol", "xtol", "gtol"):
-            value = getattr(self, name)
-            if not (value >= 0 and value < math.inf):
-                raise ValueError(f"{name} must be finite and >= 0, got {value}")
-        if self.time_limit is not None and not self.time_limit >= 0:
-            raise ValueError(f"time_limit must be None or >= 0 seconds, got {self.time_limit}")
-        for name, least in (("stall_iterations", 1), ("max_backtracks", 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
-                raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
-
-
-@dataclass
-class _StopContext:
-    """The measures of one iteration that the per-problem stopping tests read (all ``(B,)`` or per-problem lists)."""
-
-    where: str
-    measures: dict
-    step_rel: Tensor
-    gn_rel: Tensor
-    rel_actual: Tensor
-    ratio: Tensor
-    statuses: list
-    tests: list
-    messages: list
-    settings: _RunSettings
-    trust: ModelTrust | None
 
 
 class Tuner:
@@ -279,14 +238,10 @@ class Tuner:
         #: The test that ended the run (see :meth:`run`), ``None`` while it runs or when none fired.
         self.stop_test: str | None = None
         self._elapsed = 0.0
-        # Per problem (each trial with per-trial gains, else one): status, test, message, frozen flag,
-        # and the counts of consecutive collapsed and mispredicted steps.
-        self._trial_status: list[str] = []
-        self._trial_test: list[str | None] = []
-        self._trial_message: list[str] = []
-        self._frozen: list[bool] = []
-        self._collapsed: list[int] = []
-        self._mispredicted: list[int] = []
+        #: The stopping state of each problem (each trial with per-trial gains, else one).
+        self.problems: list[Problem] = []
+        #: How a message tells the caller to make the model the plant's exact step (the runner names its key).
+        self.exact_step_advice = EXACT_STEP_ADVICE
 
     @property
     def per_trial(self) -> bool:
@@ -331,6 +286,7 @@ class Tuner:
                 self.loss,
                 chunk_size=self.chunk_size,
                 jacobians=self.jacobians,
+                warn_untrusted=False,  # the run warns, once per call
             )
             self.num_propagations += 1
         return evaluation
@@ -371,9 +327,9 @@ class Tuner:
 
     def _settled_mask(self, like: Tensor) -> Tensor:
         """``(B,)``: the trials that no longer move (per-trial gains only)."""
-        if not self._trial_status:
+        if not self.problems:
             return torch.zeros(like.shape[0], dtype=torch.bool, device=like.device)
-        return torch.tensor([s != "running" for s in self._trial_status], device=like.device)
+        return torch.tensor([not p.running for p in self.problems], device=like.device)
 
     # -- the loop ------------------------------------------------------------------------
 
@@ -409,13 +365,9 @@ class Tuner:
             record["momentum"] = float(group["momentum"])
         return record
 
-    def _predicted_reduction(self, evaluation: Evaluation, step: Tensor) -> Tensor | float:
-        """``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` of the quadratic model at ``evaluation``."""
-        model = evaluation.sensitivities.quadratic_model(self.per_trial)
-        value = -((model.grad * step).sum(-1) + model.curvature(step))
-        return value if self.per_trial else float(value)
+    # -- what the safeguards and the stopping tests read ------------------------------------------
 
-    def _unusable(self, evaluation: Evaluation) -> Tensor:
+    def unusable(self, evaluation: Evaluation) -> Tensor:
         """``(P,)``: the problems whose closed loop blew up at ``evaluation`` (one problem with shared gains)."""
         if evaluation.trajectory is not None:
             bad = ~torch.isfinite(self.loss(evaluation.trajectory))
@@ -423,107 +375,42 @@ class Tuner:
             bad = evaluation.sensitivities.diverged
         return bad if self.per_trial else bad.any().reshape(1)
 
+    def problem_mask(self, per_trial: Tensor) -> Tensor:
+        """A ``(B,)`` trial mask as a ``(P,)`` problem mask (any trial, with shared gains)."""
+        return per_trial if self.per_trial else per_trial.any().reshape(1)
+
+    def problem_loss(self, loss: Tensor) -> Tensor:
+        """A ``(B,)`` trial loss as the ``(P,)`` loss of the problems (the sum, with shared gains)."""
+        return loss if self.per_trial else loss.sum().reshape(1)
+
+    def active_mask(self, device) -> Tensor:
+        """``(P,)``: the problems still tuning."""
+        return torch.tensor([p.running for p in self.problems], dtype=torch.bool, device=device)
+
+    def trust(self, sensitivities: Sensitivities) -> ModelTrust | None:
+        """The model-trust verdict of ``sensitivities``, its advice in this tuner's terms."""
+        return check_model_trust(sensitivities, exact_model=self.model.is_plant_step, advice=self.exact_step_advice)
+
     def _hold(self, theta: Tensor, rows: Tensor) -> None:
         """Put the gains of the trials in ``rows (B,)`` back to ``theta``'s."""
         if rows.any():
             gains = self.controller.gains_vector()
             self.controller.set_gains_vector(torch.where(rows[:, None], theta, gains))
 
-    def _stable_evaluation(self, previous: Evaluation, max_backtracks: int) -> tuple[Evaluation, Tensor, int]:
-        """Evaluate the new gains, halving the step of every problem whose closed loop diverges.
-
-        Returns the evaluation, the ``(P,)`` mask of problems that still diverge
-        after ``max_backtracks`` halvings (or whose step is already zero) and the
-        number of halvings made.
-        """
-        prev = previous.gains
-        evaluation = self.evaluate(sensitivities=False)
-        active = self._active_mask(prev.device)
-        bad = self._unusable(evaluation) & active
-        backtracks = 0
-        while bad.any() and backtracks < max_backtracks:
-            theta = self.controller.gains_vector()
-            step = theta - prev
-            moving = bad & (step != 0).reshape(bad.shape[0], -1).any(-1)
-            if not moving.any():
-                break
-            half = prev + 0.5 * step
-            if self.per_trial:
-                half = torch.where(moving[:, None], half, theta)
-            self.controller.set_gains_vector(half)
-            evaluation = self.evaluate(sensitivities=False)
-            backtracks += 1
-            bad = self._unusable(evaluation) & active
-        return evaluation, bad, backtracks
-
     def _broken_model(self, evaluation: Evaluation) -> Tensor:
         """``(P,)``: active problems whose rollout is finite but whose sensitivities are not."""
         sens_bad = evaluation.sensitivities.diverged
         if evaluation.trajectory is not None:
             sens_bad = sens_bad & torch.isfinite(self.loss(evaluation.trajectory))
-        bad = sens_bad if self.per_trial else sens_bad.any().reshape(1)
-        return bad & self._active_mask(bad.device)
+        return self.problem_mask(sens_bad) & self.active_mask(sens_bad.device)
 
-    def _trust(self, sensitivities: Sensitivities) -> ModelTrust | None:
-        return check_model_trust(sensitivities, exact_model=isinstance(self.model, IntegratedSystem))
+    def _predicted_reduction(self, evaluation: Evaluation, step: Tensor) -> Tensor | float:
+        """``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` of the quadratic model at ``evaluation``."""
+        model = evaluation.sensitivities.quadratic_model(self.per_trial)
+        value = -((model.grad * step).sum(-1) + model.curvature(step))
+        return value if self.per_trial else float(value)
 
-    def _margin_backtracks(
-        self, previous: Evaluation, backtracks: int, max_backtracks: int
-    ) -> tuple[Evaluation, Tensor, int]:
-        """Halve the steps that cross the model's stability margin (see :meth:`run`).
-
-        Returns the evaluation (with sensitivities), the ``(P,)`` mask of problems
-        still across the margin after the halvings, and the total halvings made.
-        """
-        before = self._trust(previous.sensitivities)
-        current = self.evaluate()
-        none = torch.zeros(len(self._trial_status), dtype=torch.bool, device=previous.gains.device)
-        if before is None:
-            return current, none, backtracks
-        untrusted_before = self._problem_mask(before.untrusted)
-        loss_before = self._problem_loss(previous.sensitivities.loss)
-        active = self._active_mask(none.device)
-        while True:
-            trust = self._trust(current.sensitivities)
-            if trust is None:
-                return current, none, backtracks
-            rose = ~(self._problem_loss(current.sensitivities.loss) <= loss_before)
-            crossed = self._problem_mask(trust.untrusted) & ~untrusted_before & rose & active
-            if not crossed.any() or backtracks >= max_backtracks:
-                return current, crossed, backtracks
-            theta = self.controller.gains_vector()
-            half = previous.gains + 0.5 * (theta - previous.gains)
-            if self.per_trial:
-                half = torch.where(crossed[:, None], half, theta)
-            self.controller.set_gains_vector(half)
-            current = self.evaluate()
-            backtracks += 1
-
-    def _problem_mask(self, per_trial: Tensor) -> Tensor:
-        """A ``(B,)`` trial mask as a ``(P,)`` problem mask (any trial, with shared gains)."""
-        return per_trial if self.per_trial else per_trial.any().reshape(1)
-
-    def _problem_loss(self, loss: Tensor) -> Tensor:
-        return loss if self.per_trial else loss.sum().reshape(1)
-
-    def _active_mask(self, device) -> Tensor:
-        return torch.tensor([s == "running" for s in self._trial_status], dtype=torch.bool, device=device)
-
-    def _reopen(self, num_problems: int) -> None:
-        """(Re)start the per-problem stopping state; a problem frozen by divergence stays frozen."""
-        if len(self._trial_status) != num_problems:
-            self._trial_status = ["running"] * num_problems
-            self._trial_test = [None] * num_problems
-            self._trial_message = [""] * num_problems
-            self._frozen = [False] * num_problems
-        for b in range(num_problems):
-            if not self._frozen[b]:
-                self._trial_status[b], self._trial_test[b], self._trial_message[b] = "running", None, ""
-        self._collapsed = [0] * num_problems
-        self._mispredicted = [0] * num_problems
-
-    def _settle(self, b: int, status: str, test: str | None, message: str) -> None:
-        self._trial_status[b], self._trial_test[b], self._trial_message[b] = status, test, message
+    # -- the loop ---------------------------------------------------------------------------------
 
     def run(
         self,
@@ -541,99 +428,99 @@ class Tuner:
     ) -> TuningResult:
         """Tune until ``iterations`` updates in all (counting earlier runs), or until every problem stops.
 
-        A problem is one trial with per-trial gains (each tunes its own), else
-        all trials together (their losses add up). After every update, with
-        ``L`` the loss, ``g``, ``G`` the local model at the new gains θ and
-        ``ε_GN = −½ G⁺ g`` its Gauss-Newton step (components on a bound that
-        the gradient pushes outward left out: the *projected* model), a problem
-        is
+        A problem is one trial with per-trial gains (each tunes its own), else all trials together
+        (their losses add up). How a problem's steps end is the optimizer's to say:
 
-        - **converged** when a named test fires (MINPACK's tests, on this model):
+        - a :class:`~difftune_torch.optim.LeastSquaresOptimizer` names it in its ``StepInfo``
+          (``"converged"`` by ``gtol``, ``ftol``, ``xtol`` or ``roundoff``, or ``"stalled"`` with
+          its cause; the table is in :class:`~difftune_torch.optim.LeastSquaresOptimizer`), and the
+          Tuner reports exactly that: the same problem ends the same way through the Tuner and
+          through a bare optimizer. The Tuner's model marks the problems whose model cannot be
+          trusted (:attr:`QuadraticModel.untrusted <difftune_torch.optim.QuadraticModel.untrusted>`),
+          so the optimizer reports a convergence there as ``"stalled"`` (``"model_untrusted"``).
+          ``xtol``, ``gtol`` and ``stall_iterations`` are then the optimizer's own (its constructor's).
+        - for an optimizer that tests nothing (``torch.optim.SGD``: steps on ``.grad``) the Tuner
+          applies the same tests in the same metric, on the projected model at the new gains
+          (components on a bound that the gradient pushes outward left out): ``"gtol"`` (gradient
+          cosine ``maxⱼ |gⱼ| / (2 √(Gⱼⱼ L)) ≤ gtol``), ``"xtol"`` (the step taken and the model's
+          Gauss-Newton step, scaled by ``D = diag(√Gⱼⱼ)``, at most ``xtol`` of ``‖Dθ‖``), and the
+          stalls ``"no_progress"`` (a relative reduction below ``rtol`` while the model can remove
+          more) and ``"step_collapse"`` (``stall_iterations`` steps shorter than ``max(xtol, 1e-12)``
+          of ``‖Dθ‖`` in a row).
 
-          - ``"gtol"``: the projected gradient is orthogonal to the residuals,
-            ``max_j |g_j| / (2 √(G_jj L)) ≤ gtol`` (the cosine between ``r`` and
-            the columns of ``J``; a zero loss passes it);
-          - ``"ftol"``: the loss fell by a relative ``(L_prev − L)/L_prev`` in
-            ``[0, rtol)`` and the model agrees that little is left:
-            ``¼ gᵀG⁺g / L < rtol`` (the fraction of the loss its minimum removes);
-          - ``"xtol"``: the step taken and ``ε_GN`` are both at most
-            ``xtol · (‖θ‖ + xtol)``;
+        The run's own rules, for every optimizer: ``rtol > 0`` is the optimizers' ftol test with
+        tolerance ``rtol`` (a relative reduction in ``[0, rtol)`` while the model's Gauss-Newton step
+        removes less than ``rtol`` of the loss: ``"converged"`` (``"ftol"``)); ``stop_on_rise`` (with
+        ``rtol > 0``) stops at a rise (``"stalled"``, ``"loss_rise"``: the DiffTune+ paper's literal
+        rule). A stall the Tuner cannot explain otherwise (``no_progress``, ``step_collapse``) is
+        probed with one rollout a short way along the model's Gauss-Newton step, and its message
+        says what stopped the steps (a stability cliff, or steps cut short).
 
-        - **stalled** when it stops without such a test, with the cause and the
-          likely fix in its message:
+        What the closed loop adds (:mod:`difftune_torch._safeguards`): a step after which the loop
+        blows up is halved toward the previous gains up to ``max_backtracks`` times; so is a step
+        that raises the loss *and* takes the model's loop from trusted to locally unstable along
+        bounded states (``stability_margin=True``). If even the shortest step is refused, a trial
+        with gains of its own is frozen at its last good gains (``"stalled"``,
+        ``"stability_limit"``; counted in :attr:`TuningResult.frozen_trials`) and the others go on;
+        with shared gains the step is undone and the run stops, ``"stalled"`` (``"diverged"`` when
+        ``max_backtracks=0``, which ends a run at the first step into instability, as DiffTune
+        does). Sensitivities that overflow along a bounded loop stop a problem as ``"stalled"``
+        (``"model_unstable"``). Gains at which the loop diverges before the first step raise a
+        ``ValueError``.
 
-          - ``"no_progress"``: the loss fell by less than ``rtol`` while the
-            model says more can go (the steps are too short, or the model's
-            predictions failed: its gradients are wrong here), or the optimizer
-            stopped moving (its own status) although no test confirms convergence;
-          - ``"step_collapse"``: ``stall_iterations`` consecutive steps shorter
-            than ``max(xtol, 1e-12) · ‖θ‖`` while ``ε_GN`` is not;
-          - ``"model_mismatch"`` (least-squares optimizers): ``stall_iterations``
-            consecutive steps whose actual reduction is below a tenth of the
-            predicted one;
-          - ``"stability_limit"``: every shortened step diverges (below);
-          - ``"loss_rise"``: with ``stop_on_rise`` (and ``rtol > 0``), the loss
-            rose: the literal rule of the DiffTune+ paper, "relative loss
-            reduction below rtol", a rise included;
-          - or the optimizer's own stall (its ``StepInfo.status == "stalled"``).
+        The run's status is ``"converged"`` when every problem converged, ``"stalled"`` when every
+        problem stopped and one stalled, ``"max_iterations"`` when the budget ran out first,
+        ``"time_limit"`` when this call has spent ``time_limit`` seconds (checked before each
+        update). Calling ``run`` again continues the run, from its last iterate and up to
+        ``iterations`` in total, whatever its status (the tests start afresh, the optimizer's
+        included; frozen trials stay frozen).
 
-          An optimizer that reports its own convergence (``StepInfo.status ==
-          "converged"``) is believed when the tuner's measures confirm its test at
-          its tolerance (``gtol`` on the cosine, ``ftol`` on ``¼ gᵀG⁺g / L``,
-          ``xtol`` on the step and on ``ε_GN``); otherwise the problem is
-          ``"stalled"`` (``"no_progress"``), the message saying which measure disagrees.
-
-        Stability-aware steps: a step after which the closed loop blows up is
-        halved toward the previous gains up to ``max_backtracks`` times. If even
-        the shortest step diverges, a trial with gains of its own is frozen at
-        its last good gains (status ``"stalled"``, test ``"stability_limit"``;
-        counted in :attr:`TuningResult.frozen_trials`) and the others go on;
-        with shared gains the step is undone and the run stops, ``"stalled"``
-        (``"diverged"`` when ``max_backtracks=0``, which ends a run at the first
-        step into instability, as DiffTune does). Gains at which the loop
-        diverges before the first step raise a ``ValueError``.
-
-        The stability margin (``stability_margin=True``): a step that raises the
-        loss *and* takes the model's closed loop from trusted to locally unstable
-        along the new run (:func:`~difftune_torch.diagnostics.check_model_trust`:
-        the spectral radius of the step Jacobians above 1, the sensitivities
-        growing without bound, while the states stay below the divergence
-        threshold) is treated as a step into instability: halved in the same
-        way. With the plant's own step as the model this is the loop itself
-        growing exponentially within the horizon (a run that "diverges slowly");
-        a step that lowers the loss is never shortened for it, so a line search
-        that tests its steps is unaffected.
-
-        The run's status is ``"converged"`` when every problem converged,
-        ``"stalled"`` when every problem stopped and one stalled,
-        ``"max_iterations"`` when the budget ran out first, ``"time_limit"``
-        when this call has spent ``time_limit`` seconds (checked before each
-        update). Calling ``run`` again continues the run, from its last
-        iterate and up to ``iterations`` in total, whatever its status (the
-        tests start afresh; frozen trials stay frozen).
-
-        Every iteration records the model-trust diagnostic (:func:`~difftune_torch.diagnostics.check_model_trust`:
-        the largest spectral radius of the model's closed-loop step Jacobians, the fraction of samples above 1);
+        Every iteration records the model-trust diagnostic (:func:`~difftune_torch.diagnostics.check_model_trust`);
         a :class:`~difftune_torch.diagnostics.ModelTrustWarning` is issued (once per call) where the model is
         locally unstable along bounded states.
 
-        ``callback(tuner, iteration)`` runs after every iteration, including the
-        initial evaluation (iteration 0), once that iteration's status is settled,
-        so a checkpoint taken there (:meth:`state_dict`) resumes exactly. A run
-        restored with :meth:`load_state_dict` continues from its last iterate.
+        ``callback(tuner, iteration)`` runs after every iteration, including the initial evaluation
+        (iteration 0), once that iteration's status is settled, so a checkpoint taken there
+        (:meth:`state_dict`) resumes exactly. A run restored with :meth:`load_state_dict` continues
+        from its last iterate.
         """
         if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
             raise ValueError(f"iterations must be an integer >= 0, got {iterations!r}")
-        settings = _RunSettings(
+        settings = RunSettings(
             rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks, stop_on_rise, stability_margin
         )
+        guards: list[Guard] = [DivergenceGuard()] + ([MarginGuard()] if stability_margin else [])
         started = call_started = time.perf_counter()
         warned = self._begin_run(iterations, callback)
-        started = self._run_iterations(iterations, settings, callback, started, call_started, warned)
+        while self.status == "running" and self.iteration < iterations:
+            if self._out_of_time(time_limit, call_started):
+                break
+            previous = self._current if self._current is not None else self.evaluate()
+            record = self._apply_step(previous)
+            self.controller.project_()
+            if self.per_trial:
+                self._hold(previous.gains, ~self.active_mask(previous.gains.device))
+            record["iteration"] = iteration = len(self.history)
+            current = self._guarded(previous, record, guards, settings.max_backtracks, iterations)
+            if current is None:
+                break
+            warned = self._accept(previous, current, record, settings, iterations, warned)
+            if callback is not None:  # after the status is settled, so that a checkpoint taken here resumes exactly
+                self._elapsed += time.perf_counter() - started
+                started = time.perf_counter()
+                callback(self, iteration)
         if self.status == "running":
             self._finish_run(iterations)
         self._elapsed += time.perf_counter() - started
         return self.result()
+
+    def _out_of_time(self, time_limit: float | None, call_started: float) -> bool:
+        spent = time.perf_counter() - call_started
+        if time_limit is None or spent < time_limit:
+            return False
+        self.status, self.stop_test = "time_limit", None
+        self.message = f"stopped at iteration {self.iteration} after {spent:.3g} s (time_limit {time_limit:g} s)"
+        return True
 
     def _begin_run(self, iterations: int, callback: Callable[[Tuner, int], None] | None) -> bool:
         """Evaluate the initial gains (iteration 0) of a fresh run, or reopen a run that is to continue.
@@ -646,16 +533,24 @@ class Tuner:
             self.history.append(Iterate.of(first))
             self._current = first
             self.status = "running"
-            self._reopen(self._num_problems)
+            self._reopen()
             warned = self._record_trust(self.initial_info, first, warned)
             if callback is not None:
                 callback(self, 0)
         elif self.iteration < iterations or self.status == "running":
-            num_problems = self._num_problems
-            if self.status != "running" or len(self._trial_status) != num_problems:
-                self._reopen(num_problems)
+            if self.status != "running" or len(self.problems) != self._num_problems:
+                self._reopen()
             self.status, self.message, self.stop_test = "running", "", None
         return warned
+
+    def _reopen(self) -> None:
+        """(Re)start the per-problem stopping state (the optimizer's too); a frozen problem stays frozen."""
+        if len(self.problems) != self._num_problems:
+            self.problems = [Problem() for _ in range(self._num_problems)]
+        for problem in self.problems:
+            problem.reopen()
+        if self._least_squares and self.history and len(self.history) > 1:
+            self.optimizer.resume()
 
     def _first_evaluation(self) -> Evaluation:
         """The evaluation at the initial gains; a ``ValueError`` where the loop or its sensitivities diverge."""
@@ -668,8 +563,7 @@ class Tuner:
             raise ValueError(
                 f"at the initial gains the closed loop stays bounded (trials {bad}) but its sensitivities are "
                 f"not finite: the model's discrete step is unstable where the loop is not, so the model gives "
-                f"no usable gradient (try experiment.model_step=plant, i.e. IntegratedSystem(system) as the "
-                f"model, or a semi-implicit model step); gains: {self.controller.gains_dict()}"
+                f"no usable gradient ({self.exact_step_advice}); gains: {self.controller.gains_dict()}"
             )
         if first.sensitivities.diverged.any():
             bad = torch.nonzero(first.sensitivities.diverged).flatten().tolist()
@@ -678,117 +572,45 @@ class Tuner:
             )
         return first
 
-    def _run_iterations(
-        self,
-        iterations: int,
-        settings: _RunSettings,
-        callback: Callable[[Tuner, int], None] | None,
-        started: float,
-        call_started: float,
-        warned: bool,
-    ) -> float:
-        """The update loop of :meth:`run`, while the run is ``"running"``.
-
-        Returns the ``perf_counter`` time up to which the elapsed time has been counted.
-        """
-        while self.status == "running":
-            if self.iteration >= iterations:
-                break
-            time_limit = settings.time_limit
-            if time_limit is not None and time.perf_counter() - call_started >= time_limit:
-                self.status, self.stop_test = "time_limit", None
-                self.message = (
-                    f"stopped at iteration {self.iteration} after {time.perf_counter() - call_started:.3g} s "
-                    f"(time_limit {time_limit:g} s)"
-                )
-                break
-            previous = self._current if self._current is not None else self.evaluate()
-            record = self._apply_step(previous)
-            self.controller.project_()
-            if self.per_trial:
-                self._hold(previous.gains, ~self._active_mask(previous.gains.device))
-            iteration = len(self.history)
-            record["iteration"] = iteration
-            taken = self._stable_step(
-                previous, record, iteration, iterations, settings.max_backtracks, settings.stability_margin
-            )
-            if taken is None:
-                break
-            current, backtracks, newly_frozen = taken
-            warned = self._accept_step(
-                previous, current, record, backtracks, newly_frozen, iterations, settings, warned
-            )
-            if callback is not None:
-                # After the status is settled, so that a checkpoint taken here resumes exactly.
-                self._elapsed += time.perf_counter() - started
-                started = time.perf_counter()
-                callback(self, iteration)
-        return started
-
-    def _stable_step(
-        self,
-        previous: Evaluation,
-        record: dict,
-        iteration: int,
-        iterations: int,
-        max_backtracks: int,
-        stability_margin: bool,
-    ) -> tuple[Evaluation, int, list[int]] | None:
-        """Evaluate the step just applied: halved, undone or frozen where the loop diverges (see :meth:`run`).
-
-        Returns the evaluation at the gains taken, the number of halvings and the trials newly frozen; ``None``
-        when the step was undone and the run stopped (shared gains).
-        """
-        _, failed, backtracks = self._stable_evaluation(previous, max_backtracks)
-        margin = False
-        if stability_margin and not failed.any():
-            _, failed, backtracks = self._margin_backtracks(previous, backtracks, max_backtracks)
-            margin = bool(failed.any())
-        record["backtracks"] = backtracks
-        if failed.any() and not self.per_trial:
-            self._stop_at_stability_limit(previous, record, iteration, iterations, max_backtracks, backtracks, margin)
-            return None
-        newly_frozen = self._freeze_diverged(previous, failed, iteration, backtracks, margin)
-        if newly_frozen:
-            record["frozen"] = newly_frozen
+    def _guarded(
+        self, previous: Evaluation, record: dict, guards: list[Guard], max_backtracks: int, iterations: int
+    ) -> Evaluation | None:
+        """The evaluation at the step the safeguards admit (halved, frozen or undone where they refuse it);
+        ``None`` when the step was undone and the run stopped (shared gains)."""
+        refusal = backtrack(self, previous, guards, max_backtracks)
+        record["backtracks"] = refusal.backtracks
+        if refusal.problems.any():
+            if not self.per_trial:
+                self._undo(previous, record, refusal, max_backtracks, iterations)
+                return None
+            record["frozen"] = self._freeze(previous, refusal, record["iteration"])
         current = self.evaluate()
         broken = self._broken_model(current)
-        if broken.any():  # the rollout is finite but the sensitivities overflowed: the model is unstable
-            message = (
-                f"iteration {iteration}: the loop stayed bounded but the sensitivities overflowed "
-                f"(not finite): the model is unstable where the loop is not, so its gradients are "
-                f"unusable; the step was undone (try experiment.model_step=plant or a semi-implicit "
-                f"model step)"
-            )
-            if not self.per_trial:
-                self.controller.set_gains_vector(previous.gains)
-                self._cache = previous
-                record["undone"] = True
-                record["predicted_reduction"] = record.get("predicted_reduction") or 0.0
-                self.step_info.append(record)
-                self._settle(0, "stalled", "model_unstable", message)
-                self._finish_run(iterations)
-                return None
-            self._hold(previous.gains, broken)
-            for b in torch.nonzero(broken).flatten().tolist():
-                self._frozen[b] = True
-                self._settle(b, "stalled", "model_unstable", message)
-            record.setdefault("frozen", []).extend(torch.nonzero(broken).flatten().tolist())
-            newly_frozen = newly_frozen + torch.nonzero(broken).flatten().tolist()
-            current = self.evaluate()
-        return current, backtracks, newly_frozen
+        if not broken.any():
+            return current
+        message = (
+            f"iteration {record['iteration']}: the loop stayed bounded but the sensitivities overflowed (not "
+            f"finite): the model is unstable where the loop is not, so its gradients are unusable; the step was "
+            f"undone ({self.exact_step_advice})"
+        )
+        if not self.per_trial:
+            self.controller.set_gains_vector(previous.gains)
+            self._cache = previous
+            record.update(undone=True, predicted_reduction=record.get("predicted_reduction") or 0.0)
+            self.step_info.append(record)
+            self.problems[0].settle("stalled", "model_unstable", message)
+            self._finish_run(iterations)
+            return None
+        self._hold(previous.gains, broken)
+        rows = torch.nonzero(broken).flatten().tolist()
+        for b in rows:
+            self.problems[b].frozen = True
+            self.problems[b].settle("stalled", "model_unstable", message)
+        record.setdefault("frozen", []).extend(rows)
+        return self.evaluate()
 
-    def _stop_at_stability_limit(
-        self,
-        previous: Evaluation,
-        record: dict,
-        iteration: int,
-        iterations: int,
-        max_backtracks: int,
-        backtracks: int,
-        margin: bool,
-    ) -> None:
-        """Shared gains whose shortest step diverges: undo the step and stop the run at the stability limit."""
+    def _undo(self, previous: Evaluation, record: dict, refusal: Refusal, max_backtracks: int, iterations: int) -> None:
+        """Shared gains whose shortest step a guard refuses: undo the step and stop the run at the limit."""
         rejected = self.controller.gains_dict()
         self.controller.set_gains_vector(previous.gains)
         self._cache = previous
@@ -796,65 +618,47 @@ class Tuner:
         if record.get("predicted_reduction") is None:
             record["predicted_reduction"] = 0.0
         self.step_info.append(record)
-        tried = "" if max_backtracks == 0 else f", and so did the step halved {backtracks} times"
-        what = _MARGIN_CROSSED if margin else "the closed loop blew up"
-        cause = f"iteration {iteration}: {what} with gains {rejected}{tried}; the step was undone and tuning stopped"
+        tried = "" if max_backtracks == 0 else f", and so did the step halved {plural(refusal.backtracks, 'time')}"
+        cause = (
+            f"iteration {record['iteration']}: the step {refusal.guard.crossed} with gains {rejected}{tried}; "
+            "the step was undone and tuning stopped"
+        )
         if max_backtracks == 0:
-            self._settle(0, "diverged", "stability_limit", cause)
+            self.problems[0].settle("diverged", refusal.guard.cause, cause)
         else:
-            self._settle(
-                0,
-                "stalled",
-                "stability_limit",
-                f"{cause}: the loop is at a stability limit along the optimizer's direction",
-            )
+            limit = f"{cause}: the loop is at a stability limit along the optimizer's direction"
+            self.problems[0].settle("stalled", refusal.guard.cause, limit)
         self._finish_run(iterations)
 
-    def _freeze_diverged(
-        self, previous: Evaluation, failed: Tensor, iteration: int, backtracks: int, margin: bool
-    ) -> list[int]:
-        """Per-trial gains: freeze every trial that diverges at its shortest step; returns the trials frozen."""
-        newly_frozen = []
-        while failed.any():  # per-trial gains: freeze every trial that diverges at its shortest step
-            rows = failed.clone()
-            self._hold(previous.gains, rows)
-            for b in torch.nonzero(rows).flatten().tolist():
-                self._frozen[b] = True
-                newly_frozen.append(b)
-                self._settle(
-                    b,
-                    "stalled",
-                    "stability_limit",
-                    (
-                        f"frozen at iteration {iteration - 1}'s gains: the step from there"
-                        + (f" and each of its {backtracks} halvings" if backtracks else "")
-                        + (f" {_MARGIN_CROSSED}" if margin else " made the closed loop diverge")
-                        + " (the loop is at a stability limit)"
-                    ),
-                )
-            evaluation = self.evaluate(sensitivities=False)
-            failed = self._unusable(evaluation) & self._active_mask(failed.device)
-        return newly_frozen
+    def _freeze(self, previous: Evaluation, refusal: Refusal, iteration: int) -> list[int]:
+        """Per-trial gains: freeze every trial whose shortest step a guard refuses; returns the trials frozen."""
+        self._hold(previous.gains, refusal.problems)
+        halvings = f" and each of its {plural(refusal.backtracks, 'halving')}" if refusal.backtracks else ""
+        message = (
+            f"frozen at iteration {iteration - 1}'s gains: the step from there{halvings} {refusal.guard.crossed} "
+            "(the loop is at a stability limit)"
+        )
+        rows = torch.nonzero(refusal.problems).flatten().tolist()
+        for b in rows:
+            self.problems[b].frozen = True
+            self.problems[b].settle("stalled", refusal.guard.cause, message)
+        return rows
 
-    def _accept_step(
+    def _accept(
         self,
         previous: Evaluation,
         current: Evaluation,
         record: dict,
-        backtracks: int,
-        newly_frozen: list[int],
+        settings: RunSettings,
         iterations: int,
-        settings: _RunSettings,
         warned: bool,
     ) -> bool:
-        """Record the step taken to ``current`` and run the stopping tests.
-
-        Returns whether a model-trust warning has been issued in this call.
-        """
-        step = current.gains - previous.gains
-        if backtracks or newly_frozen or record.get("predicted_reduction") is None:
-            record["predicted_reduction"] = self._predicted_reduction(previous, step)
-            if backtracks or newly_frozen:
+        """Record the step taken to ``current`` and run the stopping tests; returns whether a model-trust
+        warning has been issued in this call."""
+        adjusted = bool(record["backtracks"] or record.get("frozen"))
+        if adjusted or record.get("predicted_reduction") is None:
+            record["predicted_reduction"] = self._predicted_reduction(previous, current.gains - previous.gains)
+            if adjusted:
                 record["actual_reduction"] = None  # the optimizer's trial was not the step taken
         iterate = Iterate.of(current)
         if self.per_trial:  # a trial that blew up (frozen, re-simulated) keeps its last good values
@@ -863,17 +667,16 @@ class Tuner:
             iterate = Iterate(
                 iterate.gains, torch.where(bad, last.loss, iterate.loss), torch.where(bad, last.rmse, iterate.rmse)
             )
-        before = self.history[-1].loss if self.per_trial else self.history[-1].loss.sum().reshape(1)
-        after = iterate.loss if self.per_trial else iterate.loss.sum().reshape(1)
+        before, after = self.problem_loss(self.history[-1].loss), self.problem_loss(iterate.loss)
         if record.get("actual_reduction") is None:
             record["actual_reduction"] = (before - after).clone() if self.per_trial else float(before - after)
         self.history.append(iterate)
         self._current = current
-        trust = self._trust(current.sensitivities)
+        trust = self.trust(current.sensitivities)
         warned = self._record_trust(record, current, warned, trust)
         self.step_info.append(record)
-        self._stopping_tests(record, previous, current, before, after, settings, backtracks, trust)
-        if "running" not in self._trial_status or len(self.history) - 1 >= iterations:
+        self._stopping_tests(record, previous, current, before, after, settings, trust)
+        if not any(p.running for p in self.problems) or len(self.history) - 1 >= iterations:
             self._finish_run(iterations)
         return warned
 
@@ -882,7 +685,7 @@ class Tuner:
     ) -> bool:
         """Put the model-trust diagnostic of ``evaluation`` into ``record``; warn once per call."""
         if trust is None:
-            trust = self._trust(evaluation.sensitivities)
+            trust = self.trust(evaluation.sensitivities)
         if trust is None:
             return warned
         radius, fraction = trust.spectral_radius_max, trust.unstable_fraction
@@ -901,212 +704,65 @@ class Tuner:
         current: Evaluation,
         before: Tensor,
         after: Tensor,
-        settings: _RunSettings,
-        backtracks: int,
+        settings: RunSettings,
         trust: ModelTrust | None,
     ) -> None:
-        """Settle every active problem whose stopping test fires (see :meth:`run`)."""
-        xtol = settings.xtol
-        model = current.sensitivities.quadratic_model(self.per_trial)
-        theta = current.gains.reshape(len(self._trial_status), -1)
-        step = (current.gains - previous.gains).reshape(theta.shape)
-        measures = _model_measures(model, theta, *self.controller.bounds())
-        scale = (theta.norm(dim=-1) + xtol).clamp_min(torch.finfo(theta.dtype).tiny)
-        step_rel = step.norm(dim=-1) / scale
-        gn_rel = measures["gn_step"] / scale
+        """Settle every active problem whose stopping test fires (see :meth:`run`); each message is built once."""
+        count = len(self.problems)
+        theta = current.gains.reshape(count, -1)
+        model = _batched(current.sensitivities.quadratic_model(self.per_trial))
+        m = measures(model, theta, (current.gains - previous.gains).reshape(theta.shape), *self.controller.bounds())
         rel_actual = (before - after) / before.clamp_min(torch.finfo(before.dtype).tiny)
         predicted = _per_problem(record.get("predicted_reduction"), before)
-        actual = _per_problem(record.get("actual_reduction"), before)
-        ratio = torch.where(predicted > 0, actual / predicted, torch.full_like(predicted, math.nan))
-        record["gain_ratio"] = ratio.clone() if self.per_trial else float(ratio[0])
-        record["gradient_cosine"] = measures["cosine"].clone() if self.per_trial else float(measures["cosine"][0])
-        record["model_reducible"] = measures["reducible"].clone() if self.per_trial else float(measures["reducible"][0])
-        statuses = _per_problem_strings(record.get("status"), len(self._trial_status))
-        tests = _per_problem_strings(record.get("stop_test"), len(self._trial_status))
-        messages = _per_problem_strings(record.get("message"), len(self._trial_status))
-        tests_at = _StopContext(
-            where=f"iteration {record['iteration']}: ",
-            measures=measures,
-            step_rel=step_rel,
-            gn_rel=gn_rel,
-            rel_actual=rel_actual,
-            ratio=ratio,
-            statuses=statuses,
-            tests=tests,
-            messages=messages,
-            settings=settings,
-            trust=trust,
-        )
-        unexplained = [
-            b
-            for b, status in enumerate(self._trial_status)
-            if status == "running" and not self._stop_problem(b, tests_at, backtracks)
-        ]
-        if unexplained:
-            self._explain_stalls(current, unexplained, measures, theta)
+        ratio = torch.where(predicted > 0, _per_problem(record.get("actual_reduction"), before) / predicted, math.nan)
+        for key, value in (("gain_ratio", ratio), ("gradient_cosine", m.cosine), ("model_reducible", m.reducible)):
+            record[key] = value.clone() if self.per_trial else float(value[0])
+        said = [_per_problem_strings(record.get(k), count) for k in ("status", "stop_test", "message")]
+        verdicts = {}
+        for b, problem in enumerate(self.problems):
+            if problem.running:
+                untrusted = trust is not None and bool(self.problem_mask(trust.untrusted)[b])
+                verdict = self._verdict(b, problem, m, float(rel_actual[b]), settings, [s[b] for s in said], untrusted)
+                if verdict is not None:
+                    verdicts[b] = verdict
+        findings = self._probe(current, [b for b, v in verdicts.items() if v.probe], m.step, theta)
+        for b, verdict in verdicts.items():
+            extra = findings.get(b) or (trust.message if verdict.test == "model_untrusted" and trust else "")
+            message = f"iteration {record['iteration']}: {verdict.message}" + (f"; {extra}" if extra else "")
+            self.problems[b].settle(verdict.status, verdict.test, message)
 
-    def _stop_problem(self, b: int, m: _StopContext, backtracks: int) -> bool:
-        """Settle problem ``b`` if one of its stopping tests fires; ``False`` if it stalled for no cause found."""
-        cause = self._cause(b, float(m.ratio[b]), m.trust, backtracks > 0)
-        where, rtol, xtol, gtol = m.where, m.settings.rtol, m.settings.xtol, m.settings.gtol
-        measures, rel_actual, step_rel, gn_rel = m.measures, m.rel_actual, m.step_rel, m.gn_rel
-        statuses, tests, messages = m.statuses, m.tests, m.messages
-        reducible = float(measures["reducible"][b])
-        trust = m.trust
-        untrusted = trust is not None and bool(trust.untrusted[b] if self.per_trial else trust.untrusted.any())
-        if statuses[b] == "stalled":
-            test = tests[b] or "no_progress"
-            own = messages[b] or ""
-            own = own.removeprefix(f"stalled ({test}): ")  # the optimizer's message may name its test too
-            self._settle(
-                b,
-                "stalled",
-                test,
-                f"{where}the optimizer stalled ({test}): {own}" + (f"; {cause}" if cause else ""),
-            )
-        elif untrusted and (
-            float(measures["cosine"][b]) <= gtol
-            or (rtol > 0 and float(rel_actual[b]) < rtol)
-            or (float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol)
-        ):
-            self._settle(
-                b,
-                "stalled",
-                "model_untrusted",
-                (f"{where}a convergence test fired, but on a model that cannot be trusted here: {trust.message}"),
-            )
-        elif float(measures["cosine"][b]) <= gtol:
-            self._settle(
-                b,
-                "converged",
-                "gtol",
-                (
-                    f"{where}the projected gradient is orthogonal to the residuals "
-                    f"(cosine {float(measures['cosine'][b]):.3g} <= gtol {gtol:g})"
-                ),
-            )
-        elif rtol > 0 and 0 <= float(rel_actual[b]) < rtol:
-            if reducible < rtol:
-                self._settle(
-                    b,
-                    "converged",
-                    "ftol",
-                    (
-                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}, and the "
-                        f"local model can remove only {reducible:.3g} of the loss"
-                    ),
-                )
-            else:
-                self._settle(
-                    b,
-                    "stalled",
-                    "no_progress",
-                    (
-                        f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g} while the "
-                        f"local model predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"
-                    ),
-                )
-                return bool(cause)
-        elif m.settings.stop_on_rise and rtol > 0 and float(rel_actual[b]) < 0:
-            self._settle(
-                b,
-                "stalled",
-                "loss_rise",
-                (
-                    f"{where}relative loss reduction {float(rel_actual[b]):.3g} below rtol {rtol:g}: "
-                    f"the loss rose, and stop_on_rise stops there" + (f" ({cause})" if cause else "")
-                ),
-            )
-        elif float(step_rel[b]) <= xtol and float(gn_rel[b]) <= xtol:
-            self._settle(
-                b,
-                "converged",
-                "xtol",
-                (
-                    f"{where}the step ({float(step_rel[b]):.3g} of |theta|) and the model's Gauss-Newton step "
-                    f"({float(gn_rel[b]):.3g}) are below xtol {xtol:g}"
-                ),
-            )
-        elif statuses[b] == "converged" and self._confirms(tests[b], measures, b, step_rel, gn_rel):
-            self._settle(b, "converged", tests[b], f"{where}{messages[b]}")
-        elif statuses[b] == "converged":
-            self._settle(
-                b,
-                "stalled",
-                "no_progress",
-                (
-                    f"{where}the optimizer stopped ({messages[b] or tests[b]}), but no convergence test confirms "
-                    f"it: gradient cosine {float(measures['cosine'][b]):.3g} > gtol {gtol:g}, the local model "
-                    f"predicts it can remove {reducible:.3g} of the loss: {cause or _UNEXPLAINED}"
-                ),
-            )
-            return bool(cause)
-        else:
-            return self._stall_counters(b, m, cause)
-        return True
+    def _verdict(
+        self,
+        b: int,
+        problem: Problem,
+        m: Measures,
+        rel_actual: float,
+        settings: RunSettings,
+        said: list,
+        untrusted: bool,
+    ) -> Verdict | None:
+        """How problem ``b`` ends at this iteration, if it does: the optimizer's word, else the run's rules and
+        (for a method without tests) the optimizers' tests."""
+        status, test, message = said
+        if self._least_squares and status in ("converged", "stalled"):
+            return Verdict(status, test or "no_progress", message, probe=test in PROBED_STALLS)
+        verdict = run_rules(rel_actual, float(m.reducible[b]), settings)
+        if verdict is None and not self._least_squares:
+            verdict = gradient_tests(problem, b, m, rel_actual, settings)
+        if verdict is not None and verdict.status == "converged" and untrusted:
+            return Verdict("stalled", "model_untrusted", stop_message("model_untrusted", None, settings.tolerances()))
+        return verdict
 
-    def _stall_counters(self, b: int, m: _StopContext, cause: str | None) -> bool:
-        """Count collapsed and mispredicted steps of problem ``b``; settle it when either run reaches
-        ``stall_iterations``. ``False`` if it stalled by collapse for no cause found."""
-        floor = max(m.settings.xtol, _COLLAPSE_FLOOR)
-        step_rel, ratio = float(m.step_rel[b]), float(m.ratio[b])
-        collapsed = step_rel <= floor and not float(m.rel_actual[b]) > floor  # no step, no progress
-        self._collapsed[b] = self._collapsed[b] + 1 if collapsed else 0
-        mispredicted = self._least_squares and not ratio >= _MISMATCH_RATIO
-        self._mispredicted[b] = self._mispredicted[b] + 1 if mispredicted else 0
-        if self._collapsed[b] >= m.settings.stall_iterations:
-            self._settle(
-                b,
-                "stalled",
-                "step_collapse",
-                (
-                    f"{m.where}the last {self._collapsed[b]} steps were shorter than {floor:g} of |theta| while "
-                    f"the model's Gauss-Newton step is {float(m.gn_rel[b]):.3g} of it: " + (cause or _UNEXPLAINED)
-                ),
-            )
-            return bool(cause)
-        if self._mispredicted[b] >= m.settings.stall_iterations:
-            self._settle(
-                b,
-                "stalled",
-                "model_mismatch",
-                (
-                    f"{m.where}for {self._mispredicted[b]} steps the loss fell by less than "
-                    f"{_MISMATCH_RATIO:g} of the model's prediction (last ratio {ratio:.3g}): "
-                    + (cause or "the model's gradients are wrong here: try experiment.model_step=plant")
-                ),
-            )
-        return True
-
-    def _confirms(self, test: str | None, measures: dict, b: int, step_rel: Tensor, gn_rel: Tensor) -> bool:
-        """Whether the tuner's own measures confirm the optimizer's convergence test ``test``, at the
-        optimizer's tolerance: ``gtol`` on the gradient cosine, ``ftol`` on the fraction of the loss the
-        local model can still remove, ``xtol`` on both the step taken and the model's Gauss-Newton step
-        (a line search that collapsed to a tiny step is not converged)."""
-        tolerance = self.optimizer.defaults.get(test) if test in CONVERGENCE_TESTS else None
-        if tolerance is None:
-            return False
-        if test == "gtol":
-            return float(measures["cosine"][b]) <= tolerance
-        if test == "ftol":
-            return float(measures["reducible"][b]) <= tolerance
-        return float(step_rel[b]) <= tolerance and float(gn_rel[b]) <= tolerance
-
-    def _explain_stalls(self, current: Evaluation, problems: list[int], measures: dict, theta: Tensor) -> None:
-        """Probe the loop a short way along the model's step for stalled ``problems`` with no cause seen yet.
-
-        One rollout at ``θ + t ε_GN`` with ``‖t ε_GN‖ = 10⁻³ ‖θ‖`` (projected onto the bounds): if the loop
-        diverges there or its loss rises, the gains sit at a stability limit (or a cliff of the loss) that the
-        local quadratic model does not see; otherwise the optimizer's steps were too short.
-        """
-        direction = measures["step"]
+    def _probe(self, current: Evaluation, problems: list[int], direction: Tensor, theta: Tensor) -> dict[int, str]:
+        """What stopped the steps of ``problems``: one rollout at ``θ + t ε_GN``, ``‖t ε_GN‖ = 10⁻³ ‖θ‖``
+        (projected onto the bounds), read by :func:`~difftune_torch._stopping.probe_finding`."""
         length = direction.norm(dim=-1, keepdim=True)
-        scale = 1e-3 * theta.norm(dim=-1, keepdim=True) / length.clamp_min(torch.finfo(theta.dtype).tiny)
         rows = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
         rows[problems] = True
         rows &= length.squeeze(-1) > 0
         if not rows.any():
-            return
+            return {}
+        scale = 1e-3 * theta.norm(dim=-1, keepdim=True) / length.clamp_min(torch.finfo(theta.dtype).tiny)
         lower, upper = (b.to(theta) for b in self.controller.bounds())
         probe = torch.where(rows[:, None], torch.minimum(torch.maximum(theta + scale * direction, lower), upper), theta)
         gains = current.gains
@@ -1114,73 +770,23 @@ class Tuner:
             self.controller.set_gains_vector(probe.reshape(gains.shape))
             trajectory = self.simulate()
             self.num_rollouts += 1
-            loss = self.loss(trajectory)
+            loss = self.problem_loss(self.loss(trajectory))
         finally:
             self.controller.set_gains_vector(gains)
             self._cache = current
-        if not self.per_trial:
-            loss = loss.sum().reshape(1)
-        base = self.history[-1].loss if self.per_trial else self.history[-1].loss.sum().reshape(1)
+        base = self.problem_loss(self.history[-1].loss)
+        findings = {}
         for b in problems:
-            if not bool(rows[b]):
-                continue
-            if not bool(torch.isfinite(loss[b])):
-                found = "a step of 1e-3 |theta| along the model's step makes the loop diverge"
-            elif float(loss[b]) > float(base[b]):
-                found = "a step of 1e-3 |theta| along the model's step raises the loss"
-            else:
-                found = ""
-            if found:
-                why = (
-                    f"{found}: the gains sit at a stability limit of the loop (or a cliff of the loss) that the "
-                    f"local model does not see"
-                )
-            else:
-                why = (
-                    "a step of 1e-3 |theta| along the model's step lowers the loss: the optimizer's steps are "
-                    "too short (a larger learning rate, or a second-order method)"
-                )
-            self._trial_message[b] = self._trial_message[b].replace(_UNEXPLAINED, why)
-
-    def _cause(self, b: int, ratio: float, trust: ModelTrust | None, backtracked: bool) -> str:
-        """The likely cause of a stall of problem ``b`` and its fix, in a few words ('' when none is seen)."""
-        if trust is not None and bool(trust.untrusted[b] if self.per_trial else trust.untrusted.any()):
-            return trust.message
-        if ratio < 0.25:  # the loss did not move as predicted (NaN: no prediction to judge by)
-            return (
-                f"the loss does not follow the local model (actual/predicted reduction {ratio:.3g}): the model's "
-                "gradients are wrong here (try experiment.model_step=plant)"
-            )
-        if backtracked:
-            return "the loop is at a stability limit: longer steps make it diverge"
-        return ""
+            if bool(rows[b]):
+                finding = probe_finding(float(loss[b]), float(base[b]), self._least_squares)
+                if not self.model.is_plant_step and not float(loss[b]) <= float(base[b]):
+                    finding += f", or the model's gradients are wrong here ({self.exact_step_advice})"
+                findings[b] = finding
+        return findings
 
     def _finish_run(self, iterations: int) -> None:
         """Set the run's status, test and message from the problems'."""
-        statuses = self._trial_status
-        frozen = sum(self._frozen)
-        single = len(statuses) == 1
-        if all(s != "running" for s in statuses):
-            if any(s == "diverged" for s in statuses):
-                self.status = "diverged"
-            elif all(s == "converged" for s in statuses):
-                self.status = "converged"
-            else:
-                self.status = "stalled"
-            stopped = [t for s, t in zip(statuses, self._trial_test) if s == self.status]
-            self.stop_test = Counter(stopped).most_common(1)[0][0] if stopped else None
-            if single:
-                self.message = self._trial_message[0]
-            else:
-                first = next(m for s, m in zip(statuses, self._trial_message) if s == self.status)
-                self.message = f"every trial stopped ({_census(statuses, self._trial_test)}); e.g. {first}"
-        else:
-            self.status, self.stop_test = "max_iterations", None
-            self.message = f"reached {iterations} iterations"
-            if not single and any(s != "running" for s in statuses):
-                self.message += f"; trials that had stopped: {_census(statuses, self._trial_test, skip='running')}"
-        if frozen and not single:
-            self.message += f"; {frozen} trial(s) frozen at their last good gains"
+        self.status, self.stop_test, self.message = run_status(self.problems, iterations)
 
     @property
     def iteration(self) -> int:
@@ -1229,12 +835,11 @@ class Tuner:
             "message": self.message,
             "stop_test": self.stop_test,
             "problems": {
-                "status": list(self._trial_status),
-                "test": list(self._trial_test),
-                "message": list(self._trial_message),
-                "frozen": list(self._frozen),
-                "collapsed": list(self._collapsed),
-                "mispredicted": list(self._mispredicted),
+                "status": [p.status for p in self.problems],
+                "test": [p.test for p in self.problems],
+                "message": [p.message for p in self.problems],
+                "frozen": [p.frozen for p in self.problems],
+                "collapsed": [p.collapsed for p in self.problems],
             },
             "elapsed": self._elapsed,
             "rng": _rng_state(),
@@ -1259,6 +864,7 @@ class Tuner:
                 **{name: current[name].to(device) for name in _SENSITIVITY_FIELDS},
                 **{name: current[name].to(device) for name in _OPTIONAL_SENSITIVITY_FIELDS if name in current},
             )
+            sens.trust = check_model_trust(sens, exact_model=self.model.is_plant_step)
             self._current = Evaluation(gains=current["gains"].to(device), trajectory=None, sensitivities=sens)
             self._cache = self._current
         self.step_info = list(state["step_info"])
@@ -1268,20 +874,19 @@ class Tuner:
         self.stop_test = state.get("stop_test")
         problems = state.get("problems")
         if problems is None:  # a checkpoint from before the per-problem stopping tests: start them afresh
-            self._trial_status, self._trial_test, self._trial_message, self._frozen = [], [], [], []
-            self._collapsed, self._mispredicted = [], []
+            self.problems = []
             if self.history:
-                count = self._num_problems
-                self._reopen(count)
+                self._reopen()
                 if self.status != "running":
-                    self._trial_status = [self.status] * count
+                    for problem in self.problems:
+                        problem.status = self.status
         else:
-            self._trial_status = list(problems["status"])
-            self._trial_test = list(problems["test"])
-            self._trial_message = list(problems["message"])
-            self._frozen = list(problems["frozen"])
-            self._collapsed = list(problems["collapsed"])
-            self._mispredicted = list(problems["mispredicted"])
+            self.problems = [
+                Problem(status, test, message, frozen, collapsed)
+                for status, test, message, frozen, collapsed in zip(
+                    problems["status"], problems["test"], problems["message"], problems["frozen"], problems["collapsed"]
+                )
+            ]
         self._elapsed = float(state["elapsed"])
         _set_rng_state(state["rng"])
 
@@ -1296,10 +901,12 @@ class Tuner:
             wall_time_s=self._elapsed,
             step_info=list(self.step_info),
             stop_test=self.stop_test,
-            trial_status=list(self._trial_status),
-            trial_stop_test=list(self._trial_test),
-            trial_message=list(self._trial_message),
-            frozen_trials=sum(self._frozen),
+            trial_status=[p.status for p in self.problems],
+            trial_stop_test=[p.test for p in self.problems],
+            trial_message=[p.message for p in self.problems],
+            frozen_trials=sum(p.frozen for p in self.problems),
+            num_rollouts=self.num_rollouts,
+            num_propagations=self.num_propagations,
         )
 
 
@@ -1406,40 +1013,16 @@ def _flatten_settled(model: QuadraticModel, settled: Tensor, last_loss: Tensor) 
     return QuadraticModel(loss, grad, gram, **extra)
 
 
-def _model_measures(model: QuadraticModel, theta: Tensor, lower: Tensor, upper: Tensor) -> dict[str, Tensor]:
-    """The stopping measures of the projected local model, per problem ``(P,)``.
-
-    Components on a bound that the gradient pushes outward are left out.
-    ``cosine``: MINPACK's ``max_j |g_j| / (2 √(G_jj L))``; ``reducible``:
-    ``¼ gᵀG⁺g / L``, the fraction of the loss the model's minimum removes (in
-    ``[0, 1]`` for an exact Gauss-Newton model, ``‖P_J r‖² / ‖r‖²``);
-    ``gn_step``: ``‖½ G⁺ g‖``. ``G⁺`` cuts eigenvalues below ``p ε λ_max``.
-    """
-    loss = model.loss.reshape(-1)
-    grad = model.grad.reshape(loss.shape[0], -1)
-    gram = model.gram.reshape(loss.shape[0], grad.shape[-1], grad.shape[-1])
-    lower, upper = lower.to(grad), upper.to(grad)
-    pinned = ((theta <= lower) & (grad > 0)) | ((theta >= upper) & (grad < 0))
-    free = (~pinned).to(grad)
-    g = grad * free
-    G = gram * free[:, :, None] * free[:, None, :]
-    diag = torch.diagonal(G, dim1=-2, dim2=-1).clamp_min(0)
-    tiny = torch.finfo(grad.dtype).tiny
-    denominator = 2.0 * torch.sqrt(diag * loss[:, None])
-    cos = torch.where(
-        denominator > 0,
-        g.abs() / denominator.clamp_min(tiny),
-        torch.where(g == 0, torch.zeros_like(g), torch.full_like(g, math.inf)),
+def _batched(model: QuadraticModel) -> QuadraticModel:
+    """``model`` with a leading problem dimension (``P = 1`` for an unbatched one)."""
+    if model.batched:
+        return model
+    factor = None if model.factor is None else model.factor.unsqueeze(0)
+    qtr = None if model.qtr is None else model.qtr.unsqueeze(0)
+    untrusted = None if model.untrusted is None else model.untrusted.reshape(1)
+    return QuadraticModel(
+        model.loss.reshape(1), model.grad.unsqueeze(0), model.gram.unsqueeze(0), factor, qtr, untrusted
     )
-    cosine = torch.where(loss > 0, cos.amax(-1), torch.zeros_like(loss))
-    eigenvalues, vectors = torch.linalg.eigh(G)
-    cut = eigenvalues.amax(-1, keepdim=True).clamp_min(0) * grad.shape[-1] * torch.finfo(grad.dtype).eps
-    inverse = torch.where(eigenvalues > cut, 1.0 / eigenvalues.clamp_min(tiny), torch.zeros_like(eigenvalues))
-    projected = (vectors.transpose(-1, -2) @ g.unsqueeze(-1)).squeeze(-1)
-    reducible = 0.25 * (projected * projected * inverse).sum(-1)
-    reducible = torch.where(loss > 0, reducible / loss.clamp_min(tiny), torch.zeros_like(loss))
-    step = -0.5 * (vectors @ (inverse * projected).unsqueeze(-1)).squeeze(-1) * free
-    return {"cosine": cosine, "reducible": reducible, "gn_step": step.norm(dim=-1), "step": step}
 
 
 def _per_problem(value, like: Tensor) -> Tensor:
@@ -1457,16 +1040,3 @@ def _per_problem_strings(value, count: int) -> list:
         return [value] * count
     values = list(value)
     return values if len(values) == count else [None] * count
-
-
-def _census(statuses: list[str], tests: list, skip: str | None = None) -> str:
-    """``"3 converged (ftol 2, gtol 1), 1 stalled (stability_limit 1)"``."""
-    parts = []
-    for status in ("converged", "stalled", "diverged", "running"):
-        if status == skip:
-            continue
-        which = [t for s, t in zip(statuses, tests) if s == status]
-        if which:
-            detail = ", ".join(f"{t} {n}" for t, n in Counter(which).most_common() if t is not None)
-            parts.append(f"{len(which)} {status}" + (f" ({detail})" if detail else ""))
-    return ", ".join(parts)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from difftune_torch.diagnostics import ModelTrustWarning, check_model_trust
-from difftune_torch.optim import LineSearch
+from difftune_torch.optim import LineSearch, ModelClosure
 from difftune_torch.rollout import DiscretePlant, ODEPlant, rollout
 from difftune_torch.sensitivity import RADIUS_TOLERANCE, propagate_sensitivities
 from difftune_torch.systems.base import IntegratedSystem
@@ -74,9 +74,12 @@ def test_check_model_trust_flags_sustained_instability_along_bounded_states_and_
     controller.set_gains_vector(torch.tensor([40.0, 2.0]))  # Euler model unstable (dt (g + k_p) > k_d), plant not
     run = rollout(ODEPlant(model), controller, reference, x0, times)
     assert not run.diverged.any()
-    euler = check_model_trust(propagate_sensitivities(model, controller, run.states, run.reference, times, loss))
+    euler_sens = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
+    euler = check_model_trust(euler_sens)
     assert not euler.trusted and euler.unstable_fraction.item() == 1.0
-    assert "grow instead of decaying" in euler.message and "model_step=plant" in euler.message
+    assert "grow instead of decaying" in euler.message and "IntegratedSystem(system, method)" in euler.message
+    runner = check_model_trust(euler_sens, advice="try experiment.model_step=plant")
+    assert "model_step=plant" in runner.message and "IntegratedSystem" not in runner.message
     exact = propagate_sensitivities(IntegratedSystem(model), controller, run.states, run.reference, times, loss)
     assert check_model_trust(exact).trusted and exact.spectral_radius_max.item() < 1
     controller.set_gains_vector(torch.tensor([100.0, 2.0]))  # the RK4 loop itself grows here (bounded over 10 s)
@@ -112,7 +115,7 @@ def test_the_gymnasium_pendulum_with_an_euler_model_stalls_with_the_diagnostic()
     with pytest.warns(ModelTrustWarning, match="grow instead of decaying"):
         result = tuner.run(60, rtol=1e-4)
     assert result.status == "stalled" and result.stop_test == "model_untrusted", result.message
-    assert "not to be trusted" in result.message and "model_step=plant" in result.message
+    assert "not to be trusted" in result.message and "IntegratedSystem(system, method)" in result.message
     assert result.step_info[-1]["model_trusted"] is False and result.step_info[-1]["spectral_radius_max"] > 1
 
 
@@ -179,7 +182,7 @@ def test_sensitivities_that_overflow_along_a_bounded_loop_at_the_start_raise_a_c
     tuner = Tuner(
         model, controller, reference, times, x0, loss, LineSearch(controller.gain_param_groups()), plant=ODEPlant(model)
     )
-    with pytest.raises(ValueError, match="stays bounded .* sensitivities are not finite.*model_step=plant"):
+    with pytest.raises(ValueError, match="stays bounded .* sensitivities are not finite.*IntegratedSystem"):
         tuner.run(3)
 
 
@@ -200,3 +203,47 @@ def test_a_step_to_where_the_sensitivities_overflow_is_undone_and_stalls_the_run
     assert result.status == "stalled" and result.stop_test == "model_unstable", result.message
     assert "sensitivities overflowed" in result.message and result.iterations == 0
     assert controller.gains_vector().tolist() == [15.0, 1.5]
+
+
+def test_sensitivities_carry_their_trust_and_warn_where_untrusted():
+    model, controller, times, reference, x0, loss = pendulum_problem()
+    controller.set_gains_vector(torch.tensor([40.0, 2.0]))  # the Euler model unstable, the RK4 plant not
+    run = rollout(ODEPlant(model), controller, reference, x0, times)
+    with pytest.warns(ModelTrustWarning, match="grow instead of decaying"):
+        sens = propagate_sensitivities(model, controller, run.states, run.reference, times, loss)
+    assert not sens.trust.trusted and sens.trust.untrusted.tolist() == [True]
+    assert sens.quadratic_model(per_trial=False).untrusted.item() is True
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ModelTrustWarning)
+        exact = propagate_sensitivities(IntegratedSystem(model), controller, run.states, run.reference, times, loss)
+        quiet = propagate_sensitivities(model, controller, run.states, run.reference, times, loss, warn_untrusted=False)
+    assert exact.trust.trusted and exact.quadratic_model(per_trial=True).untrusted.tolist() == [False]
+    assert not quiet.trust.trusted
+
+
+def test_a_bare_optimizer_on_logged_states_of_an_untrusted_model_does_not_end_a_silent_converged():
+    # Gains tuned on states logged from another simulator (the RK4 plant), through propagate_sensitivities
+    # and a ModelClosure, on the Euler model that is locally unstable along them: the sensitivities say so
+    # (a warning), their model carries the finding, and the optimizer reports it instead of a convergence.
+    model, controller, times, reference, x0, loss = pendulum_problem()
+    controller.set_gains_vector(torch.tensor([40.0, 2.0]))
+    logged = rollout(ODEPlant(model), controller, reference, x0, times)
+
+    class Logged(ModelClosure):
+        def _sensitivities(self):
+            return propagate_sensitivities(model, controller, logged.states, logged.reference, times, loss)
+
+        def model(self):
+            return self._sensitivities().quadratic_model(per_trial=False)
+
+        def loss(self):
+            return self._sensitivities().loss.sum()
+
+    optimizer = LineSearch(controller.gain_param_groups())
+    with pytest.warns(ModelTrustWarning, match="not to be trusted"):
+        for _ in range(60):
+            optimizer.step(Logged())
+            info = optimizer.last_step_info()
+            if info.status != "running":
+                break
+    assert (info.status, info.stop_test) == ("stalled", "model_untrusted"), info.message

@@ -49,7 +49,7 @@ def test_a_step_into_instability_ends_the_run_as_diverged_without_backtracking()
     tuner, controller = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e6), duration=3.0)
     result = tuner.run(10, max_backtracks=0)
     assert result.status == "diverged" and result.stop_test == "stability_limit"
-    assert "blew up" in result.message
+    assert "blow up" in result.message
     assert result.iterations == 0
     assert torch.equal(controller.gains_vector(), result.final_gains)
     assert torch.isfinite(controller.gains_vector()).all()

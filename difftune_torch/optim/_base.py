@@ -1069,6 +1069,9 @@ class LeastSquaresOptimizer(Optimizer):
             relative = reduction / model.loss.clamp_min(torch.finfo(model.grad.dtype).tiny)
             st["stop_value"] = torch.where(floor_hit, relative.to(st["stop_value"]), st["stop_value"])
             code = self._confirmed(st, model, code, floor_hit)
+        if model.untrusted is not None:  # steps stopped on a model that says it describes itself, not the loss
+            untrusted = (code != before) & ~is_converged(code) & model.untrusted.to(code.device).reshape(code.shape)
+            code = torch.where(untrusted, torch.full_like(code, code_of("model_untrusted")), code)
         return code
 
     def _stopped_step(self, closure: Closure, st: dict) -> Tensor:

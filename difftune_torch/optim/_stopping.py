@@ -143,9 +143,9 @@ def stop_message(test: str | None, value, tol: Tolerances, *, crawled: bool = Fa
         )
     if test == "model_untrusted":
         return (
-            "stalled (model_untrusted): a convergence test holds, but on a model that cannot be trusted here "
-            "(its closed loop is locally unstable where the seen states stay bounded, so the gradient describes "
-            "the model, not the loss)"
+            "stalled (model_untrusted): the steps stopped (a convergence test holds, or the trials no longer "
+            "lower the loss) on a model that cannot be trusted here (its closed loop is locally unstable where "
+            "the seen states stay bounded, so the gradient describes the model, not the loss)"
         )
     if test == "step_collapse" and crawled:
         return (

@@ -29,6 +29,11 @@ class System(nn.Module, abc.ABC):
     #: The unit of each state (``"m"``, ``"rad/s"``; ``""`` for none), for plot axes and the RMSE's unit
     #: (printed when the loss-weighted states share one); empty when unknown.
     state_units: tuple[str, ...] = ()
+    #: Whether :meth:`step` IS the plant's exact discrete step (an :class:`IntegratedSystem` on the plant's
+    #: own integrator, a discrete plant's own system, a simulator's step): the sensitivities are then the exact
+    #: derivatives of the simulated loss, and a model found locally unstable is the loop itself growing.
+    #: ``False`` by default; a system (or its instance) that knows better sets it.
+    is_plant_step: bool = False
 
     @abc.abstractmethod
     def rhs(self, x: Tensor, u: Tensor) -> Tensor:
@@ -66,7 +71,12 @@ class IntegratedSystem(System):
     (``python -m scripts.model_step_slopes`` shows it). The Jacobians come from ``jacfwd``
     through every stage of this step (no hand-derived ``step_jacobians``). Attributes it does
     not have itself (``mass``, ``inertia``, ...) are read from ``system``.
+
+    :attr:`is_plant_step` is ``True``: this is the plant's step when the plant is
+    ``ODEPlant(system, method, substeps)`` (set it to ``False`` beside another plant).
     """
+
+    is_plant_step = True
 
     def __init__(self, system: System, method: str = "rk4", substeps: int = 1) -> None:
         super().__init__()

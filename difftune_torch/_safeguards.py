@@ -1,0 +1,114 @@
+"""The Tuner's safeguards: guards that admit or refuse the step just taken, and the halving they share.
+
+A guard looks at a :class:`GuardTrial` (the evaluations before and after a step, per tuning
+problem) and says which problems it refuses (:meth:`Guard.refuses`) and, in its
+:attr:`Guard.crossed` phrase, what a refused step did.  :func:`backtrack` halves the refused
+problems' steps toward their previous gains, one guard after the other, up to
+``max_backtracks`` halvings in all; what is still refused then is frozen (per-trial gains) or
+undone, ending the run (shared gains), with the guard's :attr:`Guard.cause` as the stop test.
+A new guard (a delay margin, say) is one more :class:`Guard` in the list the Tuner passes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from .tuner import Evaluation, Tuner
+
+#: What a step across the model's stability margin did.
+MARGIN_CROSSED = (
+    "took the loop across the model's stability margin (the loss rose and the spectral radius of "
+    "the closed-loop step Jacobians went above 1 along bounded states)"
+)
+
+
+@dataclass
+class GuardTrial:
+    """A step a guard judges: the accepted iterate ``before``, the gains taken ``after``, the tuner."""
+
+    tuner: Tuner
+    before: Evaluation
+    after: Evaluation
+    active: Tensor  #: ``(P,)``: the problems still tuning (only these can be refused)
+
+
+class Guard:
+    """Admits or refuses, per problem, a step the optimizer took."""
+
+    #: the stop test of a problem whose shortest step this guard still refuses
+    cause: str = "stability_limit"
+    #: whether :meth:`refuses` reads the sensitivities at ``after`` (they are propagated for it)
+    needs_sensitivities: bool = False
+    #: what a refused step did, after "the step" (for messages)
+    crossed: str = ""
+
+    def refuses(self, trial: GuardTrial) -> Tensor:
+        """``(P,)``: the problems whose step this guard does not admit."""
+        raise NotImplementedError
+
+
+class DivergenceGuard(Guard):
+    """Refuses a step after which the closed loop blows up (a non-finite loss along the rollout)."""
+
+    crossed = "made the closed loop blow up"
+
+    def refuses(self, trial: GuardTrial) -> Tensor:
+        return trial.tuner.unusable(trial.after)
+
+
+class MarginGuard(Guard):
+    """Refuses a step that raises the loss *and* takes the model's closed loop from trusted to locally
+    unstable along bounded states (:func:`~difftune_torch.diagnostics.check_model_trust`): a step into
+    instability that has not blown up yet.  A step that lowers the loss is always admitted."""
+
+    needs_sensitivities = True
+    crossed = MARGIN_CROSSED
+
+    def refuses(self, trial: GuardTrial) -> Tensor:
+        tuner = trial.tuner
+        before, after = trial.before.sensitivities.trust, trial.after.sensitivities.trust
+        if before is None or after is None:
+            return torch.zeros_like(trial.active)
+        rose = ~(
+            tuner.problem_loss(trial.after.sensitivities.loss) <= tuner.problem_loss(trial.before.sensitivities.loss)
+        )
+        return tuner.problem_mask(after.untrusted) & ~tuner.problem_mask(before.untrusted) & rose
+
+
+@dataclass
+class Refusal:
+    """What :func:`backtrack` left refused: the problems, the guard that refused them, the halvings made."""
+
+    problems: Tensor
+    guard: Guard | None
+    backtracks: int
+
+
+def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backtracks: int) -> Refusal:
+    """Halve the steps each guard refuses (every guard in turn, ``max_backtracks`` halvings in all)."""
+    active = tuner.active_mask(previous.gains.device)
+    backtracks = 0
+    for guard in guards:
+        while True:
+            after = tuner.evaluate(sensitivities=guard.needs_sensitivities)
+            refused = guard.refuses(GuardTrial(tuner, previous, after, active)) & active
+            if not refused.any() or backtracks >= max_backtracks:
+                break
+            theta = tuner.controller.gains_vector()
+            step = theta - previous.gains
+            moving = refused & (step != 0).reshape(refused.shape[0], -1).any(-1)
+            if not moving.any():
+                break
+            half = previous.gains + 0.5 * step
+            if tuner.per_trial:
+                half = torch.where(moving[:, None], half, theta)
+            tuner.controller.set_gains_vector(half)
+            backtracks += 1
+        if refused.any():
+            return Refusal(refused, guard, backtracks)
+    return Refusal(torch.zeros_like(active), None, backtracks)
