@@ -47,6 +47,8 @@ def results_summary(cfg: DictConfig, experiment, result: TuningResult) -> dict[s
         "trials": cfg.trials,
         "seed": cfg.seed,
         "steps": _step_counts(result.step_info),
+        "rollouts": result.num_rollouts,
+        "propagations": result.num_propagations,
     }
     if per_trial and loss.shape[-1] > 1:
         out["loss_history_mean"] = [_mean(v) for v in loss]

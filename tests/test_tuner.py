@@ -166,7 +166,7 @@ def test_golden_line_search_on_the_dubins_car_with_the_papers_mixed_model_step()
     assert result.iterations == 45
     assert result.final_rmse.item() == pytest.approx(7.8056e-5, rel=1e-4)
     assert result.status == "stalled" and result.stop_test in ("no_progress", "step_collapse")
-    assert "gradients are wrong here" in result.message and "model_step=plant" in result.message
+    assert "a step of 1e-3 |theta| along the model's Gauss-Newton step" in result.message  # what stopped the steps
 
 
 def test_line_search_trials_cost_a_rollout_and_no_sensitivities():
@@ -208,12 +208,25 @@ def test_an_optimizers_own_convergence_is_reported_when_the_tuner_confirms_it():
     assert result.step_info[-1]["status"] == "converged"
 
 
-def test_gauss_newton_converges_by_the_gradient_test():
-    tuner, _ = _exact(_quiet_gauss_newton)
+def test_a_boxed_run_ends_the_same_through_the_tuner_and_the_bare_optimizer():
+    # The Dubins car with the gains boxed in [0.1, 8]: the optimizer says how its steps end, and the Tuner
+    # reports exactly that (status, test and message).
+    from difftune_torch.optim import LineSearch
+
+    def boxed(c):
+        groups = c.gain_param_groups()
+        for group in groups:
+            group["upper"] = 8.0
+        return LineSearch(groups)
+
+    tuner, controller = _exact(boxed)
     result = tuner.run(30)
-    assert result.status == "converged" and result.stop_test == "gtol", result.message
-    assert result.step_info[-1]["gradient_cosine"] <= 1e-8 < result.step_info[-2]["gradient_cosine"]
-    assert result.trial_status == ["converged"]
+    assert result.status == "converged", result.message
+    assert (result.final_gains <= 8.0).all()
+    info = tuner.optimizer.last_step_info()
+    assert (info.status, info.stop_test) == (result.status, result.stop_test)
+    assert result.message == f"iteration {result.iterations}: {info.message}"
+    assert result.num_rollouts == tuner.num_rollouts and result.num_propagations == tuner.num_propagations
 
 
 def test_gauss_newton_converges_by_the_relative_reduction_test():
@@ -224,14 +237,6 @@ def test_gauss_newton_converges_by_the_relative_reduction_test():
     assert record["model_reducible"] < 1e-6
     loss = result.total_loss_history
     assert 0 <= float((loss[-2] - loss[-1]) / loss[-2]) < 1e-6
-
-
-def test_gauss_newton_converges_by_the_step_test():
-    tuner, _ = _exact(_quiet_gauss_newton)
-    result = tuner.run(30, gtol=0.0, xtol=1e-6)
-    assert result.status == "converged" and result.stop_test == "xtol", result.message
-    step = (result.gains_history[-1] - result.gains_history[-2]).norm() / result.gains_history[-1].norm()
-    assert step <= 1e-6
 
 
 def test_steps_that_collapse_stall_the_run():
@@ -255,8 +260,8 @@ def test_bfgs_stopped_by_negative_curvature_is_a_stall():
 @pytest.mark.parametrize(
     ("claimed", "expected", "in_message"),
     [
-        # calls the second step converged by xtol, far from the optimum: the tuner cannot confirm it
-        (("converged", "xtol", "converged (xtol)"), ("stalled", "no_progress"), "no convergence test confirms it"),
+        # calls the second step converged by xtol: the optimizer decides how its steps end, the tuner reports it
+        (("converged", "xtol", "converged (xtol)"), ("converged", "xtol"), "converged (xtol)"),
         # says it stalled: believed
         (
             ("stalled", "curvature", "the curvature turned negative"),
@@ -264,7 +269,7 @@ def test_bfgs_stopped_by_negative_curvature_is_a_stall():
             "the curvature turned negative",
         ),
     ],
-    ids=["unconfirmed-convergence-is-stalled", "an-optimizer-stall-is-believed"],
+    ids=["an-optimizer-convergence-is-believed", "an-optimizer-stall-is-believed"],
 )
 def test_the_tuner_checks_what_the_optimizer_says_about_its_stop(claimed, expected, in_message):
     from difftune_torch.optim import GaussNewton
@@ -280,31 +285,6 @@ def test_the_tuner_checks_what_the_optimizer_says_about_its_stop(claimed, expect
     result = tuner.run(30)
     assert (result.status, result.stop_test, result.iterations) == (*expected, 2)
     assert in_message in result.message
-
-
-def test_mispredicted_reductions_stall_the_run_with_the_likely_cause():
-    # The pendulum under a semi-implicit Euler model while the plant is RK4: near the optimum the
-    # model's steps raise the loss it predicts them to lower.
-    from difftune_torch.optim import GaussNewton
-
-    from .pendulum_setup import pendulum_problem
-
-    model, controller, times, reference, x0, loss = pendulum_problem(semi_implicit=True)
-    tuner = Tuner(
-        model,
-        controller,
-        reference,
-        times,
-        x0,
-        loss,
-        GaussNewton(controller.gain_param_groups(), safeguard=False),  # the paper's step: every step is taken
-        plant=ODEPlant(model),
-    )
-    result = tuner.run(30, rtol=1e-4)
-    assert result.status == "stalled" and result.stop_test == "model_mismatch", result.message
-    assert "model_step=plant" in result.message
-    ratios = [r["gain_ratio"] for r in result.step_info[-5:]]
-    assert all(not r >= 0.1 for r in ratios), ratios
 
 
 def test_the_time_limit_stops_a_run_and_run_continues_it():

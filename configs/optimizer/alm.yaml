@@ -1,16 +1,7 @@
-# Adaptive Levenberg-Marquardt (new): gain-ratio damping (Nielsen), monotone, no hyperparameter to tune.
+# Adaptive Levenberg-Marquardt: AdaptiveLevenbergMarquardt() with the library's defaults (scipy trf's trust region).
 defaults:
   - schema/alm@_here_
   - _self_
 
 name: alm
 _target_: difftune_torch.optim.AdaptiveLevenbergMarquardt
-tau: 1.0e-3
-eta: 1.0e-3
-max_trials: 10
-# damping mu*I, not Moré's scaling (mu*diag(G)): on the quadrotor circle the unscaled damping tunes faster
-# (docs/optimizers.md, "AdaptiveLevenbergMarquardt"), and the results/ files use it
-scaling: false
-# the gain-ratio damping, not the library's default trust region (scipy trf's rules): the results/ files
-# were tuned with it, and this keeps them identical
-trust_region: false

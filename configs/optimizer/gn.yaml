@@ -13,9 +13,6 @@ defaults:
 optimizer:
   name: gn
   _target_: difftune_torch.optim.GaussNewton
-  rcond: null
-  # the paper's step: t = 1, no line search (the library's GaussNewton() default is the safeguarded one)
-  safeguard: false
 experiment:
   loss:
     gram_state_weights: ${oc.select:experiment.hparams.gn_gram_state_weights,null}
