@@ -134,11 +134,6 @@ class Recording:
 # -- writing ----------------------------------------------------------------------------------------
 
 
-def _flat_columns(prefix: str, value: Tensor) -> list[str]:
-    width = int(np.prod(value.shape[1:])) if value.ndim > 1 else 1
-    return [f"{prefix}[{j}]" for j in range(width)]
-
-
 def write_recordings(path: str | Path, recordings: Sequence[Recording], gain_names: Sequence[str]) -> None:
     """Write ``recordings`` as CSV (``.csv``) or NPZ (``.npz``); the inverse of :func:`read_recordings`."""
     path = Path(path)

@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     import torch
 
     import difftune_torch
-    from difftune_torch.experiment import build_experiment
+    from difftune_torch.builder import build_experiment
     from difftune_torch.rollout import rollout
 
     paper = renderer._paper_gains()

@@ -3,7 +3,7 @@
 
 Each case × method is composed with :func:`difftune_torch.compose` (the packaged configs,
 as ``python -m difftune_torch`` composes them) and run by the runner
-(:func:`difftune_torch.experiment.run_experiment`, which builds the problem with
+(:func:`difftune_torch.runner.run_experiment`, which builds the problem with
 ``build_tuner``) in its own run directory ``<runs>/<case>/<method>/`` with
 ``resume=true``: re-running after an interruption continues where it stopped and a
 finished run is only read back. The run's summary, the settings that matter for the paper
@@ -116,7 +116,7 @@ def noisy_folder(results: Path) -> Path:
 def run_case(case: str, method: str, args: argparse.Namespace) -> dict:
     """Compose, run (or resume) and record one case × method; returns the results payload."""
     import difftune_torch
-    from difftune_torch.experiment import run_experiment
+    from difftune_torch.runner import run_experiment
 
     preset = f"{case}_noisy" if args.noisy else case
     overrides = [

@@ -79,7 +79,7 @@ def compose_run(case: str, method: str, weights: list[float] | None, overrides: 
 
 
 def run_one(case: str, method: str, setting: str, iterations: int, runs: Path, out: Path, extra: list[str]) -> dict:
-    from difftune_torch.experiment import run_experiment
+    from difftune_torch.runner import run_experiment
 
     weights = settings_for(case)[setting]
     overrides = [

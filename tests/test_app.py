@@ -84,7 +84,7 @@ def test_a_run_through_the_console_script_writes_results_events_and_figures(tmp_
 
 def test_monte_carlo_run_logs_spread_and_draws_the_band(tmp_path):
     from difftune_torch import compose as make_cfg
-    from difftune_torch.experiment import run_experiment
+    from difftune_torch.runner import run_experiment
 
     cfg = make_cfg(
         "optimizer=gd",

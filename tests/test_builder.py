@@ -17,9 +17,7 @@ SHORT_DUBINS = ("experiment=dubins_circle", "experiment.duration=1.0", "iteratio
 
 def test_compose_and_build_tuner_are_the_public_builder():
     assert {"compose", "build_tuner", "Experiment"} <= set(difftune_torch.__all__)
-    from difftune_torch import experiment
-
-    assert experiment.build_tuner is build_tuner and experiment.compose is compose  # the old import path
+    assert difftune_torch.build_tuner is build_tuner and difftune_torch.compose is compose
 
 
 def test_compose_gives_the_command_lines_configuration():

@@ -11,8 +11,9 @@ from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf import MISSING, OmegaConf
 
 from difftune_torch import RunOptions
+from difftune_torch.builder import build_experiment, build_optimizer
 from difftune_torch.config import register_configs, validate
-from difftune_torch.experiment import build_experiment, build_optimizer, run_experiment
+from difftune_torch.runner import run_experiment
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 EXPERIMENTS = sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("*.yaml"))

@@ -14,10 +14,10 @@ import torch
 
 from difftune_torch import compose
 from difftune_torch.checks import check_sensitivities
-from difftune_torch.experiment import run_experiment
 from difftune_torch.logged_data import Recording, read_recordings, tune_from_recordings, write_recordings
 from difftune_torch.optim import LevenbergMarquardt
 from difftune_torch.rollout import ODEPlant, rollout
+from difftune_torch.runner import run_experiment
 from tests.dubins_setup import dubins_problem
 from tests.simulated_device import SIMULATED, DeviceMismatch, OnSimulatedDevice, SimulatedDevice
 

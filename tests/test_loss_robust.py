@@ -173,7 +173,7 @@ def test_huber_tuning_against_a_log_with_outliers_is_less_biased():
 
 def test_the_robust_loss_comes_from_the_experiment_config():
     from difftune_torch import compose
-    from difftune_torch.experiment import build_experiment
+    from difftune_torch.builder import build_experiment
 
     assert build_experiment(compose("experiment.duration=0.5")).loss.robust is None
     loss = build_experiment(

@@ -166,7 +166,7 @@ def test_second_order_methods_tune_the_circle_without_diverging(optimizer, tmp_p
     # 0.996x); with the presets each method lowers the RMSE to at most 0.7x of the initial 0.2819 m in
     # 20 iterations (docs/runner.md has the figures).
     from difftune_torch import compose
-    from difftune_torch.experiment import run_experiment
+    from difftune_torch.runner import run_experiment
 
     cfg = compose(
         "experiment=quad_circle", f"optimizer={optimizer}", "iterations=20", "logging=minimal", "compile=true"

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 import difftune_torch
-from difftune_torch.experiment import run_experiment
+from difftune_torch.runner import run_experiment
 
 RESULTS = Path(__file__).resolve().parent.parent / "results" / "paper"
 QUIET = ["logging.tensorboard=false", "logging.figures=false", "logging.progress=false", "logging.checkpoint=false"]

@@ -17,8 +17,8 @@ import torch
 
 from difftune_torch import compose as make_cfg
 from difftune_torch.checkpoint import CHECKPOINT_NAME, load_checkpoint
-from difftune_torch.experiment import run_experiment
 from difftune_torch.rollout import rollout
+from difftune_torch.runner import run_experiment
 
 REPO = Path(__file__).resolve().parent.parent
 #: A short noisy Dubins problem: fresh sensor noise on the seen states at every evaluation.

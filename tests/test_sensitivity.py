@@ -237,7 +237,7 @@ def test_gram_metric_weights_are_checked():
 
 def test_the_gram_metric_comes_from_the_experiment_config():
     from difftune_torch import compose as make_cfg
-    from difftune_torch.experiment import build_experiment
+    from difftune_torch.builder import build_experiment
 
     default = build_experiment(make_cfg("experiment.duration=0.5"))
     assert default.loss.gram_state_weights is None and default.loss.gram_control_weight is None

@@ -355,7 +355,7 @@ def test_results_json_names_the_test_and_counts_frozen_trials(tmp_path):
     import json
 
     from difftune_torch import compose as make_cfg
-    from difftune_torch.experiment import run_experiment
+    from difftune_torch.runner import run_experiment
 
     cfg = make_cfg(
         "experiment.duration=1.0",

@@ -16,11 +16,6 @@ def bmv(m: Tensor, v: Tensor) -> Tensor:
     return (m @ v.unsqueeze(-1)).squeeze(-1)
 
 
-def quad(m: Tensor, v: Tensor) -> Tensor:
-    """``vᵀ M v`` row-wise -> ``(B,)``."""
-    return bdot(v, bmv(m, v))
-
-
 def symmetrize(m: Tensor) -> Tensor:
     return 0.5 * (m + m.transpose(-1, -2))
 

@@ -2,6 +2,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from difftune_torch.builder import build_experiment
 from difftune_torch.config import register_configs
 from difftune_torch.estimation import (
     EstimatedClosedLoop,
@@ -11,7 +12,6 @@ from difftune_torch.estimation import (
     TrueRMSERecorder,
     true_rmse,
 )
-from difftune_torch.experiment import build_experiment
 from difftune_torch.rollout import ODEPlant, rollout
 from difftune_torch.systems import DubinsCar
 from difftune_torch.tuner import Tuner

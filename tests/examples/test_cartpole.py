@@ -86,7 +86,7 @@ def test_template_preset_composes_and_runs(monkeypatch, tmp_path):
     from hydra import compose, initialize_config_dir
 
     from difftune_torch.config import register_configs
-    from difftune_torch.experiment import run_experiment
+    from difftune_torch.runner import run_experiment
 
     monkeypatch.syspath_prepend(str(ROOT / "template"))
     register_configs()
