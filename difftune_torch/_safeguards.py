@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
+from .diagnostics import SUSTAINED_FRACTION
+
 if TYPE_CHECKING:
     from .tuner import Evaluation, Tuner
 
@@ -46,6 +48,8 @@ class Guard:
     needs_sensitivities: bool = False
     #: what a refused step did, after "the step" (for messages)
     crossed: str = ""
+    #: whether a refused direction becomes a bound the Tuner keeps (the problem goes on) instead of a stop
+    keeps_limit: bool = False
 
     def refuses(self, trial: GuardTrial) -> Tensor:
         """``(P,)``: the problems whose step this guard does not admit."""
@@ -80,6 +84,31 @@ class MarginGuard(Guard):
         return tuner.problem_mask(after.untrusted) & ~tuner.problem_mask(before.untrusted) & rose
 
 
+class StabilityLimitGuard(Guard):
+    """For a model that is the plant's exact step (:attr:`System.is_plant_step`): refuses a step after which
+    the loop itself is locally unstable on most of the run (``ρ(A_k) > 1`` on at least
+    :data:`~difftune_torch.diagnostics.SUSTAINED_FRACTION` of the samples) where it was not before.  The
+    limit is kept: the gains the step moved stay, from then on, on the stable side of where it was refused."""
+
+    needs_sensitivities = True
+    keeps_limit = True
+    crossed = (
+        "took the loop past its stability limit (the spectral radius of the plant's closed-loop step above 1 "
+        "on most samples)"
+    )
+
+    def refuses(self, trial: GuardTrial) -> Tensor:
+        tuner = trial.tuner
+        before, after = trial.before.sensitivities.unstable_fraction, trial.after.sensitivities.unstable_fraction
+        if not tuner.model.is_plant_step or before is None or after is None:
+            return torch.zeros_like(trial.active)
+
+        def unstable(fraction: Tensor) -> Tensor:
+            return tuner.problem_mask(~(fraction < SUSTAINED_FRACTION))  # a diverged trial (NaN) counts
+
+        return unstable(after) & ~unstable(before)
+
+
 @dataclass
 class Refusal:
     """What :func:`backtrack` left refused: the problems, the guard that refused them, the halvings made."""
@@ -87,20 +116,31 @@ class Refusal:
     problems: Tensor
     guard: Guard | None
     backtracks: int
+    #: ``(P,)``: problems whose step a guard that keeps its limit refused (they go on, at the gains admitted)
+    kept: Tensor | None = None
+    #: ``(P, p)``: the refused steps of those problems (the directions the kept limit closes)
+    kept_steps: Tensor | None = None
 
 
 def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backtracks: int) -> Refusal:
     """Halve the steps each guard refuses (every guard in turn, ``max_backtracks`` halvings in all)."""
     active = tuner.active_mask(previous.gains.device)
     backtracks = 0
+    count = active.shape[0]
+    kept = torch.zeros_like(active)
+    kept_steps = torch.zeros_like(previous.gains.reshape(count, -1))
     for guard in guards:
         while True:
             after = tuner.evaluate(sensitivities=guard.needs_sensitivities)
             refused = guard.refuses(GuardTrial(tuner, previous, after, active)) & active
-            if not refused.any() or backtracks >= max_backtracks:
-                break
             theta = tuner.controller.gains_vector()
             step = theta - previous.gains
+            if guard.keeps_limit:
+                first = refused & ~kept
+                kept_steps = torch.where(first[:, None], step.reshape(count, -1), kept_steps)
+                kept |= refused
+            if not refused.any() or backtracks >= max_backtracks:
+                break
             moving = refused & (step != 0).reshape(refused.shape[0], -1).any(-1)
             if not moving.any():
                 break
@@ -109,6 +149,11 @@ def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backt
                 half = torch.where(moving[:, None], half, theta)
             tuner.controller.set_gains_vector(half)
             backtracks += 1
-        if refused.any():
-            return Refusal(refused, guard, backtracks)
-    return Refusal(torch.zeros_like(active), None, backtracks)
+        if refused.any() and guard.keeps_limit:  # even the shortest step crosses: stay at the previous gains
+            theta = tuner.controller.gains_vector()
+            tuner.controller.set_gains_vector(
+                torch.where(refused[:, None], previous.gains, theta) if tuner.per_trial else previous.gains
+            )
+        elif refused.any():
+            return Refusal(refused, guard, backtracks, kept, kept_steps)
+    return Refusal(torch.zeros_like(active), None, backtracks, kept, kept_steps)

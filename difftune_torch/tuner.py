@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ._safeguards import DivergenceGuard, Guard, MarginGuard, Refusal, backtrack
+from ._safeguards import DivergenceGuard, Guard, MarginGuard, Refusal, StabilityLimitGuard, backtrack
 from ._stopping import (
     GTOL,
     MAX_BACKTRACKS,
@@ -240,6 +240,8 @@ class Tuner:
         self._elapsed = 0.0
         #: The stopping state of each problem (each trial with per-trial gains, else one).
         self.problems: list[Problem] = []
+        #: ``(P, p)`` bounds narrowed by a stability limit the safeguards keep (``None``: the controller's).
+        self.kept_bounds: tuple[Tensor, Tensor] | None = None
         #: How a message tells the caller to make the model the plant's exact step (the runner names its key).
         self.exact_step_advice = EXACT_STEP_ADVICE
 
@@ -489,7 +491,9 @@ class Tuner:
         settings = RunSettings(
             rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks, stop_on_rise, stability_margin
         )
-        guards: list[Guard] = [DivergenceGuard()] + ([MarginGuard()] if stability_margin else [])
+        guards: list[Guard] = [DivergenceGuard()]
+        if stability_margin:
+            guards += [MarginGuard(), StabilityLimitGuard()]
         started = call_started = time.perf_counter()
         warned = self._begin_run(iterations, callback)
         while self.status == "running" and self.iteration < iterations:
@@ -498,6 +502,7 @@ class Tuner:
             previous = self._current if self._current is not None else self.evaluate()
             record = self._apply_step(previous)
             self.controller.project_()
+            self._clamp_to_kept()
             if self.per_trial:
                 self._hold(previous.gains, ~self.active_mask(previous.gains.device))
             record["iteration"] = iteration = len(self.history)
@@ -579,6 +584,9 @@ class Tuner:
         ``None`` when the step was undone and the run stopped (shared gains)."""
         refusal = backtrack(self, previous, guards, max_backtracks)
         record["backtracks"] = refusal.backtracks
+        if refusal.kept is not None and refusal.kept.any():
+            self._keep_limit(refusal)
+            record["kept_limit"] = torch.nonzero(refusal.kept).flatten().tolist()
         if refusal.problems.any():
             if not self.per_trial:
                 self._undo(previous, record, refusal, max_backtracks, iterations)
@@ -608,6 +616,46 @@ class Tuner:
             self.problems[b].settle("stalled", "model_unstable", message)
         record.setdefault("frozen", []).extend(rows)
         return self.evaluate()
+
+    def _keep_limit(self, refusal: Refusal) -> None:
+        """Keep the stability limit a guard found: each gain the refused step moved may not pass, from now on,
+        the value it has now (the gains admitted), on the side the step went."""
+        theta = self.controller.gains_vector().reshape(len(self.problems), -1)
+        lower, upper = self.bounds()
+        rows, step = refusal.kept[:, None], refusal.kept_steps
+        upper = torch.where(rows & (step > 0), torch.minimum(upper, theta), upper)
+        lower = torch.where(rows & (step < 0), torch.maximum(lower, theta), lower)
+        self.kept_bounds = (lower, upper)
+        self._write_bounds()
+
+    def bounds(self) -> tuple[Tensor, Tensor]:
+        """``(P, p)`` lower and upper bounds of the gains: the controller's, narrowed by a kept limit."""
+        if self.kept_bounds is not None:
+            return self.kept_bounds
+        lower, upper = self.controller.bounds()
+        count = max(len(self.problems), 1)
+        return lower.expand(count, -1).clone(), upper.expand(count, -1).clone()
+
+    def _write_bounds(self) -> None:
+        """The kept bounds into the least-squares optimizer's param groups (one gain per group)."""
+        if not self._least_squares or self.kept_bounds is None:
+            return
+        lower, upper = (b if self.per_trial else b[0] for b in self.kept_bounds)
+        lows, ups = self.controller.unflatten_gains(lower), self.controller.unflatten_gains(upper)
+        names = {id(getattr(self.controller, name)): name for name in lows}
+        for group in self.optimizer.param_groups:
+            if len(group["params"]) == 1 and id(group["params"][0]) in names:
+                name = names[id(group["params"][0])]
+                group["lower"], group["upper"] = lows[name].clone(), ups[name].clone()
+
+    def _clamp_to_kept(self) -> None:
+        if self.kept_bounds is None:
+            return
+        lower, upper = self.kept_bounds
+        theta = self.controller.gains_vector()
+        clamped = torch.minimum(torch.maximum(theta.reshape(lower.shape), lower), upper).reshape(theta.shape)
+        if not torch.equal(clamped, theta):
+            self.controller.set_gains_vector(clamped)
 
     def _undo(self, previous: Evaluation, record: dict, refusal: Refusal, max_backtracks: int, iterations: int) -> None:
         """Shared gains whose shortest step a guard refuses: undo the step and stop the run at the limit."""
@@ -711,7 +759,7 @@ class Tuner:
         count = len(self.problems)
         theta = current.gains.reshape(count, -1)
         model = _batched(current.sensitivities.quadratic_model(self.per_trial))
-        m = measures(model, theta, (current.gains - previous.gains).reshape(theta.shape), *self.controller.bounds())
+        m = measures(model, theta, (current.gains - previous.gains).reshape(theta.shape), *self.bounds())
         rel_actual = (before - after) / before.clamp_min(torch.finfo(before.dtype).tiny)
         predicted = _per_problem(record.get("predicted_reduction"), before)
         ratio = torch.where(predicted > 0, _per_problem(record.get("actual_reduction"), before) / predicted, math.nan)
@@ -728,6 +776,8 @@ class Tuner:
         findings = self._probe(current, [b for b, v in verdicts.items() if v.probe], m.step, theta)
         for b, verdict in verdicts.items():
             extra = findings.get(b) or (trust.message if verdict.test == "model_untrusted" and trust else "")
+            if verdict.test == "gtol" and self.kept_bounds is not None:
+                extra = "the bounds include the stability limit the tuner keeps (it refused a step past it)"
             message = f"iteration {record['iteration']}: {verdict.message}" + (f"; {extra}" if extra else "")
             self.problems[b].settle(verdict.status, verdict.test, message)
 
@@ -842,6 +892,7 @@ class Tuner:
                 "collapsed": [p.collapsed for p in self.problems],
             },
             "elapsed": self._elapsed,
+            "kept_bounds": self.kept_bounds,
             "rng": _rng_state(),
         }
 
@@ -888,6 +939,8 @@ class Tuner:
                 )
             ]
         self._elapsed = float(state["elapsed"])
+        kept = state.get("kept_bounds")
+        self.kept_bounds = None if kept is None else tuple(b.to(device) for b in kept)
         _set_rng_state(state["rng"])
 
     def result(self) -> TuningResult:
