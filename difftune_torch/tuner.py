@@ -893,6 +893,7 @@ class Tuner:
             },
             "elapsed": self._elapsed,
             "kept_bounds": self.kept_bounds,
+            "counts": {"rollouts": self.num_rollouts, "propagations": self.num_propagations},
             "rng": _rng_state(),
         }
 
@@ -939,6 +940,8 @@ class Tuner:
                 )
             ]
         self._elapsed = float(state["elapsed"])
+        counts = state.get("counts", {})
+        self.num_rollouts, self.num_propagations = counts.get("rollouts", 0), counts.get("propagations", 0)
         kept = state.get("kept_bounds")
         self.kept_bounds = None if kept is None else tuple(b.to(device) for b in kept)
         _set_rng_state(state["rng"])
