@@ -362,3 +362,40 @@ def test_an_unknown_preset_lists_the_presets_not_the_schemas():
     with pytest.raises(ValueError, match=r"available: dubins_circle, .*quad_figure8_noisy\)") as info:
         compose("experiment=nope")
     assert "schema" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("preset", "name"),
+    [
+        ("ls", "LineSearch"),
+        ("gn", "GaussNewton"),
+        ("lm", "LevenbergMarquardt"),
+        ("alm", "AdaptiveLevenbergMarquardt"),
+        ("bfgs", "BFGS"),
+        ("dbfgs", "DampedBFGS"),
+    ],
+)
+def test_each_method_has_one_description_in_its_docstring_preset_and_help(preset, name):
+    from pathlib import Path
+
+    from difftune_torch import optim
+    from difftune_torch.builder import config_dir
+
+    description = getattr(optim, name).__doc__.strip().splitlines()[0]
+    lines = (Path(config_dir()) / "optimizer" / f"{preset}.yaml").read_text().splitlines()
+    comment = next(line for line in lines if line.startswith("#") and not line.startswith("# @package"))
+    assert comment == f"# {description}"
+    help_text = (Path(config_dir()) / "hydra" / "help" / "difftune.yaml").read_text()
+    assert f"    {preset:<11} {description}\n" in help_text
+
+
+@pytest.mark.parametrize(("preset", "name"), [("gn", "GaussNewton"), ("alm", "AdaptiveLevenbergMarquardt")])
+def test_the_gn_and_alm_presets_build_the_library_defaults(preset, name):
+    from difftune_torch import compose as compose_run
+    from difftune_torch import optim
+
+    cfg = compose_run("experiment=dubins_circle", f"optimizer={preset}")
+    controller = build_experiment(cfg).controller
+    built = build_optimizer(cfg, controller)
+    default = getattr(optim, name)(controller.gain_param_groups())
+    assert type(built) is type(default) and built.defaults == default.defaults

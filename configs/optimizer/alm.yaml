@@ -1,4 +1,5 @@
-# Adaptive Levenberg-Marquardt: AdaptiveLevenbergMarquardt() with the library's defaults (scipy trf's trust region).
+# Levenberg-Marquardt that adapts its own damping: hyperparameter-free and monotone.
+# AdaptiveLevenbergMarquardt() with the library's defaults (trust_region: auto, scipy trf's radius rules).
 defaults:
   - schema/alm@_here_
   - _self_

@@ -1,5 +1,5 @@
-# BFGS direction with the DiffTune+ line-search step length, the paper's variant
-# (stops when the curvature turns negative).
+# BFGS with the DiffTune+ line-search step length (the paper's variant).
+# It stops when the curvature s'y turns negative.
 defaults:
   - schema/bfgs@_here_
   - _self_

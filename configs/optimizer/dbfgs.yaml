@@ -1,4 +1,4 @@
-# Damped BFGS (new): Powell-damped secant update and a safeguarded LS step; never stops early.
+# BFGS with Powell damping and a safeguarded LS step: never stops early.
 defaults:
   - schema/dbfgs@_here_
   - _self_

@@ -1,5 +1,5 @@
 # @package _global_
-# Gauss-Newton, eps = -1/2 G^-1 g (paper eq. 13), solved robustly when G is singular.
+# Gauss-Newton step (DiffTune+ GN, paper eq. 13), with a line search and a subspace fallback.
 # The Gram metric G comes from the experiment's hparams.gn_gram_state_weights (absent or null, as on the
 # Dubins car: the loss's own weights, the exact Gauss-Newton matrix). The quadrotor presets give the whole
 # state: their position loss leaves the attitude-rate gains nearly undetermined, and G from the position

@@ -1,4 +1,5 @@
-# Levenberg-Marquardt with the paper's fixed damping mu*I (Dubins 0.01, quadrotor 20).
+# Levenberg-Marquardt step with a fixed damping (DiffTune+ LM, the paper's variant).
+# The damping mu*I is the experiment's hparams.lm_damping (the paper's: Dubins 0.01, quadrotor 20).
 defaults:
   - schema/lm@_here_
   - _self_

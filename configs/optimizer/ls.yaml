@@ -1,7 +1,5 @@
-# DiffTune+ line search (paper eq. 15) with the safeguard: the trial point is evaluated and
-# alpha shrunk (quadratic interpolation, factor 0.1-0.5) while the loss rises, so a rising step
-# is never taken; warm_start begins each step at twice the fraction of alpha* the last one
-# accepted. ls_paper drops the check.
+# Line search along the gradient (DiffTune+ LS, paper eq. 15), safeguarded: a rising step is never taken.
+# warm_start begins each step at twice the fraction of alpha* the last one accepted; ls_paper drops the check.
 defaults:
   - schema/ls@_here_
   - _self_

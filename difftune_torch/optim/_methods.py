@@ -123,7 +123,7 @@ class _SafeguardedSteps:
 
 
 class LineSearch(_SafeguardedSteps, LeastSquaresOptimizer):
-    r"""Hyperparameter-free line search along the gradient (DiffTune+ LS, paper eq. 15).
+    r"""Line search along the gradient (DiffTune+ LS, paper eq. 15), safeguarded: a rising step is never taken.
 
     .. math::
         \alpha^* = \tfrac12\,\frac{g^\top g}{g^\top G g},\qquad
@@ -242,7 +242,7 @@ class LineSearch(_SafeguardedSteps, LeastSquaresOptimizer):
 
 
 class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
-    r"""Gauss–Newton step (DiffTune+ GN, paper eq. 13), with a line search and a subspace fallback.
+    r"""Gauss-Newton step (DiffTune+ GN, paper eq. 13), with a line search and a subspace fallback.
 
     .. math::
         \varepsilon^* = -\tfrac12\,G^{+} g,\qquad \theta \leftarrow P(\theta + t\,\varepsilon_k),
@@ -448,7 +448,7 @@ class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
 
 
 class LevenbergMarquardt(LeastSquaresOptimizer):
-    r"""Levenberg–Marquardt step with a fixed damping (DiffTune+ LM, the paper's variant).
+    r"""Levenberg-Marquardt step with a fixed damping (DiffTune+ LM, the paper's variant).
 
     .. math::
         \varepsilon = -\tfrac12\,(G + \mu I)^{-1} g,\qquad \theta \leftarrow P(\theta + \varepsilon).
@@ -498,7 +498,7 @@ class LevenbergMarquardt(LeastSquaresOptimizer):
 
 
 class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
-    r"""Levenberg–Marquardt that adapts its own damping: hyperparameter-free and monotone.
+    r"""Levenberg-Marquardt that adapts its own damping: hyperparameter-free and monotone.
 
     Every trial point is evaluated and judged by the gain ratio
 

@@ -42,18 +42,18 @@ template: |-
     quad_figure8_noisy   the same with noisy sensors and an EKF
 
   == Optimizers (optimizer=) ==
-    ls          DiffTune+ line search with the safeguard: a rising step is never taken (default)
+    ls          Line search along the gradient (DiffTune+ LS, paper eq. 15), safeguarded: a rising step is never taken.
     ls_paper    the line search as the paper states it (no trial evaluation; sets the paper's run keys)
     gd          projected gradient descent (the original DiffTune), lr from the preset
     gdm         gradient descent with heavy-ball momentum
-    gn          Gauss-Newton, -1/2 G^+ g
+    gn          Gauss-Newton step (DiffTune+ GN, paper eq. 13), with a line search and a subspace fallback.
     gn_paper    Gauss-Newton as the paper states it
-    lm          Levenberg-Marquardt with a fixed damping (the preset's)
+    lm          Levenberg-Marquardt step with a fixed damping (DiffTune+ LM, the paper's variant).
     lm_paper    Levenberg-Marquardt as the paper states it
-    alm         adaptive Levenberg-Marquardt: gain-ratio damping, monotone, nothing to tune
-    bfgs        BFGS direction with the line-search step length
+    alm         Levenberg-Marquardt that adapts its own damping: hyperparameter-free and monotone.
+    bfgs        BFGS with the DiffTune+ line-search step length (the paper's variant).
     bfgs_paper  BFGS as the paper states it
-    dbfgs       damped BFGS with a safeguarded step; never stops early
+    dbfgs       BFGS with Powell damping and a safeguarded LS step: never stops early.
     custom      any torch.optim optimizer: optimizer=custom optimizer._target_=torch.optim.Adam +optimizer.lr=0.05
 
   == Examples ==
