@@ -119,8 +119,8 @@ def ls_tuning_run(problem, iterations, device, compile, max_seconds=None, plant=
         "first_evaluation_s": first,
         "tuning_s": tuning,
         "total_s": first + tuning,
-        "final_rmse": float(result.final_rmse.mean()),
-        "initial_rmse": float(result.initial_rmse.mean()),
+        "final_rmse": float(result.rmse_history[-1].mean()),
+        "initial_rmse": float(result.rmse_history[0].mean()),
     }
 
 

@@ -21,6 +21,7 @@ from .optim._stopping import (
     Tolerances,
     column_scale,
     gradient_cosine,
+    plural,
     stop_message,
 )
 
@@ -215,11 +216,6 @@ def census(problems: list[Problem], skip: str | None = None) -> str:
     return ", ".join(parts)
 
 
-def plural(count: int, noun: str) -> str:
-    """``"1 iteration"``, ``"3 iterations"``."""
-    return f"{count} {noun}" if count == 1 else f"{count} {noun}s"
-
-
 def run_status(problems: list[Problem], iterations: int) -> tuple[str, str | None, str]:
     """The run's status, stop test and message from its problems'."""
     single = len(problems) == 1
@@ -244,5 +240,5 @@ def run_status(problems: list[Problem], iterations: int) -> tuple[str, str | Non
         if not single and any(not p.running for p in problems):
             message += f"; trials that had stopped: {census(problems, skip='running')}"
     if frozen and not single:
-        message += f"; {frozen} trial(s) frozen at their last good gains"
+        message += f"; {plural(frozen, 'trial')} frozen at their last good gains"
     return status, test, message

@@ -26,7 +26,6 @@ from ._stopping import (
     Verdict,
     gradient_tests,
     measures,
-    plural,
     probe_finding,
     run_rules,
     run_status,
@@ -43,7 +42,7 @@ from .optim import (
     flatten_parameters,
     unflatten_parameters,
 )
-from .optim._stopping import stop_message
+from .optim._stopping import plural, stop_message
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
 from .run_options import RunOptions
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
@@ -100,6 +99,11 @@ class TuningResult:
     ``loss_history`` and ``rmse_history`` are ``(I+1, B)``: per trial. With gains
     shared by all trials the optimised loss is their sum; ``total_loss_history``
     gives it. ``gains_history`` is ``(I+1, p)`` or ``(I+1, B, p)``.
+
+    The rule for the types: histories and gains are tensors; a per-trial summary
+    (:attr:`initial_rmse`, :attr:`final_rmse`) is a ``(B,)`` tensor, and a Python
+    ``float`` when the run has one trial (``print(result.final_rmse)`` reads ``7.8e-05``);
+    counts are ``int``, statuses and tests ``str`` (per problem: lists).
     """
 
     gain_names: list[str]
@@ -132,12 +136,12 @@ class TuningResult:
         return self.loss_history.sum(-1)
 
     @property
-    def initial_rmse(self) -> Tensor:
-        return self.rmse_history[0]
+    def initial_rmse(self) -> Tensor | float:
+        return _per_trial_summary(self.rmse_history[0])
 
     @property
-    def final_rmse(self) -> Tensor:
-        return self.rmse_history[-1]
+    def final_rmse(self) -> Tensor | float:
+        return _per_trial_summary(self.rmse_history[-1])
 
     @property
     def initial_gains(self) -> Tensor:
@@ -829,8 +833,9 @@ class Tuner:
         for b in problems:
             if bool(rows[b]):
                 finding = probe_finding(float(loss[b]), float(base[b]), self._least_squares)
-                if not self.model.is_plant_step and not float(loss[b]) <= float(base[b]):
-                    finding += f", or the model's gradients are wrong here ({self.exact_step_advice})"
+                if not self.model.is_plant_step:
+                    advice = self.exact_step_advice
+                    finding += f"; the model is not the plant's step, so its gradients may be wrong here ({advice})"
                 findings[b] = finding
         return findings
 
@@ -964,6 +969,11 @@ class Tuner:
             num_rollouts=self.num_rollouts,
             num_propagations=self.num_propagations,
         )
+
+
+def _per_trial_summary(row: Tensor) -> Tensor | float:
+    """A ``(B,)`` row of a history as :class:`TuningResult` gives it: a float for one trial."""
+    return float(row[0]) if row.numel() == 1 else row
 
 
 def _run_options(

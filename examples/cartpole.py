@@ -150,7 +150,7 @@ if __name__ == "__main__":
         result, problem = tune(method)
         loss = result.total_loss_history
         print(
-            f"{method:>4}: loss {loss[0]:.4g} -> {loss[-1]:.4g}, RMSE {result.initial_rmse.item():.4g} -> "
-            f"{result.final_rmse.item():.4g} in {result.iterations} iterations ({result.status}, "
+            f"{method:>4}: loss {loss[0]:.4g} -> {loss[-1]:.4g}, RMSE {result.initial_rmse:.4g} -> "
+            f"{result.final_rmse:.4g} in {result.iterations} iterations ({result.status}, "
             f"{result.wall_time_s:.1f} s); gains {problem['controller'].gains_dict()}"
         )

@@ -54,7 +54,7 @@ def slopes(args: argparse.Namespace, experiment, result) -> None:
     reference, x0, times = experiment.reference, experiment.x0, experiment.times
     accepted = sum(1 for info in result.step_info if info.get("accepted"))
     theta = controller.gains_vector().clone()
-    print(f"after {result.iterations} LS iterations ({accepted} accepted): RMSE {result.final_rmse.item():.4f}")
+    print(f"after {result.iterations} LS iterations ({accepted} accepted): RMSE {result.final_rmse:.4f}")
     print("gains:", {name: [round(v, 4) for v in value] for name, value in controller.gains_dict().items()})
 
     rk4 = experiment.plant  # the preset's RK4 plant

@@ -125,7 +125,7 @@ def main(iterations: int = 20, duration: float = 6.0, dt: float = 0.01) -> None:
     tuner = Tuner(model, controller, reference, times, x0, loss, optimizer, plant=ODEPlant(model, method="rk4"))
     result = tuner.run(iterations, rtol=1e-6)
     print(
-        f"{result.status}: RMSE {result.initial_rmse.item():.4g} -> {result.final_rmse.item():.4g} "
+        f"{result.status}: RMSE {result.initial_rmse:.4g} -> {result.final_rmse:.4g} "
         f"after {result.iterations} iterations; gains {controller.gains_dict()}"
     )
 

@@ -141,7 +141,7 @@ def test_a_semi_implicit_model_step_is_trusted_and_tunes_further_than_euler():
         result = semi.run(60, rtol=1e-4)
     assert all(record["model_trusted"] for record in result.step_info)
     assert result.status in ("converged", "stalled") and result.stop_test != "model_untrusted"
-    assert result.final_rmse.item() < 0.1  # forward Euler stops at 0.129
+    assert result.final_rmse < 0.1  # forward Euler stops at 0.129
 
 
 def test_a_step_that_raises_the_loss_across_the_stability_margin_is_halved():

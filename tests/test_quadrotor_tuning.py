@@ -138,8 +138,8 @@ def test_gradient_descent_reaches_the_paper_rmse_on_the_circle():
     tuner = Tuner(quad, controller, reference, times, x0, position_loss(), optimizer, plant=ODEPlant(quad, "rk4"))
     result = tuner.run(100)
     assert result.iterations == 100
-    assert result.initial_rmse.item() == pytest.approx(0.282, rel=0.02)
-    assert result.final_rmse.item() == pytest.approx(0.197, rel=0.05)
+    assert result.initial_rmse == pytest.approx(0.282, rel=0.02)
+    assert result.final_rmse == pytest.approx(0.197, rel=0.05)
 
 
 def test_gauss_newton_takes_its_metric_from_the_whole_state_on_the_quadrotor_only():

@@ -23,8 +23,8 @@ def test_gd_reproduces_the_paper_on_the_dubins_car():
     tuner, controller = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=2.0))
     result = tuner.run(100)
     assert result.iterations == 100 and result.status == "max_iterations"
-    assert result.initial_rmse.item() == pytest.approx(0.0615, rel=0.01)
-    assert result.final_rmse.item() == pytest.approx(0.022, rel=0.05)
+    assert result.initial_rmse == pytest.approx(0.0615, rel=0.01)
+    assert result.final_rmse == pytest.approx(0.022, rel=0.05)
     assert (result.loss_history[1:] <= result.loss_history[:-1]).all()
     assert result.gains_history.shape == (101, 4)
     assert result.gain_names == ["k_p", "k_v", "k_psi", "k_omega"]
@@ -98,7 +98,7 @@ def test_a_trial_that_diverges_is_frozen_and_the_others_go_on():
     assert torch.equal(result.gains_history[-1, 1], result.gains_history[0, 1])  # frozen at its last good gains
     assert torch.isfinite(result.loss_history).all()
     assert result.rmse_history[-1, 0] < result.rmse_history[0, 0]  # trial 0 kept tuning
-    assert "1 trial(s) frozen" in result.message
+    assert "1 trial frozen" in result.message
 
 
 def test_unstable_initial_gains_raise_a_clear_error():
@@ -146,7 +146,7 @@ def test_line_search_reaches_the_papers_level_and_adaptive_lm_gets_there_sooner(
         tuner, controller = _tuner(lambda c: factory(c.gain_param_groups()))
         result = tuner.run(100, rtol=1e-4)
         assert result.status in ("stalled", "converged"), result.message
-        assert result.final_rmse.item() <= 1e-4
+        assert result.final_rmse <= 1e-4
         assert (result.loss_history[1:] <= result.loss_history[:-1]).all()  # both never accept a rise
         assert (result.gains_history >= 0.1).all()
         below = (result.rmse_history[:, 0] <= 1e-4).nonzero()
@@ -164,7 +164,7 @@ def test_golden_line_search_on_the_dubins_car_with_the_papers_mixed_model_step()
     tuner, _ = _tuner(lambda c: LineSearch(c.gain_param_groups(), safeguard=True))
     result = tuner.run(100, rtol=1e-4)
     assert result.iterations == 45
-    assert result.final_rmse.item() == pytest.approx(7.8056e-5, rel=1e-4)
+    assert result.final_rmse == pytest.approx(7.8056e-5, rel=1e-4)
     assert result.status == "stalled" and result.stop_test in ("no_progress", "step_collapse")
     assert "a step of 1e-3 |theta| along the model's Gauss-Newton step" in result.message  # what stopped the steps
 
@@ -374,7 +374,8 @@ def test_results_json_names_the_test_and_counts_frozen_trials(tmp_path):
 @pytest.mark.slow
 def test_exact_gradients_converge_at_the_sampled_data_optimum_of_the_dubins_car():
     # With the plant's own RK4 step differentiated (model_step=plant), GN converges by the
-    # relative-reduction test at about 5e-9 m, near the sampled-data limit k_v = k_omega = 2/dt.
+    # relative-reduction test at about 4e-6 m, at the sampled-data limit k_v = k_omega = 2/dt that the
+    # tuner keeps (before it kept it: 5e-9 m, with the gains a hair from the cliff).
     from difftune_torch.optim import GaussNewton
 
     model, controller, times, reference, x0, loss = dubins_problem()
@@ -390,4 +391,6 @@ def test_exact_gradients_converge_at_the_sampled_data_optimum_of_the_dubins_car(
     )
     result = tuner.run(30, rtol=1e-4)
     assert result.status == "converged" and result.stop_test == "ftol", result.message
-    assert result.final_rmse.item() < 1e-8
+    # the tuner keeps the loop's stability limit (k_v, k_omega stay below where a step crossed it)
+    assert any("kept_limit" in record for record in result.step_info)
+    assert result.final_rmse < 1e-5

@@ -27,6 +27,7 @@ from ._stopping import (
     ftol_hit,
     gradient_cosine,
     is_converged,
+    plural,
     roundoff_hit,
     status_of,
     stop_message,
@@ -1262,7 +1263,7 @@ class LeastSquaresOptimizer(Optimizer):
         if decision == ACCEPTED:
             return f"{name}: step accepted"
         return (
-            f"{name}: step rejected, every trial failed to lower the loss ({n_failed} step(s) in a row; "
+            f"{name}: step rejected, every trial failed to lower the loss ({plural(n_failed, 'step')} in a row; "
             f"stalled after {self.stall_after}); θ kept"
         )
 

@@ -42,6 +42,11 @@ STALL_CAUSES = tuple(t for t in STOP_TESTS[1:] if t not in CONVERGENCE_TESTS)
 ROUNDOFF_ULPS = 10.0
 
 
+def plural(count: int, noun: str) -> str:
+    """``"1 iteration"``, ``"3 iterations"``."""
+    return f"{count} {noun}" if count == 1 else f"{count} {noun}s"
+
+
 def code_of(test: str) -> int:
     return STOP_TESTS.index(test)
 
