@@ -157,3 +157,35 @@ def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backt
         elif refused.any():
             return Refusal(refused, guard, backtracks, kept, kept_steps)
     return Refusal(torch.zeros_like(active), None, backtracks, kept, kept_steps)
+
+
+def keep_limit(tuner: Tuner, refusal: Refusal) -> tuple[Tensor, Tensor]:
+    """The ``(P, p)`` bounds that keep the limit a guard found: each gain the refused step moved may not pass,
+    from now on, the value it has now (the gains admitted), on the side the step went.  A least-squares
+    optimizer gets them in its param groups (one gain per group), so that its projected gradient, and its
+    ``gtol`` test, see them."""
+    theta = tuner.controller.gains_vector().reshape(refusal.kept.shape[0], -1)
+    lower, upper = tuner.bounds()
+    rows, step = refusal.kept[:, None], refusal.kept_steps
+    upper = torch.where(rows & (step > 0), torch.minimum(upper, theta), upper)
+    lower = torch.where(rows & (step < 0), torch.maximum(lower, theta), lower)
+    if tuner._least_squares:
+        controller = tuner.controller
+        lows, ups = (controller.unflatten_gains(b if tuner.per_trial else b[0]) for b in (lower, upper))
+        names = {id(getattr(controller, name)): name for name in lows}
+        for group in tuner.optimizer.param_groups:
+            if len(group["params"]) == 1 and id(group["params"][0]) in names:
+                name = names[id(group["params"][0])]
+                group["lower"], group["upper"] = lows[name].clone(), ups[name].clone()
+    return lower, upper
+
+
+def clamp_to(controller, bounds: tuple[Tensor, Tensor] | None) -> None:
+    """Clamp the controller's gains onto ``bounds`` (``(P, p)``; ``None``: nothing to do)."""
+    if bounds is None:
+        return
+    lower, upper = bounds
+    theta = controller.gains_vector()
+    clamped = torch.minimum(torch.maximum(theta.reshape(lower.shape), lower), upper).reshape(theta.shape)
+    if not torch.equal(clamped, theta):
+        controller.set_gains_vector(clamped)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -24,6 +25,10 @@ from .optim._stopping import (
     plural,
     stop_message,
 )
+
+if TYPE_CHECKING:
+    from .diagnostics import ModelTrust
+    from .tuner import Evaluation, Tuner
 
 #: Default step tolerance of :meth:`Tuner.run`, the optimizers' (in the metric of J's column norms).
 XTOL = 1e-8
@@ -242,3 +247,127 @@ def run_status(problems: list[Problem], iterations: int) -> tuple[str, str | Non
     if frozen and not single:
         message += f"; {plural(frozen, 'trial')} frozen at their last good gains"
     return status, test, message
+
+
+def settle_problems(
+    tuner: Tuner,
+    record: dict,
+    previous: Evaluation,
+    current: Evaluation,
+    losses: tuple[Tensor, Tensor],
+    settings: RunSettings,
+    trust: ModelTrust | None,
+) -> None:
+    """Settle every active problem of ``tuner`` whose stopping test fires (see :meth:`Tuner.run`) after the step
+    from ``previous`` to ``current`` (``losses``: the problems' losses before and after); each message is built
+    once."""
+    before, after = losses
+    count = len(tuner.problems)
+    theta = current.gains.reshape(count, -1)
+    model = _batched(current.sensitivities.quadratic_model(tuner.per_trial))
+    m = measures(model, theta, (current.gains - previous.gains).reshape(theta.shape), *tuner.bounds())
+    rel_actual = (before - after) / before.clamp_min(torch.finfo(before.dtype).tiny)
+    predicted = _per_problem(record.get("predicted_reduction"), before)
+    ratio = torch.where(predicted > 0, _per_problem(record.get("actual_reduction"), before) / predicted, math.nan)
+    for key, value in (("gain_ratio", ratio), ("gradient_cosine", m.cosine), ("model_reducible", m.reducible)):
+        record[key] = value.clone() if tuner.per_trial else float(value[0])
+    said = [_per_problem_strings(record.get(k), count) for k in ("status", "stop_test", "message")]
+    verdicts = {}
+    for b, problem in enumerate(tuner.problems):
+        if problem.running:
+            untrusted = trust is not None and bool(tuner.problem_mask(trust.untrusted)[b])
+            verdict = _verdict(tuner, b, problem, m, float(rel_actual[b]), settings, [s[b] for s in said], untrusted)
+            if verdict is not None:
+                verdicts[b] = verdict
+    findings = _probe(tuner, current, [b for b, v in verdicts.items() if v.probe], m.step, theta)
+    for b, verdict in verdicts.items():
+        extra = findings.get(b) or (trust.message if verdict.test == "model_untrusted" and trust else "")
+        if verdict.test == "gtol" and tuner.kept_bounds is not None:
+            extra = "the bounds include the stability limit the tuner keeps (it refused a step past it)"
+        message = f"iteration {record['iteration']}: {verdict.message}" + (f"; {extra}" if extra else "")
+        tuner.problems[b].settle(verdict.status, verdict.test, message)
+
+
+def _verdict(
+    tuner: Tuner,
+    b: int,
+    problem: Problem,
+    m: Measures,
+    rel_actual: float,
+    settings: RunSettings,
+    said: list,
+    untrusted: bool,
+) -> Verdict | None:
+    """How problem ``b`` ends at this iteration, if it does: the optimizer's word, else the run's rules and
+    (for a method without tests) the optimizers' tests."""
+    status, test, message = said
+    if tuner._least_squares and status in ("converged", "stalled"):
+        return Verdict(status, test or "no_progress", message, probe=test in PROBED_STALLS)
+    verdict = run_rules(rel_actual, float(m.reducible[b]), settings)
+    if verdict is None and not tuner._least_squares:
+        verdict = gradient_tests(problem, b, m, rel_actual, settings)
+    if verdict is not None and verdict.status == "converged" and untrusted:
+        return Verdict("stalled", "model_untrusted", stop_message("model_untrusted", None, settings.tolerances()))
+    return verdict
+
+
+def _probe(tuner: Tuner, current: Evaluation, problems: list[int], direction: Tensor, theta: Tensor) -> dict[int, str]:
+    """What stopped the steps of ``problems``: one rollout at ``θ + t ε_GN``, ``‖t ε_GN‖ = 10⁻³ ‖θ‖``
+    (projected onto the bounds), read by :func:`~difftune_torch._stopping.probe_finding`."""
+    length = direction.norm(dim=-1, keepdim=True)
+    rows = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
+    rows[problems] = True
+    rows &= length.squeeze(-1) > 0
+    if not rows.any():
+        return {}
+    scale = 1e-3 * theta.norm(dim=-1, keepdim=True) / length.clamp_min(torch.finfo(theta.dtype).tiny)
+    lower, upper = (b.to(theta) for b in tuner.controller.bounds())
+    probe = torch.where(rows[:, None], torch.minimum(torch.maximum(theta + scale * direction, lower), upper), theta)
+    gains = current.gains
+    try:
+        tuner.controller.set_gains_vector(probe.reshape(gains.shape))
+        trajectory = tuner.simulate()
+        tuner.num_rollouts += 1
+        loss = tuner.problem_loss(tuner.loss(trajectory))
+    finally:
+        tuner.controller.set_gains_vector(gains)
+        tuner._cache = current
+    base = tuner.problem_loss(tuner.history[-1].loss)
+    findings = {}
+    for b in problems:
+        if bool(rows[b]):
+            finding = probe_finding(float(loss[b]), float(base[b]), tuner._least_squares)
+            if not tuner.model.is_plant_step:
+                advice = tuner.exact_step_advice
+                finding += f"; the model is not the plant's step, so its gradients may be wrong here ({advice})"
+            findings[b] = finding
+    return findings
+
+
+def _batched(model: QuadraticModel) -> QuadraticModel:
+    """``model`` with a leading problem dimension (``P = 1`` for an unbatched one)."""
+    if model.batched:
+        return model
+    factor = None if model.factor is None else model.factor.unsqueeze(0)
+    qtr = None if model.qtr is None else model.qtr.unsqueeze(0)
+    untrusted = None if model.untrusted is None else model.untrusted.reshape(1)
+    return QuadraticModel(
+        model.loss.reshape(1), model.grad.unsqueeze(0), model.gram.unsqueeze(0), factor, qtr, untrusted
+    )
+
+
+def _per_problem(value, like: Tensor) -> Tensor:
+    """A record entry (``None``, a float or a ``(P,)`` tensor) as a ``(P,)`` tensor like ``like`` (NaN for None)."""
+    if value is None:
+        return torch.full_like(like, math.nan)
+    if isinstance(value, Tensor):
+        return value.detach().to(like).reshape(like.shape)
+    return torch.full_like(like, float(value))
+
+
+def _per_problem_strings(value, count: int) -> list:
+    """A record's status-like entry (``None``, a string or a tuple of ``count`` strings) as a list."""
+    if value is None or isinstance(value, str):
+        return [value] * count
+    values = list(value)
+    return values if len(values) == count else [None] * count

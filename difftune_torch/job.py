@@ -10,7 +10,7 @@ from contextlib import contextmanager
 import numpy as np
 import torch
 
-from .tuner import _rng_state, _set_rng_state
+from ._tuner_checkpoint import _rng_state, _set_rng_state
 
 __all__ = ["default_threads", "job_state", "seed_everything"]
 

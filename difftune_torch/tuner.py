@@ -2,34 +2,35 @@
 
 from __future__ import annotations
 
-import math
-import random
 import time
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from ._safeguards import DivergenceGuard, Guard, MarginGuard, Refusal, StabilityLimitGuard, backtrack
+from ._safeguards import (
+    DivergenceGuard,
+    Guard,
+    MarginGuard,
+    Refusal,
+    StabilityLimitGuard,
+    backtrack,
+    clamp_to,
+    keep_limit,
+)
 from ._stopping import (
     GTOL,
     MAX_BACKTRACKS,
-    PROBED_STALLS,
     STALL_ITERATIONS,
     XTOL,
-    Measures,
     Problem,
     RunSettings,
-    Verdict,
-    gradient_tests,
-    measures,
-    probe_finding,
-    run_rules,
     run_status,
+    settle_problems,
 )
+from ._tuner_checkpoint import restore_tuner, tuner_state
 from .checks import check_model, check_tuner_inputs
 from .controllers.base import Controller
 from .diagnostics import _EXACT_STEP, ModelTrust, ModelTrustWarning, check_model_trust
@@ -42,7 +43,7 @@ from .optim import (
     flatten_parameters,
     unflatten_parameters,
 )
-from .optim._stopping import plural, stop_message
+from .optim._stopping import plural
 from .rollout import ClosedLoopTrajectory, DiscretePlant, Plant, rollout
 from .run_options import RunOptions
 from .sensitivity import LocalJacobians, Sensitivities, propagate_sensitivities
@@ -82,11 +83,6 @@ class Iterate:
         sens = evaluation.sensitivities
         return cls(evaluation.gains, sens.loss.detach().clone(), sens.rmse.detach().clone())
 
-
-#: The fields of :class:`Sensitivities` a checkpoint keeps (the per-step sensitivities are dropped).
-_SENSITIVITY_FIELDS = ("loss", "state_loss", "rmse", "grad", "gram", "diverged")
-#: Optional fields a checkpoint keeps when present (older checkpoints lack them).
-_OPTIONAL_SENSITIVITY_FIELDS = ("spectral_radius_max", "unstable_fraction", "unstable_growth", "factor", "qtr")
 
 #: The advice a Tuner gives, from Python, for a model that is not the plant's exact step.
 EXACT_STEP_ADVICE = _EXACT_STEP
@@ -202,13 +198,11 @@ class Tuner:
             raise ValueError("Tuner: pass either plant or simulate, not both")
         reference, times, x0 = check_tuner_inputs(model, controller, reference, times, x0)  # or a named error
         own = {id(p) for p in controller.gain_parameters()}
-        for group in optimizer.param_groups:
-            for param in group["params"]:
-                if id(param) not in own:
-                    raise ValueError(
-                        "Tuner: the optimizer holds a parameter that is not one of the controller's gains "
-                        "(build the optimizer after controller.batch_gains())"
-                    )
+        if any(id(param) not in own for group in optimizer.param_groups for param in group["params"]):
+            raise ValueError(
+                "Tuner: the optimizer holds a parameter that is not one of the controller's gains "
+                "(build the optimizer after controller.batch_gains())"
+            )
         self.model = model
         self.controller = controller
         self.reference = reference
@@ -365,10 +359,7 @@ class Tuner:
         self.optimizer.zero_grad(set_to_none=True)
         group = self.optimizer.param_groups[0]
         record: dict = {"step_length": None, "damping": None, "accepted": True, "decision": "accepted"}
-        if "lr" in group:
-            record["lr"] = float(group["lr"])
-        if "momentum" in group:
-            record["momentum"] = float(group["momentum"])
+        record.update({key: float(group[key]) for key in ("lr", "momentum") if key in group})
         return record
 
     # -- what the safeguards and the stopping tests read ------------------------------------------
@@ -400,8 +391,7 @@ class Tuner:
     def _hold(self, theta: Tensor, rows: Tensor) -> None:
         """Put the gains of the trials in ``rows (B,)`` back to ``theta``'s."""
         if rows.any():
-            gains = self.controller.gains_vector()
-            self.controller.set_gains_vector(torch.where(rows[:, None], theta, gains))
+            self.controller.set_gains_vector(torch.where(rows[:, None], theta, self.controller.gains_vector()))
 
     def _broken_model(self, evaluation: Evaluation) -> Tensor:
         """``(P,)``: active problems whose rollout is finite but whose sensitivities are not."""
@@ -506,7 +496,7 @@ class Tuner:
             previous = self._current if self._current is not None else self.evaluate()
             record = self._apply_step(previous)
             self.controller.project_()
-            self._clamp_to_kept()
+            clamp_to(self.controller, self.kept_bounds)
             if self.per_trial:
                 self._hold(previous.gains, ~self.active_mask(previous.gains.device))
             record["iteration"] = iteration = len(self.history)
@@ -589,7 +579,7 @@ class Tuner:
         refusal = backtrack(self, previous, guards, max_backtracks)
         record["backtracks"] = refusal.backtracks
         if refusal.kept is not None and refusal.kept.any():
-            self._keep_limit(refusal)
+            self.kept_bounds = keep_limit(self, refusal)
             record["kept_limit"] = torch.nonzero(refusal.kept).flatten().tolist()
         if refusal.problems.any():
             if not self.per_trial:
@@ -621,17 +611,6 @@ class Tuner:
         record.setdefault("frozen", []).extend(rows)
         return self.evaluate()
 
-    def _keep_limit(self, refusal: Refusal) -> None:
-        """Keep the stability limit a guard found: each gain the refused step moved may not pass, from now on,
-        the value it has now (the gains admitted), on the side the step went."""
-        theta = self.controller.gains_vector().reshape(len(self.problems), -1)
-        lower, upper = self.bounds()
-        rows, step = refusal.kept[:, None], refusal.kept_steps
-        upper = torch.where(rows & (step > 0), torch.minimum(upper, theta), upper)
-        lower = torch.where(rows & (step < 0), torch.maximum(lower, theta), lower)
-        self.kept_bounds = (lower, upper)
-        self._write_bounds()
-
     def bounds(self) -> tuple[Tensor, Tensor]:
         """``(P, p)`` lower and upper bounds of the gains: the controller's, narrowed by a kept limit."""
         if self.kept_bounds is not None:
@@ -640,35 +619,12 @@ class Tuner:
         count = max(len(self.problems), 1)
         return lower.expand(count, -1).clone(), upper.expand(count, -1).clone()
 
-    def _write_bounds(self) -> None:
-        """The kept bounds into the least-squares optimizer's param groups (one gain per group)."""
-        if not self._least_squares or self.kept_bounds is None:
-            return
-        lower, upper = (b if self.per_trial else b[0] for b in self.kept_bounds)
-        lows, ups = self.controller.unflatten_gains(lower), self.controller.unflatten_gains(upper)
-        names = {id(getattr(self.controller, name)): name for name in lows}
-        for group in self.optimizer.param_groups:
-            if len(group["params"]) == 1 and id(group["params"][0]) in names:
-                name = names[id(group["params"][0])]
-                group["lower"], group["upper"] = lows[name].clone(), ups[name].clone()
-
-    def _clamp_to_kept(self) -> None:
-        if self.kept_bounds is None:
-            return
-        lower, upper = self.kept_bounds
-        theta = self.controller.gains_vector()
-        clamped = torch.minimum(torch.maximum(theta.reshape(lower.shape), lower), upper).reshape(theta.shape)
-        if not torch.equal(clamped, theta):
-            self.controller.set_gains_vector(clamped)
-
     def _undo(self, previous: Evaluation, record: dict, refusal: Refusal, max_backtracks: int, iterations: int) -> None:
         """Shared gains whose shortest step a guard refuses: undo the step and stop the run at the limit."""
         rejected = self.controller.gains_dict()
         self.controller.set_gains_vector(previous.gains)
         self._cache = previous
-        record["undone"] = True
-        if record.get("predicted_reduction") is None:
-            record["predicted_reduction"] = 0.0
+        record.update(undone=True, predicted_reduction=record.get("predicted_reduction") or 0.0)
         self.step_info.append(record)
         tried = "" if max_backtracks == 0 else f", and so did the step halved {plural(refusal.backtracks, 'time')}"
         cause = (
@@ -727,7 +683,7 @@ class Tuner:
         trust = self.trust(current.sensitivities)
         warned = self._record_trust(record, current, warned, trust)
         self.step_info.append(record)
-        self._stopping_tests(record, previous, current, before, after, settings, trust)
+        settle_problems(self, record, previous, current, (before, after), settings, trust)
         if not any(p.running for p in self.problems) or len(self.history) - 1 >= iterations:
             self._finish_run(iterations)
         return warned
@@ -736,108 +692,17 @@ class Tuner:
         self, record: dict, evaluation: Evaluation, warned: bool, trust: ModelTrust | None = None
     ) -> bool:
         """Put the model-trust diagnostic of ``evaluation`` into ``record``; warn once per call."""
-        if trust is None:
-            trust = self.trust(evaluation.sensitivities)
+        trust = self.trust(evaluation.sensitivities) if trust is None else trust
         if trust is None:
             return warned
-        radius, fraction = trust.spectral_radius_max, trust.unstable_fraction
-        record["spectral_radius_max"] = radius.clone() if self.per_trial else float(radius.max())
-        record["unstable_fraction"] = fraction.clone() if self.per_trial else float(fraction.max())
+        for key in ("spectral_radius_max", "unstable_fraction"):
+            value = getattr(trust, key)
+            record[key] = value.clone() if self.per_trial else float(value.max())
         record["model_trusted"] = trust.trusted
         if not trust.trusted and not warned:
             warnings.warn(f"iteration {len(self.history) - 1}: {trust.message}", ModelTrustWarning, stacklevel=3)
             return True
         return warned
-
-    def _stopping_tests(
-        self,
-        record: dict,
-        previous: Evaluation,
-        current: Evaluation,
-        before: Tensor,
-        after: Tensor,
-        settings: RunSettings,
-        trust: ModelTrust | None,
-    ) -> None:
-        """Settle every active problem whose stopping test fires (see :meth:`run`); each message is built once."""
-        count = len(self.problems)
-        theta = current.gains.reshape(count, -1)
-        model = _batched(current.sensitivities.quadratic_model(self.per_trial))
-        m = measures(model, theta, (current.gains - previous.gains).reshape(theta.shape), *self.bounds())
-        rel_actual = (before - after) / before.clamp_min(torch.finfo(before.dtype).tiny)
-        predicted = _per_problem(record.get("predicted_reduction"), before)
-        ratio = torch.where(predicted > 0, _per_problem(record.get("actual_reduction"), before) / predicted, math.nan)
-        for key, value in (("gain_ratio", ratio), ("gradient_cosine", m.cosine), ("model_reducible", m.reducible)):
-            record[key] = value.clone() if self.per_trial else float(value[0])
-        said = [_per_problem_strings(record.get(k), count) for k in ("status", "stop_test", "message")]
-        verdicts = {}
-        for b, problem in enumerate(self.problems):
-            if problem.running:
-                untrusted = trust is not None and bool(self.problem_mask(trust.untrusted)[b])
-                verdict = self._verdict(b, problem, m, float(rel_actual[b]), settings, [s[b] for s in said], untrusted)
-                if verdict is not None:
-                    verdicts[b] = verdict
-        findings = self._probe(current, [b for b, v in verdicts.items() if v.probe], m.step, theta)
-        for b, verdict in verdicts.items():
-            extra = findings.get(b) or (trust.message if verdict.test == "model_untrusted" and trust else "")
-            if verdict.test == "gtol" and self.kept_bounds is not None:
-                extra = "the bounds include the stability limit the tuner keeps (it refused a step past it)"
-            message = f"iteration {record['iteration']}: {verdict.message}" + (f"; {extra}" if extra else "")
-            self.problems[b].settle(verdict.status, verdict.test, message)
-
-    def _verdict(
-        self,
-        b: int,
-        problem: Problem,
-        m: Measures,
-        rel_actual: float,
-        settings: RunSettings,
-        said: list,
-        untrusted: bool,
-    ) -> Verdict | None:
-        """How problem ``b`` ends at this iteration, if it does: the optimizer's word, else the run's rules and
-        (for a method without tests) the optimizers' tests."""
-        status, test, message = said
-        if self._least_squares and status in ("converged", "stalled"):
-            return Verdict(status, test or "no_progress", message, probe=test in PROBED_STALLS)
-        verdict = run_rules(rel_actual, float(m.reducible[b]), settings)
-        if verdict is None and not self._least_squares:
-            verdict = gradient_tests(problem, b, m, rel_actual, settings)
-        if verdict is not None and verdict.status == "converged" and untrusted:
-            return Verdict("stalled", "model_untrusted", stop_message("model_untrusted", None, settings.tolerances()))
-        return verdict
-
-    def _probe(self, current: Evaluation, problems: list[int], direction: Tensor, theta: Tensor) -> dict[int, str]:
-        """What stopped the steps of ``problems``: one rollout at ``θ + t ε_GN``, ``‖t ε_GN‖ = 10⁻³ ‖θ‖``
-        (projected onto the bounds), read by :func:`~difftune_torch._stopping.probe_finding`."""
-        length = direction.norm(dim=-1, keepdim=True)
-        rows = torch.zeros(theta.shape[0], dtype=torch.bool, device=theta.device)
-        rows[problems] = True
-        rows &= length.squeeze(-1) > 0
-        if not rows.any():
-            return {}
-        scale = 1e-3 * theta.norm(dim=-1, keepdim=True) / length.clamp_min(torch.finfo(theta.dtype).tiny)
-        lower, upper = (b.to(theta) for b in self.controller.bounds())
-        probe = torch.where(rows[:, None], torch.minimum(torch.maximum(theta + scale * direction, lower), upper), theta)
-        gains = current.gains
-        try:
-            self.controller.set_gains_vector(probe.reshape(gains.shape))
-            trajectory = self.simulate()
-            self.num_rollouts += 1
-            loss = self.problem_loss(self.loss(trajectory))
-        finally:
-            self.controller.set_gains_vector(gains)
-            self._cache = current
-        base = self.problem_loss(self.history[-1].loss)
-        findings = {}
-        for b in problems:
-            if bool(rows[b]):
-                finding = probe_finding(float(loss[b]), float(base[b]), self._least_squares)
-                if not self.model.is_plant_step:
-                    advice = self.exact_step_advice
-                    finding += f"; the model is not the plant's step, so its gradients may be wrong here ({advice})"
-                findings[b] = finding
-        return findings
 
     def _finish_run(self, iterations: int) -> None:
         """Set the run's status, test and message from the problems'."""
@@ -860,96 +725,15 @@ class Tuner:
 
         The gains, the optimizer's state, the history, the step records, the
         status, the elapsed time, the sensitivities of the current iterate
-        (the next step starts from them) and the torch / Python / NumPy random
-        states (noisy runs draw fresh sensor noise at every evaluation).
+        (the next step starts from them), the counts, a kept stability limit and the
+        torch / Python / NumPy random states (noisy runs draw fresh sensor noise at
+        every evaluation).
         """
-        current = None
-        if self._current is not None:
-            sens = self._current.sensitivities
-            current = {
-                "gains": self._current.gains.clone(),
-                **{name: getattr(sens, name).detach().clone() for name in _SENSITIVITY_FIELDS},
-                **{
-                    name: getattr(sens, name).detach().clone()
-                    for name in _OPTIONAL_SENSITIVITY_FIELDS
-                    if getattr(sens, name) is not None
-                },
-            }
-        return {
-            "gains": self.controller.gains_vector(),
-            "optimizer": self.optimizer.state_dict(),
-            "history": {
-                "gains": [it.gains for it in self.history],
-                "loss": [it.loss for it in self.history],
-                "rmse": [it.rmse for it in self.history],
-            },
-            "current": current,
-            "step_info": list(self.step_info),
-            "initial_info": dict(self.initial_info),
-            "status": self.status,
-            "message": self.message,
-            "stop_test": self.stop_test,
-            "problems": {
-                "status": [p.status for p in self.problems],
-                "test": [p.test for p in self.problems],
-                "message": [p.message for p in self.problems],
-                "frozen": [p.frozen for p in self.problems],
-                "collapsed": [p.collapsed for p in self.problems],
-            },
-            "elapsed": self._elapsed,
-            "kept_bounds": self.kept_bounds,
-            "counts": {"rollouts": self.num_rollouts, "propagations": self.num_propagations},
-            "rng": _rng_state(),
-        }
+        return tuner_state(self)
 
     def load_state_dict(self, state: dict) -> None:
         """Restore a :meth:`state_dict`: the run continues as if it had never stopped."""
-        like = self.controller.gains_vector()  # a checkpoint is read onto the CPU: back to the gains' device
-        device = like.device
-        self.controller.set_gains_vector(state["gains"].to(like))
-        self.optimizer.load_state_dict(state["optimizer"])
-        hist = state["history"]
-        self.history = [
-            Iterate(g.to(device), l.to(device), r.to(device))
-            for g, l, r in zip(hist["gains"], hist["loss"], hist["rmse"])
-        ]
-        self._current = None
-        self._cache = None
-        current = state.get("current")
-        if current is not None:
-            sens = Sensitivities(
-                **{name: current[name].to(device) for name in _SENSITIVITY_FIELDS},
-                **{name: current[name].to(device) for name in _OPTIONAL_SENSITIVITY_FIELDS if name in current},
-            )
-            sens.trust = check_model_trust(sens, exact_model=self.model.is_plant_step)
-            self._current = Evaluation(gains=current["gains"].to(device), trajectory=None, sensitivities=sens)
-            self._cache = self._current
-        self.step_info = list(state["step_info"])
-        self.initial_info = dict(state.get("initial_info", {}))
-        self.status = state["status"]
-        self.message = state["message"]
-        self.stop_test = state.get("stop_test")
-        problems = state.get("problems")
-        if problems is None:  # a checkpoint from before the per-problem stopping tests: start them afresh
-            self.problems = []
-            if self.history:
-                self._reopen()
-                if self.status != "running":
-                    for problem in self.problems:
-                        problem.status = self.status
-        else:
-            self.problems = [
-                Problem(status, test, message, frozen, collapsed)
-                for status, test, message, frozen, collapsed in zip(
-                    problems["status"], problems["test"], problems["message"], problems["frozen"], problems["collapsed"]
-                )
-            ]
-        self._elapsed = float(state["elapsed"])
-        counts = state.get("counts", {})
-        self.num_rollouts, self.num_propagations = counts.get("rollouts", 0), counts.get("propagations", 0)
-        kept = state.get("kept_bounds")
-        self.kept_bounds = None if kept is None else tuple(b.to(device) for b in kept)
-        _set_rng_state(state["rng"])
+        restore_tuner(self, state)
 
     def result(self) -> TuningResult:
         return TuningResult(
@@ -1048,23 +832,6 @@ def _reorder(model: QuadraticModel, order: Tensor) -> QuadraticModel:
     return QuadraticModel(model.loss, model.grad[..., index], gram, factor, model.qtr)
 
 
-def _rng_state() -> dict:
-    state = {"torch": torch.get_rng_state(), "python": random.getstate()}
-    if torch.cuda.is_available() and torch.cuda.is_initialized():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    state["numpy"] = np.random.get_state()
-    return state
-
-
-def _set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    random.setstate(state["python"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-    if "numpy" in state:
-        np.random.set_state(state["numpy"])
-
-
 def _flatten_settled(model: QuadraticModel, settled: Tensor, last_loss: Tensor) -> QuadraticModel:
     """``model`` with the problems in ``settled (B,)`` replaced by a flat model at their last loss."""
     keep = ~settled
@@ -1077,32 +844,3 @@ def _flatten_settled(model: QuadraticModel, settled: Tensor, last_loss: Tensor) 
         if model.qtr is not None:
             extra["qtr"] = model.qtr * keep[:, None].to(model.qtr)
     return QuadraticModel(loss, grad, gram, **extra)
-
-
-def _batched(model: QuadraticModel) -> QuadraticModel:
-    """``model`` with a leading problem dimension (``P = 1`` for an unbatched one)."""
-    if model.batched:
-        return model
-    factor = None if model.factor is None else model.factor.unsqueeze(0)
-    qtr = None if model.qtr is None else model.qtr.unsqueeze(0)
-    untrusted = None if model.untrusted is None else model.untrusted.reshape(1)
-    return QuadraticModel(
-        model.loss.reshape(1), model.grad.unsqueeze(0), model.gram.unsqueeze(0), factor, qtr, untrusted
-    )
-
-
-def _per_problem(value, like: Tensor) -> Tensor:
-    """A record entry (``None``, a float or a ``(P,)`` tensor) as a ``(P,)`` tensor like ``like`` (NaN for None)."""
-    if value is None:
-        return torch.full_like(like, math.nan)
-    if isinstance(value, Tensor):
-        return value.detach().to(like).reshape(like.shape)
-    return torch.full_like(like, float(value))
-
-
-def _per_problem_strings(value, count: int) -> list:
-    """A record's status-like entry (``None``, a string or a tuple of ``count`` strings) as a list."""
-    if value is None or isinstance(value, str):
-        return [value] * count
-    values = list(value)
-    return values if len(values) == count else [None] * count
