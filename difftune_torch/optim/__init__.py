@@ -15,10 +15,10 @@ from ._base import (
     REJECTED,
     STOP_TESTS,
     LeastSquaresOptimizer,
-    NonFiniteLossError,
     StepInfo,
 )
 from ._closure import ModelClosure
+from ._evaluation import NonFiniteLossError
 from ._flat import flatten_parameters, unflatten_parameters
 from ._linalg import (
     cgls,
