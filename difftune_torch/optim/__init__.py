@@ -8,15 +8,7 @@ factor (``J`` or ``R``) where there is one.  ``step(closure)`` accepts a closure
 by :func:`flatten_parameters`.  See ``docs/optimizers.md``.
 """
 
-from ._base import (
-    ACCEPTED,
-    CONVERGED,
-    DECISIONS,
-    REJECTED,
-    STOP_TESTS,
-    LeastSquaresOptimizer,
-    StepInfo,
-)
+from ._base import LeastSquaresOptimizer, StepInfo
 from ._closure import ModelClosure
 from ._evaluation import NonFiniteLossError
 from ._flat import flatten_parameters, unflatten_parameters
@@ -37,6 +29,7 @@ from ._methods import (
     LineSearch,
     dogleg_step,
 )
+from ._stopping import ACCEPTED, CONVERGED, DECISIONS, REJECTED, STOP_TESTS
 from .quadratic_model import QuadraticModel
 from .robust import (
     CauchyLoss,

@@ -5,6 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._jacobian import JacobianOperator
+from .quadratic_model import QuadraticModel
+
 
 def bdot(a: Tensor, b: Tensor) -> Tensor:
     """Row-wise dot product of two ``(B, p)`` tensors -> ``(B,)``."""
@@ -383,3 +386,29 @@ def trf_trust_region_step(
     stretch = damped & (length > 0)
     rescale = torch.where(stretch, radius / torch.where(length > 0, length, torch.ones_like(length)), 1.0)
     return -bmv(basis, coeff * rescale[:, None]), lam
+
+
+def reduction(model: QuadraticModel, s: Tensor) -> Tensor:
+    """Predicted reduction ``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` (without adding and removing ``L``)."""
+    return -(bdot(model.grad, s) + model.curvature(s))
+
+
+def gram_times(model: QuadraticModel, v: Tensor) -> Tensor:
+    """``G v`` ``(B, p)``, through the factor (``Rᵀ(R v)``) where the model carries one."""
+    if model.factor is not None and model._gram is None:
+        if isinstance(model.factor, JacobianOperator):
+            return model.factor.rmv(model.factor.mv(v))
+        return (model.factor.transpose(-1, -2) @ (model.factor @ v.unsqueeze(-1))).squeeze(-1)
+    return (model.gram @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def masked(model: QuadraticModel, free: Tensor) -> QuadraticModel:
+    """The model with the components where ``free == 0`` removed (their entries of g, rows and
+    columns of G and columns of the factor zeroed)."""
+    gram = None if model._gram is None else model._gram * free[:, :, None] * free[:, None, :]
+    factor = None
+    if isinstance(model.factor, JacobianOperator):
+        factor = model.factor.masked(free)
+    elif model.factor is not None:
+        factor = model.factor * free[:, None, :]
+    return QuadraticModel(model.loss, model.grad * free, gram, factor, model.qtr)

@@ -18,6 +18,9 @@ from torch import Tensor
 from ._jacobian import JacobianOperator
 from .quadratic_model import QuadraticModel
 
+#: decision codes of a step (``StepInfo.decision`` spells them out)
+ACCEPTED, REJECTED, CONVERGED = 0, 1, 2
+DECISIONS = ("accepted", "rejected", "converged")
 #: stop tests, indexed by the stop code kept in the state (0: not stopped); new codes are appended so
 #: that the codes saved in a ``state_dict`` keep their meaning
 STOP_TESTS = (
