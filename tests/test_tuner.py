@@ -174,7 +174,7 @@ def test_line_search_trials_cost_a_rollout_and_no_sensitivities():
 
     class Overshooting(LineSearch):  # every step's first trial 8 α*: backtracks at every step
         def prepare(self, model, theta, state):
-            state["scale"] = torch.full_like(model.loss, 8.0)
+            state["length_factor"] = torch.full_like(model.loss, 8.0)
 
     tuner, _ = _tuner(lambda c: Overshooting(c.gain_param_groups()))
     result = tuner.run(6)

@@ -15,10 +15,12 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import _linalg as la
+from ._bounds import pinned_step, project
 from ._closure import ModelClosure
 from ._evaluation import ClosureEvaluator, _check_robust, _check_weights
 from ._flat import flatten_parameters, unflatten_parameters
 from ._jacobian import JacobianOperator
+from ._state import RESUME_CLEARED, cast_loaded
 from ._stop_tests import StopTests, _Trials
 from ._stopping import (
     ACCEPTED,
@@ -434,31 +436,10 @@ class LeastSquaresOptimizer(Optimizer):
             st["n_failed"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
         return st
 
-    #: state keys holding integer / boolean tensors (``load_state_dict`` casts
-    #: every state tensor to the parameter dtype; these are cast back)
-    _integer_state = (
-        "n_accepted",
-        "n_rejected",
-        "last_decision",
-        "n_updates",
-        "stop_code",
-        "n_failed",
-        "last_stop_code",
-        "n_short",
-        "start_rank",
-        "stop_rank",
-    )
-    _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small", "bound_pins")
-
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
         for st in self.state.values():
-            for key in self._integer_state:
-                if isinstance(st.get(key), Tensor):
-                    st[key] = st[key].round().long()
-            for key in self._boolean_state:
-                if isinstance(st.get(key), Tensor):
-                    st[key] = st[key] != 0
+            cast_loaded(st)
 
     def mark_stalled(self, state: dict, mask: Tensor, cause: str) -> None:
         """Stop the problems in ``mask`` ``(B,)`` with status "stalled" and stop test ``cause``
@@ -476,16 +457,7 @@ class LeastSquaresOptimizer(Optimizer):
             if "stop_code" in st:
                 st["stop_code"] = torch.zeros_like(st["stop_code"])
                 st["n_failed"] = torch.zeros_like(st["n_failed"])
-                for key in ("n_short", "start_rank", "start_loss", "stop_rank"):
-                    st.pop(key, None)
-                for key in (
-                    "check_previous",
-                    "previous_loss",
-                    "previous_predicted",
-                    "previous_short",
-                    "previous_step",
-                    "previous_model_small",
-                ):
+                for key in RESUME_CLEARED:
                     st.pop(key, None)
             if "terminated" in st:
                 st["terminated"] = torch.zeros_like(st["terminated"])
@@ -661,8 +633,8 @@ class LeastSquaresOptimizer(Optimizer):
             raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
             s = torch.minimum(torch.maximum(theta0 + raw, lower), upper) - theta0
         else:
-            raw, pinned = self._trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr)
-            s = self._project(theta0, raw, lower, upper, model)
+            raw, pinned = pinned_step(self.compute_step, model, masked_models, st, theta0, lower, upper, pinned, lr)
+            s = project(theta0, raw, lower, upper, model)
         return s, pinned
 
     def _evaluate_trial(
@@ -724,71 +696,6 @@ class LeastSquaresOptimizer(Optimizer):
         st["last_batched"] = batched
         st["last_stop_code"] = st["stop_code"].clone()
 
-    def _trial_step(
-        self,
-        model: QuadraticModel,
-        cache: dict,
-        st: dict,
-        theta0: Tensor,
-        lower: Tensor,
-        upper: Tensor,
-        pinned: Tensor,
-        lr: Tensor,
-    ) -> tuple[Tensor, Tensor]:
-        """The leaf's step for one trial, scaled by the groups' ``lr``; :meth:`compute_step` runs once.
-
-        A second-order step can push a component on a bound outward even where the gradient points
-        inward; clamping it would bend the step (often into a predicted rise, whose feasible fraction
-        is zero).  Such components are pinned (removed from the model) for the later trials of this
-        step and, while they stay on that bound, for the next steps (``state["bound_pins"]``); this
-        trial's step has them zeroed and is rescaled along what is left to the model's minimiser
-        (at most its own length; zero if what is left is no descent direction).  A pin held over from
-        an earlier step is released when the model's gradient at the new point, ``g + 2Gε``, no longer
-        pushes the component outward.  Returns the step and the pinned mask.
-        """
-        on_lower, on_upper = theta0 <= lower, theta0 >= upper
-        held = torch.zeros_like(pinned)
-        carried = st.get("bound_pins")
-        if carried is not None and carried.shape == pinned.shape:
-            held = carried.to(pinned.device) & (on_lower | on_upper) & ~pinned
-        pinned = pinned | held
-        key = pinned.cpu().numpy().tobytes()
-        free = (~pinned).to(model.grad.dtype)
-        if key not in cache:
-            cache[key] = la.masked(model, free)
-        raw = self.compute_step(cache[key], st) * free * lr
-        raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
-        outward = (on_lower & (raw < 0)) | (on_upper & (raw > 0))
-        bent = outward.any(-1)
-        if bent.any():
-            d = raw.masked_fill(outward, 0.0)
-            slope, curv = la.bdot(model.grad, d), model.curvature(d)
-            descent = (slope < 0) & (curv > 0)
-            alpha = torch.where(descent, -slope / (2.0 * torch.where(descent, curv, torch.ones_like(curv))), 0.0)
-            raw = torch.where(bent[:, None], alpha.clamp(max=1.0)[:, None] * d, raw)
-        if held.any():  # a held pin is released once the model at the new point pulls the component inward
-            pull = model.grad + 2.0 * la.gram_times(model, raw)
-            held = held & ((on_lower & (pull > 0)) | (on_upper & (pull < 0)))
-        st["bound_pins"] = held | outward
-        return raw, pinned | outward
-
-    @staticmethod
-    def _project(theta: Tensor, step: Tensor, lower: Tensor, upper: Tensor, model: QuadraticModel) -> Tensor:
-        s = torch.minimum(torch.maximum(theta + step, lower), upper) - theta
-        bent = la.reduction(model, s) < 0
-        if bent.any():
-            # largest t in [0, 1] keeping theta + t*step in the box
-            room = torch.where(
-                step > 0, upper - theta, torch.where(step < 0, lower - theta, torch.full_like(step, math.inf))
-            )
-            ratio = torch.where(step != 0, room / step, torch.full_like(step, math.inf)).clamp_min(0.0)
-            t = ratio.amin(-1).clamp(max=1.0)
-            t = torch.where(torch.isfinite(t), t, torch.ones_like(t))
-            s2 = torch.minimum(torch.maximum(theta + t[:, None] * step, lower), upper) - theta
-            s = torch.where(bent[:, None], s2, s)
-        return s
-
-    # --------------------------------------------------------------- logging
     def last_step_info(self) -> StepInfo | None:
         """The :class:`StepInfo` of the last :meth:`step`, or ``None`` before the first."""
         params = self._params()

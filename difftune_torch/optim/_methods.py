@@ -43,6 +43,15 @@ def _ls_length(model: QuadraticModel, d: Tensor) -> Tensor:
     return torch.where(ok, -slope / (2.0 * torch.where(ok, curv, torch.ones_like(curv))), torch.zeros_like(curv))
 
 
+def parabola_shrink(slope: Tensor, actual: Tensor, low: float, high: float) -> Tensor:
+    """The one line-search shrink: the factor at the minimum of the parabola through ``L(θ)``, the slope
+    ``gᵀs`` and the trial loss (``actual = L(θ) − L(θ + s)``), kept in ``[low, high]``; ``high`` where the
+    parabola has no minimum in ``(0, s)`` (a non-finite trial, or no descent)."""
+    usable = torch.isfinite(actual) & (slope < 0) & (slope + actual < 0)
+    interpolated = slope / (2.0 * torch.where(usable, slope + actual, torch.ones_like(slope)))
+    return torch.where(usable, interpolated.clamp(low, high), torch.full_like(slope, high))
+
+
 def _update_scale(model: QuadraticModel, state: dict, auto: bool = False) -> None:
     """Moré's scaling: ``D ← max(D, diag(G))`` componentwise (1 where a column is zero), kept in the state.
 
@@ -199,9 +208,9 @@ class LineSearch(_SafeguardedSteps, LeastSquaresOptimizer):
 
     def prepare(self, model: QuadraticModel, theta: Tensor, state: dict) -> None:
         start = torch.ones_like(model.loss)
-        if self.defaults["safeguard"] and self.defaults["warm_start"] and "accepted_scale" in state:
-            start = (2.0 * state["accepted_scale"].to(start)).clamp(max=1.0)
-        state["scale"] = start
+        if self.defaults["safeguard"] and self.defaults["warm_start"] and "accepted_factor" in state:
+            start = (2.0 * state["accepted_factor"].to(start)).clamp(max=1.0)
+        state["length_factor"] = start
 
     def direction(self, model: QuadraticModel, state: dict) -> Tensor:
         """The search direction ``d`` ``(B, p)``; LS: ``−g``."""
@@ -211,8 +220,8 @@ class LineSearch(_SafeguardedSteps, LeastSquaresOptimizer):
         return self._scaled_step(model, self.direction(model, state), state)
 
     def _scaled_step(self, model: QuadraticModel, d: Tensor, state: dict) -> Tensor:
-        """``α d`` with ``α`` the model's minimiser along ``d`` times the backtracking scale."""
-        alpha = _ls_length(model, d) * state["scale"]
+        """``α d`` with ``α`` the model's minimiser along ``d`` times the backtracking factor."""
+        alpha = _ls_length(model, d) * state["length_factor"]
         step = alpha[:, None] * d
         state["step_length"] = alpha
         state["slope"] = la.bdot(model.grad, step)
@@ -221,24 +230,18 @@ class LineSearch(_SafeguardedSteps, LeastSquaresOptimizer):
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
         ok = pending & torch.isfinite(actual) & (actual >= 0)
         slope = state["slope"]
-        interpolated = slope / (2.0 * (slope + actual))
-        usable = torch.isfinite(actual) & (slope < 0) & (actual < 0)
-        shrink = torch.where(
-            usable,
-            interpolated.clamp(self.MIN_SHRINK, self.MAX_SHRINK),
-            torch.full_like(slope, 0.5),
-        )
-        if "accepted_scale" not in state:
-            state["accepted_scale"] = torch.ones_like(slope)
-        state["accepted_scale"] = torch.where(ok, state["scale"], state["accepted_scale"])
-        state["scale"] = torch.where(pending & ~ok, shrink * state["scale"], state["scale"])
+        shrink = parabola_shrink(slope, actual, self.MIN_SHRINK, self.MAX_SHRINK)
+        if "accepted_factor" not in state:
+            state["accepted_factor"] = torch.ones_like(slope)
+        state["accepted_factor"] = torch.where(ok, state["length_factor"], state["accepted_factor"])
+        state["length_factor"] = torch.where(pending & ~ok, shrink * state["length_factor"], state["length_factor"])
         return ok
 
     def finish(self, state: dict, decision: Tensor) -> None:
-        if "accepted_scale" in state:
+        if "accepted_factor" in state:
             # every trial failed: the next step (same θ, same model) goes on below the last trial
             failed = decision == REJECTED
-            state["accepted_scale"] = torch.where(failed, 0.5 * state["scale"], state["accepted_scale"])
+            state["accepted_factor"] = torch.where(failed, 0.5 * state["length_factor"], state["accepted_factor"])
 
 
 class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
@@ -405,12 +408,7 @@ class GaussNewton(_SafeguardedSteps, LeastSquaresOptimizer):
     def judge(self, state: dict, predicted: Tensor, actual: Tensor, pending: Tensor) -> Tensor:
         ok = pending & torch.isfinite(actual) & (actual >= 0) & (actual >= self.SUFFICIENT_DECREASE * predicted)
         used, slope = state["used_fraction"], state["slope"]
-        # the parabola through L(θ), the slope gᵀs and the trial loss; ½ where it has no minimum in (0, s)
-        usable = torch.isfinite(actual) & (slope < 0) & (slope + actual < 0)
-        interpolated = slope / (2.0 * torch.where(usable, slope + actual, torch.ones_like(slope)))
-        shrink = torch.where(
-            usable, interpolated.clamp(self.MIN_SHRINK, self.MAX_SHRINK), torch.full_like(slope, self.MAX_SHRINK)
-        )
+        shrink = parabola_shrink(slope, actual, self.MIN_SHRINK, self.MAX_SHRINK)
         following = torch.where(ok, (2.0 * used).clamp(max=1.0), 0.5 * used)
         previous = state.get("next_fraction")
         previous = torch.ones_like(used) if previous is None else previous.to(used)
@@ -582,7 +580,6 @@ class AdaptiveLevenbergMarquardt(LeastSquaresOptimizer):
     TRUST_REGION_RULES = ("minpack", "trf")
     #: the steps :meth:`prepare` chooses from (``state["step_rule"]`` is the index of this step's)
     STEP_RULES = ("damping", "dogleg", "minpack", "trf")
-    _boolean_state = (*LeastSquaresOptimizer._boolean_state, "trust_first_trial")
 
     def __init__(
         self,

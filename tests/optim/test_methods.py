@@ -373,7 +373,7 @@ def test_line_search_warm_start_begins_at_twice_the_last_accepted_fraction():
     opt = LS([x])
     opt.step(closure)  # α* = 0.5 rejected, the parabola gives the true minimiser 1/16: fraction 1/8
     first = opt.last_step_info()
-    fraction = opt.state[x]["accepted_scale"].item()
+    fraction = opt.state[x]["accepted_factor"].item()
     assert first.accepted and fraction < 0.25
     calls.clear()
     x.data.zero_()
