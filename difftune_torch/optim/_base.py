@@ -176,8 +176,9 @@ class LeastSquaresOptimizer(Optimizer):
     * ``gtol``: at the start of a step, ``maxⱼ |(Pg)ⱼ| / (2 ‖r‖ ‖Jⱼ‖) ≤ gtol``, the
       largest cosine between the residual and a column of ``J`` (``‖Jⱼ‖² =
       Gⱼⱼ``, ``‖r‖² = L``), with ``P`` removing the pinned components; a zero
-      loss or a zero projected gradient also passes.  Matrix-free, where the
-      column norms are not known, only an exactly zero projected gradient passes.
+      loss or a zero projected gradient also passes (an optimum on a bound, where
+      the gradient only pushes components against it, is ``gtol``).  Matrix-free,
+      where the column norms are not known, only an exactly zero projected gradient passes.
     * ``ftol``: after a step that did not raise the loss, ``actual ≤ ftol·L``,
       ``predicted ≤ ftol·L`` (relative reductions), ``actual ≥ predicted/4``
       (the model agreed), and the reduction the model predicts for its full
@@ -192,16 +193,20 @@ class LeastSquaresOptimizer(Optimizer):
       so that a step cut short by the damping or a line search is not taken for
       convergence.  For methods that
       do not evaluate their trial points it is judged at the next evaluation.
+    * ``roundoff``: a step that would stall (below) where the model's Gauss-Newton
+      step (pinned components removed, not zero) predicts a reduction below
+      :data:`~difftune_torch.optim._stopping.ROUNDOFF_ULPS` ulps of the loss: the
+      loss is at its round-off floor, no step can lower it measurably.
 
-    A test that fires sets ``StepInfo.status = "converged"``.  The optimizer
+    A test that fires sets ``StepInfo.status = "converged"``; the tests, their
+    codes and messages are one table (:mod:`difftune_torch.optim._stopping`).  The optimizer
     reports ``"stalled"`` when it cannot go on: every trial of a step was
     rejected and the last one was shorter than ``max(xtol, eps)·(max(xtol, eps)
     + ‖θ‖)`` (``"step_collapse"``), :attr:`stall_after` steps in a row had every
     trial rejected (``"no_progress"``), the step is zero (from the update rule,
     or after the projection onto the bounds) although the projected gradient
-    is not zero (``"zero_step"``), the Jacobian (and so the gradient) is zero on
-    the free components at a non-zero loss (``"flat"``, checked before
-    ``gtol``), or a leaf says so
+    is not zero (``"zero_step"``), the Jacobian (and so the gradient) is zero
+    everywhere at a non-zero loss (``"flat"``, checked before ``gtol``), or a leaf says so
     (:meth:`mark_stalled`, e.g. BFGS on ``sᵀy ≤ 0``: ``"curvature"``).  A
     convergence test (``gtol``, ``ftol``, ``xtol``) that fires where ``J`` has a
     lower pseudo-rank than at the problem's first step (the cut-off of
@@ -212,7 +217,10 @@ class LeastSquaresOptimizer(Optimizer):
     :attr:`short_step_stall` (GaussNewton's line search), :attr:`stall_after`
     accepted steps in a row no longer than the ``step_collapse`` radius (in the
     ``xtol`` metric ``‖D·‖``) while ``xtol`` did not fire also end as
-    ``"step_collapse"``, the message saying so.  Once a
+    ``"step_collapse"``, the message saying so.  Where the model marks a problem
+    untrusted (:attr:`QuadraticModel.untrusted`: its sensitivities describe a locally
+    unstable model, not the loss), a convergence or a stall there is reported as
+    ``"stalled"`` (``"model_untrusted"``).  Once a
     problem has converged or stalled, further :meth:`step` calls do not move
     its θ; when every problem has stopped a step costs one loss-only evaluation
     (and no Jacobian).  :meth:`resume` clears the stop.
