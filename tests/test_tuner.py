@@ -208,6 +208,23 @@ def test_an_optimizers_own_convergence_is_reported_when_the_tuner_confirms_it():
     assert result.step_info[-1]["status"] == "converged"
 
 
+def test_the_dubins_car_in_a_box_ends_converged_gtol_at_its_corner_as_the_runner_says():
+    # The gains boxed in [0.1, 50]: LineSearch reaches the corner (50, 50, 50, 50), where the projected
+    # gradient is zero: converged (gtol), as the runner says with experiment.controller.upper=50.
+    from difftune_torch.optim import LineSearch
+
+    def boxed(c):
+        groups = c.gain_param_groups()
+        for group in groups:
+            group["upper"] = 50.0
+        return LineSearch(groups)
+
+    tuner, _ = _tuner(boxed)
+    result = tuner.run(100, rtol=1e-4)
+    assert (result.status, result.stop_test) == ("converged", "gtol"), result.message
+    assert (result.final_gains == 50.0).all() and result.iterations == 12
+
+
 def test_a_boxed_run_ends_the_same_through_the_tuner_and_the_bare_optimizer():
     # The Dubins car with the gains boxed in [0.1, 8]: the optimizer says how its steps end, and the Tuner
     # reports exactly that (status, test and message).
