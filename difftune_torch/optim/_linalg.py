@@ -41,10 +41,7 @@ def pinv_solve(gram: Tensor, rhs: Tensor, rcond: float) -> Tensor:
     minimum-norm least-squares solution instead of an error or a NaN.
     """
     evals, evecs = torch.linalg.eigh(symmetrize(gram))
-    keep = kept_directions(evals, rcond)
-    inv = torch.where(keep, 1.0 / torch.where(keep, evals, torch.ones_like(evals)), torch.zeros_like(evals))
-    coeff = (evecs.transpose(-1, -2) @ rhs.unsqueeze(-1)).squeeze(-1) * inv
-    return bmv(evecs, coeff)
+    return _pinv_apply(evals, evecs, rhs, rcond)
 
 
 def damped_solve(gram: Tensor, damping: Tensor, rhs: Tensor) -> Tensor:
@@ -82,6 +79,24 @@ def svd_of(model) -> tuple[Tensor, Tensor, Tensor]:
         cached = torch.linalg.svd(model.factor, full_matrices=False)
         model._svd = cached
     return cached
+
+
+def eigh_of(model) -> tuple[Tensor, Tensor]:
+    """Eigen-decomposition ``(λ, V)`` (ascending) of ``model.gram`` ``(B, p, p)``, computed once per model
+    object: a model without a factor derives every solve from it, as one with a factor does from
+    :func:`svd_of`."""
+    cached = getattr(model, "_eigh", None)
+    if cached is None:
+        cached = torch.linalg.eigh(symmetrize(model.gram))
+        model._eigh = cached
+    return cached
+
+
+def _pinv_apply(evals: Tensor, evecs: Tensor, rhs: Tensor, rcond: float) -> Tensor:
+    keep = kept_directions(evals, rcond)
+    inv = torch.where(keep, 1.0 / torch.where(keep, evals, torch.ones_like(evals)), torch.zeros_like(evals))
+    coeff = (evecs.transpose(-1, -2) @ rhs.unsqueeze(-1)).squeeze(-1) * inv
+    return bmv(evecs, coeff)
 
 
 def _is_operator(factor) -> bool:
@@ -138,7 +153,8 @@ def solve_least_squares(model, rcond: float | None = None) -> Tensor:
         return cgls(factor, -model.qtr)
     if factor is None:
         p = model.grad.shape[-1]
-        return -0.5 * pinv_solve(model.gram, model.grad, default_rcond(p, model.grad.dtype) if rcond is None else rcond)
+        cut = default_rcond(p, model.grad.dtype) if rcond is None else rcond
+        return -0.5 * _pinv_apply(*eigh_of(model), model.grad, cut)
     k, p = factor.shape[-2:]
     if rcond is None:
         rcond = default_rcond_svd(k, p, factor.dtype)
@@ -159,7 +175,7 @@ def pseudo_rank(model) -> Tensor:
     (eigenvalues of ``G`` with ``gram`` only) ``(B,)``, the rank its Gauss-Newton step works with."""
     factor = model.factor
     if factor is None:
-        evals = torch.linalg.eigvalsh(symmetrize(model.gram))
+        evals = eigh_of(model)[0]
         cut = default_rcond(evals.shape[-1], evals.dtype)
         return kept_directions(evals, cut).sum(-1)
     k, p = factor.shape[-2:]
@@ -181,7 +197,7 @@ def gauss_newton_spectrum(model, rcond: float | None = None) -> tuple[Tensor, Te
         return None
     if factor is None:
         p = model.grad.shape[-1]
-        evals, evecs = torch.linalg.eigh(symmetrize(model.gram))
+        evals, evecs = eigh_of(model)
         evals, basis = evals.flip(-1), evecs.flip(-1)
         cut = default_rcond(p, model.grad.dtype) if rcond is None else rcond
         keep = kept_directions(evals, cut)
@@ -253,7 +269,7 @@ def _spectral_model(model) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         keep = kept_directions(sv, default_rcond_svd(k, p, sv.dtype))
         a = sv * (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1)
         return sv * sv, a, vh.transpose(-1, -2), keep
-    evals, evecs = torch.linalg.eigh(symmetrize(model.gram))
+    evals, evecs = eigh_of(model)
     evals = evals.clamp_min(0.0)
     keep = kept_directions(evals, default_rcond(evals.shape[-1], evals.dtype))
     a = 0.5 * (evecs.transpose(-1, -2) @ model.grad.unsqueeze(-1)).squeeze(-1)
