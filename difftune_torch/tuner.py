@@ -755,9 +755,17 @@ class Tuner:
         )
 
 
+class _Value(float):
+    """A float that also answers ``.item()`` (as the tensor of a batched run does), so code written for both
+    reads it alike."""
+
+    def item(self) -> float:
+        return float(self)
+
+
 def _per_trial_summary(row: Tensor) -> Tensor | float:
     """A ``(B,)`` row of a history as :class:`TuningResult` gives it: a float for one trial."""
-    return float(row[0]) if row.numel() == 1 else row
+    return _Value(row[0]) if row.numel() == 1 else row
 
 
 def _run_options(
