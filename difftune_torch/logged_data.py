@@ -643,7 +643,8 @@ def _log_step(
     mismatch = float((recomputed - rec.controls[:-1].to(recomputed)).abs().max())
     controller.set_gains_vector(theta)
     if isinstance(optimizer, LeastSquaresOptimizer):
-        optimizer.step(lambda: QuadraticModel(sens.loss[0], g, G))
+        untrusted = None if sens.trust is None else sens.trust.untrusted[0]
+        optimizer.step(lambda: QuadraticModel(sens.loss[0], g, G, untrusted=untrusted))
     else:
         for name, value in controller.unflatten_gains(g).items():
             param = getattr(controller, name)
@@ -670,6 +671,8 @@ def _log_step(
         "gains_before": theta.tolist(),
         "gains_after": after.tolist(),
         "max_control_mismatch": mismatch,
+        "model_trusted": None if sens.trust is None else sens.trust.trusted,
+        "spectral_radius_max": None if sens.trust is None else float(sens.trust.spectral_radius_max[0]),
     }
 
 
