@@ -78,3 +78,17 @@ def test_quadrotor_gd_preset_two_iterations():
         [0.28191976876852287, 0.28057267163089256, 0.27921500222982965], rel=REL
     )
     assert summary["gains"]["k_v"] == pytest.approx([5.604176844271977, 5.652297795875995, 5.600866554388798], rel=REL)
+
+
+@pytest.mark.slow
+def test_the_default_run_converges_at_the_stability_limit_it_keeps():
+    # python -m difftune_torch: the Dubins car, LS, the plant's own RK4 step. k_v and k_omega run into the
+    # sampled-data limit 2/dt; the tuner keeps it (a bound where a step crossed it), where the projected
+    # gradient is zero: converged (gtol) at iteration 41, RMSE 0.06155 -> 9.92e-07 m.
+    summary = run_experiment(compose("logging=minimal"))
+    assert (summary["status"], summary["stop_test"]) == ("converged", "gtol"), summary["message"]
+    assert summary["final_rmse"] <= 0.2 * summary["initial_rmse"]
+    assert summary["iterations"] == 41
+    assert summary["final_rmse"] == pytest.approx(9.922414154316012e-07, rel=1e-6)
+    assert summary["rollouts"] == summary["propagations"] == 42
+    assert "stability limit the tuner keeps" in summary["message"]
