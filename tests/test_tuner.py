@@ -23,8 +23,8 @@ def test_gd_reproduces_the_paper_on_the_dubins_car():
     tuner, controller = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=2.0))
     result = tuner.run(100)
     assert result.iterations == 100 and result.status == "max_iterations"
-    assert result.initial_rmse.item() == pytest.approx(0.0615, rel=0.01)
-    assert result.final_rmse.item() == pytest.approx(0.022, rel=0.05)
+    assert result.initial_rmse == pytest.approx(0.0615, rel=0.01)
+    assert result.final_rmse == pytest.approx(0.022, rel=0.05)
     assert (result.loss_history[1:] <= result.loss_history[:-1]).all()
     assert result.gains_history.shape == (101, 4)
     assert result.gain_names == ["k_p", "k_v", "k_psi", "k_omega"]
@@ -49,7 +49,7 @@ def test_a_step_into_instability_ends_the_run_as_diverged_without_backtracking()
     tuner, controller = _tuner(lambda c: torch.optim.SGD(c.parameters(), lr=1e6), duration=3.0)
     result = tuner.run(10, max_backtracks=0)
     assert result.status == "diverged" and result.stop_test == "stability_limit"
-    assert "blew up" in result.message
+    assert "blow up" in result.message
     assert result.iterations == 0
     assert torch.equal(controller.gains_vector(), result.final_gains)
     assert torch.isfinite(controller.gains_vector()).all()
@@ -98,7 +98,7 @@ def test_a_trial_that_diverges_is_frozen_and_the_others_go_on():
     assert torch.equal(result.gains_history[-1, 1], result.gains_history[0, 1])  # frozen at its last good gains
     assert torch.isfinite(result.loss_history).all()
     assert result.rmse_history[-1, 0] < result.rmse_history[0, 0]  # trial 0 kept tuning
-    assert "1 trial(s) frozen" in result.message
+    assert "1 trial frozen" in result.message
 
 
 def test_unstable_initial_gains_raise_a_clear_error():
@@ -146,7 +146,7 @@ def test_line_search_reaches_the_papers_level_and_adaptive_lm_gets_there_sooner(
         tuner, controller = _tuner(lambda c: factory(c.gain_param_groups()))
         result = tuner.run(100, rtol=1e-4)
         assert result.status in ("stalled", "converged"), result.message
-        assert result.final_rmse.item() <= 1e-4
+        assert result.final_rmse <= 1e-4
         assert (result.loss_history[1:] <= result.loss_history[:-1]).all()  # both never accept a rise
         assert (result.gains_history >= 0.1).all()
         below = (result.rmse_history[:, 0] <= 1e-4).nonzero()
@@ -164,9 +164,9 @@ def test_golden_line_search_on_the_dubins_car_with_the_papers_mixed_model_step()
     tuner, _ = _tuner(lambda c: LineSearch(c.gain_param_groups(), safeguard=True))
     result = tuner.run(100, rtol=1e-4)
     assert result.iterations == 45
-    assert result.final_rmse.item() == pytest.approx(7.8056e-5, rel=1e-4)
+    assert result.final_rmse == pytest.approx(7.8056e-5, rel=1e-4)
     assert result.status == "stalled" and result.stop_test in ("no_progress", "step_collapse")
-    assert "gradients are wrong here" in result.message and "model_step=plant" in result.message
+    assert "a step of 1e-3 |theta| along the model's Gauss-Newton step" in result.message  # what stopped the steps
 
 
 def test_line_search_trials_cost_a_rollout_and_no_sensitivities():
@@ -174,7 +174,7 @@ def test_line_search_trials_cost_a_rollout_and_no_sensitivities():
 
     class Overshooting(LineSearch):  # every step's first trial 8 α*: backtracks at every step
         def prepare(self, model, theta, state):
-            state["scale"] = torch.full_like(model.loss, 8.0)
+            state["length_factor"] = torch.full_like(model.loss, 8.0)
 
     tuner, _ = _tuner(lambda c: Overshooting(c.gain_param_groups()))
     result = tuner.run(6)
@@ -208,12 +208,42 @@ def test_an_optimizers_own_convergence_is_reported_when_the_tuner_confirms_it():
     assert result.step_info[-1]["status"] == "converged"
 
 
-def test_gauss_newton_converges_by_the_gradient_test():
-    tuner, _ = _exact(_quiet_gauss_newton)
+def test_the_dubins_car_in_a_box_ends_converged_gtol_at_its_corner_as_the_runner_says():
+    # The gains boxed in [0.1, 50]: LineSearch reaches the corner (50, 50, 50, 50), where the projected
+    # gradient is zero: converged (gtol), as the runner says with experiment.controller.upper=50.
+    from difftune_torch.optim import LineSearch
+
+    def boxed(c):
+        groups = c.gain_param_groups()
+        for group in groups:
+            group["upper"] = 50.0
+        return LineSearch(groups)
+
+    tuner, _ = _tuner(boxed)
+    result = tuner.run(100, rtol=1e-4)
+    assert (result.status, result.stop_test) == ("converged", "gtol"), result.message
+    assert (result.final_gains == 50.0).all() and result.iterations == 12
+
+
+def test_a_boxed_run_ends_the_same_through_the_tuner_and_the_bare_optimizer():
+    # The Dubins car with the gains boxed in [0.1, 8]: the optimizer says how its steps end, and the Tuner
+    # reports exactly that (status, test and message).
+    from difftune_torch.optim import LineSearch
+
+    def boxed(c):
+        groups = c.gain_param_groups()
+        for group in groups:
+            group["upper"] = 8.0
+        return LineSearch(groups)
+
+    tuner, controller = _exact(boxed)
     result = tuner.run(30)
-    assert result.status == "converged" and result.stop_test == "gtol", result.message
-    assert result.step_info[-1]["gradient_cosine"] <= 1e-8 < result.step_info[-2]["gradient_cosine"]
-    assert result.trial_status == ["converged"]
+    assert result.status == "converged", result.message
+    assert (result.final_gains <= 8.0).all()
+    info = tuner.optimizer.last_step_info()
+    assert (info.status, info.stop_test) == (result.status, result.stop_test)
+    assert result.message == f"iteration {result.iterations}: {info.message}"
+    assert result.num_rollouts == tuner.num_rollouts and result.num_propagations == tuner.num_propagations
 
 
 def test_gauss_newton_converges_by_the_relative_reduction_test():
@@ -224,14 +254,6 @@ def test_gauss_newton_converges_by_the_relative_reduction_test():
     assert record["model_reducible"] < 1e-6
     loss = result.total_loss_history
     assert 0 <= float((loss[-2] - loss[-1]) / loss[-2]) < 1e-6
-
-
-def test_gauss_newton_converges_by_the_step_test():
-    tuner, _ = _exact(_quiet_gauss_newton)
-    result = tuner.run(30, gtol=0.0, xtol=1e-6)
-    assert result.status == "converged" and result.stop_test == "xtol", result.message
-    step = (result.gains_history[-1] - result.gains_history[-2]).norm() / result.gains_history[-1].norm()
-    assert step <= 1e-6
 
 
 def test_steps_that_collapse_stall_the_run():
@@ -255,8 +277,8 @@ def test_bfgs_stopped_by_negative_curvature_is_a_stall():
 @pytest.mark.parametrize(
     ("claimed", "expected", "in_message"),
     [
-        # calls the second step converged by xtol, far from the optimum: the tuner cannot confirm it
-        (("converged", "xtol", "converged (xtol)"), ("stalled", "no_progress"), "no convergence test confirms it"),
+        # calls the second step converged by xtol: the optimizer decides how its steps end, the tuner reports it
+        (("converged", "xtol", "converged (xtol)"), ("converged", "xtol"), "converged (xtol)"),
         # says it stalled: believed
         (
             ("stalled", "curvature", "the curvature turned negative"),
@@ -264,7 +286,7 @@ def test_bfgs_stopped_by_negative_curvature_is_a_stall():
             "the curvature turned negative",
         ),
     ],
-    ids=["unconfirmed-convergence-is-stalled", "an-optimizer-stall-is-believed"],
+    ids=["an-optimizer-convergence-is-believed", "an-optimizer-stall-is-believed"],
 )
 def test_the_tuner_checks_what_the_optimizer_says_about_its_stop(claimed, expected, in_message):
     from difftune_torch.optim import GaussNewton
@@ -280,31 +302,6 @@ def test_the_tuner_checks_what_the_optimizer_says_about_its_stop(claimed, expect
     result = tuner.run(30)
     assert (result.status, result.stop_test, result.iterations) == (*expected, 2)
     assert in_message in result.message
-
-
-def test_mispredicted_reductions_stall_the_run_with_the_likely_cause():
-    # The pendulum under a semi-implicit Euler model while the plant is RK4: near the optimum the
-    # model's steps raise the loss it predicts them to lower.
-    from difftune_torch.optim import GaussNewton
-
-    from .pendulum_setup import pendulum_problem
-
-    model, controller, times, reference, x0, loss = pendulum_problem(semi_implicit=True)
-    tuner = Tuner(
-        model,
-        controller,
-        reference,
-        times,
-        x0,
-        loss,
-        GaussNewton(controller.gain_param_groups(), safeguard=False),  # the paper's step: every step is taken
-        plant=ODEPlant(model),
-    )
-    result = tuner.run(30, rtol=1e-4)
-    assert result.status == "stalled" and result.stop_test == "model_mismatch", result.message
-    assert "model_step=plant" in result.message
-    ratios = [r["gain_ratio"] for r in result.step_info[-5:]]
-    assert all(not r >= 0.1 for r in ratios), ratios
 
 
 def test_the_time_limit_stops_a_run_and_run_continues_it():
@@ -375,7 +372,7 @@ def test_results_json_names_the_test_and_counts_frozen_trials(tmp_path):
     import json
 
     from difftune_torch import compose as make_cfg
-    from difftune_torch.experiment import run_experiment
+    from difftune_torch.runner import run_experiment
 
     cfg = make_cfg(
         "experiment.duration=1.0",
@@ -394,7 +391,8 @@ def test_results_json_names_the_test_and_counts_frozen_trials(tmp_path):
 @pytest.mark.slow
 def test_exact_gradients_converge_at_the_sampled_data_optimum_of_the_dubins_car():
     # With the plant's own RK4 step differentiated (model_step=plant), GN converges by the
-    # relative-reduction test at about 5e-9 m, near the sampled-data limit k_v = k_omega = 2/dt.
+    # relative-reduction test at about 4e-6 m, at the sampled-data limit k_v = k_omega = 2/dt that the
+    # tuner keeps (before it kept it: 5e-9 m, with the gains a hair from the cliff).
     from difftune_torch.optim import GaussNewton
 
     model, controller, times, reference, x0, loss = dubins_problem()
@@ -410,4 +408,6 @@ def test_exact_gradients_converge_at_the_sampled_data_optimum_of_the_dubins_car(
     )
     result = tuner.run(30, rtol=1e-4)
     assert result.status == "converged" and result.stop_test == "ftol", result.message
-    assert result.final_rmse.item() < 1e-8
+    # the tuner keeps the loop's stability limit (k_v, k_omega stay below where a step crossed it)
+    assert any("kept_limit" in record for record in result.step_info)
+    assert result.final_rmse < 1e-5

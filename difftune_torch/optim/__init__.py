@@ -5,20 +5,12 @@ Every optimizer minimises ``L(θ) = ‖r(θ)‖²`` through the local model
 factor (``J`` or ``R``) where there is one.  ``step(closure)`` accepts a closure returning a
 1-D residual tensor, a tuple of residual blocks or a :class:`QuadraticModel`, or a
 :class:`ModelClosure` (the full evaluation and the loss alone as two methods).  θ is laid out
-by :func:`flatten_parameters`.  See ``docs/optimizers.md``.
+by :func:`flatten_parameters`.  See ``docs/reference/optimizers.md``.
 """
 
-from ._base import (
-    ACCEPTED,
-    CONVERGED,
-    DECISIONS,
-    REJECTED,
-    STOP_TESTS,
-    LeastSquaresOptimizer,
-    NonFiniteLossError,
-    StepInfo,
-)
+from ._base import LeastSquaresOptimizer, StepInfo
 from ._closure import ModelClosure
+from ._evaluation import NonFiniteLossError
 from ._flat import flatten_parameters, unflatten_parameters
 from ._linalg import (
     cgls,
@@ -37,6 +29,7 @@ from ._methods import (
     LineSearch,
     dogleg_step,
 )
+from ._stopping import ACCEPTED, CONVERGED, DECISIONS, REJECTED, STOP_TESTS
 from .quadratic_model import QuadraticModel
 from .robust import (
     CauchyLoss,

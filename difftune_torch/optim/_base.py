@@ -15,28 +15,25 @@ from torch import Tensor
 from torch.optim import Optimizer
 
 from . import _linalg as la
+from ._bounds import pinned_step, project
 from ._closure import ModelClosure
+from ._evaluation import ClosureEvaluator, _check_robust, _check_weights
 from ._flat import flatten_parameters, unflatten_parameters
-from ._jacobian import JacobianOperator, jacobian
+from ._jacobian import JacobianOperator
+from ._state import RESUME_CLEARED, cast_loaded
+from ._stop_tests import StopTests, _Trials
+from ._stopping import (
+    ACCEPTED,
+    CONVERGED,
+    DECISIONS,
+    REJECTED,
+    STALL_CAUSES,
+    Tolerances,
+    code_of,
+    is_converged,
+)
 from .quadratic_model import QuadraticModel
 
-#: decision codes of a step (``StepInfo.decision`` spells them out)
-ACCEPTED, REJECTED, CONVERGED = 0, 1, 2
-DECISIONS = ("accepted", "rejected", "converged")
-#: stop tests, indexed by the stop code kept in the state (0: not stopped)
-STOP_TESTS = (
-    None,
-    "ftol",
-    "xtol",
-    "gtol",
-    "step_collapse",
-    "curvature",
-    "no_progress",
-    "zero_step",
-    "flat",
-    "degenerate",
-)
-_CONVERGED_CODES = (1, 2, 3)
 _BOUND_KEYS = ("lower", "upper")
 _GLOBAL_EXEMPT = ("lower", "upper", "lr")
 #: how a step meets the bounds (the ``projection`` option of every leaf)
@@ -45,18 +42,6 @@ PROJECTIONS = ("pinned", "clip")
 #: what :meth:`LeastSquaresOptimizer.step` accepts: a plain callable (the full evaluation everywhere)
 #: or a :class:`ModelClosure` (the full evaluation and the loss alone as two methods)
 Closure = Callable[[], "Tensor | QuadraticModel | tuple[Tensor, ...]"] | ModelClosure
-
-
-class NonFiniteLossError(ValueError):
-    """The closure returned a non-finite loss, gradient or Gram matrix at the current point.
-
-    Raised by :meth:`LeastSquaresOptimizer.step` before any parameter is changed.
-    ``problems`` lists the offending problem indices (``[0]`` when unbatched).
-    """
-
-    def __init__(self, message: str, problems: list[int]):
-        super().__init__(message)
-        self.problems = problems
 
 
 @dataclass
@@ -135,31 +120,6 @@ def _check_lr(value: Any) -> float:
     return v
 
 
-@dataclass
-class _Evaluation:
-    """A closure evaluation in batched form; ``residuals`` only for residual closures."""
-
-    model: QuadraticModel
-    batched: bool
-
-
-@dataclass
-class _Trials:
-    """What the trials of one step did, per problem ``(B,)`` unless noted."""
-
-    theta: Tensor  #: the point the step ends at ``(B, p)``
-    accepted: Tensor  #: whether a trial was accepted
-    zero_step: Tensor  #: whether a trial step vanished
-    predicted: Tensor  #: predicted reduction of the final trial
-    actual: Tensor  #: actual reduction of the final trial (NaN if not evaluated)
-    length: Tensor  #: step length α of the final trial (NaN if none)
-    damping: Tensor  #: damping μ of the final trial (NaN if none)
-    last_step: Tensor  #: the final trial's projected step ``(B, p)``
-    n_evals: int  #: closure calls made by the step so far
-    pinned: Tensor  #: the pinned components ``(B, p)``
-    masked_models: dict  #: the pinned-masked models, by pinned mask
-
-
 class LeastSquaresOptimizer(Optimizer):
     r"""Base class of the optimizers that minimise a least-squares loss ``L(θ) = ‖r(θ)‖²``.
 
@@ -216,8 +176,9 @@ class LeastSquaresOptimizer(Optimizer):
     * ``gtol``: at the start of a step, ``maxⱼ |(Pg)ⱼ| / (2 ‖r‖ ‖Jⱼ‖) ≤ gtol``, the
       largest cosine between the residual and a column of ``J`` (``‖Jⱼ‖² =
       Gⱼⱼ``, ``‖r‖² = L``), with ``P`` removing the pinned components; a zero
-      loss or a zero projected gradient also passes.  Matrix-free, where the
-      column norms are not known, only an exactly zero projected gradient passes.
+      loss or a zero projected gradient also passes (an optimum on a bound, where
+      the gradient only pushes components against it, is ``gtol``).  Matrix-free,
+      where the column norms are not known, only an exactly zero projected gradient passes.
     * ``ftol``: after a step that did not raise the loss, ``actual ≤ ftol·L``,
       ``predicted ≤ ftol·L`` (relative reductions), ``actual ≥ predicted/4``
       (the model agreed), and the reduction the model predicts for its full
@@ -232,16 +193,20 @@ class LeastSquaresOptimizer(Optimizer):
       so that a step cut short by the damping or a line search is not taken for
       convergence.  For methods that
       do not evaluate their trial points it is judged at the next evaluation.
+    * ``roundoff``: a step that would stall (below) where the model's Gauss-Newton
+      step (pinned components removed, not zero) predicts a reduction below
+      :data:`~difftune_torch.optim._stopping.ROUNDOFF_ULPS` ulps of the loss: the
+      loss is at its round-off floor, no step can lower it measurably.
 
-    A test that fires sets ``StepInfo.status = "converged"``.  The optimizer
+    A test that fires sets ``StepInfo.status = "converged"``; the tests, their
+    codes and messages are one table (:mod:`difftune_torch.optim._stopping`).  The optimizer
     reports ``"stalled"`` when it cannot go on: every trial of a step was
     rejected and the last one was shorter than ``max(xtol, eps)·(max(xtol, eps)
     + ‖θ‖)`` (``"step_collapse"``), :attr:`stall_after` steps in a row had every
     trial rejected (``"no_progress"``), the step is zero (from the update rule,
     or after the projection onto the bounds) although the projected gradient
-    is not zero (``"zero_step"``), the Jacobian (and so the gradient) is zero on
-    the free components at a non-zero loss (``"flat"``, checked before
-    ``gtol``), or a leaf says so
+    is not zero (``"zero_step"``), the Jacobian (and so the gradient) is zero
+    everywhere at a non-zero loss (``"flat"``, checked before ``gtol``), or a leaf says so
     (:meth:`mark_stalled`, e.g. BFGS on ``sᵀy ≤ 0``: ``"curvature"``).  A
     convergence test (``gtol``, ``ftol``, ``xtol``) that fires where ``J`` has a
     lower pseudo-rank than at the problem's first step (the cut-off of
@@ -252,7 +217,10 @@ class LeastSquaresOptimizer(Optimizer):
     :attr:`short_step_stall` (GaussNewton's line search), :attr:`stall_after`
     accepted steps in a row no longer than the ``step_collapse`` radius (in the
     ``xtol`` metric ``‖D·‖``) while ``xtol`` did not fire also end as
-    ``"step_collapse"``, the message saying so.  Once a
+    ``"step_collapse"``, the message saying so.  Where the model marks a problem
+    untrusted (:attr:`QuadraticModel.untrusted`: its sensitivities describe a locally
+    unstable model, not the loss), a convergence or a stall there is reported as
+    ``"stalled"`` (``"model_untrusted"``).  Once a
     problem has converged or stalled, further :meth:`step` calls do not move
     its θ; when every problem has stopped a step costs one loss-only evaluation
     (and no Jacobian).  :meth:`resume` clears the stop.
@@ -405,6 +373,14 @@ class LeastSquaresOptimizer(Optimizer):
         self._check_params()
         return params
 
+    @property
+    def _evaluator(self) -> ClosureEvaluator:
+        return ClosureEvaluator(self)
+
+    @property
+    def _stops(self) -> StopTests:
+        return StopTests(self)
+
     def _n_params(self, batched: bool, batch: int) -> int:
         if batched:
             return sum(p.numel() // batch for p in self._params())
@@ -453,180 +429,6 @@ class LeastSquaresOptimizer(Optimizer):
             p.data.copy_(piece)
         self._written = theta.clone()
 
-    # -------------------------------------------------------------- evaluation
-    def _call_model(self, closure: Closure) -> Any:
-        """The full evaluation at the current point: ``closure.model()`` or ``closure()``."""
-        with torch.enable_grad():
-            out = closure.model() if isinstance(closure, ModelClosure) else closure()
-        if isinstance(closure, ModelClosure) and not isinstance(out, QuadraticModel):
-            if self.weights is not None or self.robust is not None:
-                raise ValueError(
-                    f"{type(self).__name__}: the options 'weights' and 'robust' act on residuals, and "
-                    f"{type(closure).__name__}.loss() returns the loss without them; pass a plain callable "
-                    "returning the residual, or weight the residual inside model() and drop the options"
-                )
-        return out
-
-    def _residuals(self, out: Any) -> Tensor | None:
-        """The weighted residual vector from a closure's return value, or ``None`` if it is no residual."""
-        if isinstance(out, (tuple, list)) and out and all(isinstance(b, Tensor) for b in out):
-            blocks = [b.reshape(-1) for b in out]
-        elif isinstance(out, Tensor):
-            if out.ndim == 0:
-                raise ValueError(
-                    f"{type(self).__name__}: the closure returned a scalar (shape ()); a least-squares "
-                    "optimizer needs the residual vector r whose squared norm is the loss, L = ‖r‖²: "
-                    "return r (e.g. `return model(x) - y`) instead of `((model(x) - y) ** 2).sum()`, "
-                    "a tuple of residual blocks, or a QuadraticModel"
-                )
-            if out.ndim != 1:
-                raise ValueError(
-                    f"{type(self).__name__}: the closure must return a 1-D residual tensor, a tuple of residual "
-                    f"blocks or a QuadraticModel, got a tensor of shape {tuple(out.shape)} (flatten it, or "
-                    "return it inside a tuple as one block)"
-                )
-            blocks = [out]
-        else:
-            return None
-        if self.weights is not None:
-            ws = self.weights if isinstance(self.weights, tuple) else (self.weights,)
-            if len(ws) != len(blocks):
-                raise ValueError(
-                    f"{type(self).__name__}: 'weights' has {len(ws)} block(s), the closure returned {len(blocks)}"
-                )
-            out_blocks = []
-            for i, (w, b) in enumerate(zip(ws, blocks)):
-                w = w.to(dtype=b.dtype, device=b.device).reshape(-1)
-                if w.numel() not in (1, b.numel()):
-                    raise ValueError(
-                        f"{type(self).__name__}: weights of block {i} have {w.numel()} entries, the block has "
-                        f"{b.numel()} residuals"
-                    )
-                out_blocks.append(torch.sqrt(w) * b)
-            blocks = out_blocks
-        return blocks[0] if len(blocks) == 1 else torch.cat(blocks)
-
-    def _robust_loss(self, r: Tensor) -> Tensor:
-        if self.robust is None:
-            return (r * r).sum()
-        return self.robust.loss(r)
-
-    def _evaluate_loss(self, closure: Closure, batch: int, batched: bool, where: str) -> Tensor:
-        """The loss ``(B,)`` at the current parameters (inf where NaN); builds no model.
-
-        ``closure.loss()`` for a :class:`ModelClosure`, else the loss of what ``closure()`` returns;
-        ``batch``/``batched`` describe the start point's model, ``where`` the point (for errors)."""
-        ref = self._params()[0]
-        if isinstance(closure, ModelClosure):
-            loss = self._model_closure_loss(closure, batch, batched, where)
-        else:
-            with torch.enable_grad():
-                out = closure()
-            if isinstance(out, QuadraticModel):
-                loss = out.loss
-            else:
-                r = self._residuals(out)
-                if r is None:
-                    raise TypeError(
-                        "the closure must return a residual tensor, a tuple of residual blocks or a "
-                        f"QuadraticModel, got {type(out).__name__}"
-                    )
-                loss = self._robust_loss(r.detach())
-            if loss.numel() != batch:
-                raise ValueError(
-                    f"{type(self).__name__}: the closure gave {loss.numel()} loss value(s) {where} and {batch} at "
-                    "the start point"
-                )
-        loss = loss.detach().to(ref.dtype).reshape(-1)
-        return torch.where(torch.isnan(loss), torch.full_like(loss, math.inf), loss)
-
-    def _model_closure_loss(self, closure: ModelClosure, batch: int, batched: bool, where: str) -> Tensor:
-        """``closure.loss()``, checked: a real tensor of shape ``()`` (unbatched) or ``(B,)`` (batched)."""
-        with torch.enable_grad():
-            loss = closure.loss()
-        method = f"{type(closure).__name__}.loss()"
-        expected = f"({batch},)" if batched else "()"
-        if not isinstance(loss, Tensor):
-            raise ValueError(
-                f"{type(self).__name__}: {method} {where} must return the loss as a tensor of shape {expected}, "
-                f"got {type(loss).__name__}"
-            )
-        shape = tuple(loss.shape)
-        if (batched and shape != (batch,)) or (not batched and shape not in ((), (1,))):
-            raise ValueError(
-                f"{type(self).__name__}: {method} {where} must return the loss as a tensor of shape {expected} "
-                f"(like the model at the start point), got shape {shape}"
-            )
-        if loss.is_complex() or not loss.is_floating_point():
-            raise ValueError(
-                f"{type(self).__name__}: {method} {where} must return a real floating-point loss, got dtype "
-                f"{loss.dtype}"
-            )
-        return loss
-
-    def _evaluate(self, closure: Closure) -> _Evaluation:
-        """Call the closure at the current point; return the model in batched form
-        (loss (B,), grad (B,p), gram (B,p,p) and/or factor (B,k,p), qtr (B,k))."""
-        out = self._call_model(closure)
-        params = self._params()
-        ref = params[0]
-        kw = _kw(ref)
-        if isinstance(out, QuadraticModel):
-            batched = out.batched
-            batch = out.loss.shape[0] if batched else 1
-            if batched:
-                self._check_batch(batch)
-            p = self._n_params(batched, batch)
-            if out.grad.shape[-1] != p:
-                raise ValueError(f"QuadraticModel has {out.grad.shape[-1]} parameters, the optimizer has {p}")
-            loss = out.loss.detach().to(**kw).reshape(batch)
-            grad = out.grad.detach().to(**kw).reshape(batch, p)
-            gram = None if out._gram is None else out._gram.detach().to(**kw).reshape(batch, p, p)
-            factor = qtr = None
-            if out.factor is not None:
-                factor = out.factor.detach().to(**kw).reshape(batch, -1, p)
-                if out.qtr is not None:
-                    qtr = out.qtr.detach().to(**kw).reshape(batch, -1)
-                    _check_qtr(factor, qtr, grad, type(self).__name__)
-            return _Evaluation(QuadraticModel(loss, grad, gram, factor, qtr), batched)
-        r = self._residuals(out)
-        if r is None:
-            raise TypeError(
-                f"the closure must return a residual tensor, a tuple of residual blocks or a QuadraticModel, "
-                f"got {type(out).__name__}"
-            )
-        p = self._n_params(False, 1)
-        loss = self._robust_loss(r.detach()).reshape(1).to(ref.dtype)
-        if not torch.isfinite(loss).all():
-            return _Evaluation(QuadraticModel(loss, torch.zeros(1, p, **kw), torch.zeros(1, p, p, **kw)), False)
-        if not r.requires_grad:
-            raise ValueError(
-                f"{type(self).__name__}: the residual returned by the closure has no autograd graph (it does not "
-                "require grad): the closure ran under torch.no_grad() or detached r (.detach(), .item(), numpy), "
-                "or r does not depend on the parameters. Compute r from the parameters with autograd enabled, "
-                "or return a QuadraticModel"
-            )
-        scale = None
-        rw = r
-        if self.robust is not None:
-            scale = torch.sqrt(self.robust.rho_prime(self.robust.z(r.detach())))
-        m = r.numel()
-        if m * p > self.jacobian_limit:
-            op = JacobianOperator(rw, params, row_scale=scale)
-            rt = r.detach() if scale is None else scale * r.detach()
-            grad = 2.0 * op.rmv(rt.unsqueeze(0).to(ref.dtype))
-            model = QuadraticModel(loss, grad, factor=op, qtr=rt.unsqueeze(0).to(ref.dtype))
-            return _Evaluation(model, False)
-        with torch.enable_grad():
-            jac = jacobian(rw, params).detach().to(ref.dtype)
-        rt = r.detach().to(ref.dtype)
-        if scale is not None:
-            scale = scale.to(ref.dtype)
-            jac = scale[:, None] * jac
-            rt = scale * rt
-        grad = 2.0 * (rt @ jac)
-        return _Evaluation(QuadraticModel(loss, grad.unsqueeze(0), factor=jac.unsqueeze(0), qtr=rt.unsqueeze(0)), False)
-
     # ---------------------------------------------------------------- state
     def _state(self, batch: int, p: int, ref: Tensor) -> dict:
         st = self.state[self._params()[0]]
@@ -642,38 +444,17 @@ class LeastSquaresOptimizer(Optimizer):
             st["n_failed"] = torch.zeros(batch, dtype=torch.long, device=ref.device)
         return st
 
-    #: state keys holding integer / boolean tensors (``load_state_dict`` casts
-    #: every state tensor to the parameter dtype; these are cast back)
-    _integer_state = (
-        "n_accepted",
-        "n_rejected",
-        "last_decision",
-        "n_updates",
-        "stop_code",
-        "n_failed",
-        "last_stop_code",
-        "n_short",
-        "start_rank",
-        "stop_rank",
-    )
-    _boolean_state = ("terminated", "check_previous", "previous_short", "previous_model_small", "bound_pins")
-
     def load_state_dict(self, state_dict: dict) -> None:
         super().load_state_dict(state_dict)
         for st in self.state.values():
-            for key in self._integer_state:
-                if isinstance(st.get(key), Tensor):
-                    st[key] = st[key].round().long()
-            for key in self._boolean_state:
-                if isinstance(st.get(key), Tensor):
-                    st[key] = st[key] != 0
+            cast_loaded(st)
 
     def mark_stalled(self, state: dict, mask: Tensor, cause: str) -> None:
         """Stop the problems in ``mask`` ``(B,)`` with status "stalled" and stop test ``cause``
         (one of the stall causes of :data:`STOP_TESTS`); for leaves whose update rule breaks down."""
-        code = STOP_TESTS.index(cause)
-        if code in _CONVERGED_CODES or code == 0:
-            raise ValueError(f"'{cause}' is not a stall cause; use one of {STOP_TESTS[4:]}")
+        if cause not in STALL_CAUSES:
+            raise ValueError(f"'{cause}' is not a stall cause; use one of {STALL_CAUSES}")
+        code = code_of(cause)
         state["stop_code"] = torch.where(
             mask & (state["stop_code"] == 0), torch.full_like(state["stop_code"], code), state["stop_code"]
         )
@@ -684,16 +465,7 @@ class LeastSquaresOptimizer(Optimizer):
             if "stop_code" in st:
                 st["stop_code"] = torch.zeros_like(st["stop_code"])
                 st["n_failed"] = torch.zeros_like(st["n_failed"])
-                for key in ("n_short", "start_rank", "start_loss", "stop_rank"):
-                    st.pop(key, None)
-                for key in (
-                    "check_previous",
-                    "previous_loss",
-                    "previous_predicted",
-                    "previous_short",
-                    "previous_step",
-                    "previous_model_small",
-                ):
+                for key in RESUME_CLEARED:
                     st.pop(key, None)
             if "terminated" in st:
                 st["terminated"] = torch.zeros_like(st["terminated"])
@@ -735,10 +507,10 @@ class LeastSquaresOptimizer(Optimizer):
         st0 = self.state.get(ref, {})
         if "stop_code" in st0 and bool((st0["stop_code"] != 0).all()):
             return self._stopped_step(closure, st0)
-        ev = self._evaluate(closure)
+        ev = self._evaluator.evaluate(closure)
         model, batched = ev.model, ev.batched
         batch = model.loss.shape[0]
-        self._check_current(model, batched)
+        self._evaluator.check_current(model, batched)
         theta0 = self._gather(batched, batch)
         self._written = theta0.clone()
         lower, upper = self._bounds(batched, batch)
@@ -746,22 +518,22 @@ class LeastSquaresOptimizer(Optimizer):
         p = theta0.shape[1]
         st = self._state(batch, p, ref)
         g = model.grad
-        code = self._judge_previous_step(st, model)
+        code = self._stops.previous_step(st, model)
 
         self.prepare(model, theta0, st)
         code = torch.where((code == 0) & (st["stop_code"] != 0), st["stop_code"], code)
         pinned = ((theta0 <= lower) & (g > 0)) | ((theta0 >= upper) & (g < 0))
-        code = self._stop_tests_before_step(st, model, code, pinned)
+        code = self._stops.before_step(st, model, code, pinned)
         stopped_before = code != 0
         st["stop_code"] = code
 
         trials = self._run_trials(closure, model, st, theta0, lower, upper, pinned, lr, batched, stopped_before)
         step_norm = (trials.theta - theta0).norm(dim=-1)
-        code = self._stop_tests_after_step(st, model, code, theta0, trials, ~stopped_before, batched)
+        code = self._stops.after_step(st, model, code, theta0, trials, ~stopped_before, batched)
 
         decision = torch.full((batch,), REJECTED, dtype=torch.long, device=g.device)
         decision[trials.accepted] = ACCEPTED
-        converged_before = stopped_before & _is_converged(code)
+        converged_before = stopped_before & is_converged(code)
         decision[converged_before] = CONVERGED
         predicted = torch.where(stopped_before, torch.zeros_like(trials.predicted), trials.predicted)
         self.finish(st, decision)
@@ -778,80 +550,6 @@ class LeastSquaresOptimizer(Optimizer):
             batched,
         )
         return model.loss.clone() if batched else model.loss[0].clone()
-
-    def _judge_previous_step(self, st: dict, model: QuadraticModel) -> Tensor:
-        """Apply the ftol and xtol tests to the previous step where it was taken unevaluated (its actual
-        reduction is known now that the loss at the current point is); returns the stop codes ``(B,)``."""
-        o = self.defaults
-        g = model.grad
-        code = st["stop_code"]
-        was_stopped = code != 0
-        if "check_previous" in st:  # steps taken unevaluated: their actual reduction is known now
-            prev = st.pop("check_previous") & ~was_stopped
-            prev_loss, prev_pred = st.pop("previous_loss").to(g.dtype), st.pop("previous_predicted").to(g.dtype)
-            short, prev_step = st.pop("previous_short", None), st.pop("previous_step", None)
-            model_small = st.pop("previous_model_small", torch.ones_like(prev))
-            act = prev_loss - model.loss
-            hit = prev & model_small & _ftol_hit(act, prev_pred, prev_loss, o["ftol"])
-            code = torch.where(hit, torch.full_like(code, 1), code)
-            st["stop_value"] = torch.where(
-                hit,
-                act / prev_loss.clamp_min(torch.finfo(g.dtype).tiny),
-                st.get("stop_value", torch.zeros_like(g[:, 0])).to(g.dtype),
-            )
-            if short is not None:  # xtol: a short step (and Gauss-Newton step) that did not raise the loss
-                xhit = prev & (code == 0) & short & (act >= 0)
-                code = torch.where(xhit, torch.full_like(code, 2), code)
-                st["stop_value"] = torch.where(xhit, prev_step.to(g.dtype), st["stop_value"])
-        return code
-
-    def _stop_tests_before_step(self, st: dict, model: QuadraticModel, code: Tensor, pinned: Tensor) -> Tensor:
-        """Apply the flat and gtol tests at the start point (``pinned``: the components on a bound
-        that the gradient pushes outward); returns the stop codes ``(B,)``."""
-        o = self.defaults
-        g = model.grad
-        gproj = g.masked_fill(pinned, 0.0)
-        cosine = _gradient_cosine(model, gproj)
-        if "stop_value" not in st:
-            st["stop_value"] = torch.zeros(g.shape[0], dtype=g.dtype, device=g.device)
-        if not isinstance(model.factor, JacobianOperator):  # J = 0 on the free components: a plateau, no minimum
-            flat = (
-                (code == 0)
-                & (model.loss > 0)
-                & (gproj == 0).all(-1)
-                & (model.gram_diagonal().masked_fill(pinned, 0.0) == 0).all(-1)
-            )
-            code = torch.where(flat, torch.full_like(code, STOP_TESTS.index("flat")), code)
-        st["start_cosine"] = cosine
-        dense = not isinstance(model.factor, JacobianOperator)
-        if dense and "start_rank" not in st:  # what J looked like where the problem started
-            st["start_rank"], st["start_loss"] = (
-                la.pseudo_rank(model),
-                model.loss.clone(),
-            )
-        gtol_hit = (code == 0) & ((cosine <= o["gtol"]) | (gproj == 0).all(-1))
-        st["stop_value"] = torch.where(gtol_hit, cosine, st["stop_value"].to(g.dtype))
-        code = torch.where(gtol_hit, torch.full_like(code, 3), code)
-        # ftol/xtol of a step taken unevaluated fired at this evaluation; gtol just now
-        fresh = _is_converged(code) & (st["stop_code"].to(code.device) == 0)
-        return self._degenerate(st, model, code, fresh)
-
-    def _degenerate(self, st: dict, model: QuadraticModel, code: Tensor, fired: Tensor) -> Tensor:
-        """Turn the convergence tests in ``fired`` into the stall ``"degenerate"`` where ``J`` (at the model's
-        point, bounds or not) has a lower pseudo-rank than at the problem's first step while the
-        residual is not at round-off of the start's (``L > eps² L₀``): a stationary point or vanishing steps
-        there are an asymptote of a degenerating model, not a minimum; returns the stop codes ``(B,)``."""
-        if isinstance(model.factor, JacobianOperator) or "start_rank" not in st:
-            return code
-        if not bool((fired & (model.loss > 0)).any()):
-            return code
-        g = model.grad
-        rank = la.pseudo_rank(model)
-        eps = torch.finfo(g.dtype).eps
-        lost = (rank < st["start_rank"].to(rank)) & (model.loss > eps * eps * st["start_loss"].to(g.dtype))
-        degenerate = fired & lost
-        st["stop_rank"] = torch.where(degenerate, rank, st.get("stop_rank", torch.zeros_like(rank)).to(rank))
-        return torch.where(degenerate, torch.full_like(code, STOP_TESTS.index("degenerate")), code)
 
     def _run_trials(
         self,
@@ -889,7 +587,7 @@ class LeastSquaresOptimizer(Optimizer):
             if not pending.any():
                 break
             s, pinned = self._projected_trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr, batched)
-            pred = _reduction(model, s)
+            pred = la.reduction(model, s)
             predicted = torch.where(pending, pred, predicted)
             if "step_length" in st:
                 length = torch.where(pending, st["step_length"].to(g.dtype), length)
@@ -943,8 +641,8 @@ class LeastSquaresOptimizer(Optimizer):
             raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
             s = torch.minimum(torch.maximum(theta0 + raw, lower), upper) - theta0
         else:
-            raw, pinned = self._trial_step(model, masked_models, st, theta0, lower, upper, pinned, lr)
-            s = self._project(theta0, raw, lower, upper, model)
+            raw, pinned = pinned_step(self.compute_step, model, masked_models, st, theta0, lower, upper, pinned, lr)
+            s = project(theta0, raw, lower, upper, model)
         return s, pinned
 
     def _evaluate_trial(
@@ -955,105 +653,19 @@ class LeastSquaresOptimizer(Optimizer):
         batch = model.loss.shape[0]
         self._scatter(cand, batched, batch)
         try:
-            return self._evaluate_loss(closure, batch, batched, "at the trial point")
+            return self._evaluator.evaluate_loss(closure, batch, batched, "at the trial point")
         except (ValueError, TypeError):
             self._scatter(theta0, batched, batch)  # a bad loss leaves the parameters at the start point
             raise
 
-    def _stop_tests_after_step(
-        self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials, active: Tensor, batched: bool
-    ) -> Tensor:
-        """Apply the ftol and xtol tests to the step taken (or keep them for the next step when the
-        trials were not evaluated) and the stall tests to the problems whose step failed; writes the
-        stop codes to the state and returns them ``(B,)``."""
-        o = self.defaults
-        xtol = o["xtol"]
-        tiny = torch.finfo(model.grad.dtype).tiny
-        d = _column_scale(model)  # xtol in the metric of J's column norms: invariant to rescaling θ
-        scaled_step, scaled_theta = (d * (t.theta - theta0)).norm(dim=-1), (d * theta0).norm(dim=-1)
-        radius = xtol * (xtol + scaled_theta)
-        small = active & t.accepted & (code == 0) & (scaled_step <= radius)
-        model_small = torch.ones_like(small)
-        few = active & t.accepted & (code == 0) & (t.predicted.abs() <= o["ftol"] * model.loss)
-        if bool((small | few).any()):
-            small, model_small = self._gauss_newton_small(model, theta0, t, d, radius, small, batched)
-        relative_step = scaled_step / scaled_theta.clamp_min(tiny)
-        if self.evaluates_trials:
-            ftol_hit = active & t.accepted & model_small & _ftol_hit(t.actual, t.predicted, model.loss, o["ftol"])
-            code = torch.where(ftol_hit & (code == 0), torch.full_like(code, 1), code)
-            st["stop_value"] = torch.where(ftol_hit, t.actual / model.loss.clamp_min(tiny), st["stop_value"])
-            xtol_hit = small & (code == 0) & (t.actual >= 0)
-            code = torch.where(xtol_hit, torch.full_like(code, 2), code)
-            st["stop_value"] = torch.where(xtol_hit, relative_step, st["stop_value"])
-            code = self._degenerate(st, model, code, (ftol_hit | xtol_hit) & _is_converged(code))
-        else:  # judged at the next evaluation, when the loss at the new point is known
-            st["check_previous"] = active & t.accepted
-            st["previous_loss"] = model.loss.clone()
-            st["previous_predicted"] = t.predicted.clone()
-            st["previous_short"] = small
-            st["previous_step"] = relative_step
-            st["previous_model_small"] = model_small
-        code = self._stall_tests(st, model, code, theta0, t, active)
-        st["stop_code"] = code
-        if "check_previous" in st:
-            st["check_previous"] = st["check_previous"] & (code == 0)
-        return code
-
-    def _gauss_newton_small(
-        self, model: QuadraticModel, theta0: Tensor, t: _Trials, d: Tensor, radius: Tensor, small: Tensor, batched: bool
-    ) -> tuple[Tensor, Tensor]:
-        """Whether the model's Gauss-Newton step (pinned components removed) is short as well, and
-        whether its predicted reduction is small; returns the narrowed ``small`` and ``model_small``."""
-        # a step can be short, or reduce the loss little, because it is damped or cut, not because θ
-        # has converged: the model's Gauss-Newton step (pinned components removed) must be as short,
-        # and its predicted reduction as small, for xtol and ftol to fire
-        batch = model.loss.shape[0]
-        key = t.pinned.cpu().numpy().tobytes()
-        masked = t.masked_models.get(key) or _masked(model, (~t.pinned).to(model.grad.dtype))
-        if isinstance(model.factor, JacobianOperator):
-            self._scatter(theta0, batched, batch)
-        gn = la.solve_least_squares(masked)
-        small = small & ((d * gn).norm(dim=-1) <= radius)
-        model_small = _reduction(masked, gn) <= self.defaults["ftol"] * model.loss
-        self._scatter(t.theta, batched, batch)
-        return small, model_small
-
-    def _stall_tests(
-        self, st: dict, model: QuadraticModel, code: Tensor, theta0: Tensor, t: _Trials, active: Tensor
-    ) -> Tensor:
-        """Count the failed steps and apply the step_collapse, zero_step and no_progress tests to the
-        problems whose step failed; returns the stop codes ``(B,)``."""
-        failed = active & ~t.accepted
-        st["n_failed"] = torch.where(failed, st["n_failed"] + 1, torch.zeros_like(st["n_failed"]))
-        theta_norm = theta0.norm(dim=-1)
-        floor = max(self.defaults["xtol"], torch.finfo(model.grad.dtype).eps)
-        collapsed = failed & (code == 0) & ~t.zero_step & (t.last_step.norm(dim=-1) <= floor * (floor + theta_norm))
-        code = torch.where(collapsed, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
-        if "start_cosine" in st:
-            st["stop_value"] = torch.where(collapsed, st["start_cosine"].to(st["stop_value"]), st["stop_value"])
-        zero_hit = failed & (code == 0) & t.zero_step
-        code = torch.where(zero_hit, torch.full_like(code, STOP_TESTS.index("zero_step")), code)
-        stuck = failed & (code == 0) & (st["n_failed"] >= self.stall_after)
-        code = torch.where(stuck, torch.full_like(code, STOP_TESTS.index("no_progress")), code)
-        if self.short_step_stall and self.evaluates_trials:
-            # accepted steps that no longer move θ (xtol did not fire: the Gauss-Newton step is not short)
-            d = _column_scale(model)
-            scaled_step, scaled_theta = (d * (t.theta - theta0)).norm(dim=-1), (d * theta0).norm(dim=-1)
-            short = active & t.accepted & (code == 0) & (scaled_step <= floor * (floor + scaled_theta))
-            count = st.get("n_short", torch.zeros_like(st["n_failed"])).to(st["n_failed"])
-            st["n_short"] = torch.where(short, count + 1, torch.zeros_like(count))
-            crawled = short & (st["n_short"] >= self.stall_after)
-            code = torch.where(crawled, torch.full_like(code, STOP_TESTS.index("step_collapse")), code)
-            rel = scaled_step / scaled_theta.clamp_min(torch.finfo(model.grad.dtype).tiny)
-            st["stop_value"] = torch.where(crawled, rel.to(st["stop_value"]), st["stop_value"])
-        return code
-
     def _stopped_step(self, closure: Closure, st: dict) -> Tensor:
         """Every problem has stopped: one loss-only evaluation, no step."""
         batch = st["batch"]
-        loss = self._evaluate_loss(closure, batch, st.get("last_batched", True), "after every problem stopped")
+        loss = self._evaluator.evaluate_loss(
+            closure, batch, st.get("last_batched", True), "after every problem stopped"
+        )
         code = st["stop_code"]
-        decision = torch.where(_is_converged(code), torch.full_like(code, CONVERGED), torch.full_like(code, REJECTED))
+        decision = torch.where(is_converged(code), torch.full_like(code, CONVERGED), torch.full_like(code, REJECTED))
         zeros = torch.zeros_like(loss)
         nan = torch.full_like(loss, math.nan)
         length = nan if "step_length" in st else None
@@ -1092,89 +704,6 @@ class LeastSquaresOptimizer(Optimizer):
         st["last_batched"] = batched
         st["last_stop_code"] = st["stop_code"].clone()
 
-    def _trial_step(
-        self,
-        model: QuadraticModel,
-        cache: dict,
-        st: dict,
-        theta0: Tensor,
-        lower: Tensor,
-        upper: Tensor,
-        pinned: Tensor,
-        lr: Tensor,
-    ) -> tuple[Tensor, Tensor]:
-        """The leaf's step for one trial, scaled by the groups' ``lr``; :meth:`compute_step` runs once.
-
-        A second-order step can push a component on a bound outward even where the gradient points
-        inward; clamping it would bend the step (often into a predicted rise, whose feasible fraction
-        is zero).  Such components are pinned (removed from the model) for the later trials of this
-        step and, while they stay on that bound, for the next steps (``state["bound_pins"]``); this
-        trial's step has them zeroed and is rescaled along what is left to the model's minimiser
-        (at most its own length; zero if what is left is no descent direction).  A pin held over from
-        an earlier step is released when the model's gradient at the new point, ``g + 2Gε``, no longer
-        pushes the component outward.  Returns the step and the pinned mask.
-        """
-        on_lower, on_upper = theta0 <= lower, theta0 >= upper
-        held = torch.zeros_like(pinned)
-        carried = st.get("bound_pins")
-        if carried is not None and carried.shape == pinned.shape:
-            held = carried.to(pinned.device) & (on_lower | on_upper) & ~pinned
-        pinned = pinned | held
-        key = pinned.cpu().numpy().tobytes()
-        free = (~pinned).to(model.grad.dtype)
-        if key not in cache:
-            cache[key] = _masked(model, free)
-        raw = self.compute_step(cache[key], st) * free * lr
-        raw = torch.where(torch.isfinite(raw), raw, torch.zeros_like(raw))
-        outward = (on_lower & (raw < 0)) | (on_upper & (raw > 0))
-        bent = outward.any(-1)
-        if bent.any():
-            d = raw.masked_fill(outward, 0.0)
-            slope, curv = la.bdot(model.grad, d), model.curvature(d)
-            descent = (slope < 0) & (curv > 0)
-            alpha = torch.where(descent, -slope / (2.0 * torch.where(descent, curv, torch.ones_like(curv))), 0.0)
-            raw = torch.where(bent[:, None], alpha.clamp(max=1.0)[:, None] * d, raw)
-        if held.any():  # a held pin is released once the model at the new point pulls the component inward
-            pull = model.grad + 2.0 * _gram_times(model, raw)
-            held = held & ((on_lower & (pull > 0)) | (on_upper & (pull < 0)))
-        st["bound_pins"] = held | outward
-        return raw, pinned | outward
-
-    def _check_current(self, model: QuadraticModel, batched: bool) -> None:
-        ok = torch.isfinite(model.loss) & torch.isfinite(model.grad).all(-1)
-        if model._gram is not None:
-            ok = ok & torch.isfinite(model._gram).flatten(1).all(-1)
-        if isinstance(model.factor, Tensor):
-            ok = ok & torch.isfinite(model.factor).flatten(1).all(-1)
-        if model.qtr is not None:
-            ok = ok & torch.isfinite(model.qtr).all(-1)
-        if not ok.all():
-            bad = [int(i) for i in torch.nonzero(~ok).flatten()]
-            where = f" for problem(s) {bad}" if batched else ""
-            raise NonFiniteLossError(
-                f"{type(self).__name__}: the loss (or its gradient/Gram matrix) is not finite at the "
-                f"current parameters{where}; the simulation probably diverged there. "
-                f"Parameters were left unchanged.",
-                bad,
-            )
-
-    @staticmethod
-    def _project(theta: Tensor, step: Tensor, lower: Tensor, upper: Tensor, model: QuadraticModel) -> Tensor:
-        s = torch.minimum(torch.maximum(theta + step, lower), upper) - theta
-        bent = _reduction(model, s) < 0
-        if bent.any():
-            # largest t in [0, 1] keeping theta + t*step in the box
-            room = torch.where(
-                step > 0, upper - theta, torch.where(step < 0, lower - theta, torch.full_like(step, math.inf))
-            )
-            ratio = torch.where(step != 0, room / step, torch.full_like(step, math.inf)).clamp_min(0.0)
-            t = ratio.amin(-1).clamp(max=1.0)
-            t = torch.where(torch.isfinite(t), t, torch.ones_like(t))
-            s2 = torch.minimum(torch.maximum(theta + t[:, None] * step, lower), upper) - theta
-            s = torch.where(bent[:, None], s2, s)
-        return s
-
-    # --------------------------------------------------------------- logging
     def last_step_info(self) -> StepInfo | None:
         """The :class:`StepInfo` of the last :meth:`step`, or ``None`` before the first."""
         params = self._params()
@@ -1207,207 +736,10 @@ class LeastSquaresOptimizer(Optimizer):
             n_steps=int(st["n_steps"]),
             n_accepted=out(st["n_accepted"]),
             n_rejected=out(st["n_rejected"]),
-            **self._status_fields(st, batched),
+            **self._stops.status_fields(st, batched),
         )
 
-    def _status_fields(self, st: dict, batched: bool) -> dict:
-        codes = st.get("last_stop_code", torch.zeros_like(st["last_decision"])).tolist()
-        values = st.get("stop_value", torch.zeros(len(codes))).tolist()
-        decisions = st["last_decision"].tolist()
-        failed = st["n_failed"].tolist() if "n_failed" in st else [0] * len(codes)
-        short = st["n_short"].tolist() if "n_short" in st else [0] * len(codes)
-        ranks = list(zip(st["stop_rank"].tolist(), st["start_rank"].tolist())) if "stop_rank" in st else None
-        status, tests, messages = [], [], []
-        for i, (c, v, d, n, k) in enumerate(zip(codes, values, decisions, failed, short)):
-            if STOP_TESTS[c] == "degenerate" and ranks is not None:
-                v = ranks[i]
-            test = STOP_TESTS[c]
-            status.append("running" if c == 0 else "converged" if c in _CONVERGED_CODES else "stalled")
-            tests.append(test)
-            messages.append(self._message(test, v, d, int(n), crawled=int(k) >= self.stall_after))
-        if batched:
-            return {"status": tuple(status), "stop_test": tuple(tests), "message": tuple(messages)}
-        return {"status": status[0], "stop_test": tests[0], "message": messages[0]}
-
-    def _message(self, test: str | None, value: Any, decision: int, n_failed: int, crawled: bool = False) -> str:
+    def tolerances(self) -> Tolerances:
+        """The stopping tolerances of this optimizer, as the messages quote them."""
         o = self.defaults
-        name = type(self).__name__
-        if test is None:
-            if decision == ACCEPTED:
-                return f"{name}: step accepted"
-            return (
-                f"{name}: step rejected, every trial failed to lower the loss ({n_failed} step(s) in a row; "
-                f"stalled after {self.stall_after}); θ kept"
-            )
-        if test == "ftol":
-            return (
-                f"converged (ftol): the last step lowered the loss by {value:.2e} of itself and the model "
-                f"predicted no more than ftol={o['ftol']:g} either"
-            )
-        if test == "xtol":
-            return (
-                f"converged (xtol): the last step changed θ by {value:.2e} of ‖θ‖ (scaled by J's column "
-                f"norms), within xtol={o['xtol']:g}, and so would the model's Gauss-Newton step"
-            )
-        if test == "gtol":
-            return (
-                f"converged (gtol): the projected gradient is orthogonal to the residual to within "
-                f"gtol={o['gtol']:g} (largest cosine {value:.2e}, or a zero loss/gradient)"
-            )
-        if test == "degenerate":
-            rank, start = value if isinstance(value, tuple) else ("?", "?")
-            return (
-                "stalled (degenerate): a convergence test holds here (the gradient orthogonal to the residual, or "
-                f"steps that no longer lower the loss), but J has lost rank on the way (pseudo-rank {rank}, {start} "
-                "at the start) at a residual far from zero: the model degenerates here (parameters running off to "
-                "an asymptote, an exponential that underflowed), which is no minimum; check θ for huge entries and "
-                "start elsewhere"
-            )
-        if test == "step_collapse" and crawled:
-            return (
-                f"stalled (step_collapse): {self.stall_after} accepted steps in a row moved θ by no more than "
-                f"max(xtol, eps) of ‖θ‖ (scaled by J's column norms; the last {value:.2e}) while the model's "
-                "Gauss-Newton step is longer: the line search keeps only a vanishing fraction of the direction "
-                "(a curved valley, a plateau or an ill-conditioned J), so no test confirms convergence"
-            )
-        if test == "step_collapse":
-            return (
-                "stalled (step_collapse): the trial steps shrank to nothing without lowering the loss; the "
-                "gradient or Jacobian is probably inaccurate (check it against central finite differences) "
-                "or the loss is too noisy at this scale (e.g. round-off near a minimum); the largest gradient "
-                f"cosine at the start point was {value:.2e}, gtol={o['gtol']:g}"
-            )
-        if test == "curvature":
-            return (
-                "stalled (curvature): sᵀy ≤ 0 along the last step, the BFGS update is undefined (the loss is "
-                "not convex there); DampedBFGS goes on in such cases"
-            )
-        if test == "no_progress":
-            return (
-                f"stalled (no_progress): {self.stall_after} steps in a row had every trial rejected; the "
-                "local model does not describe the loss (inaccurate derivatives, noise, or a non-smooth loss)"
-            )
-        if test == "flat":
-            return (
-                "stalled (flat): the Jacobian is zero here, the residuals do not depend on θ (a plateau, e.g. "
-                "an exponential that underflowed, or a closure that ignores the parameters): no derivative "
-                "can point anywhere; start elsewhere"
-            )
-        return (
-            "stalled (zero_step): the update rule gives no step, or the bounds cut it to nothing, although "
-            "the projected gradient is not zero (no positive curvature along the direction, every singular "
-            "value below the cut-off, or a step pointing out of the box)"
-        )
-
-
-def _is_converged(code: Tensor) -> Tensor:
-    return (code >= 1) & (code <= 3)
-
-
-def _ftol_hit(actual: Tensor, predicted: Tensor, loss: Tensor, ftol: float) -> Tensor:
-    if ftol == 0:
-        return torch.zeros_like(loss, dtype=torch.bool)
-    bound = ftol * loss
-    # the model must have been right too (gain ratio above ¼, as scipy's least_squares asks): a reduction
-    # lost in round-off where the model predicted one is no convergence
-    agrees = actual >= 0.25 * predicted
-    return torch.isfinite(actual) & (actual >= 0) & agrees & (actual <= bound) & (predicted.abs() <= bound)
-
-
-def _column_scale(model: QuadraticModel) -> Tensor:
-    """``Dⱼ = ‖Jⱼ‖ = √Gⱼⱼ`` ``(B, p)`` (1 where a column vanishes, and everywhere for a matrix-free model)."""
-    if isinstance(model.factor, JacobianOperator):
-        return torch.ones_like(model.grad)
-    d = model.gram_diagonal().clamp_min(0.0).sqrt()
-    return torch.where(d > 0, d, torch.ones_like(d))
-
-
-def _gradient_cosine(model: QuadraticModel, gproj: Tensor) -> Tensor:
-    """``maxⱼ |(Pg)ⱼ| / (2 ‖r‖ ‖Jⱼ‖)`` ``(B,)``; 0 where the projected gradient vanishes, inf where the
-    column norms are not known (matrix-free) or zero against a non-zero gradient entry."""
-    zero = (gproj == 0).all(-1)
-    if isinstance(model.factor, JacobianOperator):
-        cos = torch.full_like(model.loss, math.inf)
-    else:
-        cols = model.gram_diagonal().clamp_min(0.0).sqrt()
-        denom = 2.0 * model.loss.clamp_min(0.0).sqrt()[:, None] * cols
-        ratio = torch.where(
-            denom > 0,
-            gproj.abs() / torch.where(denom > 0, denom, torch.ones_like(denom)),
-            torch.where(gproj == 0, torch.zeros_like(gproj), torch.full_like(gproj, math.inf)),
-        )
-        cos = ratio.amax(-1)
-    return torch.where(zero, torch.zeros_like(cos), cos)
-
-
-def _check_qtr(factor: Tensor, qtr: Tensor, grad: Tensor, name: str) -> None:
-    """``grad = 2 Rᵀ qtr`` must hold (to round-off) for a model that carries ``qtr``."""
-    rebuilt = 2.0 * (factor.transpose(-1, -2) @ qtr.unsqueeze(-1)).squeeze(-1)
-    scale = 2.0 * factor.flatten(1).norm(dim=-1) * qtr.norm(dim=-1)
-    tol = torch.finfo(grad.dtype).eps ** 0.5 * scale
-    bad = (rebuilt - grad).norm(dim=-1) > tol
-    if bad.any():
-        raise ValueError(
-            f"{name}: QuadraticModel.qtr does not match its grad (grad ≠ 2 Rᵀ qtr) for problem(s) "
-            f"{[int(i) for i in torch.nonzero(bad).flatten()]}: give qtr only for an exact Gauss-Newton model "
-            "(G = RᵀR of the loss's own residuals), else leave it None"
-        )
-
-
-def _check_robust(robust: Any) -> Any:
-    if robust is None:
-        return None
-    from .robust import RobustLoss, TrivialLoss, robust_loss
-
-    if not isinstance(robust, (str, RobustLoss)):
-        raise ValueError(
-            f"'robust' must be a name ('huber', 'soft_l1', 'cauchy', 'linear'), a RobustLoss or None, "  # noqa: TRY004
-            f"got {type(robust).__name__}"
-        )
-    loss = robust_loss(robust)
-    return None if type(loss) is TrivialLoss and loss.scale == 1.0 else loss
-
-
-def _check_weights(weights: Any) -> Any:
-    if weights is None:
-        return None
-    blocks = tuple(weights) if isinstance(weights, (tuple, list)) else (weights,)
-    out = []
-    for w in blocks:
-        w = torch.as_tensor(w).detach()
-        if w.is_complex() or not w.is_floating_point() and w.dtype not in (torch.int32, torch.int64):
-            raise ValueError(f"'weights' must be real numbers, got dtype {w.dtype}")
-        if not torch.isfinite(w).all() or (w < 0).any():
-            raise ValueError("'weights' must be finite and non-negative")
-        out.append(w.to(torch.get_default_dtype()) if not w.is_floating_point() else w)
-    return tuple(out) if isinstance(weights, (tuple, list)) else out[0]
-
-
-def _kw(ref: Tensor) -> dict:
-    return {"dtype": ref.dtype, "device": ref.device}
-
-
-def _reduction(model: QuadraticModel, s: Tensor) -> Tensor:
-    """Predicted reduction ``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` (without adding and removing ``L``)."""
-    return -(la.bdot(model.grad, s) + model.curvature(s))
-
-
-def _gram_times(model: QuadraticModel, v: Tensor) -> Tensor:
-    """``G v`` ``(B, p)``, through the factor (``Rᵀ(R v)``) where the model carries one."""
-    if model.factor is not None and model._gram is None:
-        if isinstance(model.factor, JacobianOperator):
-            return model.factor.rmv(model.factor.mv(v))
-        return (model.factor.transpose(-1, -2) @ (model.factor @ v.unsqueeze(-1))).squeeze(-1)
-    return (model.gram @ v.unsqueeze(-1)).squeeze(-1)
-
-
-def _masked(model: QuadraticModel, free: Tensor) -> QuadraticModel:
-    """The model with the components where ``free == 0`` removed (their entries of g, rows and
-    columns of G and columns of the factor zeroed)."""
-    gram = None if model._gram is None else model._gram * free[:, :, None] * free[:, None, :]
-    factor = None
-    if isinstance(model.factor, JacobianOperator):
-        factor = model.factor.masked(free)
-    elif model.factor is not None:
-        factor = model.factor * free[:, None, :]
-    return QuadraticModel(model.loss, model.grad * free, gram, factor, model.qtr)
+        return Tolerances(o["ftol"], o["xtol"], o["gtol"], self.stall_after)

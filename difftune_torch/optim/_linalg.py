@@ -5,6 +5,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ._jacobian import JacobianOperator
+from .quadratic_model import QuadraticModel
+
 
 def bdot(a: Tensor, b: Tensor) -> Tensor:
     """Row-wise dot product of two ``(B, p)`` tensors -> ``(B,)``."""
@@ -14,11 +17,6 @@ def bdot(a: Tensor, b: Tensor) -> Tensor:
 def bmv(m: Tensor, v: Tensor) -> Tensor:
     """Batched matrix-vector product ``(B, p, p) @ (B, p) -> (B, p)``."""
     return (m @ v.unsqueeze(-1)).squeeze(-1)
-
-
-def quad(m: Tensor, v: Tensor) -> Tensor:
-    """``vᵀ M v`` row-wise -> ``(B,)``."""
-    return bdot(v, bmv(m, v))
 
 
 def symmetrize(m: Tensor) -> Tensor:
@@ -43,10 +41,7 @@ def pinv_solve(gram: Tensor, rhs: Tensor, rcond: float) -> Tensor:
     minimum-norm least-squares solution instead of an error or a NaN.
     """
     evals, evecs = torch.linalg.eigh(symmetrize(gram))
-    keep = kept_directions(evals, rcond)
-    inv = torch.where(keep, 1.0 / torch.where(keep, evals, torch.ones_like(evals)), torch.zeros_like(evals))
-    coeff = (evecs.transpose(-1, -2) @ rhs.unsqueeze(-1)).squeeze(-1) * inv
-    return bmv(evecs, coeff)
+    return _pinv_apply(evals, evecs, rhs, rcond)
 
 
 def damped_solve(gram: Tensor, damping: Tensor, rhs: Tensor) -> Tensor:
@@ -84,6 +79,24 @@ def svd_of(model) -> tuple[Tensor, Tensor, Tensor]:
         cached = torch.linalg.svd(model.factor, full_matrices=False)
         model._svd = cached
     return cached
+
+
+def eigh_of(model) -> tuple[Tensor, Tensor]:
+    """Eigen-decomposition ``(λ, V)`` (ascending) of ``model.gram`` ``(B, p, p)``, computed once per model
+    object: a model without a factor derives every solve from it, as one with a factor does from
+    :func:`svd_of`."""
+    cached = getattr(model, "_eigh", None)
+    if cached is None:
+        cached = torch.linalg.eigh(symmetrize(model.gram))
+        model._eigh = cached
+    return cached
+
+
+def _pinv_apply(evals: Tensor, evecs: Tensor, rhs: Tensor, rcond: float) -> Tensor:
+    keep = kept_directions(evals, rcond)
+    inv = torch.where(keep, 1.0 / torch.where(keep, evals, torch.ones_like(evals)), torch.zeros_like(evals))
+    coeff = (evecs.transpose(-1, -2) @ rhs.unsqueeze(-1)).squeeze(-1) * inv
+    return bmv(evecs, coeff)
 
 
 def _is_operator(factor) -> bool:
@@ -140,7 +153,8 @@ def solve_least_squares(model, rcond: float | None = None) -> Tensor:
         return cgls(factor, -model.qtr)
     if factor is None:
         p = model.grad.shape[-1]
-        return -0.5 * pinv_solve(model.gram, model.grad, default_rcond(p, model.grad.dtype) if rcond is None else rcond)
+        cut = default_rcond(p, model.grad.dtype) if rcond is None else rcond
+        return -0.5 * _pinv_apply(*eigh_of(model), model.grad, cut)
     k, p = factor.shape[-2:]
     if rcond is None:
         rcond = default_rcond_svd(k, p, factor.dtype)
@@ -161,7 +175,7 @@ def pseudo_rank(model) -> Tensor:
     (eigenvalues of ``G`` with ``gram`` only) ``(B,)``, the rank its Gauss-Newton step works with."""
     factor = model.factor
     if factor is None:
-        evals = torch.linalg.eigvalsh(symmetrize(model.gram))
+        evals = eigh_of(model)[0]
         cut = default_rcond(evals.shape[-1], evals.dtype)
         return kept_directions(evals, cut).sum(-1)
     k, p = factor.shape[-2:]
@@ -183,7 +197,7 @@ def gauss_newton_spectrum(model, rcond: float | None = None) -> tuple[Tensor, Te
         return None
     if factor is None:
         p = model.grad.shape[-1]
-        evals, evecs = torch.linalg.eigh(symmetrize(model.gram))
+        evals, evecs = eigh_of(model)
         evals, basis = evals.flip(-1), evecs.flip(-1)
         cut = default_rcond(p, model.grad.dtype) if rcond is None else rcond
         keep = kept_directions(evals, cut)
@@ -255,7 +269,7 @@ def _spectral_model(model) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         keep = kept_directions(sv, default_rcond_svd(k, p, sv.dtype))
         a = sv * (u.transpose(-1, -2) @ model.qtr.unsqueeze(-1)).squeeze(-1)
         return sv * sv, a, vh.transpose(-1, -2), keep
-    evals, evecs = torch.linalg.eigh(symmetrize(model.gram))
+    evals, evecs = eigh_of(model)
     evals = evals.clamp_min(0.0)
     keep = kept_directions(evals, default_rcond(evals.shape[-1], evals.dtype))
     a = 0.5 * (evecs.transpose(-1, -2) @ model.grad.unsqueeze(-1)).squeeze(-1)
@@ -388,3 +402,29 @@ def trf_trust_region_step(
     stretch = damped & (length > 0)
     rescale = torch.where(stretch, radius / torch.where(length > 0, length, torch.ones_like(length)), 1.0)
     return -bmv(basis, coeff * rescale[:, None]), lam
+
+
+def reduction(model: QuadraticModel, s: Tensor) -> Tensor:
+    """Predicted reduction ``L − L̃(θ + s) = −(gᵀs + sᵀGs)`` (without adding and removing ``L``)."""
+    return -(bdot(model.grad, s) + model.curvature(s))
+
+
+def gram_times(model: QuadraticModel, v: Tensor) -> Tensor:
+    """``G v`` ``(B, p)``, through the factor (``Rᵀ(R v)``) where the model carries one."""
+    if model.factor is not None and model._gram is None:
+        if isinstance(model.factor, JacobianOperator):
+            return model.factor.rmv(model.factor.mv(v))
+        return (model.factor.transpose(-1, -2) @ (model.factor @ v.unsqueeze(-1))).squeeze(-1)
+    return (model.gram @ v.unsqueeze(-1)).squeeze(-1)
+
+
+def masked(model: QuadraticModel, free: Tensor) -> QuadraticModel:
+    """The model with the components where ``free == 0`` removed (their entries of g, rows and
+    columns of G and columns of the factor zeroed)."""
+    gram = None if model._gram is None else model._gram * free[:, :, None] * free[:, None, :]
+    factor = None
+    if isinstance(model.factor, JacobianOperator):
+        factor = model.factor.masked(free)
+    elif model.factor is not None:
+        factor = model.factor * free[:, None, :]
+    return QuadraticModel(model.loss, model.grad * free, gram, factor, model.qtr)
