@@ -79,9 +79,11 @@ def _hydra_app(cfg: DictConfig) -> None:
             raise SystemExit(130) from None
         raise
     unit = f" {summary['rmse_unit']}" if summary.get("rmse_unit") else ""
+    count = summary["iterations"]
+    status = summary["status"] + (f" ({summary['stop_test']})" if summary.get("stop_test") else "")
     print(
-        f"{summary['experiment']} / {summary['optimizer']}: {summary['iterations']} iterations, "
-        f"status {summary['status']}, RMSE {summary['initial_rmse']:.4g} -> {summary['final_rmse']:.4g}{unit} "
+        f"{summary['experiment']} / {summary['optimizer']}: {count} iteration{'' if count == 1 else 's'}, "
+        f"status {status}, RMSE {summary['initial_rmse']:.4g} -> {summary['final_rmse']:.4g}{unit} "
         f"in {summary['wall_time_s']:.1f} s\n"
         f"{_gains_line(summary)}\n"
         f"results: {output_dir / 'results.json'}"
