@@ -27,7 +27,9 @@ from torchdiffeq import odeint
 
 from .config import DTYPES, register_configs, validate
 from .controllers.base import Controller
+from .ensemble import Member, NominalLoop, draw_members, heldout_summary, member_problem
 from .loss import TrackingLoss
+from .margins import DelayMarginGuard
 from .rollout import ClosedLoopTrajectory, DiscretePlant, ODEPlant, Plant
 from .run_options import RunOptions
 from .systems.base import IntegratedSystem, System
@@ -53,6 +55,12 @@ class Experiment:
     simulate: Callable[[Controller], ClosedLoopTrajectory] | None = None
     #: Trials, per-trial gains and compilation, as the config set them.
     options: RunOptions = field(default_factory=RunOptions)
+    #: The nominal plant's loop on the physical state (margins and the nominal RMSE are measured on it).
+    nominal: NominalLoop | None = None
+    #: ``heldout(gains) -> dict``: the gains on ``experiment.ensemble.heldout`` fresh members, or ``None``.
+    heldout: Callable[[torch.Tensor], dict] | None = None
+    #: The members tuned together (``experiment.ensemble``), or ``None`` for the nominal plant alone.
+    members: list[Member] | None = None
 
 
 def config_dir() -> str:
@@ -167,9 +175,8 @@ def _check_ode_method(method: str, device: torch.device, dtype: torch.dtype) -> 
         ) from error
 
 
-def _build_plant(
-    cfg: DictConfig, model: System, options: RunOptions, device: torch.device, dtype: torch.dtype
-) -> Plant:
+def _plant_system(cfg: DictConfig, model: System, device: torch.device, dtype: torch.dtype) -> System:
+    """The system the plant simulates: ``experiment.plant.system`` (model mismatch), else the model."""
     exp = cfg.experiment
     plant_system = model
     if exp.plant.system is not None:
@@ -178,9 +185,25 @@ def _build_plant(
             raise ValueError(
                 f"config error at 'experiment.plant.system': must be a System with the model's {model.state_dim} states"
             )
+    return plant_system
+
+
+def _build_plant(
+    cfg: DictConfig,
+    model: System,
+    options: RunOptions,
+    device: torch.device,
+    dtype: torch.dtype,
+    plant_system: System | None = None,
+    compile: bool | None = None,
+) -> Plant:
+    exp = cfg.experiment
+    if plant_system is None:
+        plant_system = _plant_system(cfg, model, device, dtype)
+    compile = options.compile if compile is None else compile
     if exp.plant.kind == "ode":
         _check_ode_method(exp.plant.method, device, dtype)
-        if options.compile and exp.plant.method not in ODEPlant.COMPILABLE_METHODS:
+        if compile and exp.plant.method not in ODEPlant.COMPILABLE_METHODS:
             raise ValueError(
                 f"config error at 'compile': compile=true needs plant method one of {ODEPlant.COMPILABLE_METHODS}, "
                 f"got experiment.plant.method={exp.plant.method!r}"
@@ -192,10 +215,10 @@ def _build_plant(
                 substeps=exp.plant.substeps,
                 rtol=exp.plant.rtol,
                 atol=exp.plant.atol,
-                compile=options.compile,
+                compile=compile,
             )
     else:
-        plant = DiscretePlant(plant_system, compile=options.compile)
+        plant = DiscretePlant(plant_system, compile=compile)
     if exp.plant.wrapper is not None:
         wrap = _build(exp.plant.wrapper, "experiment.plant.wrapper")
         try:
@@ -274,10 +297,62 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
     if options.trials > 1:
         x0 = x0.expand(options.trials, -1).clone()
     experiment = Experiment(exp.name, model, plant, controller, samples, times, x0, loss, options=options)
+    experiment.nominal = NominalLoop(plant, model, controller, samples, x0.reshape(-1, x0.shape[-1])[0], times, loss)
+    _build_ensemble(cfg, experiment, device, dtype)
     if exp.estimator is not None:
         factory = _build(exp.estimator, "experiment.estimator")
         experiment.simulate = factory(experiment)
     return experiment
+
+
+def _build_ensemble(cfg: DictConfig, experiment: Experiment, device: torch.device, dtype: torch.dtype) -> None:
+    """``experiment.ensemble`` and ``experiment.plant.delay``: the members ride on the trial batch
+    (:func:`~difftune_torch.ensemble.member_problem`), and ``heldout`` measures gains on fresh ones."""
+    exp = cfg.experiment
+    ens = exp.ensemble
+    delay = int(exp.plant.delay)
+    if ens.members == 1 and delay == 0 and ens.heldout == 0:
+        return
+    nominal = experiment.nominal
+    plant_system = _plant_system(cfg, experiment.model, device, dtype)
+    if plant_system is experiment.model and isinstance(plant_system, IntegratedSystem):
+        plant_system = plant_system.system  # the plant integrates the system itself
+
+    def make_plant(system: System, compile: bool) -> Plant:
+        return _build_plant(cfg, experiment.model, experiment.options, device, dtype, system, compile)
+
+    dt = float(exp.dt)
+    if ens.heldout > 0:
+        fresh = draw_members(ens, int(ens.heldout), 2 * int(ens.seed) + 1, delay, nominal_first=False)
+        args = (fresh, plant_system, make_plant, nominal.controller, nominal.reference, nominal.x0)
+
+        def heldout(gains: torch.Tensor) -> dict:
+            with _default_dtype(dtype), torch.no_grad():
+                return heldout_summary(*args, nominal.times, nominal.loss, gains)
+
+        experiment.heldout = heldout
+    if ens.members == 1 and delay == 0:
+        return
+    members = draw_members(ens, int(ens.members), 2 * int(ens.seed), delay)
+    nominal.delay = delay
+    with _keyed("experiment.ensemble"):
+        problem = member_problem(
+            members,
+            plant_system,
+            make_plant,
+            experiment.controller,
+            experiment.reference,
+            nominal.x0,
+            dt,
+            model=experiment.model,
+            loss=experiment.loss,
+            worst=ens.worst,
+            compile=experiment.options.compile,
+        )
+    experiment.model, experiment.plant, experiment.controller = problem.model, problem.plant, problem.controller
+    experiment.reference, experiment.x0, experiment.loss = problem.reference, problem.x0, problem.loss
+    experiment.options = problem.options
+    experiment.members = members
 
 
 def build_optimizer(cfg: DictConfig, controller: Controller) -> torch.optim.Optimizer:
@@ -313,4 +388,16 @@ def build_tuner(cfg: DictConfig) -> tuple[Experiment, Tuner]:
         chunk_size=cfg.chunk_size,
         options=experiment.options,
     )
+    if cfg.get("delay_margin", 0) > 0:
+        nominal = experiment.nominal
+        tuner.delay_guard = DelayMarginGuard(
+            nominal.plant,
+            nominal.controller,
+            nominal.reference,
+            nominal.x0,
+            nominal.times,
+            nominal.loss,
+            int(cfg.delay_margin),
+            compile=experiment.options.compile,
+        )
     return experiment, tuner

@@ -70,6 +70,9 @@ class PlantConfig:
     # Wraps the built plant: a _target_ node with _partial_: true called with the plant,
     # e.g. difftune_torch.systems.quadrotor.SO3ProjectedPlant (plant=ode_rk4_so3).
     wrapper: Any = None
+    # Actuation delay in whole samples: the control computed at sample k acts from sample k + delay
+    # (the first control held until then); the sensitivities' model carries the pending controls.
+    delay: int = 0
 
 
 @dataclass
@@ -84,6 +87,27 @@ class LossConfig:
     # and its scale, in the units of the weighted error.
     robust: str | None = None
     robust_scale: float = 1.0
+
+
+@dataclass
+class EnsembleConfig:
+    """Tuning one gain set for several plants at once (``members``), and judging it on fresh ones (``heldout``)."""
+
+    #: Plants tuned together, sharing the gains; member 0 is the nominal plant, the others are drawn from the
+    #: ranges below. 1: the nominal plant alone.
+    members: int = 1
+    #: Uniform ranges [low, high] of the scale of the system's mass and inertia (null: nominal).
+    mass_scale: list[float] | None = None
+    inertia_scale: list[float] | None = None
+    #: Uniform ranges [low, high] of any other numeric parameter of the system, by attribute name.
+    parameters: dict[str, list[float]] = field(default_factory=dict)
+    #: Range [low, high] of whole samples of actuation delay (null: experiment.plant.delay for all).
+    delay_samples: list[int] | None = None
+    #: The loss is the mean over the members; worst: the mean over the k members with the largest loss.
+    worst: int | None = None
+    #: Fresh members (drawn from the same ranges) the initial and the final gains are measured on.
+    heldout: int = 0
+    seed: int = 0
 
 
 @dataclass
@@ -109,6 +133,8 @@ class ExperimentConfig:
     # a _target_ node building a factory ``(Experiment) -> simulate``, or null
     # for full state feedback. ``simulate(controller) -> ClosedLoopTrajectory``.
     estimator: Any = None
+    # Tuning over an ensemble of plants and evaluating on held-out ones (EnsembleConfig).
+    ensemble: EnsembleConfig = field(default_factory=EnsembleConfig)
 
 
 # -- optimizers ------------------------------------------------------------------------------
@@ -247,6 +273,9 @@ class RunConfig:
     compile: bool = False
     #: Continue from ``checkpoint.pt`` in the run directory (start afresh when there is none).
     resume: bool = False
+    #: Delay margin (whole samples) the tuned gains keep: a step whose gains would leave less is
+    #: shortened or refused (stop cause "delay_margin"); 0 turns it off. Margins: difftune_torch.margins.
+    delay_margin: int = 0
 
 
 def register_configs() -> None:
@@ -406,6 +435,7 @@ def validate(cfg: DictConfig) -> None:
             _fail(f"experiment.{key}", "must be a mapping with a _target_ naming the class to build")
     if exp.estimator is not None and (not isinstance(exp.estimator, DictConfig) or "_target_" not in exp.estimator):
         _fail("experiment.estimator", "must be null or a mapping with a _target_ naming the factory to build")
+    _validate_ensemble(cfg)
     opt = cfg.optimizer
     if isinstance(opt, DictConfig) and "_target_" in opt.keys() and OmegaConf.is_missing(opt, "_target_"):
         _fail("optimizer._target_", "is missing: name the optimizer class, e.g. optimizer._target_=torch.optim.Adam")
@@ -416,3 +446,48 @@ def validate(cfg: DictConfig) -> None:
     except Exception as error:
         key = getattr(error, "full_key", None) or "optimizer"
         _fail(str(key), f"{type(error).__name__}: {error}".splitlines()[0])
+
+
+def _check_range(key: str, value, whole: bool = False, positive: bool = False) -> None:
+    if value is None:
+        return
+    values = list(value)
+    if len(values) != 2 or not all(math.isfinite(float(v)) for v in values) or not values[0] <= values[1]:
+        _fail(key, f"must be a range [low, high] of finite numbers with low <= high, got {values}")
+    if whole and any(float(v) != int(v) or v < 0 for v in values):
+        _fail(key, f"must be whole numbers of samples >= 0, got {values}")
+    if positive and values[0] <= 0:
+        _fail(key, f"must be positive scales, got {values}")
+
+
+def _validate_ensemble(cfg: DictConfig) -> None:
+    """The delay margin, the plant's delay and ``experiment.ensemble``: values and how they combine."""
+    if cfg.get("delay_margin", 0) < 0:
+        _fail("delay_margin", f"must be a whole number of samples >= 0 (0: off), got {cfg.delay_margin}")
+    exp = cfg.experiment
+    if exp.plant.get("delay", 0) < 0:
+        _fail("experiment.plant.delay", f"must be a whole number of samples >= 0, got {exp.plant.delay}")
+    ens = exp.get("ensemble")
+    if ens is None:
+        return
+    for key in ("members", "heldout"):
+        least = 1 if key == "members" else 0
+        if ens[key] < least:
+            _fail(f"experiment.ensemble.{key}", f"must be >= {least}, got {ens[key]}")
+    _check_range("experiment.ensemble.mass_scale", ens.mass_scale, positive=True)
+    _check_range("experiment.ensemble.inertia_scale", ens.inertia_scale, positive=True)
+    _check_range("experiment.ensemble.delay_samples", ens.delay_samples, whole=True)
+    for name, value in ens.parameters.items():
+        _check_range(f"experiment.ensemble.parameters.{name}", value)
+    if ens.worst is not None and not 1 <= ens.worst <= ens.members:
+        _fail("experiment.ensemble.worst", f"must be null or in [1, members={ens.members}], got {ens.worst}")
+    augmented = ens.members > 1 or exp.plant.get("delay", 0) > 0
+    if augmented and cfg.trials > 1:
+        _fail("trials", f"must be 1 with an ensemble or a plant delay (the members are the batch), got {cfg.trials}")
+    if (augmented or ens.heldout > 0) and exp.estimator is not None:
+        _fail("experiment.estimator", "an ensemble, held-out members or a plant delay need full state feedback")
+    if augmented and exp.loss.control_weight > 0:
+        _fail(
+            "experiment.loss.control_weight",
+            "must be 0 with an ensemble or a plant delay (the members' losses weight the tracking error only)",
+        )

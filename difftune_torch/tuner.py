@@ -263,6 +263,8 @@ class Tuner:
         #: How the optimizer steps: on the closure (a LeastSquaresOptimizer) or on ``.grad`` (any other).
         self._least_squares = isinstance(optimizer, LeastSquaresOptimizer)
         self._closure = _TunerClosure(self, _theta_order(controller, optimizer)) if self._least_squares else None
+        #: Keeps a delay margin (``margins.DelayMarginGuard``; the run option ``delay_margin``), or ``None``.
+        self.delay_guard = None
         self._cache: Evaluation | None = None
         #: Closed-loop runs and sensitivity propagations done so far (the two costs of tuning).
         self.num_rollouts = 0
@@ -744,6 +746,11 @@ class Tuner:
         if stability_margin and not failed.any():
             _, failed, backtracks = self._margin_backtracks(previous, backtracks, max_backtracks)
             margin = bool(failed.any())
+        if self.delay_guard is not None and not failed.any():  # the run option delay_margin (margins.py)
+            _, lost, backtracks = self.delay_guard.backtracks(self, previous, backtracks, max_backtracks)
+            record["backtracks"] = backtracks
+            if lost.any() and self.delay_guard.refuse(self, previous, record, iteration, iterations, lost):
+                return None
         record["backtracks"] = backtracks
         if failed.any() and not self.per_trial:
             self._stop_at_stability_limit(previous, record, iteration, iterations, max_backtracks, backtracks, margin)
