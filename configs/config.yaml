@@ -28,6 +28,9 @@ chunk_size: null
 compile: false
 # Continue from checkpoint.pt in the run directory: resume=true hydra.run.dir=<the run's dir>
 resume: false
+# The delay margin (whole samples of actuation delay) the tuned gains keep; 0 turns it off. The
+# optimizer preset chooses it: 1 for ls, gn, lm, bfgs, alm, dbfgs; 0 for gd, gdm and the *_paper presets.
+delay_margin: ${oc.select:optimizer.delay_margin,0}
 
 hydra:
   run:

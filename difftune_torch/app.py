@@ -36,8 +36,40 @@ def main(cfg: DictConfig) -> None:
         f"status {summary['status']}, RMSE {summary['initial_rmse']:.4g} -> {summary['final_rmse']:.4g}{unit} "
         f"in {summary['wall_time_s']:.1f} s\n"
         f"{_gains_line(summary)}\n"
+        f"{_margins_line(summary)}"
         f"results: {output_dir / 'results.json'}"
     )
+
+
+def _margins_line(summary: dict) -> str:
+    """``margins (initial -> tuned): delay 10 -> 1 samples, gain scale [0.57, 40.2] -> [0.24, 1], ...``;
+    the held-out members' worst RMSE; empty without margins."""
+    lines = ""
+    margins = summary.get("margins")
+    if margins:
+
+        def text(values: dict) -> tuple[str, str, str]:
+            gain = values.get("gain_margin") or {}
+            scale = f"[{_g(gain.get('lower'))}, {_g(gain.get('upper'))}]"
+            return str(values.get("delay_margin_samples")), scale, _g(values.get("spectral_radius_max"))
+
+        (d0, g0, r0), (d1, g1, r1) = text(margins["initial"]), text(margins["final"])
+        lines += (
+            f"margins (initial -> tuned): delay {d0} -> {d1} samples, gain scale {g0} -> {g1}, "
+            f"spectral radius {r0} -> {r1}\n"
+        )
+    heldout = summary.get("heldout")
+    if heldout:
+        first, last = heldout["initial"], heldout["final"]
+        lines += (
+            f"held-out ({last['members']} members): worst RMSE {_g(first['worst_rmse'], 'inf')} -> {_g(last['worst_rmse'], 'inf')}, "
+            f"diverged {first['diverged']} -> {last['diverged']}\n"
+        )
+    return lines
+
+
+def _g(value, none: str = "n/a") -> str:
+    return none if value is None else f"{value:.4g}"
 
 
 def _gains_line(summary: dict) -> str:

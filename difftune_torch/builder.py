@@ -359,6 +359,7 @@ def build_optimizer(cfg: DictConfig, controller: Controller) -> torch.optim.Opti
     """``cfg.optimizer`` over the controller's gain parameter groups (``name`` is for logs only)."""
     options = OmegaConf.to_container(cfg.optimizer, resolve=True)
     name = options.pop("name")
+    options.pop("delay_margin", None)  # the run's option (cfg.delay_margin), chosen by the preset
     try:
         return instantiate(options, params=controller.gain_param_groups(), _convert_="all")
     except Exception as error:

@@ -146,6 +146,8 @@ class OptimizerConfig:
 
     name: str = MISSING
     _target_: str = MISSING
+    #: The run's ``delay_margin`` this preset chooses (configs/config.yaml reads it; not an optimizer argument).
+    delay_margin: int = 0
 
 
 _D = constructor_default
@@ -247,6 +249,9 @@ class LoggingConfig:
     progress: bool = True
     #: Seconds between TensorBoard flushes.
     flush_secs: int = 10
+    #: The stability margins of the initial and the tuned gains in results.json, the summary and
+    #: TensorBoard (difftune_torch.margins; a few dozen rollouts of the nominal plant).
+    margins: bool = True
 
 
 @dataclass

@@ -14,7 +14,7 @@ from omegaconf import DictConfig
 from .controllers.base import Controller
 from .tuner import TuningResult
 
-__all__ = ["results_summary", "rmse_unit", "write_results"]
+__all__ = ["deployability_summary", "results_summary", "rmse_unit", "write_results"]
 
 
 def results_summary(cfg: DictConfig, experiment, result: TuningResult) -> dict[str, Any]:
@@ -116,3 +116,40 @@ def finite_json(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [finite_json(v) for v in value]
     return value
+
+
+def deployability_summary(cfg: DictConfig, experiment, initial_gains: torch.Tensor, final_gains: torch.Tensor) -> dict:
+    """What tells whether the tuned gains survive the real system, measured on the nominal plant.
+
+    ``initial_rmse_nominal`` / ``final_rmse_nominal`` (the nominal plant's RMSE, beside an
+    ensemble's mean); ``margins.initial`` / ``margins.final`` (:func:`~difftune_torch.margins.stability_margins`,
+    unless ``logging.margins`` is off); ``heldout.initial`` / ``heldout.final`` with
+    ``experiment.ensemble.heldout``; ``members`` (the members tuned together). Per-trial gains
+    are measured at their mean over the trials.
+    """
+    from .delayed_plant import delayed_rollout
+    from .margins import shared_copy, stability_margins, tracking_rmse
+
+    nominal = experiment.nominal
+    if nominal is None:
+        return {}
+    initial = initial_gains.reshape(-1, initial_gains.shape[-1]).double().mean(0).to(initial_gains)
+    final = final_gains.reshape(-1, final_gains.shape[-1]).double().mean(0).to(final_gains)
+    out: dict[str, Any] = {}
+    with torch.no_grad():
+        for key, gains in (("initial_rmse_nominal", initial), ("final_rmse_nominal", final)):
+            controller = shared_copy(nominal.controller, gains)
+            trajectory = delayed_rollout(
+                nominal.plant, controller, nominal.reference, nominal.x0, nominal.times, nominal.delay
+            )
+            out[key] = float(tracking_rmse(nominal.loss, trajectory)[0])
+        if cfg.logging.get("margins", True):
+            common = (nominal.plant, nominal.controller, nominal.reference, nominal.x0, nominal.times, nominal.loss)
+            before = stability_margins(*common, gains=initial, model=nominal.model)
+            after = stability_margins(*common, gains=final, model=nominal.model, initial_rmse=before.rmse)
+            out["margins"] = {"initial": before.as_dict(), "final": after.as_dict()}
+        if experiment.heldout is not None:
+            out["heldout"] = {"initial": experiment.heldout(initial), "final": experiment.heldout(final)}
+    if experiment.members is not None:
+        out["members"] = [member.as_dict() for member in experiment.members]
+    return out

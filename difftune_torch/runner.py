@@ -19,7 +19,7 @@ from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from .config import validate
 from .figures import write_figures
 from .job import default_threads, job_state
-from .results import results_summary, rmse_unit, write_results
+from .results import deployability_summary, results_summary, rmse_unit, write_results
 from .tensorboard_log import Recorder
 from .tuner import Tuner
 
@@ -169,10 +169,13 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
         if save:
             with _writing(checkpoint, "the run finished; results.json was not written"):
                 save_checkpoint(checkpoint, tuner, cfg, extras)
+        deployability = deployability_summary(cfg, experiment, initial_gains, result.final_gains)
+        recorder.log_margins(deployability.get("margins"), result.iterations)
     finally:
         bar.close()
         recorder.close()
     summary = results_summary(cfg, experiment, result)
+    summary.update(deployability)
     if true_rmse is not None:
         summary.update(true_rmse.summary())
         summary.update(_estimation_summary(experiment, tuner))

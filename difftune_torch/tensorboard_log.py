@@ -14,7 +14,10 @@ Tags (``step`` = iteration, 0 = the initial gains):
 - ``diagnostics/spectral_radius_max``, ``diagnostics/unstable_fraction`` (the model-trust
   diagnostic), ``diagnostics/gain_ratio``, ``diagnostics/gradient_cosine``,
   ``diagnostics/model_reducible`` (the stopping measures); the text ``run/status`` names the
-  status and the test that ended the run.
+  status and the test that ended the run;
+- ``margins/delay_margin_samples``, ``margins/gain_margin_lower``, ``margins/gain_margin_upper``,
+  ``margins/spectral_radius_max``: the stability margins of the initial (step 0) and the tuned
+  gains (the last step), measured on the nominal plant at the end of the run.
 
 Reductions and losses are those the optimizer minimises (summed over trials
 that share the gains).
@@ -136,6 +139,21 @@ class Recorder:
             self._add("steps/accepted", accepted, iteration)
             self._add("steps/accepted_total", self._accepted_total, iteration)
             self._add("steps/rejected_total", self._rejected_total, iteration)
+
+    def log_margins(self, margins: dict | None, iteration: int) -> None:
+        """The ``margins`` of results.json (``initial``/``final``) at steps 0 and ``iteration``."""
+        if self.writer is None or not margins:
+            return
+        for step, key in ((0, "initial"), (iteration, "final")):
+            values = margins[key]
+            gain = values.get("gain_margin") or {}
+            for tag, value in (
+                ("delay_margin_samples", values.get("delay_margin_samples")),
+                ("gain_margin_lower", gain.get("lower")),
+                ("gain_margin_upper", gain.get("upper")),
+                ("spectral_radius_max", values.get("spectral_radius_max")),
+            ):
+                self._add(f"margins/{tag}", _scalar(value), step)
 
     def flush(self) -> None:
         if self.writer is not None:

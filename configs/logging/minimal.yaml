@@ -1,4 +1,4 @@
-# results.json only: no TensorBoard, figures, checkpoints or progress bar (fast sweeps).
+# results.json only: no TensorBoard, figures, checkpoints, progress bar or margins (fast sweeps).
 defaults:
   - logging_schema
   - _self_
@@ -7,3 +7,4 @@ tensorboard: false
 figures: false
 checkpoint: false
 progress: false
+margins: false

@@ -14,3 +14,5 @@ scaling: false
 # the gain-ratio damping, not the library's default trust region (scipy trf's rules): the results/ files
 # were tuned with it, and this keeps them identical
 trust_region: false
+# the run keeps a delay margin of one sample (delay_margin; 0 turns it off)
+delay_margin: 1

@@ -7,3 +7,5 @@ defaults:
 name: bfgs
 _target_: difftune_torch.optim.BFGS
 safeguard: false
+# the run keeps a delay margin of one sample (delay_margin; 0 turns it off)
+delay_margin: 1

@@ -16,6 +16,8 @@ optimizer:
   rcond: null
   # the paper's step: t = 1, no line search (the library's GaussNewton() default is the safeguarded one)
   safeguard: false
+  # the run keeps a delay margin of one sample (delay_margin; 0 turns it off)
+  delay_margin: 1
 experiment:
   loss:
     gram_state_weights: ${oc.select:experiment.hparams.gn_gram_state_weights,null}

@@ -6,3 +6,5 @@ defaults:
 name: lm
 _target_: difftune_torch.optim.LevenbergMarquardt
 damping: ${experiment.hparams.lm_damping}
+# the run keeps a delay margin of one sample (delay_margin; 0 turns it off)
+delay_margin: 1

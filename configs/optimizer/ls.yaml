@@ -11,3 +11,5 @@ _target_: difftune_torch.optim.LineSearch
 safeguard: true
 max_backtracks: 10
 warm_start: true
+# the run keeps a delay margin of one sample (delay_margin; 0 turns it off)
+delay_margin: 1
