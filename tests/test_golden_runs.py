@@ -3,7 +3,8 @@
 The stored values were produced by this code on the CPU in float64 (one thread); a change
 that moves them must say why. Every run pins ``experiment.model_step=system`` (the paper's
 mixed setup: the system's own discrete step for the sensitivities beside the RK4 plant),
-whatever the presets' default. The short runs are in the default suite; the full Dubins LS
+whatever the presets' default, and ``delay_margin=0`` (the numbers predate the delay margin that
+the non-paper presets keep; with it the LS run stops at the margin instead). The short runs are in the default suite; the full Dubins LS
 run and the longer quadrotor GD run are ``slow``.
 """
 
@@ -18,7 +19,7 @@ REL = 1e-9  # the same arithmetic every time; room only for a different BLAS sum
 
 
 def _run(*overrides: str) -> dict:
-    return run_experiment(compose(*overrides, "experiment.model_step=system", "logging=minimal"))
+    return run_experiment(compose(*overrides, "experiment.model_step=system", "logging=minimal", "delay_margin=0"))
 
 
 def test_quadrotor_gd_two_iterations_on_one_second_of_the_circle():
