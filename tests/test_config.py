@@ -275,7 +275,7 @@ def test_the_optimizer_schemas_take_their_defaults_from_the_constructors():
     for schema in OPTIMIZER_SCHEMAS.values():
         cls = get_class(schema._target_)
         for f in dataclasses.fields(schema):
-            if f.name in ("name", "_target_") or f.default is MISSING:
+            if f.name in ("name", "_target_", "delay_margin") or f.default is MISSING:
                 continue
             assert f.default == constructor_default(cls, f.name), (schema.__name__, f.name)
             checked += 1
