@@ -267,6 +267,7 @@ class DelayMarginGuard:
         self.loss = loss
         self.initial_rmse: Tensor | None = None
         self._copies: dict[int, Controller] = {}
+        self._last: tuple[Tensor, Tensor] | None = None
 
     def _rmse(self, theta: Tensor) -> Tensor:
         """``(P, required + 1)``: the RMSE of each problem's gains ``theta (P, p)`` under delays ``0 … required``."""
@@ -306,7 +307,12 @@ class DelayMarginGuard:
         theta = gains.reshape(-1, gains.shape[-1])
         if self.initial_rmse is None:
             raise RuntimeError("DelayMarginGuard.keeps: call start(initial_gains) first")
-        return self._holds(self._rmse(theta))
+        known = self._last
+        if known is not None and known[0].shape == theta.shape and torch.equal(known[0], theta):
+            return known[1]  # the step accepted last is the next one's start: no second rollout
+        holds = self._holds(self._rmse(theta))
+        self._last = (theta.clone(), holds)
+        return holds
 
     def backtracks(self, tuner, previous, backtracks: int, max_backtracks: int) -> tuple[Any, Tensor, int]:
         """Halve the steps (from ``previous``, an evaluation of ``tuner``) that lose the margin.

@@ -83,3 +83,26 @@ def test_the_quickstart_keeps_one_sample_of_delay_margin_and_without_it_reaches_
     assert kept["stop_test"] == "delay_margin"
     assert cliff["margins"]["final"]["delay_margin_samples"] == 0
     assert math.isclose(cliff["gains"]["k_v"], 200.0, rel_tol=1e-6)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("trials", [1, 2])
+def test_gauss_newton_stops_at_the_delay_margin_instead_of_the_cliff(trials):
+    # GN's undamped steps run to the sampled-data limit within a few iterations; with delay_margin=1 the
+    # step that would lose the margin is shortened, and refused (stop cause delay_margin) when no halving
+    # keeps it: shared gains stop the run, trials with gains of their own are frozen
+    overrides = ["experiment=dubins_circle", "optimizer=gn", "iterations=12", "experiment.duration=2.0"]
+    overrides += ["logging=minimal", f"trials={trials}"]
+    kept = run_experiment(compose(*overrides))
+    free = run_experiment(compose(*overrides, "delay_margin=0"))
+    assert kept["stop_test"] == "delay_margin" and free["stop_test"] != "delay_margin"
+    assert kept["frozen_trials"] == (0 if trials == 1 else trials)
+    e = build_experiment(compose(*overrides))
+    guard = DelayMarginGuard(e.plant, type(e.controller)(), e.reference, e.x0, e.times, e.loss, 1)
+    guard.start(e.controller.gains_vector()[:1] if trials > 1 else e.controller.gains_vector())
+
+    def flat(gains):
+        return torch.tensor([gains[n] if trials == 1 else gains[n][0] for n in ("k_p", "k_v", "k_psi", "k_omega")])
+
+    assert guard.keeps(flat(kept["gains"])).tolist() == [True]
+    assert guard.keeps(flat(free["gains"])).tolist() == [False]
