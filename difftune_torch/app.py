@@ -61,8 +61,9 @@ def _margins_line(summary: dict) -> str:
     heldout = summary.get("heldout")
     if heldout:
         first, last = heldout["initial"], heldout["final"]
+        worst = f"{_g(first['worst_rmse'], 'inf')} -> {_g(last['worst_rmse'], 'inf')}"
         lines += (
-            f"held-out ({last['members']} members): worst RMSE {_g(first['worst_rmse'], 'inf')} -> {_g(last['worst_rmse'], 'inf')}, "
+            f"held-out ({last['members']} members): worst RMSE {worst}, "
             f"diverged {first['diverged']} -> {last['diverged']}\n"
         )
     return lines

@@ -4,8 +4,8 @@ The stored values were produced by this code on the CPU in float64 (one thread);
 that moves them must say why. Every run pins ``experiment.model_step=system`` (the paper's
 mixed setup: the system's own discrete step for the sensitivities beside the RK4 plant),
 whatever the presets' default, and ``delay_margin=0`` (the numbers predate the delay margin that
-the non-paper presets keep; with it the LS run stops at the margin instead). The short runs are in the default suite; the full Dubins LS
-run and the longer quadrotor GD run are ``slow``.
+the non-paper presets keep; with it the LS run stops at the margin instead). The short runs are in
+the default suite; the full Dubins LS run and the longer quadrotor GD run are ``slow``.
 """
 
 from __future__ import annotations
