@@ -114,3 +114,18 @@ def test_bad_ensemble_settings_name_their_key(overrides, key):
 def test_an_ensemble_with_an_estimator_is_refused():
     with pytest.raises(ValueError, match="experiment.estimator"):
         compose("experiment=dubins_circle_noisy", "experiment.ensemble.members=2")
+
+
+def test_an_ensemble_run_reports_the_heldout_members_and_the_nominal_rmse(tmp_path):
+    import json
+
+    from difftune_torch.runner import run_experiment
+
+    overrides = (*SHORT, "iterations=1", "experiment.ensemble.members=2", "experiment.ensemble.heldout=3", *RANGES)
+    run_experiment(compose(*overrides), tmp_path)
+    written = json.loads((tmp_path / "results.json").read_text())
+    assert set(written["heldout"]) == {"initial", "final"}
+    for record in written["heldout"].values():
+        assert set(record) >= {"mean_rmse", "worst_rmse", "diverged"} and record["members"] == 3
+    assert written["initial_rmse_nominal"] != pytest.approx(written["initial_rmse"])  # member 1 differs
+    assert len(written["members"]) == 2 and written["members"][0] == {"scales": {}, "values": {}, "delay": 0}

@@ -106,3 +106,29 @@ def test_gauss_newton_stops_at_the_delay_margin_instead_of_the_cliff(trials):
 
     assert guard.keeps(flat(kept["gains"])).tolist() == [True]
     assert guard.keeps(flat(free["gains"])).tolist() == [False]
+
+
+def test_a_run_writes_the_margins_to_results_tensorboard_and_the_summary_line(tmp_path):
+    import json
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from difftune_torch.app import _margins_line
+
+    cfg = compose("experiment.duration=1.0", "iterations=1", "logging.figures=false", "logging.checkpoint=false")
+    summary = run_experiment(cfg, tmp_path)
+    written = json.loads((tmp_path / "results.json").read_text())
+    for key in ("initial", "final"):
+        record = written["margins"][key]
+        assert set(record) >= {"delay_margin_samples", "gain_margin", "spectral_radius_max"}
+        assert record["delay_margin_samples"] >= 1 and record["gain_margin"]["lower"] < 1
+    assert written["initial_rmse_nominal"] == pytest.approx(written["initial_rmse"])
+    assert written["final_rmse_nominal"] == pytest.approx(written["final_rmse"])
+    events = EventAccumulator(str(tmp_path))
+    events.Reload()
+    delays = [(e.step, e.value) for e in events.Scalars("margins/delay_margin_samples")]
+    assert delays == [
+        (0, summary["margins"]["initial"]["delay_margin_samples"]),
+        (1, summary["margins"]["final"]["delay_margin_samples"]),
+    ]
+    assert _margins_line(summary).startswith("margins (initial -> tuned): delay ")
