@@ -109,7 +109,11 @@ def holding_threshold(rmse: Tensor, initial_rmse: Tensor | float | None = None) 
 
 
 class _Loop:
-    """One loop (a plant, its controller and reference) simulated at many gains and delays at once."""
+    """One loop (a plant, its controller and reference) simulated at many gains and delays at once.
+
+    Every rollout has the same batch (padded with copies of its last trial), so that with
+    ``compile=True`` one compiled loop serves them all.
+    """
 
     def __init__(
         self,
@@ -119,34 +123,45 @@ class _Loop:
         x0: Tensor,
         times: Tensor,
         loss: TrackingLoss,
+        max_delay: int,
+        compile: bool = False,
     ) -> None:
-        self.plant = plant
-        self.controller = controller
         self.reference = reference
         self.x0 = x0.reshape(-1, x0.shape[-1])[0]
         self.times = times
         self.loss = loss
+        self.batch = max(max_delay + 1, SCALE_OCTAVES, 7)
+        self.plant = DelayedPlant(plant, max_delay, compile=compile)
+        self.controller = shared_copy(controller, controller.gains_vector().reshape(-1, controller.num_gains)[0])
+        self._batched = shared_copy(controller, self.controller.gains_vector())
+        self._batched.batch_gains(self.batch)
 
-    def rmse(self, gains: Tensor, delays: list[int], max_delay: int | None = None) -> Tensor:
-        """``(G, D)``: the RMSE at each of the gains ``(G, p)`` under each delay (eagerly, one rollout)."""
+    def trajectory(self, gains: Tensor, delays: list[int]) -> ClosedLoopTrajectory:
+        """The loop at each of the gains ``(G, p)`` under each delay (trial ``g · D + d``), padded to the batch."""
         count, width = gains.shape[0], len(delays)
-        controller = shared_copy(self.controller, gains[0])
-        controller.batch_gains(count * width)
-        controller.set_gains_vector(gains.repeat_interleave(width, dim=0).to(self.x0))
         trials = count * width
+        if trials > self.batch:
+            raise ValueError(f"stability margins: {trials} loops at once, the batch holds {self.batch}")
+        theta = gains.repeat_interleave(width, dim=0).to(self.x0)
         delay = torch.tensor(delays * count)
-        longest = max(max(delays), 1) if max_delay is None else max_delay
-        trajectory = delayed_rollout(
+        pad = self.batch - trials
+        theta = torch.cat([theta, theta[-1:].expand(pad, -1)])
+        delay = torch.cat([delay, delay[-1:].expand(pad)])
+        self._batched.set_gains_vector(theta)
+        return delayed_rollout(
             self.plant,
-            controller,
+            self._batched,
             self.reference,
-            self.x0.expand(trials, -1),
+            self.x0.expand(self.batch, -1),
             self.times,
             delay,
-            options=RunOptions(trials=trials, per_trial=True),
-            max_delay=longest,
+            options=RunOptions(trials=self.batch, per_trial=True),
         )
-        return tracking_rmse(self.loss, trajectory).reshape(count, width)
+
+    def rmse(self, gains: Tensor, delays: list[int]) -> Tensor:
+        """``(G, D)``: the RMSE at each of the gains ``(G, p)`` under each delay (one rollout)."""
+        count, width = gains.shape[0], len(delays)
+        return tracking_rmse(self.loss, self.trajectory(gains, delays))[: count * width].reshape(count, width)
 
 
 def _first_failure(holds: Tensor) -> int:
@@ -187,6 +202,7 @@ def stability_margins(
     model: System | None = None,
     initial_rmse: float | None = None,
     max_delay: int = MAX_DELAY,
+    compile: bool = False,
 ) -> Margins:
     """The delay margin, gain margin and largest closed-loop spectral radius of ``gains`` (module docstring).
 
@@ -194,11 +210,12 @@ def stability_margins(
     tracking ``reference`` from ``x0`` over ``times``, judged by ``loss``'s weighted state RMSE.
     ``initial_rmse`` is the initial gains' RMSE of the threshold (default: this loop's own).
     ``model`` (the Tuner's) gives the spectral radius; without it that is ``None``. Every
-    rollout runs eagerly; the controller is left as it was.
+    rollout has one batch shape: ``compile=True`` compiles that loop once (worth it on long horizons);
+    the controller is left as it was.
     """
     if isinstance(max_delay, bool) or not isinstance(max_delay, int) or max_delay < 1:
         raise ValueError(f"stability_margins: max_delay must be an integer >= 1, got {max_delay!r}")
-    loop = _Loop(plant, controller, reference, x0, times, loss)
+    loop = _Loop(plant, controller, reference, x0, times, loss, max_delay, compile)
     theta = (
         controller.gains_vector().reshape(-1, controller.num_gains)[0] if gains is None else gains.detach().reshape(-1)
     )
@@ -220,12 +237,13 @@ def _spectral_radius(loop: _Loop, theta: Tensor, model: System) -> float | None:
     """The largest spectral radius of the model's closed-loop step Jacobians along the undelayed run."""
     from .sensitivity import propagate_sensitivities
 
-    controller = shared_copy(loop.controller, theta.to(loop.x0))
-    trajectory = delayed_rollout(loop.plant, controller, loop.reference, loop.x0, loop.times, 0, max_delay=1)
-    if bool(trajectory.diverged.any()):
+    trajectory = loop.trajectory(theta[None], [0])
+    if bool(trajectory.diverged[0]):
         return None
+    controller = shared_copy(loop.controller, theta.to(loop.x0))
+    reference = {key: value[:1] for key, value in trajectory.reference.items()}
     sens = propagate_sensitivities(
-        model, controller, trajectory.states, trajectory.reference, trajectory.times, loop.loss, square_root=False
+        model, controller, trajectory.states[:1], reference, trajectory.times, loop.loss, square_root=False
     )
     value = float(sens.spectral_radius_max.max())
     return value if math.isfinite(value) else None

@@ -145,8 +145,11 @@ def deployability_summary(cfg: DictConfig, experiment, initial_gains: torch.Tens
             out[key] = float(tracking_rmse(nominal.loss, trajectory)[0])
         if cfg.logging.get("margins", True):
             common = (nominal.plant, nominal.controller, nominal.reference, nominal.x0, nominal.times, nominal.loss)
-            before = stability_margins(*common, gains=initial, model=nominal.model)
-            after = stability_margins(*common, gains=final, model=nominal.model, initial_rmse=before.rmse)
+            compile = experiment.options.compile
+            before = stability_margins(*common, gains=initial, model=nominal.model, compile=compile)
+            after = stability_margins(
+                *common, gains=final, model=nominal.model, initial_rmse=before.rmse, compile=compile
+            )
             out["margins"] = {"initial": before.as_dict(), "final": after.as_dict()}
         if experiment.heldout is not None:
             out["heldout"] = {"initial": experiment.heldout(initial), "final": experiment.heldout(final)}

@@ -10,7 +10,7 @@ the initial gains' RMSE. Written to ``results/deployable/margins.json``; the how
 ``docs/how-to/deployable-gains.md`` quotes it.
 
     python scripts/deployable_margins.py
-    python scripts/deployable_margins.py --cases dubins_circle --methods alm gn_paper
+    python scripts/deployable_margins.py --cases quad_circle quad_figure8 --max-delay 5 --compile
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ def main(argv=None) -> int:
     parser.add_argument("--cases", nargs="+", default=list(CASES))
     parser.add_argument("--methods", nargs="+", default=None, help="result files to measure (default: all)")
     parser.add_argument("--max-delay", type=int, default=10)
+    parser.add_argument("--compile", action="store_true", help="compile the margins' loop (long horizons)")
     parser.add_argument("--out", type=Path, default=REPO / "results" / "deployable" / "margins.json")
     args = parser.parse_args(argv)
     import torch
@@ -54,7 +55,7 @@ def main(argv=None) -> int:
         common = (exp.plant, exp.controller, exp.reference, exp.x0, exp.times, exp.loss)
         rows = out["cases"].setdefault(case, {})
         started = time.perf_counter()
-        initial = stability_margins(*common, model=exp.model, max_delay=args.max_delay)
+        initial = stability_margins(*common, model=exp.model, max_delay=args.max_delay, compile=args.compile)
         rows["initial"] = {"gains": exp.controller.gains_dict(), **initial.as_dict()}
         print(case, "initial", json.dumps(initial.as_dict()), f"{time.perf_counter() - started:.0f} s", flush=True)
         for path in sorted((REPO / "results" / "paper" / case).glob("*.json")):
@@ -65,7 +66,12 @@ def main(argv=None) -> int:
             gains = _flat(exp.controller, result["gains"])
             started = time.perf_counter()
             margins = stability_margins(
-                *common, gains=gains, model=exp.model, initial_rmse=initial.rmse, max_delay=args.max_delay
+                *common,
+                gains=gains,
+                model=exp.model,
+                initial_rmse=initial.rmse,
+                max_delay=args.max_delay,
+                compile=args.compile,
             )
             rows[method] = {"gains": result["gains"], **margins.as_dict()}
             print(case, method, json.dumps(margins.as_dict()), f"{time.perf_counter() - started:.0f} s", flush=True)
