@@ -47,7 +47,9 @@ def main(argv=None) -> int:
     from difftune_torch.margins import stability_margins
 
     out: dict = json.loads(args.out.read_text()) if args.out.exists() else {"cases": {}}
-    out["command"] = "python scripts/deployable_margins.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    out.pop("command", None)
+    command = "python scripts/deployable_margins.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    out["commands"] = [c for c in out.get("commands", []) if c != command] + [command]
     torch.set_num_threads(1)
     for case in args.cases:
         # the plant's own RK4 step as the model: its spectral radius is the loop's
