@@ -11,7 +11,7 @@ A new guard (a delay margin, say) is one more :class:`Guard` in the list the Tun
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import torch
@@ -50,6 +50,8 @@ class Guard:
     crossed: str = ""
     #: whether a refused direction becomes a bound the Tuner keeps (the problem goes on) instead of a stop
     keeps_limit: bool = False
+    #: the limit such a guard keeps, for messages ("the stability limit")
+    limit: str = ""
 
     def refuses(self, trial: GuardTrial) -> Tensor:
         """``(P,)``: the problems whose step this guard does not admit."""
@@ -92,6 +94,7 @@ class StabilityLimitGuard(Guard):
 
     needs_sensitivities = True
     keeps_limit = True
+    limit = "the stability limit"
     crossed = (
         "took the loop past its stability limit (the spectral radius of the plant's closed-loop step above 1 "
         "on most samples)"
@@ -120,6 +123,8 @@ class Refusal:
     kept: Tensor | None = None
     #: ``(P, p)``: the refused steps of those problems (the directions the kept limit closes)
     kept_steps: Tensor | None = None
+    #: the :attr:`Guard.limit` of each guard that kept a limit
+    kept_limits: list[str] = field(default_factory=list)
 
 
 def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backtracks: int) -> Refusal:
@@ -129,6 +134,7 @@ def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backt
     count = active.shape[0]
     kept = torch.zeros_like(active)
     kept_steps = torch.zeros_like(previous.gains.reshape(count, -1))
+    kept_limits: list[str] = []
     for guard in guards:
         while True:
             after = tuner.evaluate(sensitivities=guard.needs_sensitivities)
@@ -139,6 +145,8 @@ def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backt
                 first = refused & ~kept
                 kept_steps = torch.where(first[:, None], step.reshape(count, -1), kept_steps)
                 kept |= refused
+                if refused.any() and guard.limit not in kept_limits:
+                    kept_limits.append(guard.limit)
             if not refused.any() or backtracks >= max_backtracks:
                 break
             moving = refused & (step != 0).reshape(refused.shape[0], -1).any(-1)
@@ -155,8 +163,8 @@ def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backt
                 torch.where(refused[:, None], previous.gains, theta) if tuner.per_trial else previous.gains
             )
         elif refused.any():
-            return Refusal(refused, guard, backtracks, kept, kept_steps)
-    return Refusal(torch.zeros_like(active), None, backtracks, kept, kept_steps)
+            return Refusal(refused, guard, backtracks, kept, kept_steps, kept_limits)
+    return Refusal(torch.zeros_like(active), None, backtracks, kept, kept_steps, kept_limits)
 
 
 def keep_limit(tuner: Tuner, refusal: Refusal) -> tuple[Tensor, Tensor]:

@@ -283,7 +283,8 @@ def settle_problems(
     for b, verdict in verdicts.items():
         extra = findings.get(b) or (trust.message if verdict.test == "model_untrusted" and trust else "")
         if verdict.test == "gtol" and tuner.kept_bounds is not None:
-            extra = "the bounds include the stability limit the tuner keeps (it refused a step past it)"
+            kept = " and ".join(tuner.kept_limits) or "a limit"
+            extra = f"the bounds include {kept} the tuner keeps (it refused a step past it)"
         message = f"iteration {record['iteration']}: {verdict.message}" + (f"; {extra}" if extra else "")
         tuner.problems[b].settle(verdict.status, verdict.test, message)
 

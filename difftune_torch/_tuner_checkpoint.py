@@ -42,6 +42,7 @@ def tuner_state(tuner: Tuner) -> dict:
         "problems": [asdict(p) for p in tuner.problems],
         "elapsed": tuner._elapsed,
         "kept_bounds": tuner.kept_bounds,
+        "kept_limits": list(tuner.kept_limits),
         "counts": {"rollouts": tuner.num_rollouts, "propagations": tuner.num_propagations},
         "rng": _rng_state(),
     }
@@ -77,6 +78,7 @@ def restore_tuner(tuner: Tuner, state: dict) -> None:
     tuner.num_rollouts, tuner.num_propagations = counts.get("rollouts", 0), counts.get("propagations", 0)
     kept = state.get("kept_bounds")
     tuner.kept_bounds = None if kept is None else tuple(b.to(device) for b in kept)
+    tuner.kept_limits = list(state.get("kept_limits", ["the stability limit"] if kept is not None else []))
     _set_rng_state(state["rng"])
 
 

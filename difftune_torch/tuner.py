@@ -220,6 +220,9 @@ class Tuner:
         #: How the optimizer steps: on the closure (a LeastSquaresOptimizer) or on ``.grad`` (any other).
         self._least_squares = isinstance(optimizer, LeastSquaresOptimizer)
         self._closure = _TunerClosure(self, _theta_order(controller, optimizer)) if self._least_squares else None
+        #: Safeguards applied after the built-in ones (:class:`~difftune_torch._safeguards.Guard`), such as
+        #: :class:`~difftune_torch.margins.DelayMarginGuard` (the run option ``delay_margin``).
+        self.guards: list[Guard] = []
         self._cache: Evaluation | None = None
         #: Closed-loop runs and sensitivity propagations done so far (the two costs of tuning).
         self.num_rollouts = 0
@@ -240,6 +243,8 @@ class Tuner:
         self.problems: list[Problem] = []
         #: ``(P, p)`` bounds narrowed by a stability limit the safeguards keep (``None``: the controller's).
         self.kept_bounds: tuple[Tensor, Tensor] | None = None
+        #: The limits those bounds keep (each safeguard's :attr:`~difftune_torch._safeguards.Guard.limit`).
+        self.kept_limits: list[str] = []
         #: How a message tells the caller to make the model the plant's exact step (the runner names its key).
         self.exact_step_advice = EXACT_STEP_ADVICE
 
@@ -488,6 +493,7 @@ class Tuner:
         guards: list[Guard] = [DivergenceGuard()]
         if stability_margin:
             guards += [MarginGuard(), StabilityLimitGuard()]
+        guards += self.guards
         started = call_started = time.perf_counter()
         warned = self._begin_run(iterations, callback)
         while self.status == "running" and self.iteration < iterations:
@@ -580,6 +586,7 @@ class Tuner:
         record["backtracks"] = refusal.backtracks
         if refusal.kept is not None and refusal.kept.any():
             self.kept_bounds = keep_limit(self, refusal)
+            self.kept_limits += [name for name in refusal.kept_limits if name not in self.kept_limits]
             record["kept_limit"] = torch.nonzero(refusal.kept).flatten().tolist()
         if refusal.problems.any():
             if not self.per_trial:

@@ -6,3 +6,5 @@ defaults:
 
 name: alm
 _target_: difftune_torch.optim.AdaptiveLevenbergMarquardt
+# the run keeps a delay margin of one sample (delay_margin; 0 turns it off)
+delay_margin: 1

@@ -13,6 +13,8 @@ defaults:
 optimizer:
   name: gn
   _target_: difftune_torch.optim.GaussNewton
+  # the run keeps a delay margin of one sample (delay_margin; 0 turns it off)
+  delay_margin: 1
 experiment:
   loss:
     gram_state_weights: ${oc.select:experiment.hparams.gn_gram_state_weights,null}
