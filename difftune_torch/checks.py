@@ -564,6 +564,8 @@ def _check_under_func(probe: _Probe) -> _Jacobians:
     jac = _Jacobians(dh_dx, dh_dtheta, df_dx, df_du, U)
     if type(probe.system).step_jacobians is not System.step_jacobians:  # hand-derived: must agree with torch.func
         _check_own_step_jacobians(probe, jac, dts)
+    if type(probe.controller).control_jacobians is not Controller.control_jacobians:
+        _check_own_control_jacobians(probe, jac)
     try:  # the real path, once
         LocalJacobians(probe.system, probe.controller)(probe.X, probe.refs, probe.trial_theta, dts)
     except Exception as error:
@@ -604,6 +606,31 @@ def _check_own_step_jacobians(probe: _Probe, jac: _Jacobians, dts: Tensor) -> No
                 own_name,
                 f"gives {name} that differs from torch.func's Jacobian of step() (relative error {error:.2g})",
                 "fix the hand-derived formula, or delete the override to let torch.func differentiate step()",
+            )
+
+
+def _check_own_control_jacobians(probe: _Probe, jac: _Jacobians) -> None:
+    own_name = f"{probe.ctrl_name}.control_jacobians"
+    try:
+        own = vmap(probe.controller.control_jacobians)(probe.X, probe.refs, probe.trial_theta)
+    except Exception as error:
+        raise _explain_func_error(error, own_name) from error
+    if not (isinstance(own, tuple) and len(own) == 3):
+        raise ModelCheckError(own_name, "must return (u (m,), ∂u/∂x (m, n), ∂u/∂θ (m, p)) for one sample")
+    tol = 1e-8 if probe.x.dtype == torch.float64 else 1e-4
+    for name, mine, auto in zip(("u", "∂u/∂x", "∂u/∂θ"), own, (jac.U, jac.dh_dx, jac.dh_dtheta)):
+        if mine.shape != auto.shape:
+            raise ModelCheckError(
+                own_name,
+                f"returns {name} of shape {tuple(mine.shape[1:])}, forward's is {tuple(auto.shape[1:])}",
+                "return (u (m,), ∂u/∂x (m, n), ∂u/∂θ (m, p)) for one sample",
+            )
+        error = _relative(mine, auto)
+        if not error <= tol:
+            raise ModelCheckError(
+                own_name,
+                f"gives {name} that differs from torch.func's (of forward()) (relative error {error:.2g})",
+                "fix the hand-derived formula, or delete the override to let torch.func differentiate forward()",
             )
 
 
@@ -748,6 +775,8 @@ def check_model(
       ``if`` on tensor values, in-place writes, boolean-mask indexing, NumPy), and
       their Jacobians agree with finite differences (catches ``.detach()``,
       ``.data`` and ``torch.no_grad`` that hide a dependence from autograd);
+    * a hand-derived :meth:`System.step_jacobians` or :meth:`Controller.control_jacobians`
+      agrees with ``torch.func``'s Jacobians (relative 1e-8 in float64, 1e-4 in float32);
     * every gain influences the control at some checked sample (else a
       :class:`ModelCheckWarning` naming the gains; an error with ``strict=True``).
 

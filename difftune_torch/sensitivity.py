@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
-from torch.func import jacrev, vmap
+from torch.func import vmap
 from torch.fx.experimental.proxy_tensor import make_fx
 
 from . import _scan_loops
@@ -94,8 +94,10 @@ class Sensitivities:
 class LocalJacobians:
     """The local Jacobians of rows of samples: ``(x, ref, θ, dt) -> (u, ∇x h, ∇θ h, ∇x f, ∇u f)``.
 
-    ``h`` has few outputs (``m``) and many inputs (``n + p``): reverse mode.
-    ``f``'s come from :meth:`System.step_jacobians
+    ``h``'s come from :meth:`Controller.control_jacobians
+    <difftune_torch.controllers.base.Controller.control_jacobians>`: reverse mode by
+    default (``h`` has few outputs, ``m``, and many inputs, ``n + p``), or the
+    controller's own hand-derived ones. ``f``'s come from :meth:`System.step_jacobians
     <difftune_torch.systems.base.System.step_jacobians>`: forward mode by
     default (``f`` has about as many inputs, ``n + m``, as outputs, ``n``,
     and ``jacfwd`` pushes ``n + m`` tangents through one evaluation), or the system's
@@ -123,12 +125,8 @@ class LocalJacobians:
         self._vmapped = vmap(self._jacobians)
         self._compiled: dict[tuple, object] = {}
 
-    def _control(self, x, ref, theta):
-        u = self.controller.control_with_gains(x, ref, theta)
-        return u, u
-
     def _jacobians(self, x, ref, theta, dt):
-        (dh_dx, dh_dtheta), u = jacrev(self._control, argnums=(0, 2), has_aux=True)(x, ref, theta)
+        u, dh_dx, dh_dtheta = self.controller.control_jacobians(x, ref, theta)
         df_dx, df_du = self.system.step_jacobians(x, u, dt)
         return u, dh_dx, dh_dtheta, df_dx, df_du
 

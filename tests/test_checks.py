@@ -262,6 +262,19 @@ def test_hand_derived_step_jacobians_are_checked_against_torch_func():
     _raises("WrongJacobianPendulum.step_jacobians", "∂x⁺/∂u", "differs from torch.func", system=WrongJacobianPendulum())
 
 
+class WrongControlJacobianPD(PendulumPD):
+    """A hand-derived control Jacobian that forgets the gain k_d."""
+
+    def control_jacobians(self, x, ref, theta):
+        u, du_dx, du_dtheta = super().control_jacobians(x, ref, theta)
+        return u, du_dx, du_dtheta * torch.tensor([1.0, 0.0], dtype=du_dtheta.dtype)
+
+
+def test_hand_derived_control_jacobians_are_checked_against_torch_func():
+    wrong = WrongControlJacobianPD()
+    _raises("WrongControlJacobianPD.control_jacobians", "∂u/∂θ", "differs from torch.func", controller=wrong)
+
+
 def test_quadrotor_hand_derived_jacobians_pass_the_model_check():
     from difftune_torch.controllers.geometric import GeometricController
     from difftune_torch.systems.quadrotor import Quadrotor

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
-from torch.func import functional_call
+from torch.func import functional_call, jacrev
 
 from ..optim import flatten_parameters, unflatten_parameters
 
@@ -168,3 +168,21 @@ class Controller(nn.Module, abc.ABC):
     def control_with_gains(self, x: Tensor, ref: Mapping[str, Tensor], theta: Tensor) -> Tensor:
         """``h(x, ref, θ)`` with θ given as a flat vector: the form ``torch.func`` differentiates."""
         return functional_call(self, self.unflatten_gains(theta), (x, ref))
+
+    def control_jacobians(self, x: Tensor, ref: Mapping[str, Tensor], theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(u (m,), ∂u/∂x (m, n), ∂u/∂θ (m, p))`` of :meth:`control_with_gains` at one sample.
+
+        ``x (n,)``, ``ref`` entries for that sample, ``θ (p,)`` flat (the sensitivities
+        call it under ``vmap``). The default differentiates :meth:`forward` with
+        ``torch.func.jacrev`` (``h`` has few outputs, ``m``, and many inputs, ``n + p``);
+        a controller with hand-derived Jacobians may override it to go faster, and
+        :func:`~difftune_torch.checks.check_model` compares an override with ``jacrev``
+        before the first rollout.
+        """
+
+        def control(x: Tensor, theta: Tensor) -> tuple[Tensor, Tensor]:
+            u = self.control_with_gains(x, ref, theta)
+            return u, u
+
+        (du_dx, du_dtheta), u = jacrev(control, argnums=(0, 1), has_aux=True)(x, theta)
+        return u, du_dx, du_dtheta

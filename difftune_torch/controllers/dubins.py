@@ -57,6 +57,37 @@ class DubinsTrackingController(Controller):
         moment = self.inertia * (self.k_psi * heading_error + self.k_omega * (omegad - omega) + ref["domega"])
         return torch.stack([force, moment], dim=-1)
 
+    def control_jacobians(self, x: Tensor, ref: Mapping[str, Tensor], theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(u, ∂u/∂x, ∂u/∂θ)`` by hand, for one sample or a batch (leading dimensions of ``x``).
+
+        With ``e = ψ_d − ψ`` and the along-track error ``a = (x_d−x)cos ψ + (y_d−y)sin ψ``::
+
+            ∂F/∂(x, y) = −m k_p (cos ψ, sin ψ),  ∂F/∂v = −m k_v,
+            ∂F/∂ψ = m[k_p ((y_d−y)cos ψ − (x_d−x)sin ψ) + (k_v v_d + v̇_d) sin e + v_d ω_d cos e],
+            ∂M/∂ψ = −J k_ψ,  ∂M/∂ω = −J k_ω,
+            ∂F/∂θ = m (a, v_d cos e − v, 0, 0),  ∂M/∂θ = J (0, 0, e, ω_d − ω).
+        """
+        desired = ref["state"]
+        px, py, psi, v, omega = (x[..., i] for i in range(5))
+        xd, yd, psid, vd, omegad = (desired[..., i] for i in range(5))
+        k_p, k_v, k_psi, k_omega = (theta[..., i] for i in range(4))
+        m, J = self.mass, self.inertia
+        e = psid - psi
+        cos_psi, sin_psi, cos_e, sin_e = torch.cos(psi), torch.sin(psi), torch.cos(e), torch.sin(e)
+        along = (xd - px) * cos_psi + (yd - py) * sin_psi
+        speed_term = vd * cos_e - v
+        force = m * (k_p * along + k_v * speed_term + ref["dv"] * cos_e - vd * omegad * sin_e)
+        moment = J * (k_psi * e + k_omega * (omegad - omega) + ref["domega"])
+        zero = torch.zeros_like(px)
+        dF_dpsi = m * (k_p * ((yd - py) * cos_psi - (xd - px) * sin_psi) + (k_v * vd + ref["dv"]) * sin_e)
+        dF_dpsi = dF_dpsi + m * vd * omegad * cos_e
+        dF_dx = torch.stack([-m * k_p * cos_psi, -m * k_p * sin_psi, dF_dpsi, -m * k_v, zero], dim=-1)
+        dM_dx = torch.stack([zero, zero, -J * k_psi, zero, -J * k_omega], dim=-1)
+        dF_dtheta = torch.stack([m * along, m * speed_term, zero, zero], dim=-1)
+        dM_dtheta = torch.stack([zero, zero, J * e, J * (omegad - omega)], dim=-1)
+        u = torch.stack([force, moment], dim=-1)
+        return u, torch.stack([dF_dx, dM_dx], dim=-2), torch.stack([dF_dtheta, dM_dtheta], dim=-2)
+
 
 def _per_gain(bound: float | Mapping[str, float], default: float, what: str) -> dict[str, float]:
     """``bound`` for every gain of :class:`DubinsTrackingController`, by name."""

@@ -31,6 +31,117 @@ def normalise_with_derivatives(u: Tensor, du: Tensor, ddu: Tensor) -> tuple[Tens
     return n, dn, ddn
 
 
+# -- forward-mode tangents by hand: a vector's tangent is (..., 3, K), a scalar's (..., K) ----------
+
+
+def _outer(a: Tensor, t: Tensor) -> Tensor:
+    """``a ⊗ t``: a vector ``a (..., 3)`` times a scalar's tangent ``t (..., K)``, ``(..., 3, K)``."""
+    return a[..., :, None] * t[..., None, :]
+
+
+def _dot_tangent(a: Tensor, ta: Tensor | None, b: Tensor, tb: Tensor | None) -> Tensor:
+    """The tangent ``(..., K)`` of ``a·b``."""
+    out = 0.0
+    if ta is not None:
+        out = out + (ta * b[..., :, None]).sum(-2)
+    if tb is not None:
+        out = out + (a[..., :, None] * tb).sum(-2)
+    return out
+
+
+def _cross_tangent(a: Tensor, ta: Tensor | None, b: Tensor, tb: Tensor | None) -> Tensor:
+    """The tangent of ``a × b``: ``a^ tb − b^ ta``."""
+    out = 0.0
+    if tb is not None:
+        out = out + hat(a) @ tb
+    if ta is not None:
+        out = out - hat(b) @ ta
+    return out
+
+
+def _normalise_tangents(
+    u: Tensor, tu: Tensor, du: Tensor, tdu: Tensor, ddu: Tensor, tddu: Tensor
+) -> tuple[Tensor, ...]:
+    """:func:`normalise_with_derivatives` and the tangents of its three outputs: ``(n, tn, ṅ, tṅ, n̈, tn̈)``."""
+    inv = torch.rsqrt(dot(u, u))
+    t_inv = -(inv**3)[..., None] * _dot_tangent(u, tu, u, None)
+    n = u * inv[..., None]
+    t_n = tu * inv[..., None, None] + _outer(u, t_inv)
+    inv2 = inv * inv
+    t_inv2 = 2.0 * inv[..., None] * t_inv
+    s1 = dot(u, du)
+    c = s1 * inv2
+    t_c = _dot_tangent(u, tu, du, tdu) * inv2[..., None] + s1[..., None] * t_inv2
+    w = du - c[..., None] * u
+    t_w = tdu - _outer(u, t_c) - c[..., None, None] * tu
+    dn = w * inv[..., None]
+    t_dn = t_w * inv[..., None, None] + _outer(w, t_inv)
+    s2 = dot(du, du) + dot(u, ddu)
+    t_s2 = 2.0 * _dot_tangent(du, tdu, du, None) + _dot_tangent(u, tu, ddu, tddu)
+    k = s2 * inv2 - 3.0 * c * c
+    t_k = t_s2 * inv2[..., None] + s2[..., None] * t_inv2 - 6.0 * c[..., None] * t_c
+    z = ddu - 2.0 * c[..., None] * du - k[..., None] * u
+    t_z = tddu - 2.0 * _outer(du, t_c) - 2.0 * c[..., None, None] * tdu - _outer(u, t_k) - k[..., None, None] * tu
+    ddn = z * inv[..., None]
+    t_ddn = t_z * inv[..., None, None] + _outer(z, t_inv)
+    return n, t_n, dn, t_dn, ddn, t_ddn
+
+
+def _commanded_attitude_tangents(A: Tensor, dA: Tensor, ddA: Tensor, ref: Mapping[str, Tensor]) -> tuple[Tensor, ...]:
+    """``Rc, Ωc, Ω̇c`` of :meth:`GeometricController.evaluate` from ``A, Ȧ, Ä``, each with its tangent in the
+    9 directions of ``(A, Ȧ, Ä)``: ``(Rc, tRc (..., 3, 3, 9), Ωc, tΩc (..., 3, 9), Ω̇c, tΩ̇c (..., 3, 9))``."""
+    lead = A.shape[:-1]
+    unit = torch.eye(9, dtype=A.dtype, device=A.device).expand(*lead, 9, 9)
+    b3c, t_b3c, db3c, t_db3c, ddb3c, t_ddb3c = _normalise_tangents(
+        -A, -unit[..., 0:3, :], -dA, -unit[..., 3:6, :], -ddA, -unit[..., 6:9, :]
+    )
+    b1d, db1d, ddb1d = ref["b1d"], ref["b1d_dot"], ref["b1d_ddot"]
+    C = cross(b3c, b1d)
+    t_C = _cross_tangent(b3c, t_b3c, b1d, None)
+    dC = cross(db3c, b1d) + cross(b3c, db1d)
+    t_dC = _cross_tangent(db3c, t_db3c, b1d, None) + _cross_tangent(b3c, t_b3c, db1d, None)
+    ddC = cross(ddb3c, b1d) + 2.0 * cross(db3c, db1d) + cross(b3c, ddb1d)
+    t_ddC = (
+        _cross_tangent(ddb3c, t_ddb3c, b1d, None)
+        + 2.0 * _cross_tangent(db3c, t_db3c, db1d, None)
+        + _cross_tangent(b3c, t_b3c, ddb1d, None)
+    )
+    b2c, t_b2c, db2c, t_db2c, ddb2c, t_ddb2c = _normalise_tangents(C, t_C, dC, t_dC, ddC, t_ddC)
+    b1c = cross(b2c, b3c)
+    t_b1c = _cross_tangent(b2c, t_b2c, b3c, t_b3c)
+    db1c = cross(db2c, b3c) + cross(b2c, db3c)
+    t_db1c = _cross_tangent(db2c, t_db2c, b3c, t_b3c) + _cross_tangent(b2c, t_b2c, db3c, t_db3c)
+    ddb1c = cross(ddb2c, b3c) + 2.0 * cross(db2c, db3c) + cross(b2c, ddb3c)
+    t_ddb1c = (
+        _cross_tangent(ddb2c, t_ddb2c, b3c, t_b3c)
+        + 2.0 * _cross_tangent(db2c, t_db2c, db3c, t_db3c)
+        + _cross_tangent(b2c, t_b2c, ddb3c, t_ddb3c)
+    )
+    omega_c = torch.stack([dot(b3c, db2c), dot(b1c, db3c), dot(b2c, db1c)], dim=-1)
+    t_omega_c = torch.stack(
+        [
+            _dot_tangent(b3c, t_b3c, db2c, t_db2c),
+            _dot_tangent(b1c, t_b1c, db3c, t_db3c),
+            _dot_tangent(b2c, t_b2c, db1c, t_db1c),
+        ],
+        dim=-2,
+    )
+    o0, o1, o2 = omega_c[..., 0], omega_c[..., 1], omega_c[..., 2]
+    t_o0, t_o1, t_o2 = t_omega_c[..., 0, :], t_omega_c[..., 1, :], t_omega_c[..., 2, :]
+    domega_c = torch.stack([dot(b3c, ddb2c) - o1 * o2, dot(b1c, ddb3c) - o0 * o2, dot(b2c, ddb1c) - o0 * o1], dim=-1)
+    t_domega_c = torch.stack(
+        [
+            _dot_tangent(b3c, t_b3c, ddb2c, t_ddb2c) - t_o1 * o2[..., None] - o1[..., None] * t_o2,
+            _dot_tangent(b1c, t_b1c, ddb3c, t_ddb3c) - t_o0 * o2[..., None] - o0[..., None] * t_o2,
+            _dot_tangent(b2c, t_b2c, ddb1c, t_ddb1c) - t_o0 * o1[..., None] - o0[..., None] * t_o1,
+        ],
+        dim=-2,
+    )
+    Rc = torch.stack([b1c, b2c, b3c], dim=-1)
+    t_Rc = torch.stack([t_b1c, t_b2c, t_b3c], dim=-2)
+    return Rc, t_Rc, omega_c, t_omega_c, domega_c, t_domega_c
+
+
 class GeometricController(Controller):
     """Lee's geometric controller with per-axis gains ``k_x, k_v, k_R, k_Omega`` (each ``(3,)``).
 
@@ -79,6 +190,104 @@ class GeometricController(Controller):
     def forward(self, x: Tensor, ref: Mapping[str, Tensor]) -> Tensor:
         out = self.evaluate(x, ref)
         return torch.cat([out["f"][..., None], out["M"]], dim=-1)
+
+    def control_jacobians(self, x: Tensor, ref: Mapping[str, Tensor], theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(u (4,), ∂u/∂x (4, 18), ∂u/∂θ (4, 12))`` by hand, for one sample or a batch.
+
+        Forward-mode tangents written out with the product rule, in three stages:
+
+        1. ``A, Ȧ, Ä`` (9 numbers) and their derivatives with respect to ``z = (x, θ)`` (30
+           directions): short formulas through ``f``, ``a`` and ``ȧ`` of :meth:`evaluate`.
+        2. ``b3c, b2c, b1c``, ``Ωc``, ``Ω̇c`` as functions of ``(A, Ȧ, Ä)`` alone: the two
+           normalisations with their tangents in those 9 directions, then chained with stage 1's
+           ``9 × 30`` Jacobian.
+        3. ``Q = RᵀRc``, ``e_R = ½ vee(Qᵀ − Q)``, ``e_Ω = Ω − QΩc`` and the moment, with ``∂R/∂x``
+           the identity on the entries of ``R``.
+
+        ``Ωc = (b3c·ḃ2c, b1c·ḃ3c, b2c·ḃ1c)`` and
+        ``Ω̇c = (b3c·b̈2c − Ωc₁Ωc₂, b1c·b̈3c − Ωc₀Ωc₂, b2c·b̈1c − Ωc₀Ωc₁)`` are the entries of
+        ``vee(RcᵀṘc)`` and ``vee(RcᵀR̈c − Ωc^Ωc^)`` that :meth:`evaluate` takes.
+        """
+        m, g = self.mass, self.gravity
+        J = self.inertia.to(x)
+        p, v, omega, R = split_state(x)
+        gains = self.unflatten_gains(theta)
+        k_x, k_v, k_R, k_Omega = gains["k_x"], gains["k_v"], gains["k_R"], gains["k_Omega"]
+        lead = x.shape[:-1]
+        n, q = x.shape[-1], theta.shape[-1]
+        basis = torch.eye(n + q, dtype=x.dtype, device=x.device).expand(*lead, n + q, n + q)
+        t_p, t_v, t_omega = basis[..., 0:3, :], basis[..., 3:6, :], basis[..., 6:9, :]
+        t_R = basis[..., 9:18, :].unflatten(-2, (3, 3))
+        t_kx, t_kv, t_kR, t_kOmega = (basis[..., n + 3 * i : n + 3 * i + 3, :] for i in range(4))
+        e3 = torch.tensor([0.0, 0.0, 1.0], dtype=x.dtype, device=x.device)
+
+        def scaled(k: Tensor, t_k: Tensor, e: Tensor, t_e: Tensor) -> Tensor:  # tangent of k∘e
+            return t_k * e[..., :, None] + k[..., :, None] * t_e
+
+        # stage 1: A, Ȧ, Ä and their derivatives in z
+        e_x, e_v = p - ref["p_d"], v - ref["v_d"]
+        A = -k_x * e_x - k_v * e_v - m * g * e3 + m * ref["a_d"]
+        t_A = -scaled(k_x, t_kx, e_x, t_p) - scaled(k_v, t_kv, e_v, t_v)
+        b3, t_b3 = R[..., :, 2], t_R[..., :, 2, :]
+        f = -dot(A, b3)
+        t_f = -_dot_tangent(A, t_A, b3, t_b3)
+        e_a = g * e3 - (f / m)[..., None] * b3 - ref["a_d"]
+        t_ea = -(_outer(b3, t_f) + f[..., None, None] * t_b3) / m
+        dA = -k_x * e_v - k_v * e_a + m * ref["j_d"]
+        t_dA = -scaled(k_x, t_kx, e_v, t_v) - scaled(k_v, t_kv, e_a, t_ea)
+        w_x, w_y = omega[..., 0], omega[..., 1]
+        db3 = R[..., :, 0] * w_y[..., None] - R[..., :, 1] * w_x[..., None]  # R (Ω × e3)
+        t_db3 = (
+            t_R[..., :, 0, :] * w_y[..., None, None]
+            + _outer(R[..., :, 0], t_omega[..., 1, :])
+            - t_R[..., :, 1, :] * w_x[..., None, None]
+            - _outer(R[..., :, 1], t_omega[..., 0, :])
+        )
+        df = -dot(dA, b3) - dot(A, db3)
+        t_df = -_dot_tangent(dA, t_dA, b3, t_b3) - _dot_tangent(A, t_A, db3, t_db3)
+        dacc = -(df[..., None] * b3 + f[..., None] * db3) / m
+        t_dacc = -(_outer(b3, t_df) + df[..., None, None] * t_b3 + _outer(db3, t_f) + f[..., None, None] * t_db3) / m
+        ddA = -k_x * e_a - k_v * (dacc - ref["j_d"]) + m * ref["s_d"]
+        t_ddA = -scaled(k_x, t_kx, e_a, t_ea) - scaled(k_v, t_kv, dacc - ref["j_d"], t_dacc)
+        dA_dz = torch.cat([t_A, t_dA, t_ddA], dim=-2)  # (..., 9, 30)
+
+        # stage 2: the commanded attitude in the 9 directions of (A, Ȧ, Ä), then in z
+        Rc, t_Rc, omega_c, t_omega_c, domega_c, t_domega_c = _commanded_attitude_tangents(A, dA, ddA, ref)
+        t_Rc = t_Rc @ dA_dz.unsqueeze(-3)  # (..., 3, 3, 30)
+        t_omega_c = t_omega_c @ dA_dz
+        t_domega_c = t_domega_c @ dA_dz
+
+        # stage 3: the attitude errors and the moment
+        Q = R.transpose(-1, -2) @ Rc
+        t_Q = torch.einsum("...aik,...aj->...ijk", t_R, Rc) + torch.einsum("...ai,...ajk->...ijk", R, t_Rc)
+        e_R = 0.5 * torch.stack(
+            [Q[..., 1, 2] - Q[..., 2, 1], Q[..., 2, 0] - Q[..., 0, 2], Q[..., 0, 1] - Q[..., 1, 0]], -1
+        )
+        t_eR = 0.5 * torch.stack(
+            [
+                t_Q[..., 1, 2, :] - t_Q[..., 2, 1, :],
+                t_Q[..., 2, 0, :] - t_Q[..., 0, 2, :],
+                t_Q[..., 0, 1, :] - t_Q[..., 1, 0, :],
+            ],
+            dim=-2,
+        )
+        omega_b = _matvec(Q, omega_c)
+        t_omega_b = (t_Q * omega_c[..., None, :, None]).sum(-2) + Q @ t_omega_c
+        e_Omega = omega - omega_b
+        t_eOmega = t_omega - t_omega_b
+        Q_domega_c = _matvec(Q, domega_c)
+        t_Q_domega_c = (t_Q * domega_c[..., None, :, None]).sum(-2) + Q @ t_domega_c
+        J_omega = J * omega
+        moment = -k_R * e_R - k_Omega * e_Omega + cross(omega, J_omega) - J * (cross(omega, omega_b) - Q_domega_c)
+        t_moment = (
+            -scaled(k_R, t_kR, e_R, t_eR)
+            - scaled(k_Omega, t_kOmega, e_Omega, t_eOmega)
+            + _cross_tangent(omega, t_omega, J_omega, J[..., :, None] * t_omega)
+            - J[..., :, None] * (_cross_tangent(omega, t_omega, omega_b, t_omega_b) - t_Q_domega_c)
+        )
+        u = torch.cat([f[..., None], moment], dim=-1)
+        t_u = torch.cat([t_f[..., None, :], t_moment], dim=-2)
+        return u, t_u[..., :n], t_u[..., n:]
 
     def evaluate(self, x: Tensor, ref: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """The control and its intermediates: ``f, M, A, dA, ddA, Rc, dRc, ddRc, Omega_c, dOmega_c, e_R, e_Omega``."""

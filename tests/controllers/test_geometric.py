@@ -138,3 +138,45 @@ def test_commanded_attitude_derivatives_match_time_differences(reference):
     assert torch.allclose(mid["dOmega_c"], domega_fd, rtol=0, atol=1e-6 * mid["dOmega_c"].norm())
     # consistency of the definitions: Ṙc = Rc Ωc^
     assert torch.allclose(mid["dRc"], mid["Rc"] @ hat(mid["Omega_c"]), atol=1e-12)
+
+
+def _random_samples(count, seed, rate_scale=1.0):
+    """States with random attitudes and rates, reference samples of the figure 8 at random times."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(count, 18, generator=gen, dtype=DTYPE) * 0.5
+    x[:, 6:9] *= rate_scale
+    x[:, 9:] = exp_so3(torch.randn(count, 3, generator=gen, dtype=DTYPE)).flatten(-2)
+    times = torch.rand(count, generator=gen, dtype=DTYPE) * 6.0
+    return x, Figure8().sample(times)
+
+
+@pytest.mark.parametrize("rate_scale", [0.0, 1.0, 20.0])
+def test_hand_derived_control_jacobians_match_torch_func(rate_scale):
+    from difftune_torch.controllers.base import Controller
+
+    c = GeometricController(k_x=(16.0, 14.0, 12.0), k_v=(5.6, 5.0, 6.0), k_R=(8.81, 7.0, 9.0), k_Omega=(2.54, 3.0, 2.0))
+    x, ref = _random_samples(16, seed=5, rate_scale=rate_scale)
+    x[0] = Quadrotor.hover_state(dtype=DTYPE)  # the paper's start: Ω = (0, 0, 0.001), R = I
+    theta = c.gains_vector() * (1.0 + 0.1 * torch.arange(16, dtype=DTYPE)[:, None])  # per-sample gains
+    want = vmap(lambda x, r, t: Controller.control_jacobians(c, x, r, t))(x, ref, theta)
+    assert torch.equal(want[0], c.control_with_gains(x, ref, theta))
+    for got in (vmap(c.control_jacobians)(x, ref, theta), c.control_jacobians(x, ref, theta)):
+        for mine, auto in zip(got, want):
+            assert mine.shape == auto.shape
+            assert (mine - auto).abs().max() <= 1e-12 * auto.abs().max()
+
+
+def test_hand_derived_control_jacobians_match_central_differences():
+    c = GeometricController()
+    x, ref = _random_samples(1, seed=6)
+    x, ref = x[0], {k: v[0] for k, v in ref.items()}
+    theta = c.gains_vector()
+    u, du_dx, du_dtheta = c.control_jacobians(x, ref, theta)
+    h = 1e-6
+    for z, analytic, fn in (
+        (x, du_dx, lambda z: c.control_with_gains(z, ref, theta)),
+        (theta, du_dtheta, lambda z: c.control_with_gains(x, ref, z)),
+    ):
+        eye = torch.eye(z.numel(), dtype=DTYPE)
+        numeric = torch.stack([(fn(z + h * e) - fn(z - h * e)) / (2 * h) for e in eye], dim=-1)
+        assert (analytic - numeric).abs().max() <= 1e-7 * analytic.abs().max()
