@@ -7,7 +7,7 @@ import abc
 from torch import Tensor, nn
 from torch.func import jacfwd
 
-from ..integrators import INCREMENTS, fixed_grid_step
+from ..integrators import INCREMENTS, fixed_grid_step, fixed_grid_step_jacobians
 
 
 class System(nn.Module, abc.ABC):
@@ -50,6 +50,12 @@ class System(nn.Module, abc.ABC):
         """
         return jacfwd(self.step, argnums=(0, 1))(x, u, dt)
 
+    def rhs_jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """``(∂rhs/∂x (n, n), ∂rhs/∂u (n, m))`` at one sample: what :class:`IntegratedSystem` chains
+        through its integrator's stages. The default differentiates :meth:`rhs` with ``jacfwd``; a
+        system may override it with hand-derived ones (the Dubins car's and the quadrotor's)."""
+        return jacfwd(self.rhs, argnums=(0, 1))(x, u)
+
     def forward(self, x: Tensor, u: Tensor) -> Tensor:
         return self.rhs(x, u)
 
@@ -63,9 +69,11 @@ class IntegratedSystem(System):
     sensitivities are the exact derivatives of the simulated loss, where the system's own
     ``step`` (forward Euler, or the quadrotor's ``R exp(dtΩ^)``) is another discretisation,
     whose slope along the gradient can differ from the plant's by a large factor
-    (``python -m scripts.model_step_slopes`` shows it). The Jacobians come from ``jacfwd``
-    through every stage of this step (no hand-derived ``step_jacobians``). Attributes it does
-    not have itself (``mass``, ``inertia``, ...) are read from ``system``.
+    (``python -m scripts.model_step_slopes`` shows it). The Jacobians chain ``system``'s
+    :meth:`~System.rhs_jacobians` (hand-derived, or ``jacfwd`` of ``rhs``) through the stages
+    (:func:`~difftune_torch.integrators.fixed_grid_step_jacobians`): the numbers of ``jacfwd``
+    through the whole step, up to round-off. Attributes it does not have itself (``mass``,
+    ``inertia``, ...) are read from ``system``.
     """
 
     def __init__(self, system: System, method: str = "rk4", substeps: int = 1) -> None:
@@ -97,3 +105,9 @@ class IntegratedSystem(System):
 
     def step(self, x: Tensor, u: Tensor, dt: float) -> Tensor:
         return fixed_grid_step(self.system.rhs, x, u, dt, self.method, self.substeps)
+
+    def step_jacobians(self, x: Tensor, u: Tensor, dt: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`step`'s Jacobians: ``system.rhs_jacobians`` chained through the integrator's stages."""
+        return fixed_grid_step_jacobians(
+            self.system.rhs, self.system.rhs_jacobians, x, u, dt, self.method, self.substeps
+        )

@@ -146,6 +146,49 @@ class Quadrotor(System):
         )
         return df_dx, df_du
 
+    def rhs_jacobians(self, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`rhs`'s Jacobians by hand, for one sample or a batch ``(..., 18)``.
+
+        ``∂ṗ/∂v = I``; ``∂v̇/∂R_{i2} = −f/m``, ``∂v̇/∂f = −R e3/m``;
+        ``∂Ω̇/∂Ω = −J⁻¹(Ω^ J − (JΩ)^)``, ``∂Ω̇/∂M = J⁻¹``; ``∂Ṙ_{ij}/∂R_{ab} = δ_ia (Ω^)_bj`` and
+        ``∂Ṙ/∂Ω_l = R e_l^``; the rest 0.
+        """
+        p, v, omega, R = split_state(x)
+        f = u[..., 0]
+        J = self.inertia.to(x)
+        lead = x.shape[:-1]
+        eye = torch.eye(3, dtype=x.dtype, device=x.device).expand(*lead, 3, 3)
+        zero = x.new_zeros(*lead, 3, 3)
+        pull = -(f[..., None] / self.mass).expand(*lead, 3)
+        no_pull = x.new_zeros(*lead, 3)
+        dv_dR = torch.stack([c for a in range(3) for c in (no_pull, no_pull, pull * eye[..., :, a])], dim=-1)
+        dw_dw = -(hat(omega) * J - hat(J * omega)) / J[..., :, None]
+        W_t = hat(omega).transpose(-1, -2)
+        dR_dR = torch.cat([torch.cat([W_t if a == i else zero for a in range(3)], dim=-1) for i in range(3)], dim=-2)
+        dR_dw = torch.stack([(R @ hat(eye[..., :, l])).flatten(-2) for l in range(3)], dim=-1)
+        none_R = x.new_zeros(*lead, 3, 9)
+        none_9 = x.new_zeros(*lead, 9, 3)
+        df_dx = torch.cat(
+            [
+                torch.cat([zero, eye, zero, none_R], dim=-1),
+                torch.cat([zero, zero, zero, dv_dR], dim=-1),
+                torch.cat([zero, zero, dw_dw, none_R], dim=-1),
+                torch.cat([none_9, none_9, dR_dw, dR_dR], dim=-1),
+            ],
+            dim=-2,
+        )
+        thrust = x.new_zeros(*lead, 3, 1)
+        df_du = torch.cat(
+            [
+                torch.cat([thrust, zero], dim=-1),
+                torch.cat([(-R[..., :, 2] / self.mass)[..., None], zero], dim=-1),
+                torch.cat([thrust, torch.diag_embed(1.0 / J).expand(*lead, 3, 3)], dim=-1),
+                x.new_zeros(*lead, 9, 4),
+            ],
+            dim=-2,
+        )
+        return df_dx, df_du
+
     @staticmethod
     def hover_state(
         position: Sequence[float] = (0.0, 0.0, 0.0),

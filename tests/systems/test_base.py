@@ -68,3 +68,48 @@ def test_the_integrated_system_reads_the_wrapped_systems_attributes_through():
     assert model.method == "rk4" and model.system is quadrotor  # its own attributes first
     with pytest.raises(AttributeError, match="no_such_attribute"):
         _ = model.no_such_attribute
+
+
+def _random_inputs(system, count, seed):
+    from difftune_torch.lie import exp_so3
+
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(count, system.state_dim, generator=gen, dtype=torch.float64)
+    if isinstance(system, Quadrotor):
+        x[:, 9:] = exp_so3(torch.randn(count, 3, generator=gen, dtype=torch.float64)).flatten(-2)
+    u = 5.0 * torch.randn(count, system.control_dim, generator=gen, dtype=torch.float64)
+    return x, u
+
+
+@pytest.mark.parametrize("system", [DubinsCar(), Quadrotor()], ids=["dubins", "quadrotor"])
+def test_hand_derived_rhs_jacobians_match_jacfwd(system):
+    from torch.func import jacfwd, vmap
+
+    x, u = _random_inputs(system, 8, seed=1)
+    want = vmap(jacfwd(system.rhs, argnums=(0, 1)))(x, u)
+    for got in (vmap(system.rhs_jacobians)(x, u), system.rhs_jacobians(x, u)):
+        for mine, auto in zip(got, want):
+            torch.testing.assert_close(mine, auto, rtol=0, atol=1e-15 * float(auto.abs().max()))
+
+
+@pytest.mark.parametrize("system", [DubinsCar(), Quadrotor()], ids=["dubins", "quadrotor"])
+@pytest.mark.parametrize("method,substeps", [("rk4", 1), ("rk4", 3), ("euler", 1), ("euler", 2)])
+def test_step_jacobians_chained_through_the_stages_equal_jacfwd_through_the_step(system, method, substeps):
+    from torch.func import jacfwd, vmap
+
+    from difftune_torch.integrators import fixed_grid_step_jacobians
+    from difftune_torch.systems.base import System
+
+    model = IntegratedSystem(system, method, substeps)
+    x, u = _random_inputs(system, 8, seed=2)
+    dt = torch.full((8,), 0.01, dtype=torch.float64)
+    want = vmap(jacfwd(model.step, argnums=(0, 1)))(x, u, dt)
+    chained = vmap(model.step_jacobians)(x, u, dt)
+    chained_generic = vmap(  # the default rhs_jacobians (jacfwd of rhs), chained alike
+        lambda x, u, dt: fixed_grid_step_jacobians(
+            system.rhs, lambda y, v: System.rhs_jacobians(system, y, v), x, u, dt, method, substeps
+        )
+    )(x, u, dt)
+    for got in (chained, chained_generic):
+        for mine, auto in zip(got, want):
+            assert (mine - auto).abs().max() <= 1e-14 * auto.abs().max()
