@@ -122,7 +122,7 @@ class LocalJacobians:
         self.system = system
         self.controller = controller
         self.compile = bool(compile)
-        self._vmapped = vmap(self._jacobians)
+        self._vmaps = {"jacobians": vmap(self._jacobians), "closed_loop": vmap(self._closed_loop)}
         self._compiled: dict[tuple, object] = {}
 
     def _jacobians(self, x, ref, theta, dt):
@@ -130,19 +130,36 @@ class LocalJacobians:
         df_dx, df_du = self.system.step_jacobians(x, u, dt)
         return u, dh_dx, dh_dtheta, df_dx, df_du
 
+    def _closed_loop(self, x, ref, theta, dt):
+        u, dh_dx, dh_dtheta, df_dx, df_du = self._jacobians(x, ref, theta, dt)
+        return u, dh_dx, dh_dtheta, df_dx + df_du @ dh_dx, df_du @ dh_dtheta
+
     def __call__(self, x: Tensor, ref: ReferenceSamples, theta: Tensor, dt: Tensor) -> tuple[Tensor, ...]:
         """``x (R, n)``, ``ref`` entries ``(R, ...)``, ``theta (R, p)``, ``dt (R,)`` -> per-row Jacobians."""
+        return self._rows("jacobians", x, ref, theta, dt)
+
+    def closed_loop(self, x: Tensor, ref: ReferenceSamples, theta: Tensor, dt: Tensor) -> tuple[Tensor, ...]:
+        """``(u, ∇x h, ∇θ h, A, F)`` of the rows: :meth:`__call__`'s first three and the recursion's
+        ``A = ∇x f + ∇u f ∇x h`` ``(R, n, n)`` and ``F = ∇u f ∇θ h`` ``(R, n, p)``, in one pass (one
+        compiled graph with ``compile=True``, so the products fuse with the Jacobians)."""
+        return self._rows("closed_loop", x, ref, theta, dt)
+
+    def _rows(self, what: str, x: Tensor, ref: ReferenceSamples, theta: Tensor, dt: Tensor) -> tuple[Tensor, ...]:
         if not self.compile:
-            return self._vmapped(x, ref, theta, dt)
+            return self._vmaps[what](x, ref, theta, dt)
         rows = x.shape[0]
         pieces = []
         for start in range(0, rows, self.block_rows):
             stop = min(start + self.block_rows, rows)
             block = {key: value[start:stop] for key, value in ref.items()}
-            pieces.append(self._compiled_block(x[start:stop], block, theta[start:stop], dt[start:stop]))
+            pieces.append(self._compiled_block(what, x[start:stop], block, theta[start:stop], dt[start:stop]))
+        if len(pieces) == 1:
+            return pieces[0]
         return tuple(torch.cat(parts) for parts in zip(*pieces))
 
-    def _compiled_block(self, x: Tensor, ref: ReferenceSamples, theta: Tensor, dt: Tensor) -> tuple[Tensor, ...]:
+    def _compiled_block(
+        self, what: str, x: Tensor, ref: ReferenceSamples, theta: Tensor, dt: Tensor
+    ) -> tuple[Tensor, ...]:
         rows = x.shape[0]
         pad = self.block_rows - rows
         if pad:  # pad with copies of the last row (a valid sample, no NaN): one compiled shape
@@ -153,11 +170,11 @@ class LocalJacobians:
             x, theta, dt = padded(x), padded(theta), padded(dt)
             ref = {key: padded(value) for key, value in ref.items()}
         inputs = (x.contiguous(), {k: v.contiguous() for k, v in ref.items()}, theta.contiguous(), dt.contiguous())
-        key = (x.dtype, x.device, theta.shape[-1], tuple((k, v.shape[1:], v.dtype) for k, v in ref.items()))
+        key = (what, x.dtype, x.device, theta.shape[-1], tuple((k, v.shape[1:], v.dtype) for k, v in ref.items()))
         if key not in self._compiled:
 
             def vmapped(x, ref, theta, dt):  # a plain function: make_fx reads its signature
-                return self._vmapped(x, ref, theta, dt)
+                return self._vmaps[what](x, ref, theta, dt)
 
             graph = _small_matmuls_as_sums(make_fx(vmapped)(*inputs))
             self._compiled[key] = torch.compile(graph, dynamic=False)
@@ -222,9 +239,11 @@ def _spectral_radii(matrices: Tensor) -> Tensor:
 def _recursion(S: Tensor, closed_loop: Tensor, forcing: Tensor, compile: bool, padded_length: int) -> Tensor:
     """``S_start .. S_end`` ``(B, T+1, n, p)`` of ``S_{k+1} = A_k S_k + F_k`` over one chunk.
 
-    ``compile=True`` runs the recursion as one compiled ``scan`` (the loop in C++);
-    a chunk shorter than ``padded_length`` is padded with zero steps (discarded), so
-    that every chunk has one compiled shape.
+    ``compile=True`` runs the recursion as one compiled ``scan`` (the loop in C++), each
+    step a pointwise product and a sum over ``n`` that inductor fuses into one kernel (a
+    ``bmm`` would be an external call per step), :func:`_unrolled_steps` steps per
+    iteration; a chunk shorter than ``padded_length`` is padded with zero steps
+    (discarded), so that every chunk has one compiled shape.
     """
     length = closed_loop.shape[1]
     if not compile or _scan_loops.scan is None:
@@ -233,24 +252,35 @@ def _recursion(S: Tensor, closed_loop: Tensor, forcing: Tensor, compile: bool, p
             S = torch.baddbmm(forcing[:, j], closed_loop[:, j], S)
             chunk.append(S)
         return torch.stack(chunk, dim=1)
-    pad = padded_length - length
+    unroll = _unrolled_steps(S.shape[0])
+    padded = -(-padded_length // unroll) * unroll
     steps = (closed_loop.movedim(1, 0), forcing.movedim(1, 0))  # time-major, as scan runs
-    if pad > 0:
-        steps = tuple(torch.cat([t, t.new_zeros(pad, *t.shape[1:])]) for t in steps)
-    key = (tuple(S.shape), padded_length, S.dtype, S.device)
+    if padded > length:
+        steps = tuple(torch.cat([t, t.new_zeros(padded - length, *t.shape[1:])]) for t in steps)
+    steps = tuple(t.unflatten(0, (padded // unroll, unroll)).contiguous() for t in steps)
+    key = (tuple(S.shape), padded, unroll, S.dtype, S.device)
     if key not in _COMPILED_RECURSIONS:
         _COMPILED_RECURSIONS[key] = _scan_loops.compile_loop(_scanned_recursion)
     # scan wants the carry's strides to be the step's output's: a fresh contiguous copy
     start = S.clone(memory_format=torch.contiguous_format)
-    later = _COMPILED_RECURSIONS[key](start, steps[0].contiguous(), steps[1].contiguous())  # (T', B, n, p)
+    later = _COMPILED_RECURSIONS[key](start, *steps).flatten(0, 1)  # (T', B, n, p)
     return torch.cat([S.unsqueeze(1), later[:length].movedim(0, 1)], dim=1)
+
+
+def _unrolled_steps(batch: int) -> int:
+    """Steps per iteration of the compiled recursion: 8 for one trial (a step is then too small to
+    pay for the loop's own cost per iteration), fewer as the trials fill a step, 1 from 8 trials on."""
+    return max(1, 8 // batch)
 
 
 def _scanned_recursion(S: Tensor, closed_loop: Tensor, forcing: Tensor) -> Tensor:
     def step(S, inputs):
-        A, F = inputs
-        S = torch.baddbmm(F, A, S)
-        return S, S.clone()  # scan forbids an output aliasing the carry
+        A, F = inputs  # (unroll, B, n, n), (unroll, B, n, p)
+        later = []
+        for j in range(A.shape[0]):
+            S = F[j] + (A[j].unsqueeze(-1) * S.unsqueeze(-3)).sum(-2)
+            later.append(S)
+        return S.clone(), torch.stack(later)  # scan forbids an output aliasing the carry
 
     _, later = _scan_loops.scan(step, S, (closed_loop, forcing))
     return later
@@ -345,9 +375,8 @@ def propagate_sensitivities(
         ref = {key: value[:, start:end].reshape(batch * length, *value.shape[2:]) for key, value in reference.items()}
         th = theta.unsqueeze(1).expand(batch, length, p).reshape(batch * length, p)
         dt = dts[start:end].unsqueeze(0).expand(batch, length).reshape(-1)
-        u, dh_dx, dh_dtheta, df_dx, df_du = (t.reshape(batch, length, *t.shape[1:]) for t in jacobians(x, ref, th, dt))
-        closed_loop = df_dx + df_du @ dh_dx  # (B, T, n, n)
-        forcing = df_du @ dh_dtheta  # (B, T, n, p)
+        local = jacobians.closed_loop(x, ref, th, dt)
+        u, dh_dx, dh_dtheta, closed_loop, forcing = (t.reshape(batch, length, *t.shape[1:]) for t in local)
         if spectral_radius:
             _add_spectral_radii(sums, closed_loop, start, length, stride)
         chunk = _recursion(sums.S, closed_loop, forcing, jacobians.compile, min(chunk_size, steps))  # (B, T+1, n, p)
