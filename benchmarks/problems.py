@@ -84,26 +84,29 @@ def _composed(overrides: tuple[str, ...]) -> DictConfig:
     return compose(*overrides)
 
 
-#: What every benchmark problem sets beyond its preset: the sensitivities from the system's own
-#: discrete step (what peer (3) differentiates, and the hand-derived quadrotor Jacobians);
-#: ``experiment.model_step=plant`` as an extra override gives the plant's integrator instead.
-BENCHMARK_OVERRIDES = ("experiment.model_step=system",)
+#: The model steps a benchmark problem may take: ``plant``, the presets' default (the sensitivities
+#: from the plant's own RK4 step, ``IntegratedSystem``), and ``system``, the paper's discrete step
+#: (what peer (3) differentiates, and the hand-derived quadrotor step Jacobians).
+MODEL_STEPS = ("plant", "system")
 
 
-def problem(name: str, duration: float | None = None) -> Problem:
-    """The benchmark problem ``name`` (a key of :data:`PRESETS`), over ``duration`` seconds or the preset's."""
+def problem(name: str, duration: float | None = None, model_step: str = "plant") -> Problem:
+    """The benchmark problem ``name`` (a key of :data:`PRESETS`), over ``duration`` seconds or the preset's,
+    with the sensitivities from ``model_step`` (one of :data:`MODEL_STEPS`)."""
+    if model_step not in MODEL_STEPS:
+        raise ValueError(f"problem: model_step must be one of {MODEL_STEPS}, got {model_step!r}")
     horizon = () if duration is None else (f"experiment.duration={duration!r}",)
-    return Problem(name, (*BENCHMARK_OVERRIDES, *horizon))
+    return Problem(name, (f"experiment.model_step={model_step}", *horizon))
 
 
-def dubins(duration: float | None = None) -> Problem:
+def dubins(duration: float | None = None, model_step: str = "plant") -> Problem:
     """The Dubins car on the unit circle (``experiment=dubins_circle``: N = 629, ODE plant rk4)."""
-    return problem("dubins", duration)
+    return problem("dubins", duration, model_step)
 
 
-def quadrotor(duration: float | None = None) -> Problem:
+def quadrotor(duration: float | None = None, model_step: str = "plant") -> Problem:
     """The quadrotor on the 3D circle (``experiment=quad_circle``: dt = 0.0025, N = 4001, ODE plant rk4)."""
-    return problem("quadrotor", duration)
+    return problem("quadrotor", duration, model_step)
 
 
 PROBLEMS = {"dubins": dubins, "quadrotor": quadrotor}

@@ -58,6 +58,7 @@ def _header(report) -> list[str]:
         "(the machine was shared: absolute times are noisy, the ratios are measured side by side in one run)",
         f"- medians of {settings['repeats']} runs after one warm-up run (a method whose warm-up took over "
         f"{settings['slow_after']:.0f} s: one run); the step of (2) is `{env['step_optimizer']}`",
+        f"- the sensitivities' model step: `experiment.model_step={settings.get('model_step', 'system')}`",
         f"- peers (3)-(6) marked † were timed on the first {settings['peer_samples']} samples and scaled linearly "
         "to N (their cost per step is constant)",
         "- **CUDA was not measured** (no GPU in this session); batch 1000 is for a GPU run: "

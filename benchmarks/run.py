@@ -31,6 +31,7 @@ from difftune_torch.rollout import rollout
 from difftune_torch.sensitivity import propagate_sensitivities
 
 from . import methods, problems
+from .compiled_ratios import kept_section
 
 HERE = Path(__file__).resolve().parent
 
@@ -210,6 +211,12 @@ def _arguments(argv=None) -> argparse.Namespace:
         help="no timing: check that the peers give our g and G and that every method runs on --device",
     )
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--model-step",
+        default="plant",
+        choices=problems.MODEL_STEPS,
+        help="the sensitivities' model step: plant (the presets' default) or system (the paper's)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (the app's default is 1)")
     parser.add_argument("--batches", type=int, nargs="+", default=None)
     parser.add_argument("--systems", nargs="+", default=list(problems.PROBLEMS))
@@ -260,7 +267,7 @@ def _log(message: str) -> None:
 def _bench_systems(args, durations: dict[str, float], report: dict) -> None:
     """Every method per system and batch; the device's and the compiled loop's agreement with the eager CPU's."""
     for name in args.systems:
-        problem = problems.PROBLEMS[name](durations.get(name))
+        problem = problems.PROBLEMS[name](durations.get(name), args.model_step)
         report["results"][name] = {"samples": problem.num_samples, "batches": {}}
         for batch in args.batches:
             _log(f"{name}, N = {problem.num_samples}, batch {batch}")
@@ -324,9 +331,9 @@ def self_check(args) -> list[str]:
 
     failures = []
     for name in args.systems:
-        problem = problems.PROBLEMS[name]().truncated(41)
         for key, model_step in (("per_step_jacobians", "system"), ("jacfwd", "plant")):
-            experiment = problem.build(1, "cpu", True, f"experiment.model_step={model_step}")
+            problem = problems.problem(name, model_step=model_step).truncated(41)
+            experiment = problem.build(1, "cpu", True)
             run = rollout(
                 experiment.plant, experiment.controller, experiment.reference, experiment.x0, experiment.times
             )
@@ -384,7 +391,7 @@ def main(argv=None):
     }
     started = time.perf_counter()
     _bench_systems(args, durations, report)
-    quad = problems.quadrotor(durations.get("quadrotor"))
+    quad = problems.quadrotor(durations.get("quadrotor"), args.model_step)
     _ls_runs(args, quad, report)
     _log("thread study")
     report["threads"] = thread_study(quad, args, _log)
@@ -394,7 +401,7 @@ def main(argv=None):
     out_json.write_text(json.dumps(report, indent=1))
     from .report import render
 
-    out_md.write_text(render(report))
+    out_md.write_text(render(report) + kept_section(out_md))  # the compiled-ratios section stays
     _log(f"wrote {out_json} and {out_md}")
 
 

@@ -14,6 +14,9 @@ defaults:
 iterations: ${experiment.iterations}
 rtol: ${experiment.rtol}
 trials: 1
+# Every trial its own gains (true) or one set shared by all trials, their losses added (false);
+# null: per trial whenever trials > 1.
+per_trial: null
 seed: 0
 # Intra-op threads; null picks 1 for a single trial (thousands of tiny kernels) and every
 # core for a batch of trials (see the thread study in benchmarks/RESULTS.md).

@@ -25,6 +25,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from torchdiffeq import odeint
 
+from . import distributed
 from .config import DTYPES, register_configs, validate
 from .controllers.base import Controller
 from .loss import TrackingLoss
@@ -300,6 +301,10 @@ def build_tuner(cfg: DictConfig) -> tuple[Experiment, Tuner]:
     validate(cfg)
     experiment = build_experiment(cfg)
     optimizer = build_optimizer(cfg, experiment.controller)
+    simulate, propagate = experiment.simulate, None
+    if distributed.initialise(cfg.device):  # under torchrun: this process's shard of the trials
+        shards = distributed.shard_trials(cfg, experiment, build_experiment)
+        simulate, propagate = shards.simulate, shards.propagate
     tuner = Tuner(
         experiment.model,
         experiment.controller,
@@ -308,9 +313,10 @@ def build_tuner(cfg: DictConfig) -> tuple[Experiment, Tuner]:
         experiment.x0,
         experiment.loss,
         optimizer,
-        plant=None if experiment.simulate is not None else experiment.plant,
-        simulate=experiment.simulate,
+        plant=None if simulate is not None else experiment.plant,
+        simulate=simulate,
         chunk_size=cfg.chunk_size,
         options=experiment.options,
+        propagate=propagate,
     )
     return experiment, tuner

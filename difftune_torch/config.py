@@ -230,6 +230,9 @@ class RunConfig:
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     iterations: int = 100
     trials: int = 1
+    #: Every trial its own gains (true) or one set shared by all, their losses added (false);
+    #: null: per trial whenever trials > 1.
+    per_trial: bool | None = None
     seed: int = 0
     rtol: float = 0.0
     #: also stop when the loss rises (relative reduction below rtol, the paper's literal rule)

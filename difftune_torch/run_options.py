@@ -39,10 +39,12 @@ class RunOptions:
 
     @classmethod
     def from_config(cls, cfg: Any) -> RunOptions:
-        """``trials`` and ``compile`` of the run config ``cfg``; gains are per trial whenever there are
-        several trials."""
+        """``trials``, ``per_trial`` and ``compile`` of the run config ``cfg``; with ``per_trial`` unset
+        (null), gains are per trial whenever there are several trials."""
         trials = int(cfg.trials)
-        return cls(trials=trials, per_trial=trials > 1, compile=bool(cfg.compile))
+        per_trial = cfg.get("per_trial")
+        per_trial = trials > 1 if per_trial is None else bool(per_trial)
+        return cls(trials=trials, per_trial=per_trial, compile=bool(cfg.compile))
 
     @classmethod
     def infer(

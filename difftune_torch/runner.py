@@ -14,6 +14,7 @@ from typing import Any
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from . import distributed
 from .builder import Experiment, build_tuner
 from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from .config import validate
@@ -125,14 +126,16 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
     iterations = int(cfg.iterations)
     extras, true_rmse = _stateful_parts(experiment)
     checkpoint = None
+    writes = distributed.is_main_process()  # under torchrun only process 0 writes; every process resumes
     if output_dir is not None:
-        _check_writable(output_dir)
+        if writes:
+            _check_writable(output_dir)
         checkpoint = output_dir / CHECKPOINT_NAME
     resumed_at = _resume(cfg, tuner, checkpoint, extras)
-    save = checkpoint is not None and bool(log.checkpoint)
+    save = checkpoint is not None and bool(log.checkpoint) and writes
     recorder = Recorder(
         output_dir,
-        enabled=bool(log.tensorboard) and output_dir is not None,
+        enabled=bool(log.tensorboard) and output_dir is not None and writes,
         purge_step=None if resumed_at is None else resumed_at + 1,
         flush_secs=int(log.flush_secs),
     )
@@ -173,10 +176,11 @@ def _run(cfg: DictConfig, output_dir: Path | None, callback) -> dict[str, Any]:
         bar.close()
         recorder.close()
     summary = results_summary(cfg, experiment, result)
+    summary["processes"] = distributed.world_size()
     if true_rmse is not None:
         summary.update(true_rmse.summary())
         summary.update(_estimation_summary(experiment, tuner))
-    if output_dir is not None:
+    if output_dir is not None and writes:
         results = output_dir / "results.json"
         with _writing(results, "results.json was not written (it is written whole or not at all)"):
             write_results(summary, results)

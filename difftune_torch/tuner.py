@@ -205,7 +205,9 @@ class Tuner:
     By default the loop is simulated with ``plant`` (the discrete model when
     none is given); pass ``simulate`` to take states from anywhere else (an
     estimator in the loop, a recorded system): it maps the controller to a
-    :class:`ClosedLoopTrajectory`.
+    :class:`ClosedLoopTrajectory`. ``propagate`` stands in for
+    :func:`~difftune_torch.sensitivity.propagate_sensitivities` (same arguments; the trial shards of
+    :mod:`difftune_torch.distributed` pass theirs).
 
     Before the first rollout, ``check=True`` runs :func:`~difftune_torch.checks.check_model`
     on the model and controller (torch.func compatibility, shapes, bounds), so a
@@ -234,6 +236,7 @@ class Tuner:
         check: bool = True,
         compile: bool | None = None,
         options: RunOptions | None = None,
+        propagate: Callable[..., Sensitivities] | None = None,
     ) -> None:
         if plant is not None and simulate is not None:
             raise ValueError("Tuner: pass either plant or simulate, not both")
@@ -255,6 +258,7 @@ class Tuner:
         self.optimizer = optimizer
         self.plant = plant if plant is not None else DiscretePlant(model)
         self._simulate = simulate
+        self._propagate = propagate if propagate is not None else propagate_sensitivities  # sharded: distributed
         self.chunk_size = chunk_size
         self.check = check
         #: Trials, per-trial gains and compilation: the one source the Tuner and its rollout read.
@@ -322,7 +326,7 @@ class Tuner:
         evaluation = self._cache
         if sensitivities and evaluation.sensitivities is None:
             trajectory = evaluation.trajectory
-            evaluation.sensitivities = propagate_sensitivities(
+            evaluation.sensitivities = self._propagate(
                 self.model,
                 self.controller,
                 trajectory.states,

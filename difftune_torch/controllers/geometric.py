@@ -49,14 +49,27 @@ def _dot_tangent(a: Tensor, ta: Tensor | None, b: Tensor, tb: Tensor | None) -> 
     return out
 
 
+def _cross_columns(a: Tensor, t: Tensor) -> Tensor:
+    """``a × t_k`` for every column ``t_k`` of ``t (..., 3, K)``, elementwise (no small matrix products)."""
+    a0, a1, a2 = (a[..., i, None] for i in range(3))
+    t0, t1, t2 = t[..., 0, :], t[..., 1, :], t[..., 2, :]
+    return torch.stack([a1 * t2 - a2 * t1, a2 * t0 - a0 * t2, a0 * t1 - a1 * t0], dim=-2)
+
+
 def _cross_tangent(a: Tensor, ta: Tensor | None, b: Tensor, tb: Tensor | None) -> Tensor:
-    """The tangent of ``a × b``: ``a^ tb − b^ ta``."""
+    """The tangent of ``a × b``: ``a × tb − b × ta``."""
     out = 0.0
     if tb is not None:
-        out = out + hat(a) @ tb
+        out = out + _cross_columns(a, tb)
     if ta is not None:
-        out = out - hat(b) @ ta
+        out = out - _cross_columns(b, ta)
     return out
+
+
+def _mm(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` of small matrices as a product and a sum (elementwise work, where batched ``bmm``
+    of tiny matrices is slow)."""
+    return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
 
 
 def _normalise_tangents(
@@ -191,8 +204,15 @@ class GeometricController(Controller):
         out = self.evaluate(x, ref)
         return torch.cat([out["f"][..., None], out["M"]], dim=-1)
 
-    def control_jacobians(self, x: Tensor, ref: Mapping[str, Tensor], theta: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(u (4,), ∂u/∂x (4, 18), ∂u/∂θ (4, 12))`` by hand, for one sample or a batch.
+    def forward_mode_jacobians(
+        self, x: Tensor, ref: Mapping[str, Tensor], theta: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``(u (4,), ∂u/∂x (4, 18), ∂u/∂θ (4, 12))`` by hand, for one sample or a batch: the contract of
+        :meth:`~difftune_torch.controllers.base.Controller.control_jacobians`, equal to ``jacrev``'s to
+        round-off. It is not this controller's ``control_jacobians``: its 30 tangents cost more than
+        ``jacrev``'s 4 cotangents, eager and compiled (``python -m benchmarks.controller_jacobians``
+        times both); assign ``control_jacobians = GeometricController.forward_mode_jacobians`` in a
+        subclass to use it.
 
         Forward-mode tangents written out with the product rule, in three stages:
 
@@ -253,13 +273,16 @@ class GeometricController(Controller):
 
         # stage 2: the commanded attitude in the 9 directions of (A, Ȧ, Ä), then in z
         Rc, t_Rc, omega_c, t_omega_c, domega_c, t_domega_c = _commanded_attitude_tangents(A, dA, ddA, ref)
-        t_Rc = t_Rc @ dA_dz.unsqueeze(-3)  # (..., 3, 3, 30)
-        t_omega_c = t_omega_c @ dA_dz
-        t_domega_c = t_domega_c @ dA_dz
+        t_Rc = _mm(t_Rc, dA_dz.unsqueeze(-3))  # (..., 3, 3, 30)
+        t_omega_c = _mm(t_omega_c, dA_dz)
+        t_domega_c = _mm(t_domega_c, dA_dz)
 
         # stage 3: the attitude errors and the moment
-        Q = R.transpose(-1, -2) @ Rc
-        t_Q = torch.einsum("...aik,...aj->...ijk", t_R, Rc) + torch.einsum("...ai,...ajk->...ijk", R, t_Rc)
+        Q = _mm(R.transpose(-1, -2), Rc)
+        # ∂Q_ij = Σ_a (∂R_ai Rc_aj + R_ai ∂Rc_aj)
+        t_Q = (t_R.unsqueeze(-2) * Rc[..., :, None, :, None]).sum(-4) + (
+            R[..., :, :, None, None] * t_Rc.unsqueeze(-3)
+        ).sum(-4)
         e_R = 0.5 * torch.stack(
             [Q[..., 1, 2] - Q[..., 2, 1], Q[..., 2, 0] - Q[..., 0, 2], Q[..., 0, 1] - Q[..., 1, 0]], -1
         )
@@ -272,11 +295,11 @@ class GeometricController(Controller):
             dim=-2,
         )
         omega_b = _matvec(Q, omega_c)
-        t_omega_b = (t_Q * omega_c[..., None, :, None]).sum(-2) + Q @ t_omega_c
+        t_omega_b = (t_Q * omega_c[..., None, :, None]).sum(-2) + _mm(Q, t_omega_c)
         e_Omega = omega - omega_b
         t_eOmega = t_omega - t_omega_b
         Q_domega_c = _matvec(Q, domega_c)
-        t_Q_domega_c = (t_Q * domega_c[..., None, :, None]).sum(-2) + Q @ t_domega_c
+        t_Q_domega_c = (t_Q * domega_c[..., None, :, None]).sum(-2) + _mm(Q, t_domega_c)
         J_omega = J * omega
         moment = -k_R * e_R - k_Omega * e_Omega + cross(omega, J_omega) - J * (cross(omega, omega_b) - Q_domega_c)
         t_moment = (

@@ -151,7 +151,7 @@ def _random_samples(count, seed, rate_scale=1.0):
 
 
 @pytest.mark.parametrize("rate_scale", [0.0, 1.0, 20.0])
-def test_hand_derived_control_jacobians_match_torch_func(rate_scale):
+def test_forward_mode_jacobians_match_torch_func(rate_scale):
     from difftune_torch.controllers.base import Controller
 
     c = GeometricController(k_x=(16.0, 14.0, 12.0), k_v=(5.6, 5.0, 6.0), k_R=(8.81, 7.0, 9.0), k_Omega=(2.54, 3.0, 2.0))
@@ -160,18 +160,18 @@ def test_hand_derived_control_jacobians_match_torch_func(rate_scale):
     theta = c.gains_vector() * (1.0 + 0.1 * torch.arange(16, dtype=DTYPE)[:, None])  # per-sample gains
     want = vmap(lambda x, r, t: Controller.control_jacobians(c, x, r, t))(x, ref, theta)
     assert torch.equal(want[0], c.control_with_gains(x, ref, theta))
-    for got in (vmap(c.control_jacobians)(x, ref, theta), c.control_jacobians(x, ref, theta)):
+    for got in (vmap(c.forward_mode_jacobians)(x, ref, theta), c.forward_mode_jacobians(x, ref, theta)):
         for mine, auto in zip(got, want):
             assert mine.shape == auto.shape
             assert (mine - auto).abs().max() <= 1e-12 * auto.abs().max()
 
 
-def test_hand_derived_control_jacobians_match_central_differences():
+def test_forward_mode_jacobians_match_central_differences():
     c = GeometricController()
     x, ref = _random_samples(1, seed=6)
     x, ref = x[0], {k: v[0] for k, v in ref.items()}
     theta = c.gains_vector()
-    u, du_dx, du_dtheta = c.control_jacobians(x, ref, theta)
+    u, du_dx, du_dtheta = c.forward_mode_jacobians(x, ref, theta)
     h = 1e-6
     for z, analytic, fn in (
         (x, du_dx, lambda z: c.control_with_gains(z, ref, theta)),
@@ -180,3 +180,15 @@ def test_hand_derived_control_jacobians_match_central_differences():
         eye = torch.eye(z.numel(), dtype=DTYPE)
         numeric = torch.stack([(fn(z + h * e) - fn(z - h * e)) / (2 * h) for e in eye], dim=-1)
         assert (analytic - numeric).abs().max() <= 1e-7 * analytic.abs().max()
+
+
+def test_forward_mode_jacobians_as_the_hook_pass_the_model_check():
+    from difftune_torch.checks import check_model
+    from difftune_torch.trajectories import sample_times
+
+    class ForwardMode(GeometricController):
+        control_jacobians = GeometricController.forward_mode_jacobians
+
+    quad = Quadrotor()
+    times = sample_times(0.05, 0.0025)
+    check_model(quad, ForwardMode.for_system(quad), Circle3D()(times), Quadrotor.hover_state(), 0.0025, strict=True)
