@@ -219,8 +219,23 @@ def main(argv=None) -> None:
     parser.add_argument("--model-steps", nargs="+", default=["plant", "system"], choices=["plant", "system"])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 100])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--no-write", dest="write", action="store_false", help="print only")
+    parser.add_argument("--no-write", dest="write", action="store_false", help="leave RESULTS.md as it is")
+    parser.add_argument("--out", default=str(HERE / "compiled_ratios.json"), help="the JSON of this run")
+    parser.add_argument(
+        "--render",
+        nargs="+",
+        default=None,
+        metavar="JSON",
+        help="measure nothing: put the cases of these runs' JSON files (in order) into RESULTS.md",
+    )
     args = parser.parse_args(argv)
+    if args.render:
+        reports = [json.loads(Path(path).read_text()) for path in args.render]
+        merged = {**reports[0], "cases": [case for report in reports for case in report["cases"]]}
+        merged["command"] = " ; ".join(report["command"] for report in reports)
+        merged["total_wall_s"] = sum(report["total_wall_s"] for report in reports)
+        write_section(HERE / "RESULTS.md", render(merged))
+        return
     torch.set_default_dtype(torch.float64)
     torch.set_num_threads(1)
     started = time.perf_counter()
@@ -242,8 +257,8 @@ def main(argv=None) -> None:
     report["total_wall_s"] = time.perf_counter() - started
     section = render(report)
     print(section)
+    Path(args.out).write_text(json.dumps(report, indent=1))
     if args.write:
-        (HERE / "compiled_ratios.json").write_text(json.dumps(report, indent=1))
         write_section(HERE / "RESULTS.md", section)
 
 
