@@ -27,9 +27,11 @@ def default_threads(trials: int) -> int:
 
     One trial runs thousands of tiny kernels, where extra threads only add
     overhead; a batch of trials makes the per-sample Jacobians big enough to
-    split across every core (the thread study of ``python -m benchmarks.run``).
+    split across every core (the thread study of ``python -m benchmarks.run``). Under ``torchrun`` the
+    processes of one node share its cores (``LOCAL_WORLD_SIZE``).
     """
-    return 1 if trials == 1 else (os.cpu_count() or 1)
+    sharing = max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+    return 1 if trials == 1 else max(1, (os.cpu_count() or 1) // sharing)
 
 
 @contextmanager
