@@ -73,3 +73,11 @@ def test_the_command_line_under_torchrun_writes_one_run_directory(tmp_path):
     one = run_experiment(compose(*TINY, "iterations=2"))
     _assert_same_run(json.loads((run_dir / "results.json").read_text()), one)
     assert sorted(p.name for p in run_dir.iterdir()) == [".hydra", "app.log", "checkpoint.pt", "results.json"]
+
+
+def test_the_processes_of_a_node_share_its_cores(monkeypatch):
+    from difftune_torch.job import default_threads
+
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    assert default_threads(8) == max(1, (os.cpu_count() or 1) // 2)
+    assert default_threads(1) == 1

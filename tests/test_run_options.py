@@ -93,3 +93,12 @@ def test_the_builder_hands_one_options_object_to_the_tuner_and_the_estimator():
     assert experiment.options == RunOptions(trials=2, per_trial=True, compile=False)
     assert tuner.options is experiment.options and experiment.simulate.options is experiment.options
     assert tuner.per_trial and experiment.controller.num_trials == 2
+
+
+def test_the_per_trial_key_shares_the_gains_of_several_trials_when_false():
+    assert RunOptions.from_config(compose("trials=3")).per_trial
+    assert not RunOptions.from_config(compose("trials=1")).per_trial
+    shared = RunOptions.from_config(compose("trials=3", "per_trial=false"))
+    assert shared.trials == 3 and not shared.per_trial
+    experiment, tuner = build_tuner(compose("trials=3", "per_trial=false", "experiment.duration=0.1"))
+    assert experiment.controller.num_trials is None and experiment.x0.shape[0] == 3
