@@ -12,6 +12,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+from . import distributed
 from .builder import config_dir
 from .config import register_configs
 from .config_errors import config_error
@@ -31,6 +32,7 @@ def main() -> None:
     lines, exit 2. A run directory that cannot be made is one line too. With
     ``HYDRA_FULL_ERROR=1`` set by the caller, Hydra's full report is kept.
     """
+    sys.argv += distributed.hydra_overrides()  # under torchrun: a scratch Hydra directory for processes other than 0
     if "resume=true" in sys.argv[1:] and not any(a.startswith("hydra.output_subdir=") for a in sys.argv):
         # the resumed run's .hydra/ keeps the config it was started with, and an ended run stays as it is
         sys.argv.append("hydra.output_subdir=null")
@@ -63,7 +65,9 @@ def main() -> None:
 @hydra.main(version_base="1.3", config_path=_CONFIG_DIR, config_name="config")
 def _hydra_app(cfg: DictConfig) -> None:
     output_dir = _latest_run(cfg, Path(HydraConfig.get().runtime.output_dir))
-    fresh = _only_hydras_files(output_dir)
+    if distributed.initialise(cfg.device):  # under torchrun: process 0's run directory is the run's
+        output_dir = Path(distributed.shared_run_dir(output_dir))
+    fresh = _only_hydras_files(output_dir) and distributed.is_main_process()
     recorded: list[int] = []
     try:
         summary = run_experiment(cfg, output_dir, callback=lambda tuner, iteration: recorded.append(iteration))
@@ -78,6 +82,8 @@ def _hydra_app(cfg: DictConfig) -> None:
                 print(f"difftune: interrupted; continue with: resume=true hydra.run.dir={output_dir}", file=sys.stderr)
             raise SystemExit(130) from None
         raise
+    if not distributed.is_main_process():
+        return
     unit = f" {summary['rmse_unit']}" if summary.get("rmse_unit") else ""
     count = summary["iterations"]
     status = summary["status"] + (f" ({summary['stop_test']})" if summary.get("stop_test") else "")
