@@ -181,63 +181,6 @@ def loss_reduction_figure(
     return _save(fig, path)
 
 
-def paper_case_figure(
-    clean: Mapping[str, Sequence[float]],
-    tracking: Mapping[str, np.ndarray],
-    reference: np.ndarray,
-    path: Path,
-    noisy: Mapping[str, tuple[Sequence[float], Sequence[float]]] | None = None,
-    title: str = "",
-    axes: tuple[int, int] = (0, 1),
-    names: Sequence[str] = ("x", "y"),
-) -> Path:
-    """One case in the paper's layout: (a) loss reduction (noise-free), (b) with noisy sensors the
-    mean loss and mean ± 3 std (when ``noisy`` maps method → (mean, std)), (c) the noise-free
-    tracking in the plane of ``axes`` with each method's tuned gains (``tracking``: method → ``(N, n)``)."""
-    panels = 3 if noisy else 2
-    fig = Figure(figsize=(5.0 * panels, 4.2))
-    ax = fig.add_subplot(1, panels, 1)
-    colors = {}
-    for method, loss in clean.items():
-        loss = np.asarray(loss, dtype=float)
-        colors[method] = ax.plot(np.arange(loss.size), loss, label=method.upper())[0].get_color()
-    ax.set_yscale("log")
-    ax.set(xlabel="iteration", ylabel="loss", title="(a) loss reduction (noise-free)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize="small")
-    if noisy:
-        ax = fig.add_subplot(1, panels, 2)
-        for method, (mean, std) in noisy.items():
-            mean, std = np.asarray(mean, dtype=float), np.asarray(std, dtype=float)
-            it = np.arange(mean.size)
-            line = ax.plot(it, mean, label=method.upper(), color=colors.get(method))[0]
-            ax.fill_between(it, _positive(mean - 3 * std), mean + 3 * std, color=line.get_color(), alpha=0.2)
-        ax.set_yscale("log")
-        ax.set(xlabel="iteration", ylabel="loss", title="(b) mean loss ± 3 std (noisy sensors, EKF)")
-        ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize="small")
-    ax = fig.add_subplot(1, panels, panels)
-    i, j = axes
-    ax.plot(reference[:, i], reference[:, j], "k--", label="reference")
-    for method, states in tracking.items():
-        initial = method == "initial"
-        ax.plot(
-            states[:, i],
-            states[:, j],
-            label="initial gains" if initial else method.upper(),
-            color="0.6" if initial else colors.get(method),
-            lw=1.0,
-            ls=":" if initial else "-",
-        )
-    ax.set(xlabel=names[0], ylabel=names[1], title=f"({'c' if noisy else 'b'}) tracking (noise-free)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(True, alpha=0.3)
-    ax.legend(fontsize="small")
-    fig.suptitle(title)
-    fig.tight_layout()
-    return _save(fig, path)
-
-
 def run_title(experiment_name: str, optimizer: str, status: str, initial_rmse: float, final_rmse: float, unit) -> str:
     """``dubins_circle / ls: stalled, RMSE 0.06155 → 4.791e-09 m``: the title of a run's figures."""
     suffix = f" {unit}" if unit else ""
