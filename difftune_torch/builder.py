@@ -283,21 +283,33 @@ def _build_experiment(cfg: DictConfig) -> Experiment:
     return experiment
 
 
-def _build_ensemble(cfg: DictConfig, experiment: Experiment, device: torch.device, dtype: torch.dtype) -> None:
+def _build_ensemble(
+    cfg: DictConfig,
+    experiment: Experiment,
+    device: torch.device,
+    dtype: torch.dtype,
+    make_plant: Callable[[System, bool], Plant] | None = None,
+) -> None:
     """``experiment.ensemble`` and ``experiment.plant.delay``: the members ride on the trial batch
-    (:func:`~difftune_torch.ensemble.member_problem`), and ``heldout`` measures gains on fresh ones."""
+    (:func:`~difftune_torch.ensemble.member_problem`), and ``heldout`` measures gains on fresh ones.
+    ``make_plant(system, compile)`` builds a member's plant (default: ``experiment.plant``'s kind)."""
     exp = cfg.experiment
     ens = exp.ensemble
     delay = int(exp.plant.delay)
     if ens.members == 1 and delay == 0 and ens.heldout == 0:
         return
     nominal = experiment.nominal
-    plant_system = _plant_system(cfg, experiment.model, device, dtype)
+    if make_plant is not None:  # a simulator of its own (MuJoCo): the plant steps the model's system
+        plant_system = experiment.model
+    else:
+        plant_system = _plant_system(cfg, experiment.model, device, dtype)
     if plant_system is experiment.model and isinstance(plant_system, IntegratedSystem):
         plant_system = plant_system.system  # the plant integrates the system itself
 
-    def make_plant(system: System, compile: bool) -> Plant:
+    def default_plant(system: System, compile: bool) -> Plant:
         return _build_plant(cfg, experiment.model, experiment.options, device, dtype, system, compile)
+
+    make_plant = make_plant or default_plant
 
     dt = float(exp.dt)
     if ens.heldout > 0:

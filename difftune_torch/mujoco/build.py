@@ -9,8 +9,9 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
-from ..builder import Experiment, _build, _keyed
+from ..builder import Experiment, _build, _build_ensemble, _keyed
 from ..config import DTYPES
+from ..ensemble import NominalLoop
 from ..loss import TrackingLoss
 from ..run_options import RunOptions
 from ..trajectories.base import sample_times
@@ -32,6 +33,21 @@ def _refuse_options(cfg: DictConfig) -> None:
         _fail("device", f"device={cfg.device} cannot apply to a MuJoCo plant: MuJoCo runs on the CPU; use device=cpu")
     if cfg.experiment.estimator is not None:
         _fail("experiment.estimator", "an estimator in the loop is not supported with experiment.mujoco")
+    ens = cfg.experiment.ensemble
+    for key in ("mass_scale", "inertia_scale"):
+        if ens[key] is not None:
+            _fail(
+                f"experiment.ensemble.{key}",
+                "cannot apply to a MuJoCo plant (a member's masses would be a model of its own, which the "
+                "members' shared batch does not hold); drop it (experiment.mujoco.mass_spread with trials > 1 "
+                "gives every trial a randomised model), or draw members by experiment.ensemble.delay_samples only",
+            )
+    if len(ens.parameters):
+        name = next(iter(ens.parameters))
+        _fail(
+            f"experiment.ensemble.parameters.{name}",
+            "cannot apply to a MuJoCo plant (its parameters live in the MJCF model, not on the system); drop it",
+        )
 
 
 def substeps_for(model: mujoco.MjModel, dt: float, substeps: int | None) -> int:
@@ -154,4 +170,13 @@ def build_mujoco_experiment(cfg: DictConfig) -> Experiment:
         controller.batch_gains(options.trials)
     if options.trials > 1:
         x0 = x0.expand(options.trials, -1).clone()
-    return Experiment(exp.name, system, MuJoCoPlant(system), controller, samples, times, x0, loss, options=options)
+    plant = MuJoCoPlant(system)
+    experiment = Experiment(exp.name, system, plant, controller, samples, times, x0, loss, options=options)
+    nominal_system = system
+    if trial_models is not None:  # the margins are the nominal model's, not the randomised trials'
+        nominal_system = _build(exp.system, "experiment.system", model=model, substeps=substeps, trial_models=None)
+    nominal_plant = plant if nominal_system is system else MuJoCoPlant(nominal_system)
+    physical_x0 = x0.reshape(-1, x0.shape[-1])[0]
+    experiment.nominal = NominalLoop(nominal_plant, nominal_system, controller, samples, physical_x0, times, loss)
+    _build_ensemble(cfg, experiment, torch.device("cpu"), dtype, make_plant=lambda member, _: MuJoCoPlant(member))
+    return experiment
