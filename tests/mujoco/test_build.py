@@ -97,6 +97,8 @@ def test_trials_with_randomised_masses_get_models_of_their_own():
         ),
         (["+experiment.mujoco.weights.wrist=1.0"], "experiment.mujoco.weights", "no state is named 'wrist'"),
         (["experiment.x0=[0.0, 0.0]"], "experiment.x0", "the model's state .* has 4"),
+        (["experiment.ensemble.mass_scale=[0.8,1.2]"], "experiment.ensemble.mass_scale", "cannot apply to a MuJoCo"),
+        (["+experiment.ensemble.parameters.g=[9,10]"], "experiment.ensemble.parameters.g", "cannot apply to a MuJoCo"),
     ],
 )
 def test_bad_input_is_named_before_any_computation(overrides, key, message):
@@ -134,3 +136,57 @@ def test_a_mujoco_tuner_runs_an_iteration():
     experiment, tuner = build_tuner(compose("experiment=mujoco_arm", "optimizer=alm", "experiment.duration=1.0"))
     result = tuner.run(2)
     assert torch.isfinite(result.loss_history).all() and result.loss_history[-1] < result.loss_history[0]
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [["experiment.plant.delay=1"], ["experiment.ensemble.members=3", "experiment.ensemble.delay_samples=[1,2]"]],
+)
+def test_a_delayed_arm_tunes_on_the_delayed_mujoco_model(overrides):
+    from difftune_torch.delayed_plant import DelayedPlant, delayed_rollout
+    from difftune_torch.rollout import DiscretePlant, rollout
+    from difftune_torch.systems.delayed import DelayedSystem
+
+    experiment, tuner = build_tuner(compose("experiment=mujoco_arm", "experiment.duration=1.0", *overrides))
+    model, plant = experiment.model, experiment.plant
+    assert isinstance(model, DelayedSystem) and isinstance(model.system, MuJoCoSystem) and model.is_plant_step
+    assert isinstance(plant, DelayedPlant) and isinstance(plant.plant, MuJoCoPlant)
+    delays = [int(d) for d in experiment.x0[:, 4]]  # the delay state after (qpos, qvel)
+    if len(overrides) == 1:
+        assert delays == [1]
+    else:  # member 0 is the nominal plant (no delay), the others drawn from [1, 2]
+        assert delays[0] == 0 and len(delays) == 3 and all(d in (1, 2) for d in delays[1:])
+    args = (experiment.controller, experiment.reference, experiment.x0, experiment.times)
+    simulated = rollout(plant, *args)
+    # the model's rollout is the delayed MuJoCo plant's bit for bit: the check's differences are of the plant's loss
+    assert torch.equal(rollout(DiscretePlant(model), *args).states, simulated.states)
+    nominal = experiment.nominal
+    plain = delayed_rollout(nominal.plant, nominal.controller, nominal.reference, nominal.x0, nominal.times, delays)
+    assert torch.equal(plain.states, simulated.states[..., :4])
+    undelayed = rollout(nominal.plant, nominal.controller, nominal.reference, nominal.x0, nominal.times)
+    assert not torch.equal(undelayed.states[0], simulated.states[-1, :, :4])  # the delay acts
+    check = check_sensitivities(model, *args[:2], experiment.times, experiment.x0, experiment.loss, directions=3)
+    assert check.passed and check.max_error <= 1e-5, str(check)
+    result = tuner.run(1)
+    assert result.total_loss_history[-1] < result.total_loss_history[0]
+
+
+def test_a_mujoco_run_reports_its_margins_and_keeps_the_delay_margin(tmp_path):
+    import json
+
+    from difftune_torch.margins import DelayMarginGuard
+    from difftune_torch.runner import run_experiment
+
+    overrides = ["experiment=mujoco_arm", "experiment.duration=1.0", "experiment.plant.delay=1", "iterations=2"]
+    overrides += ["experiment.ensemble.heldout=2", "experiment.ensemble.delay_samples=[0,2]"]
+    overrides += ["logging.figures=false", "logging.checkpoint=false"]
+    cfg = compose(*overrides)
+    _, tuner = build_tuner(cfg)
+    assert [type(guard) for guard in tuner.guards] == [DelayMarginGuard]
+    run_experiment(cfg, tmp_path)
+    written = json.loads((tmp_path / "results.json").read_text())
+    for key in ("initial", "final"):
+        assert isinstance(written["margins"][key]["delay_margin_samples"], int)
+        assert written["heldout"][key]["members"] == 2
+    assert written["margins"]["final"]["delay_margin_samples"] >= 1  # the guard keeps one sample
+    assert written["members"] == [{"scales": {}, "values": {}, "delay": 1}]
