@@ -77,6 +77,8 @@ def test_trials_with_randomised_masses_get_models_of_their_own():
     masses = [model.body_mass[1] for model in experiment.model.trial_models]
     assert len(set(masses)) == 3 and all(0.8 * 1.2 <= m <= 1.2 * 1.2 for m in masses)
     assert experiment.model.model.body_mass[1] == pytest.approx(1.2)
+    nominal = experiment.nominal  # the margins are measured on the nominal model, batched as they need
+    assert nominal.model.trial_models is None and nominal.plant.system is nominal.model
 
 
 @pytest.mark.parametrize(
