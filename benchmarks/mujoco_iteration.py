@@ -49,7 +49,8 @@ def median_time(fn, repeats: int) -> float:
 
 
 def problem(*overrides: str):
-    return build_tuner(compose("experiment=mujoco_arm", "optimizer=alm", *overrides))
+    # delay_margin=0: the iteration itself (the kept delay margin adds delayed rollouts of its own check)
+    return build_tuner(compose("experiment=mujoco_arm", "optimizer=alm", "delay_margin=0", *overrides))
 
 
 def parts(experiment, repeats: int) -> dict[str, float]:

@@ -167,8 +167,9 @@ def backtrack(tuner: Tuner, previous: Evaluation, guards: list[Guard], max_backt
     return Refusal(torch.zeros_like(active), None, backtracks, kept, kept_steps, kept_limits)
 
 
-def keep_limit(tuner: Tuner, refusal: Refusal) -> tuple[Tensor, Tensor]:
-    """The ``(P, p)`` bounds that keep the limit a guard found: each gain the refused step moved may not pass,
+def keep_limit(tuner: Tuner, refusal: Refusal) -> list[int]:
+    """Keep the limit a guard found, as ``(P, p)`` bounds in ``tuner.kept_bounds`` (the limit's name in
+    ``tuner.kept_limits``); returns the problems it holds.  The bounds: each gain the refused step moved may not pass,
     from now on, the value it has now (the gains admitted), on the side the step went.  A least-squares
     optimizer gets them in its param groups (one gain per group), so that its projected gradient, and its
     ``gtol`` test, see them."""
@@ -185,7 +186,9 @@ def keep_limit(tuner: Tuner, refusal: Refusal) -> tuple[Tensor, Tensor]:
             if len(group["params"]) == 1 and id(group["params"][0]) in names:
                 name = names[id(group["params"][0])]
                 group["lower"], group["upper"] = lows[name].clone(), ups[name].clone()
-    return lower, upper
+    tuner.kept_bounds = (lower, upper)
+    tuner.kept_limits += [name for name in refusal.kept_limits if name not in tuner.kept_limits]
+    return torch.nonzero(refusal.kept).flatten().tolist()
 
 
 def clamp_to(controller, bounds: tuple[Tensor, Tensor] | None) -> None:

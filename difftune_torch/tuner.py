@@ -494,10 +494,8 @@ class Tuner:
         settings = RunSettings(
             rtol, xtol, gtol, time_limit, stall_iterations, max_backtracks, stop_on_rise, stability_margin
         )
-        guards: list[Guard] = [DivergenceGuard()]
-        if stability_margin:
-            guards += [MarginGuard(), StabilityLimitGuard()]
-        guards += self.guards
+        closed_loop = [MarginGuard(), StabilityLimitGuard()] if stability_margin else []
+        guards: list[Guard] = [DivergenceGuard(), *closed_loop, *self.guards]
         started = call_started = time.perf_counter()
         warned = self._begin_run(iterations, callback)
         while self.status == "running" and self.iteration < iterations:
@@ -589,9 +587,7 @@ class Tuner:
         refusal = backtrack(self, previous, guards, max_backtracks)
         record["backtracks"] = refusal.backtracks
         if refusal.kept is not None and refusal.kept.any():
-            self.kept_bounds = keep_limit(self, refusal)
-            self.kept_limits += [name for name in refusal.kept_limits if name not in self.kept_limits]
-            record["kept_limit"] = torch.nonzero(refusal.kept).flatten().tolist()
+            record["kept_limit"] = keep_limit(self, refusal)
         if refusal.problems.any():
             if not self.per_trial:
                 self._undo(previous, record, refusal, max_backtracks, iterations)
