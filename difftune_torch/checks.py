@@ -786,6 +786,7 @@ def check_model(
     """
     started = time.perf_counter()
     _check_types(system, controller)
+    system = system.nominal()
     probe = _Probe(system, controller, strict, batch)
     _check_dimensions(probe)
     _check_gains(probe)

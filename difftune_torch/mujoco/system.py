@@ -136,6 +136,8 @@ class MuJoCoSystem(System):
                 raise ValueError("MuJoCoSystem: every trial model needs the nominal model's nq, nv, na and nu")
         self.model = model
         self.trial_models = list(trial_models) if trial_models else None
+        self._settings = (substeps, fd_eps, workers, fd_centered)
+        self._nominal: MuJoCoSystem | None = None
         self.engine = Engine(self.trial_models or [model], substeps, fd_eps, workers, fd_centered)
         self._handle = register(self.engine)
         self.substeps = int(substeps)
@@ -143,6 +145,16 @@ class MuJoCoSystem(System):
         self.control_dim = model.nu
         self.state_names, self.state_units = state_layout(model)
         self.quaternions = quaternion_blocks(model)
+
+    def nominal(self) -> MuJoCoSystem:
+        """Without ``trial_models``: itself; with them, the same system on the nominal model alone (every row
+        on ``model``), which :func:`~difftune_torch.checks.check_model` probes."""
+        if self.trial_models is None:
+            return self
+        if self._nominal is None:
+            substeps, fd_eps, workers, fd_centered = self._settings
+            self._nominal = MuJoCoSystem(self.model, substeps, fd_eps, workers, None, fd_centered)
+        return self._nominal
 
     @property
     def sample_interval(self) -> float:

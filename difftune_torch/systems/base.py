@@ -35,6 +35,12 @@ class System(nn.Module, abc.ABC):
     #: ``False`` by default; a system (or its instance) that knows better sets it.
     is_plant_step: bool = False
 
+    def nominal(self) -> System:
+        """The system :func:`~difftune_torch.checks.check_model` probes: itself, unless its batch rows are
+        split among per-trial models (a MuJoCo system with ``trial_models``), whose rows one by one and as a
+        batch then run on different models: the same system on its nominal model alone."""
+        return self
+
     @abc.abstractmethod
     def rhs(self, x: Tensor, u: Tensor) -> Tensor:
         """Time derivative of the state under control ``u`` held constant."""

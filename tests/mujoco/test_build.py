@@ -140,6 +140,15 @@ def test_a_mujoco_tuner_runs_an_iteration():
     assert torch.isfinite(result.loss_history).all() and result.loss_history[-1] < result.loss_history[0]
 
 
+def test_trials_with_models_of_their_own_pass_the_model_check_and_tune():
+    # check_model probes the nominal model: rows one by one and as a batch would otherwise run on different models
+    overrides = ("experiment=mujoco_arm", "optimizer=alm", "trials=3", "experiment.mujoco.mass_spread=0.2")
+    experiment, tuner = build_tuner(compose(*overrides, "experiment.duration=1.0", "delay_margin=0"))
+    assert experiment.model.trial_models is not None and experiment.model.nominal().trial_models is None
+    result = tuner.run(2)
+    assert result.status != "diverged" and (result.loss_history[-1] < result.loss_history[0]).all()
+
+
 @pytest.mark.parametrize(
     "overrides",
     [["experiment.plant.delay=1"], ["experiment.ensemble.members=3", "experiment.ensemble.delay_samples=[1,2]"]],
