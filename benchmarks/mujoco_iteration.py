@@ -19,13 +19,13 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import statistics
 import time
 from pathlib import Path
 
 import torch
 from torch.func import jacrev, vmap
 
+from benchmarks.step_jacobians import median_time
 from difftune_torch import LocalJacobians, build_tuner, compose, propagate_sensitivities, rollout
 
 
@@ -36,16 +36,6 @@ class CachedJacobians(LocalJacobians):
         if not hasattr(self, "cached"):
             self.cached = super().__call__(x, ref, theta, dt)
         return self.cached
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def problem(*overrides: str):
