@@ -295,9 +295,12 @@ class DelayMarginGuard(Guard):
         self.initial_rmse: Tensor | None = None
         self._copies: dict[int, Controller] = {}
         self._last: tuple[Tensor, Tensor] | None = None
+        #: Closed-loop runs of the delayed loop made so far (each one batch of ``required + 1`` delays).
+        self.rollouts = 0
 
     def _rmse(self, theta: Tensor) -> Tensor:
         """``(P, required + 1)``: the RMSE of each problem's gains ``theta (P, p)`` under delays ``0 … required``."""
+        self.rollouts += 1
         problems, width = theta.shape[0], self.required + 1
         trials = problems * width
         if trials not in self._copies:
@@ -342,9 +345,14 @@ class DelayMarginGuard(Guard):
         return holds
 
     def refuses(self, trial: GuardTrial) -> Tensor:
-        """``(P,)``: the problems whose step loses a delay margin their previous gains kept."""
+        """``(P,)``: the problems whose step loses a delay margin their previous gains kept.  The delayed
+        rollout of each step's new gains counts in the tuner's ``num_rollouts`` (the initial gains' and a
+        resumed run's first re-check of its start do not, so a resumed run counts as the uninterrupted one)."""
         if self.initial_rmse is None:
             self.start(trial.tuner.history[0].gains)
         device = trial.active.device
         before = self.keeps(trial.before.gains).to(device)
-        return before & ~self.keeps(trial.after.gains).to(device)
+        made = self.rollouts
+        refused = before & ~self.keeps(trial.after.gains).to(device)
+        trial.tuner.num_rollouts += self.rollouts - made
+        return refused
