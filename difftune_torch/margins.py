@@ -126,12 +126,14 @@ class _Loop:
         loss: TrackingLoss,
         max_delay: int,
         compile: bool = False,
+        batch: int | None = None,
     ) -> None:
         self.reference = reference
         self.x0 = x0.reshape(-1, x0.shape[-1])[0]
         self.times = times
         self.loss = loss
-        self.batch = max(max_delay + 1, SCALE_OCTAVES, 7)
+        #: Loops per rollout (default: enough for the margins' searches).
+        self.batch = batch if batch is not None else max(max_delay + 1, SCALE_OCTAVES, 7)
         self.plant = DelayedPlant(plant, max_delay, compile=compile)
         self.controller = shared_copy(controller, controller.gains_vector().reshape(-1, controller.num_gains)[0])
         self._batched = shared_copy(controller, self.controller.gains_vector())
@@ -286,14 +288,9 @@ class DelayMarginGuard(Guard):
             f"would leave a delay margin below {required} sample{'' if required == 1 else 's'} (the loop with "
             "the control applied that late no longer holds its tracking)"
         )
-        self.plant = DelayedPlant(plant, required, compile=compile)
-        self.controller = controller
-        self.reference = reference
-        self.x0 = x0.reshape(-1, x0.shape[-1])[0]
-        self.times = times
-        self.loss = loss
+        self._loop_parts = (plant, controller, reference, x0, times, loss, required, compile)
+        self._loop: _Loop | None = None
         self.initial_rmse: Tensor | None = None
-        self._copies: dict[int, Controller] = {}
         self._last: tuple[Tensor, Tensor] | None = None
         #: Closed-loop runs of the delayed loop made so far (each one batch of ``required + 1`` delays).
         self.rollouts = 0
@@ -301,25 +298,10 @@ class DelayMarginGuard(Guard):
     def _rmse(self, theta: Tensor) -> Tensor:
         """``(P, required + 1)``: the RMSE of each problem's gains ``theta (P, p)`` under delays ``0 … required``."""
         self.rollouts += 1
-        problems, width = theta.shape[0], self.required + 1
-        trials = problems * width
-        if trials not in self._copies:
-            controller = shared_copy(self.controller, theta[0])
-            controller.batch_gains(trials)
-            self._copies = {trials: controller}
-        controller = self._copies[trials]
-        controller.set_gains_vector(theta.repeat_interleave(width, dim=0).to(self.x0))
-        delays = torch.arange(width).repeat(problems)
-        trajectory = delayed_rollout(
-            self.plant,
-            controller,
-            self.reference,
-            self.x0.expand(trials, -1),
-            self.times,
-            delays,
-            options=RunOptions(trials=trials, per_trial=True),
-        )
-        return tracking_rmse(self.loss, trajectory).reshape(problems, width)
+        trials = theta.shape[0] * (self.required + 1)
+        if self._loop is None or self._loop.batch != trials:
+            self._loop = _Loop(*self._loop_parts, batch=trials)
+        return self._loop.rmse(theta, list(range(self.required + 1)))
 
     def start(self, initial_gains: Tensor) -> Tensor:
         """Record the initial gains' undelayed RMSE (per problem); returns which of them keep the margin."""
