@@ -11,6 +11,7 @@ A new guard (a delay margin, say) is one more :class:`Guard` in the list the Tun
 
 from __future__ import annotations
 
+import abc
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -39,7 +40,7 @@ class GuardTrial:
     active: Tensor  #: ``(P,)``: the problems still tuning (only these can be refused)
 
 
-class Guard:
+class Guard(abc.ABC):
     """Admits or refuses, per problem, a step the optimizer took."""
 
     #: the stop test of a problem whose shortest step this guard still refuses
@@ -53,9 +54,9 @@ class Guard:
     #: the limit such a guard keeps, for messages ("the stability limit")
     limit: str = ""
 
+    @abc.abstractmethod
     def refuses(self, trial: GuardTrial) -> Tensor:
-        """``(P,)``: the problems whose step this guard does not admit."""
-        raise NotImplementedError
+        """``(P,)``: the problems whose step this guard does not admit (each subclass says which)."""
 
 
 class DivergenceGuard(Guard):
